@@ -1,0 +1,10 @@
+//! The maths, one kernel family per module. All take caller-provided outputs and scratch, and
+//! none allocates. Activations are f32, row-major; images and feature maps are HWC.
+
+pub mod act;
+pub mod attention;
+pub mod conv;
+pub mod gemm;
+pub mod norm;
+pub mod resize;
+pub mod rope;

@@ -1,0 +1,55 @@
+//! 2D rotary position embedding as upstream's `RotaryPositionEmbedding2D`: the first half of each
+//! head rotates by the token's row, the second half by its column; within a half, element `j`
+//! pairs with `j + half/2` at frequency `base^(-2j/half)`.
+
+/// Length of the cos/sin table for positions `0..=max_pos` and `head_dim`.
+pub const fn rope_table_len(head_dim: usize, max_pos: usize) -> usize {
+    2 * (max_pos + 1) * (head_dim / 4)
+}
+
+/// Fills `table` with `[cos | sin]` rows, one per position, `head_dim/4` frequencies each.
+pub fn rope_table(base: f32, head_dim: usize, max_pos: usize, table: &mut [f32]) {
+    let nf = head_dim / 4;
+    let half = (head_dim / 2) as f32;
+    for p in 0..=max_pos {
+        for j in 0..nf {
+            // Upstream computes these in f32: inv_freq = 1 / base^(2j/half), angle = p * inv_freq.
+            let inv_freq = 1.0 / libm::powf(base, (2 * j) as f32 / half);
+            let angle = p as f32 * inv_freq;
+            table[2 * p * nf + j] = libm::cosf(angle);
+            table[2 * p * nf + nf + j] = libm::sinf(angle);
+        }
+    }
+}
+
+/// Rotates `heads` heads of `tokens` rows of `x` (row stride `stride`, head `h` at `h*head_dim`).
+/// `pos(t)` gives token `t`'s (row, column) position, both `<= max_pos` of `table`.
+pub fn apply_rope_2d(
+    x: &mut [f32],
+    tokens: usize,
+    stride: usize,
+    heads: usize,
+    head_dim: usize,
+    table: &[f32],
+    pos: &dyn Fn(usize) -> (usize, usize),
+) {
+    let nf = head_dim / 4;
+    let half = head_dim / 2;
+    for t in 0..tokens {
+        let (py, px) = pos(t);
+        let row = &mut x[t * stride..t * stride + heads * head_dim];
+        for h in 0..heads {
+            let head = &mut row[h * head_dim..(h + 1) * head_dim];
+            for (part, p) in [(0usize, py), (half, px)] {
+                let cos = &table[2 * p * nf..2 * p * nf + nf];
+                let sin = &table[2 * p * nf + nf..2 * p * nf + 2 * nf];
+                let seg = &mut head[part..part + half];
+                for j in 0..nf {
+                    let (a, b) = (seg[j], seg[j + nf]);
+                    seg[j] = a * cos[j] - b * sin[j];
+                    seg[j + nf] = b * cos[j] + a * sin[j];
+                }
+            }
+        }
+    }
+}

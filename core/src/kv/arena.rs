@@ -1,0 +1,338 @@
+//! `KvArena`: one caller-provided region holding the KV caches of all layers of one attention
+//! stack, as a pool of fixed-size pages.
+//!
+//! Why pages: upstream's layer budgets move every frame (a softmax of diversity scores), so a
+//! fixed slice per layer would have to reserve every layer's worst case. Pages are handed out
+//! and returned as layers grow and shrink, and the pool only has to cover the sum of what all
+//! layers hold at once. The blockwise attention iterates a layer's pages in order.
+//!
+//! Page layout (`PAGE_TOKENS` tokens, all heads): `[K: heads x PAGE_TOKENS x head_dim]` then
+//! `[V: same]`, head-major so one head of one page is a contiguous block.
+
+use crate::error::{Error, Result};
+use crate::kernels::attention::{KvBlock, KvBlocks, KvData};
+use half::f16;
+
+/// Tokens per page.
+pub const PAGE_TOKENS: usize = 64;
+/// Most layers one arena can hold.
+pub const MAX_LAYERS: usize = 48;
+/// Alignment slack added to every region size, so a `[u8; N]` static of any alignment works.
+const ALIGN_SLACK: u64 = 64;
+
+/// Storage type of cached keys and values.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum KvDtype {
+    F32,
+    F16,
+}
+
+impl KvDtype {
+    pub const fn size(self) -> u64 {
+        match self {
+            KvDtype::F32 => 4,
+            KvDtype::F16 => 2,
+        }
+    }
+}
+
+/// Pages in a pool that must hold `capacity_tokens` tokens spread over `layers` layers: every
+/// layer may leave its last page partly empty.
+pub const fn pool_pages(layers: usize, capacity_tokens: u64) -> u64 {
+    capacity_tokens.div_ceil(PAGE_TOKENS as u64) + layers as u64
+}
+
+/// Bytes of an arena region for `layers` layers of `width`-wide keys holding `capacity_tokens`
+/// tokens in all: page data, the per-layer page tables and the free list (u32 each), and slack
+/// for alignment. Computed in u64 so that 32-bit targets see an overflow instead of a wrap.
+pub const fn arena_bytes(layers: usize, width: usize, capacity_tokens: u64, dtype: KvDtype) -> u64 {
+    let pages = pool_pages(layers, capacity_tokens);
+    let page_bytes = 2 * (width as u64) * (PAGE_TOKENS as u64) * dtype.size();
+    pages * page_bytes + pages * 4 * (layers as u64 + 1) + ALIGN_SLACK
+}
+
+/// Token capacity of the aggregator's arena for a total budget: the budget (never less than the
+/// anchor frame in every layer) plus one frame in flight.
+pub const fn aggregator_capacity(depth: usize, total_budget: u64, frame_tokens: usize) -> u64 {
+    let anchors = depth as u64 * frame_tokens as u64;
+    let base = if total_budget > anchors { total_budget } else { anchors };
+    base + frame_tokens as u64
+}
+
+/// Bytes of the aggregator's KV arena: `kv_arena_bytes(&CFG, BUDGET, FRAME_TOKENS, dtype)`.
+pub const fn kv_arena_bytes(cfg: &crate::ModelConfig, total_budget: u64, frame_tokens: usize, dtype: KvDtype) -> u64 {
+    arena_bytes(cfg.depth, cfg.embed_dim, aggregator_capacity(cfg.depth, total_budget, frame_tokens), dtype)
+}
+
+/// Token capacity of the camera head's arena: `camera_budget` tokens per trunk block plus one
+/// refinement token in flight.
+pub const fn camera_capacity(cfg: &crate::ModelConfig, camera_budget: u64) -> u64 {
+    cfg.camera_trunk_depth as u64 * (camera_budget + 1)
+}
+
+/// Bytes of the camera head's KV arena.
+pub const fn camera_arena_bytes(cfg: &crate::ModelConfig, camera_budget: u64, dtype: KvDtype) -> u64 {
+    arena_bytes(cfg.camera_trunk_depth, cfg.head_in_dim(), camera_capacity(cfg, camera_budget), dtype)
+}
+
+enum Store<'a> {
+    F32(&'a mut [f32]),
+    F16(&'a mut [f16]),
+}
+
+/// The page pool and the page tables of every layer.
+pub struct KvArena<'a> {
+    store: Store<'a>,
+    /// `layers x pages`: layer `l`'s i-th page is `tables[l * pages + i]`.
+    tables: &'a mut [u32],
+    /// Stack of free page indices, `free[..free_len]`.
+    free: &'a mut [u32],
+    free_len: usize,
+    lens: [usize; MAX_LAYERS],
+    held: [usize; MAX_LAYERS],
+    layers: usize,
+    heads: usize,
+    head_dim: usize,
+    pages: usize,
+}
+
+impl<'a> KvArena<'a> {
+    /// Carves an arena for `layers` layers of `heads x head_dim` keys holding `capacity_tokens`
+    /// tokens out of `region` (at least [`arena_bytes`] long).
+    pub fn new(
+        region: &'a mut [u8],
+        layers: usize,
+        heads: usize,
+        head_dim: usize,
+        capacity_tokens: u64,
+        dtype: KvDtype,
+    ) -> Result<Self> {
+        if layers == 0 || layers > MAX_LAYERS || heads == 0 || head_dim == 0 {
+            return Err(Error::Config { what: "KV arena: layer count (1..=48), heads and head_dim must be positive" });
+        }
+        let need = arena_bytes(layers, heads * head_dim, capacity_tokens, dtype);
+        if (region.len() as u64) < need {
+            return Err(Error::BufferTooSmall { what: "KV arena region", needed: need, got: region.len() as u64 });
+        }
+        let pages = crate::error::to_usize(pool_pages(layers, capacity_tokens), "KV page count")?;
+        if pages > u32::MAX as usize {
+            return Err(Error::TooLarge { what: "KV page count" });
+        }
+        let page_elems = 2 * heads * head_dim * PAGE_TOKENS;
+        let data_elems = crate::error::to_usize(pages as u64 * page_elems as u64, "KV arena size")?;
+        // Tables first (u32-aligned), then page data (aligned for its element type).
+        let off = region.as_ptr().align_offset(16);
+        let region = &mut region[off..];
+        let (tab_bytes, rest) = region.split_at_mut(pages * 4 * (layers + 1));
+        let words: &mut [u32] = bytemuck::cast_slice_mut(tab_bytes);
+        let (tables, free) = words.split_at_mut(pages * layers);
+        let store = match dtype {
+            KvDtype::F32 => {
+                let (_, d, _) = bytemuck::pod_align_to_mut::<u8, f32>(rest);
+                if d.len() < data_elems {
+                    return Err(Error::BufferTooSmall { what: "KV arena region", needed: need, got: 0 });
+                }
+                Store::F32(&mut d[..data_elems])
+            }
+            KvDtype::F16 => {
+                let (_, d, _) = bytemuck::pod_align_to_mut::<u8, f16>(rest);
+                if d.len() < data_elems {
+                    return Err(Error::BufferTooSmall { what: "KV arena region", needed: need, got: 0 });
+                }
+                Store::F16(&mut d[..data_elems])
+            }
+        };
+        let mut a = KvArena {
+            store,
+            tables,
+            free,
+            free_len: 0,
+            lens: [0; MAX_LAYERS],
+            held: [0; MAX_LAYERS],
+            layers,
+            heads,
+            head_dim,
+            pages,
+        };
+        a.reset();
+        Ok(a)
+    }
+
+    /// Empties every layer.
+    pub fn reset(&mut self) {
+        for (i, f) in self.free.iter_mut().enumerate() {
+            *f = (self.pages - 1 - i) as u32;
+        }
+        self.free_len = self.pages;
+        self.lens = [0; MAX_LAYERS];
+        self.held = [0; MAX_LAYERS];
+    }
+
+    pub fn layers(&self) -> usize {
+        self.layers
+    }
+    pub fn heads(&self) -> usize {
+        self.heads
+    }
+    pub fn head_dim(&self) -> usize {
+        self.head_dim
+    }
+    /// Tokens cached in `layer`.
+    pub fn len(&self, layer: usize) -> usize {
+        self.lens[layer]
+    }
+    /// Tokens cached in all layers.
+    pub fn total_len(&self) -> usize {
+        self.lens[..self.layers].iter().sum()
+    }
+    pub fn total_pages(&self) -> usize {
+        self.pages
+    }
+    pub fn free_pages(&self) -> usize {
+        self.free_len
+    }
+    /// Pages in use.
+    pub fn used_pages(&self) -> usize {
+        self.pages - self.free_len
+    }
+    /// The longest `layer` could become with the pages it holds and every free page.
+    pub fn max_len(&self, layer: usize) -> usize {
+        (self.held[layer] + self.free_len) * PAGE_TOKENS
+    }
+
+    fn page_elems(&self) -> usize {
+        2 * self.heads * self.head_dim * PAGE_TOKENS
+    }
+
+    /// Makes `layer` hold exactly the pages needed for `tokens` tokens (contents of kept pages
+    /// are untouched). Fails, changing nothing, when the pool is short.
+    pub(crate) fn resize_pages(&mut self, layer: usize, tokens: usize) -> Result<()> {
+        let want = tokens.div_ceil(PAGE_TOKENS);
+        let have = self.held[layer];
+        if want > have {
+            if want - have > self.free_len {
+                return Err(Error::BufferTooSmall {
+                    what: "KV arena pages",
+                    needed: (want - have) as u64,
+                    got: self.free_len as u64,
+                });
+            }
+            for i in have..want {
+                self.free_len -= 1;
+                self.tables[layer * self.pages + i] = self.free[self.free_len];
+            }
+        } else {
+            for i in want..have {
+                self.free[self.free_len] = self.tables[layer * self.pages + i];
+                self.free_len += 1;
+            }
+        }
+        self.held[layer] = want;
+        Ok(())
+    }
+
+    pub(crate) fn set_len(&mut self, layer: usize, len: usize) {
+        debug_assert!(len <= self.held[layer] * PAGE_TOKENS);
+        self.lens[layer] = len;
+    }
+
+    /// Element offset of head `h` of the key of token `pos` (the value is `heads*head_dim*PAGE`
+    /// further on).
+    #[inline]
+    fn key_offset(&self, layer: usize, pos: usize, h: usize) -> usize {
+        let page = self.tables[layer * self.pages + pos / PAGE_TOKENS] as usize;
+        page * self.page_elems() + (h * PAGE_TOKENS + pos % PAGE_TOKENS) * self.head_dim
+    }
+
+    fn value_delta(&self) -> usize {
+        self.heads * self.head_dim * PAGE_TOKENS
+    }
+
+    /// Reads head `h` of the key at `pos` into `dst` (`head_dim` long).
+    pub(crate) fn read_key(&self, layer: usize, pos: usize, h: usize, dst: &mut [f32]) {
+        let o = self.key_offset(layer, pos, h);
+        match &self.store {
+            Store::F32(d) => dst.copy_from_slice(&d[o..o + self.head_dim]),
+            Store::F16(d) => {
+                for (x, s) in dst.iter_mut().zip(&d[o..o + self.head_dim]) {
+                    *x = s.to_f32();
+                }
+            }
+        }
+    }
+
+    /// Writes head `h` of a token's key and value at `pos` (pages must be held).
+    pub(crate) fn write(&mut self, layer: usize, pos: usize, h: usize, k: &[f32], v: &[f32]) {
+        let o = self.key_offset(layer, pos, h);
+        let vo = o + self.value_delta();
+        let d = self.head_dim;
+        match &mut self.store {
+            Store::F32(s) => {
+                s[o..o + d].copy_from_slice(&k[..d]);
+                s[vo..vo + d].copy_from_slice(&v[..d]);
+            }
+            Store::F16(s) => {
+                for (x, y) in s[o..o + d].iter_mut().zip(k) {
+                    *x = f16::from_f32(*y);
+                }
+                for (x, y) in s[vo..vo + d].iter_mut().zip(v) {
+                    *x = f16::from_f32(*y);
+                }
+            }
+        }
+    }
+
+    /// Moves head `h` of token `from` to position `to` within `layer`.
+    pub(crate) fn copy_within(&mut self, layer: usize, from: usize, to: usize, h: usize) {
+        if from == to {
+            return;
+        }
+        let (fo, to_) = (self.key_offset(layer, from, h), self.key_offset(layer, to, h));
+        let (vd, d) = (self.value_delta(), self.head_dim);
+        match &mut self.store {
+            Store::F32(s) => {
+                s.copy_within(fo..fo + d, to_);
+                s.copy_within(fo + vd..fo + vd + d, to_ + vd);
+            }
+            Store::F16(s) => {
+                s.copy_within(fo..fo + d, to_);
+                s.copy_within(fo + vd..fo + vd + d, to_ + vd);
+            }
+        }
+    }
+
+    /// The cached tokens of `layer`, as attention blocks (one per page).
+    pub fn blocks(&self, layer: usize) -> LayerBlocks<'_, 'a> {
+        LayerBlocks { arena: self, layer }
+    }
+}
+
+/// The pages of one layer, in token order.
+pub struct LayerBlocks<'r, 'a> {
+    arena: &'r KvArena<'a>,
+    layer: usize,
+}
+
+impl KvBlocks for LayerBlocks<'_, '_> {
+    fn for_each_block(&self, f: &mut dyn FnMut(&KvBlock<'_>)) {
+        let a = self.arena;
+        let len = a.lens[self.layer];
+        let pe = a.page_elems();
+        let vd = a.value_delta();
+        let mut pos = 0;
+        let mut i = 0;
+        while pos < len {
+            let page = a.tables[self.layer * a.pages + i] as usize;
+            let n = PAGE_TOKENS.min(len - pos);
+            let base = page * pe;
+            let (k, v) = match &a.store {
+                Store::F32(s) => (KvData::F32(&s[base..base + vd]), KvData::F32(&s[base + vd..base + pe])),
+                Store::F16(s) => (KvData::F16(&s[base..base + vd]), KvData::F16(&s[base + vd..base + pe])),
+            };
+            f(&KvBlock { k, v, len: n, token_stride: a.head_dim, head_stride: PAGE_TOKENS * a.head_dim });
+            pos += n;
+            i += 1;
+        }
+    }
+}
+

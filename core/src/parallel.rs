@@ -1,0 +1,84 @@
+//! The executor the kernels fan work out through. The core never spawns threads: a std caller
+//! plugs in a thread pool (the CLI uses rayon), bare metal uses [`Sequential`].
+
+/// Runs `tasks` independent jobs, each index exactly once, possibly concurrently.
+///
+/// Kernels create at most [`Parallel::threads`] tasks per call and give task `t` the `t`-th
+/// slice of their scratch space, so an implementation must not run two jobs with the same
+/// index at once (none would: each index is run once).
+pub trait Parallel: Sync {
+    /// How many tasks may run at once (>= 1).
+    fn threads(&self) -> usize;
+    /// Calls `job(t)` for every `t` in `0..tasks` and returns when all have finished.
+    fn run(&self, tasks: usize, job: &(dyn Fn(usize) + Sync));
+}
+
+/// Runs every task on the calling thread, in order.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Sequential;
+
+impl Parallel for Sequential {
+    fn threads(&self) -> usize {
+        1
+    }
+    fn run(&self, tasks: usize, job: &(dyn Fn(usize) + Sync)) {
+        for t in 0..tasks {
+            job(t);
+        }
+    }
+}
+
+/// The `t`-th of `parts` near-equal contiguous ranges of `0..n`.
+pub const fn split_range(n: usize, parts: usize, t: usize) -> core::ops::Range<usize> {
+    let base = n / parts;
+    let extra = n % parts;
+    let start = t * base + if t < extra { t } else { extra };
+    let len = base + if t < extra { 1 } else { 0 };
+    start..start + len
+}
+
+/// A mutable slice that parallel tasks write through at disjoint ranges.
+///
+/// Why unsafe: `Parallel::run` takes a shared `Fn`, so tasks cannot each hold a `&mut` piece of
+/// one output without splitting it up front into a collection, which would need an allocation.
+/// Every use hands each task a range no other task touches.
+pub(crate) struct SharedMut<'a, T> {
+    ptr: *mut T,
+    len: usize,
+    _life: core::marker::PhantomData<&'a mut [T]>,
+}
+
+unsafe impl<T: Send> Sync for SharedMut<'_, T> {}
+unsafe impl<T: Send> Send for SharedMut<'_, T> {}
+
+impl<'a, T> SharedMut<'a, T> {
+    pub(crate) fn new(s: &'a mut [T]) -> Self {
+        SharedMut { ptr: s.as_mut_ptr(), len: s.len(), _life: core::marker::PhantomData }
+    }
+    /// # Safety
+    /// No two live slices obtained from this value may overlap.
+    #[allow(clippy::mut_from_ref)]
+    pub(crate) unsafe fn slice(&self, range: core::ops::Range<usize>) -> &'a mut [T] {
+        assert!(range.start <= range.end && range.end <= self.len);
+        // SAFETY: in bounds (checked above); disjointness is the caller's contract.
+        unsafe { core::slice::from_raw_parts_mut(self.ptr.add(range.start), range.end - range.start) }
+    }
+}
+
+/// Runs `job(t, scratch_t)` for `t` in `0..tasks`, giving each task its own `per_task`-long piece
+/// of `scratch` (which must hold `tasks * per_task` elements).
+pub(crate) fn run_with_scratch<T: Send>(
+    par: &dyn Parallel,
+    tasks: usize,
+    scratch: &mut [T],
+    per_task: usize,
+    job: &(dyn Fn(usize, &mut [T]) + Sync),
+) {
+    debug_assert!(scratch.len() >= tasks * per_task);
+    let shared = SharedMut::new(scratch);
+    par.run(tasks, &|t| {
+        // SAFETY: task t alone uses [t*per_task, (t+1)*per_task).
+        let s = unsafe { shared.slice(t * per_task..(t + 1) * per_task) };
+        job(t, s)
+    });
+}

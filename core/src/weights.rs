@@ -1,0 +1,252 @@
+//! How the model borrows its parameters: a [`WeightSource`] maps upstream tensor names to raw
+//! bytes (a memory map, a static, a flash region), and [`Loader`] checks each tensor's dtype and
+//! shape as it binds it. Nothing is copied: f32, f16 and int8 weights are used where they lie.
+
+use crate::error::{shape, Error, Name, Result};
+use core::fmt::Write;
+use half::f16;
+
+/// Element type of a stored tensor.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DType {
+    F32,
+    F16,
+    BF16,
+    I8,
+    U8,
+    I64,
+    Other,
+}
+
+impl DType {
+    pub const fn as_str(self) -> &'static str {
+        match self {
+            DType::F32 => "F32",
+            DType::F16 => "F16",
+            DType::BF16 => "BF16",
+            DType::I8 => "I8",
+            DType::U8 => "U8",
+            DType::I64 => "I64",
+            DType::Other => "other",
+        }
+    }
+    pub const fn size(self) -> usize {
+        match self {
+            DType::F32 => 4,
+            DType::F16 | DType::BF16 => 2,
+            DType::I8 | DType::U8 => 1,
+            DType::I64 => 8,
+            DType::Other => 0,
+        }
+    }
+}
+
+/// One stored tensor: dtype, shape and its little-endian bytes.
+#[derive(Debug, Clone, Copy)]
+pub struct TensorRef<'a> {
+    pub dtype: DType,
+    pub shape: &'a [usize],
+    pub bytes: &'a [u8],
+}
+
+/// Anything that can look tensors up by upstream name.
+pub trait WeightSource<'a> {
+    fn tensor(&self, name: &str) -> Option<TensorRef<'a>>;
+}
+
+/// The values of a weight matrix as stored.
+#[derive(Debug, Clone, Copy)]
+pub enum WeightData<'a> {
+    F32(&'a [f32]),
+    F16(&'a [f16]),
+    /// Symmetric int8, one f32 scale per output row: `w[n][k] = q[n][k] * scale[n]`.
+    I8 { q: &'a [i8], scale: &'a [f32] },
+}
+
+/// A weight matrix `W` used as `y = x · Wᵀ`: `rows` outputs by `cols` inputs.
+///
+/// Stored row-major `[rows, cols]` (torch `Linear` and `Conv2d` weights, flattened), or, when
+/// `k_major`, as `[cols, rows]` (torch `ConvTranspose2d` weights `[Cin, Cout*kh*kw]`).
+#[derive(Debug, Clone, Copy)]
+pub struct Matrix<'a> {
+    pub data: WeightData<'a>,
+    pub rows: usize,
+    pub cols: usize,
+    pub k_major: bool,
+}
+
+impl<'a> Matrix<'a> {
+    /// Element `(n, k)` as f32 (slow path for references and tests).
+    pub fn at(&self, n: usize, k: usize) -> f32 {
+        let i = if self.k_major { k * self.rows + n } else { n * self.cols + k };
+        match self.data {
+            WeightData::F32(d) => d[i],
+            WeightData::F16(d) => d[i].to_f32(),
+            WeightData::I8 { q, scale } => q[i] as f32 * scale[n],
+        }
+    }
+    pub fn dtype(&self) -> DType {
+        match self.data {
+            WeightData::F32(_) => DType::F32,
+            WeightData::F16(_) => DType::F16,
+            WeightData::I8 { .. } => DType::I8,
+        }
+    }
+    /// Bytes of the stored values (and scales).
+    pub fn bytes(&self) -> usize {
+        match self.data {
+            WeightData::F32(d) => d.len() * 4,
+            WeightData::F16(d) => d.len() * 2,
+            WeightData::I8 { q, scale } => q.len() + scale.len() * 4,
+        }
+    }
+}
+
+/// A `Linear` layer (or a 1x1 / kxk convolution seen as one).
+#[derive(Debug, Clone, Copy)]
+pub struct Linear<'a> {
+    pub w: Matrix<'a>,
+    pub b: Option<&'a [f32]>,
+}
+
+impl Linear<'_> {
+    pub fn out_dim(&self) -> usize {
+        self.w.rows
+    }
+    pub fn in_dim(&self) -> usize {
+        self.w.cols
+    }
+}
+
+/// LayerNorm parameters (`None` affine for `elementwise_affine=False`).
+#[derive(Debug, Clone, Copy)]
+pub struct Norm<'a> {
+    pub weight: Option<&'a [f32]>,
+    pub bias: Option<&'a [f32]>,
+    pub eps: f32,
+    pub dim: usize,
+}
+
+/// Binds tensors under a name prefix, checking dtype and shape.
+pub struct Loader<'s, 'a> {
+    src: &'s dyn WeightSource<'a>,
+    prefix: Name,
+}
+
+impl<'s, 'a> Loader<'s, 'a> {
+    pub fn new(src: &'s dyn WeightSource<'a>) -> Self {
+        Loader { src, prefix: Name::new() }
+    }
+
+    /// A loader for the sub-module `sub` (`"blocks.3"`, `"attn"`, ...).
+    pub fn pp(&self, sub: impl core::fmt::Display) -> Self {
+        let mut prefix = self.prefix.clone();
+        if !prefix.is_empty() {
+            let _ = prefix.push('.');
+        }
+        let _ = write!(prefix, "{sub}");
+        Loader { src: self.src, prefix }
+    }
+
+    fn full(&self, leaf: &str) -> Name {
+        let mut n = self.prefix.clone();
+        if !n.is_empty() {
+            let _ = n.push('.');
+        }
+        let _ = n.push_str(leaf);
+        n
+    }
+
+    /// True when the tensor exists.
+    pub fn has(&self, leaf: &str) -> bool {
+        self.src.tensor(&self.full(leaf)).is_some()
+    }
+
+    fn get(&self, full: &Name, expect: &[usize]) -> Result<TensorRef<'a>> {
+        let t = self.src.tensor(full).ok_or_else(|| Error::MissingTensor { name: full.clone() })?;
+        if t.shape != expect {
+            return Err(Error::WrongShape { name: full.clone(), expected: shape(expect), found: shape(t.shape) });
+        }
+        let n: usize = expect.iter().product();
+        if t.dtype.size() == 0 || t.bytes.len() != n * t.dtype.size() {
+            return Err(Error::WrongShape { name: full.clone(), expected: shape(expect), found: shape(t.shape) });
+        }
+        Ok(t)
+    }
+
+    /// An f32 tensor of exactly `shape` (norms, biases, tokens, positional embeddings).
+    pub fn f32(&self, leaf: &str, shape: &[usize]) -> Result<&'a [f32]> {
+        let full = self.full(leaf);
+        let t = self.get(&full, shape)?;
+        if t.dtype != DType::F32 {
+            return Err(Error::WrongDtype { name: full, expected: "F32", found: t.dtype.as_str() });
+        }
+        cast(&full, t.bytes)
+    }
+
+    /// A weight matrix stored with `shape` (first dim = outputs, unless `k_major`), as f32, f16,
+    /// or int8 with its `NAME.scale` companion.
+    pub fn matrix(&self, leaf: &str, shape: &[usize], k_major: bool) -> Result<Matrix<'a>> {
+        let full = self.full(leaf);
+        let t = self.get(&full, shape)?;
+        let (rows, cols) = if k_major {
+            (shape[1..].iter().product(), shape[0])
+        } else {
+            (shape[0], shape[1..].iter().product())
+        };
+        let data = match t.dtype {
+            DType::F32 => WeightData::F32(cast(&full, t.bytes)?),
+            DType::F16 => WeightData::F16(cast(&full, t.bytes)?),
+            DType::I8 if !k_major => {
+                let mut sname = full.clone();
+                let _ = sname.push_str(".scale");
+                let s = self.get(&sname, &[rows])?;
+                if s.dtype != DType::F32 {
+                    return Err(Error::WrongDtype { name: sname, expected: "F32", found: s.dtype.as_str() });
+                }
+                WeightData::I8 { q: bytemuck::cast_slice(t.bytes), scale: cast(&sname, s.bytes)? }
+            }
+            other => {
+                let expected = if k_major { "F32 or F16" } else { "F32, F16 or I8" };
+                return Err(Error::WrongDtype { name: full, expected, found: other.as_str() });
+            }
+        };
+        Ok(Matrix { data, rows, cols, k_major })
+    }
+
+    /// `Linear(in, out)`: `weight [out, in]`, optional `bias [out]`.
+    pub fn linear(&self, leaf: &str, in_dim: usize, out_dim: usize, bias: bool) -> Result<Linear<'a>> {
+        let l = self.pp(leaf);
+        let w = l.matrix("weight", &[out_dim, in_dim], false)?;
+        let b = if bias { Some(l.f32("bias", &[out_dim])?) } else { None };
+        Ok(Linear { w, b })
+    }
+
+    /// `Conv2d(cin, cout, k)`: `weight [cout, cin, k, k]` seen as `[cout, cin*k*k]`.
+    pub fn conv(&self, leaf: &str, cin: usize, cout: usize, k: usize, bias: bool) -> Result<Linear<'a>> {
+        let l = self.pp(leaf);
+        let w = l.matrix("weight", &[cout, cin, k, k], false)?;
+        let b = if bias { Some(l.f32("bias", &[cout])?) } else { None };
+        Ok(Linear { w, b })
+    }
+
+    /// `ConvTranspose2d(cin, cout, k, stride=k)`: `weight [cin, cout, k, k]` seen as a k-major
+    /// `[cout*k*k, cin]` matrix.
+    pub fn conv_transpose(&self, leaf: &str, cin: usize, cout: usize, k: usize) -> Result<Linear<'a>> {
+        let l = self.pp(leaf);
+        let w = l.matrix("weight", &[cin, cout, k, k], true)?;
+        let b = Some(l.f32("bias", &[cout])?);
+        Ok(Linear { w, b })
+    }
+
+    /// `LayerNorm(dim, eps)` with affine parameters.
+    pub fn norm(&self, leaf: &str, dim: usize, eps: f32) -> Result<Norm<'a>> {
+        let l = self.pp(leaf);
+        Ok(Norm { weight: Some(l.f32("weight", &[dim])?), bias: Some(l.f32("bias", &[dim])?), eps, dim })
+    }
+}
+
+fn cast<'a, T: bytemuck::AnyBitPattern>(full: &Name, bytes: &'a [u8]) -> Result<&'a [T]> {
+    bytemuck::try_cast_slice(bytes).map_err(|_| Error::Misaligned { name: full.clone() })
+}
+

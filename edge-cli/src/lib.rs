@@ -1,0 +1,1 @@
+//! The `ivggt` program as a library, so its pieces can be tested.

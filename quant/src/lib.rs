@@ -1,0 +1,1 @@
+//! Model files: reading upstream checkpoints and writing ours.
