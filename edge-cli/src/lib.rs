@@ -1,1 +1,2 @@
 //! The `ivggt` program as a library, so its pieces can be tested.
+pub mod exec;
