@@ -64,21 +64,3 @@ impl<'a, T> SharedMut<'a, T> {
         unsafe { core::slice::from_raw_parts_mut(self.ptr.add(range.start), range.end - range.start) }
     }
 }
-
-/// Runs `job(t, scratch_t)` for `t` in `0..tasks`, giving each task its own `per_task`-long piece
-/// of `scratch` (which must hold `tasks * per_task` elements).
-pub(crate) fn run_with_scratch<T: Send>(
-    par: &dyn Parallel,
-    tasks: usize,
-    scratch: &mut [T],
-    per_task: usize,
-    job: &(dyn Fn(usize, &mut [T]) + Sync),
-) {
-    debug_assert!(scratch.len() >= tasks * per_task);
-    let shared = SharedMut::new(scratch);
-    par.run(tasks, &|t| {
-        // SAFETY: task t alone uses [t*per_task, (t+1)*per_task).
-        let s = unsafe { shared.slice(t * per_task..(t + 1) * per_task) };
-        job(t, s)
-    });
-}

@@ -127,15 +127,55 @@ pub struct Norm<'a> {
     pub dim: usize,
 }
 
+/// What a tensor is to the model, as reported by [`Loader::spec`] (quantisers and synthetic
+/// weights need to know which tensors are weight matrices).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TensorRole {
+    /// A `Linear` or `Conv2d` weight: f32, f16 or int8 per output row.
+    Matrix,
+    /// A `ConvTranspose2d` weight `[Cin, Cout, k, k]`: f32 or f16.
+    ConvTranspose,
+    /// Anything else (norms, biases, tokens, positional embeddings, LayerScale): f32.
+    Vector,
+}
+
+type SpecVisitor<'s> = core::cell::RefCell<&'s mut dyn FnMut(&str, &[usize], TensorRole)>;
+
+/// Totals of what a [`Loader`] bound.
+#[derive(Debug, Default)]
+pub struct Bound {
+    pub tensors: core::cell::Cell<u64>,
+    pub params: core::cell::Cell<u64>,
+    pub bytes: core::cell::Cell<u64>,
+}
+
+#[derive(Clone, Copy)]
+enum Mode<'s, 'a> {
+    Bind(&'s dyn WeightSource<'a>, &'s Bound),
+    /// Reports every tensor the model asks for and binds empty slices (never used).
+    Spec(&'s SpecVisitor<'s>),
+}
+
 /// Binds tensors under a name prefix, checking dtype and shape.
 pub struct Loader<'s, 'a> {
-    src: &'s dyn WeightSource<'a>,
+    mode: Mode<'s, 'a>,
     prefix: Name,
 }
 
 impl<'s, 'a> Loader<'s, 'a> {
-    pub fn new(src: &'s dyn WeightSource<'a>) -> Self {
-        Loader { src, prefix: Name::new() }
+    /// A loader binding from `src`, adding what it binds to `bound`.
+    pub fn new(src: &'s dyn WeightSource<'a>, bound: &'s Bound) -> Self {
+        Loader { mode: Mode::Bind(src, bound), prefix: Name::new() }
+    }
+
+    /// A loader that binds nothing but reports each requested tensor's name, shape and role.
+    pub fn spec(visitor: &'s SpecVisitor<'s>) -> Self {
+        Loader { mode: Mode::Spec(visitor), prefix: Name::new() }
+    }
+
+    /// A `RefCell` around a visitor, for [`Loader::spec`].
+    pub fn visitor(f: &'s mut dyn FnMut(&str, &[usize], TensorRole)) -> SpecVisitor<'s> {
+        core::cell::RefCell::new(f)
     }
 
     /// A loader for the sub-module `sub` (`"blocks.3"`, `"attn"`, ...).
@@ -145,7 +185,7 @@ impl<'s, 'a> Loader<'s, 'a> {
             let _ = prefix.push('.');
         }
         let _ = write!(prefix, "{sub}");
-        Loader { src: self.src, prefix }
+        Loader { mode: self.mode, prefix }
     }
 
     fn full(&self, leaf: &str) -> Name {
@@ -157,13 +197,17 @@ impl<'s, 'a> Loader<'s, 'a> {
         n
     }
 
-    /// True when the tensor exists.
-    pub fn has(&self, leaf: &str) -> bool {
-        self.src.tensor(&self.full(leaf)).is_some()
-    }
-
-    fn get(&self, full: &Name, expect: &[usize]) -> Result<TensorRef<'a>> {
-        let t = self.src.tensor(full).ok_or_else(|| Error::MissingTensor { name: full.clone() })?;
+    fn get(&self, full: &Name, expect: &[usize], role: TensorRole) -> Result<Option<TensorRef<'a>>> {
+        let (src, bound) = match self.mode {
+            Mode::Bind(src, bound) => (src, bound),
+            Mode::Spec(v) => {
+                if let Ok(mut f) = v.try_borrow_mut() {
+                    (*f)(full, expect, role);
+                }
+                return Ok(None);
+            }
+        };
+        let t = src.tensor(full).ok_or_else(|| Error::MissingTensor { name: full.clone() })?;
         if t.shape != expect {
             return Err(Error::WrongShape { name: full.clone(), expected: shape(expect), found: shape(t.shape) });
         }
@@ -171,13 +215,18 @@ impl<'s, 'a> Loader<'s, 'a> {
         if t.dtype.size() == 0 || t.bytes.len() != n * t.dtype.size() {
             return Err(Error::WrongShape { name: full.clone(), expected: shape(expect), found: shape(t.shape) });
         }
-        Ok(t)
+        bound.tensors.set(bound.tensors.get() + 1);
+        if role != TensorRole::Vector || !full.ends_with(".scale") {
+            bound.params.set(bound.params.get() + n as u64);
+        }
+        bound.bytes.set(bound.bytes.get() + t.bytes.len() as u64);
+        Ok(Some(t))
     }
 
     /// An f32 tensor of exactly `shape` (norms, biases, tokens, positional embeddings).
     pub fn f32(&self, leaf: &str, shape: &[usize]) -> Result<&'a [f32]> {
         let full = self.full(leaf);
-        let t = self.get(&full, shape)?;
+        let Some(t) = self.get(&full, shape, TensorRole::Vector)? else { return Ok(&[]) };
         if t.dtype != DType::F32 {
             return Err(Error::WrongDtype { name: full, expected: "F32", found: t.dtype.as_str() });
         }
@@ -188,11 +237,14 @@ impl<'s, 'a> Loader<'s, 'a> {
     /// or int8 with its `NAME.scale` companion.
     pub fn matrix(&self, leaf: &str, shape: &[usize], k_major: bool) -> Result<Matrix<'a>> {
         let full = self.full(leaf);
-        let t = self.get(&full, shape)?;
         let (rows, cols) = if k_major {
             (shape[1..].iter().product(), shape[0])
         } else {
             (shape[0], shape[1..].iter().product())
+        };
+        let role = if k_major { TensorRole::ConvTranspose } else { TensorRole::Matrix };
+        let Some(t) = self.get(&full, shape, role)? else {
+            return Ok(Matrix { data: WeightData::F32(&[]), rows, cols, k_major });
         };
         let data = match t.dtype {
             DType::F32 => WeightData::F32(cast(&full, t.bytes)?),
@@ -200,7 +252,7 @@ impl<'s, 'a> Loader<'s, 'a> {
             DType::I8 if !k_major => {
                 let mut sname = full.clone();
                 let _ = sname.push_str(".scale");
-                let s = self.get(&sname, &[rows])?;
+                let s = self.get(&sname, &[rows], TensorRole::Vector)?.ok_or_else(|| Error::MissingTensor { name: sname.clone() })?;
                 if s.dtype != DType::F32 {
                     return Err(Error::WrongDtype { name: sname, expected: "F32", found: s.dtype.as_str() });
                 }

@@ -1,0 +1,198 @@
+//! `Block`: the pre-norm transformer block every attention stack is made of (DINOv2, the
+//! aggregator's frame and global blocks, the camera trunk): `x += ls1·attn(norm1(x))`,
+//! `x += ls2·mlp(norm2(x))`, with optional QK-norm and 2D RoPE, attending either to the frame's
+//! own tokens or to a layer of a KV arena.
+
+use super::workspace::{total, Bump};
+use crate::error::Result;
+use crate::kernels::attention::{attention, attention_scratch_len, Heads, KvBlock, KvData};
+use crate::kernels::gemm::{gemm_scratch_len, matmul, Dense};
+use crate::kernels::{act, norm, rope};
+use crate::kv::arena::KvArena;
+use crate::kv::evict::{update_layer, NewTokens, Update};
+use crate::parallel::Parallel;
+use crate::weights::{Linear, Loader, Norm};
+
+/// The shape of a block.
+#[derive(Clone, Copy, Debug)]
+pub struct BlockShape {
+    pub dim: usize,
+    pub heads: usize,
+    pub hidden: usize,
+    pub qk_norm: bool,
+    /// LayerNorm epsilon of norm1/norm2 (1e-6 in DINOv2, 1e-5 elsewhere).
+    pub eps: f32,
+}
+
+impl BlockShape {
+    pub const fn head_dim(&self) -> usize {
+        self.dim / self.heads
+    }
+}
+
+pub struct Block<'a> {
+    pub shape: BlockShape,
+    norm1: Norm<'a>,
+    qkv: Linear<'a>,
+    q_norm: Option<Norm<'a>>,
+    k_norm: Option<Norm<'a>>,
+    proj: Linear<'a>,
+    ls1: &'a [f32],
+    norm2: Norm<'a>,
+    fc1: Linear<'a>,
+    fc2: Linear<'a>,
+    ls2: &'a [f32],
+}
+
+/// Where a block's attention reads its keys and values.
+pub enum KvTarget<'k, 'w> {
+    /// The frame's own tokens (frame blocks, DINOv2).
+    Own,
+    /// A layer of a KV arena: the frame's tokens are added (with eviction down to `target`
+    /// tokens, `anchor` of them kept forever) and the queries attend to the whole layer.
+    Cache { arena: &'k mut KvArena<'w>, layer: usize, anchor: usize, target: usize },
+}
+
+/// RoPE for one frame: the cos/sin table and each token's (row, column).
+pub struct Rope<'r> {
+    pub table: &'r [f32],
+    pub pos: &'r (dyn Fn(usize) -> (usize, usize) + Sync),
+}
+
+/// Scratch lengths of one block over `n` tokens, in carving order.
+pub const fn block_scratch_lens(s: &BlockShape, n: usize, threads: usize, evict: usize) -> [usize; 7] {
+    [
+        n * s.dim,
+        n * 3 * s.dim,
+        n * s.dim,
+        n * s.hidden,
+        gemm_scratch_len(threads),
+        attention_scratch_len(threads, s.head_dim()),
+        evict,
+    ]
+}
+
+pub const fn block_scratch_len(s: &BlockShape, n: usize, threads: usize, evict: usize) -> usize {
+    total(&block_scratch_lens(s, n, threads, evict))
+}
+
+/// The carved scratch of a block.
+pub struct BlockScratch<'w> {
+    h: &'w mut [f32],
+    qkv: &'w mut [f32],
+    att: &'w mut [f32],
+    mlp: &'w mut [f32],
+    gemm: &'w mut [f32],
+    attn: &'w mut [f32],
+    evict: &'w mut [f32],
+}
+
+impl<'w> BlockScratch<'w> {
+    pub fn carve(b: &mut Bump<'w>, s: &BlockShape, n: usize, threads: usize, evict: usize) -> Result<Self> {
+        let l = block_scratch_lens(s, n, threads, evict);
+        Ok(BlockScratch {
+            h: b.take(l[0])?,
+            qkv: b.take(l[1])?,
+            att: b.take(l[2])?,
+            mlp: b.take(l[3])?,
+            gemm: b.take(l[4])?,
+            attn: b.take(l[5])?,
+            evict: b.take(l[6])?,
+        })
+    }
+}
+
+impl<'a> Block<'a> {
+    pub fn load(l: &Loader<'_, 'a>, shape: BlockShape) -> Result<Self> {
+        let (c, hid, hd) = (shape.dim, shape.hidden, shape.head_dim());
+        let a = l.pp("attn");
+        let (q_norm, k_norm) = if shape.qk_norm {
+            (Some(a.norm("q_norm", hd, 1e-5)?), Some(a.norm("k_norm", hd, 1e-5)?))
+        } else {
+            (None, None)
+        };
+        Ok(Block {
+            shape,
+            norm1: l.norm("norm1", c, shape.eps)?,
+            qkv: a.linear("qkv", c, 3 * c, true)?,
+            q_norm,
+            k_norm,
+            proj: a.linear("proj", c, c, true)?,
+            ls1: l.pp("ls1").f32("gamma", &[c])?,
+            norm2: l.norm("norm2", c, shape.eps)?,
+            fc1: l.pp("mlp").linear("fc1", c, hid, true)?,
+            fc2: l.pp("mlp").linear("fc2", hid, c, true)?,
+            ls2: l.pp("ls2").f32("gamma", &[c])?,
+        })
+    }
+
+    /// Runs the block on `x` (`n x dim`, in place).
+    pub fn forward(
+        &self,
+        par: &dyn Parallel,
+        x: &mut [f32],
+        n: usize,
+        rope: Option<&Rope<'_>>,
+        kv: KvTarget<'_, '_>,
+        s: &mut BlockScratch<'_>,
+    ) -> Result<Option<Update>> {
+        let BlockShape { dim: c, heads, hidden, .. } = self.shape;
+        let d = self.shape.head_dim();
+        let x = &mut x[..n * c];
+        let (h, qkv, att, mlp) = (&mut s.h[..n * c], &mut s.qkv[..n * 3 * c], &mut s.att[..n * c], &mut s.mlp[..n * hidden]);
+
+        norm::layer_norm_into(x, h, &self.norm1);
+        matmul(par, &Dense::new(h, n, c), &self.qkv.w, self.qkv.b, qkv, 3 * c, s.gemm)?;
+        for t in 0..n {
+            let row = &mut qkv[t * 3 * c..(t + 1) * 3 * c];
+            if let Some(qn) = &self.q_norm {
+                norm::layer_norm(&mut row[..c], qn);
+            }
+            if let Some(kn) = &self.k_norm {
+                norm::layer_norm(&mut row[c..2 * c], kn);
+            }
+        }
+        if let Some(r) = rope {
+            rope::apply_rope_2d(qkv, n, 3 * c, heads, d, r.table, r.pos);
+            rope::apply_rope_2d(&mut qkv[c..], n, 3 * c, heads, d, r.table, r.pos);
+        }
+        let shape = Heads { n, heads, head_dim: d };
+        let update = match kv {
+            KvTarget::Own => {
+                let own = KvBlock {
+                    k: KvData::F32(&qkv[c..]),
+                    v: KvData::F32(&qkv[2 * c..]),
+                    len: n,
+                    token_stride: 3 * c,
+                    head_stride: d,
+                };
+                attention(par, shape, qkv, 3 * c, &own, att, c, s.attn)?;
+                None
+            }
+            KvTarget::Cache { arena, layer, anchor, target } => {
+                let new = NewTokens { data: qkv, n, stride: 3 * c, k_off: c, v_off: 2 * c };
+                let u = update_layer(arena, layer, anchor, &new, target, s.evict)?;
+                attention(par, shape, qkv, 3 * c, &arena.blocks(layer), att, c, s.attn)?;
+                Some(u)
+            }
+        };
+        matmul(par, &Dense::new(att, n, c), &self.proj.w, self.proj.b, h, c, s.gemm)?;
+        add_scaled(x, h, self.ls1, c);
+
+        norm::layer_norm_into(x, h, &self.norm2);
+        matmul(par, &Dense::new(h, n, c), &self.fc1.w, self.fc1.b, mlp, hidden, s.gemm)?;
+        act::gelu(mlp);
+        matmul(par, &Dense::new(mlp, n, hidden), &self.fc2.w, self.fc2.b, h, c, s.gemm)?;
+        add_scaled(x, h, self.ls2, c);
+        Ok(update)
+    }
+}
+
+/// `x += gamma ⊙ y`, row by row.
+fn add_scaled(x: &mut [f32], y: &[f32], gamma: &[f32], c: usize) {
+    for (xr, yr) in x.chunks_exact_mut(c).zip(y.chunks_exact(c)) {
+        for ((xv, yv), g) in xr.iter_mut().zip(yr).zip(gamma) {
+            *xv += g * yv;
+        }
+    }
+}

@@ -1,0 +1,316 @@
+//! `DptHead`: a dense prediction head (DPT) turning four aggregator layers into a per-pixel map
+//! and its confidence. Used twice: depth (`exp`, 1 channel) and world points (`inv_log`, 3).
+//!
+//! Per level: LayerNorm the patch tokens, project (1x1) to the level's width, add the UV
+//! sin/cos positional embedding, resize (transposed conv x4, x2, identity, 3x3 stride-2 conv),
+//! then a 3x3 conv to `features` channels. Fusion blocks merge the levels coarse to fine,
+//! upsampling bilinearly (corners aligned); the output convolutions run at full resolution
+//! after a last bilinear resize and positional embedding. Maps are HWC throughout.
+//!
+//! Upstream's residual units apply an in-place ReLU to their input before the convolutions, so
+//! the residual they add back is `relu(x)`, not `x`; we reproduce that.
+
+use super::workspace::{max, total, Bump};
+use crate::config::ModelConfig;
+use crate::error::Result;
+use crate::kernels::conv::{conv2d, conv_transpose, conv_transpose_scratch_len, ConvShape};
+use crate::kernels::gemm::{gemm_scratch_len, matmul, Dense};
+use crate::kernels::{act, norm, resize};
+use crate::parallel::Parallel;
+use crate::weights::{Linear, Loader, Norm};
+
+/// Channels between the two output convolutions (upstream's `head_features_2`).
+const HEAD_FEATURES_2: usize = 32;
+
+/// How the head's main channels are activated.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Activation {
+    /// `exp(x)` (depth).
+    Exp,
+    /// `sign(x)·(exp(|x|) − 1)` (world points).
+    InvLog,
+}
+
+struct Rcu<'a> {
+    conv1: Linear<'a>,
+    conv2: Linear<'a>,
+}
+
+struct Fusion<'a> {
+    rcu1: Option<Rcu<'a>>,
+    rcu2: Rcu<'a>,
+    out_conv: Linear<'a>,
+}
+
+pub struct DptHead<'a> {
+    norm: Norm<'a>,
+    projects: [Linear<'a>; 4],
+    up4: Linear<'a>,
+    up2: Linear<'a>,
+    down2: Linear<'a>,
+    rn: [Linear<'a>; 4],
+    fusion: [Fusion<'a>; 4],
+    out_conv1: Linear<'a>,
+    out_conv2a: Linear<'a>,
+    out_conv2b: Linear<'a>,
+    out_ch: [usize; 4],
+    features: usize,
+    main: usize,
+    activation: Activation,
+}
+
+/// Level sizes of an `h x w` frame: `[4x, 2x, 1x, 1/2x]` of the patch grid.
+const fn level_hw(cfg: &ModelConfig, h: usize, w: usize) -> [(usize, usize); 4] {
+    let (gh, gw) = cfg.patch_grid(h, w);
+    [(4 * gh, 4 * gw), (2 * gh, 2 * gw), (gh, gw), (gh.div_ceil(2), gw.div_ceil(2))]
+}
+
+const fn scratch_lens(cfg: &ModelConfig, h: usize, w: usize, threads: usize) -> [usize; 12] {
+    let (gh, gw) = cfg.patch_grid(h, w);
+    let l = level_hw(cfg, h, w);
+    let f = cfg.dpt_features;
+    let oc = cfg.dpt_out_channels;
+    let g = gh * gw;
+    let mut level = 0;
+    let mut i = 0;
+    while i < 4 {
+        level = max(level, l[i].0 * l[i].1 * oc[i]);
+        i += 1;
+    }
+    let fine = l[0].0 * l[0].1 * f;
+    let top = 4 * l[0].0 * l[0].1; // 2x the finest level
+    [
+        g * cfg.head_in_dim(),               // normalised tokens
+        g * max(max(oc[0], oc[1]), max(oc[2], oc[3])), // projected tokens
+        level,                               // resized level map
+        conv_transpose_scratch_len(threads, gh, gw, max(oc[0], oc[1]), 4),
+        fine,                                // rn levels 1..4
+        l[1].0 * l[1].1 * f,
+        l[2].0 * l[2].1 * f,
+        l[3].0 * l[3].1 * f,
+        3 * fine,                            // fusion temporaries
+        max(top * f, h * w * HEAD_FEATURES_2),                // big map A
+        max(max(top * f, h * w * (f / 2)), h * w * 4), // big map B (also the 1 + 3 raw outputs)
+        gemm_scratch_len(threads),
+    ]
+}
+
+/// Scratch for one [`DptHead::forward`].
+pub const fn scratch_len(cfg: &ModelConfig, h: usize, w: usize, threads: usize) -> usize {
+    total(&scratch_lens(cfg, h, w, threads))
+}
+
+impl<'a> DptHead<'a> {
+    pub fn load(l: &Loader<'_, 'a>, cfg: &ModelConfig, main: usize, activation: Activation) -> Result<Self> {
+        let c2 = cfg.head_in_dim();
+        let oc = cfg.dpt_out_channels;
+        let f = cfg.dpt_features;
+        let pr = l.pp("projects");
+        let projects = [
+            pr.conv("0", c2, oc[0], 1, true)?,
+            pr.conv("1", c2, oc[1], 1, true)?,
+            pr.conv("2", c2, oc[2], 1, true)?,
+            pr.conv("3", c2, oc[3], 1, true)?,
+        ];
+        let rs = l.pp("resize_layers");
+        let sc = l.pp("scratch");
+        let rn = [
+            sc.conv("layer1_rn", oc[0], f, 3, false)?,
+            sc.conv("layer2_rn", oc[1], f, 3, false)?,
+            sc.conv("layer3_rn", oc[2], f, 3, false)?,
+            sc.conv("layer4_rn", oc[3], f, 3, false)?,
+        ];
+        let rcu = |l: &Loader<'_, 'a>| -> Result<Rcu<'a>> {
+            Ok(Rcu { conv1: l.conv("conv1", f, f, 3, true)?, conv2: l.conv("conv2", f, f, 3, true)? })
+        };
+        let fusion = |name: &str, residual: bool| -> Result<Fusion<'a>> {
+            let fl = sc.pp(name);
+            Ok(Fusion {
+                rcu1: if residual { Some(rcu(&fl.pp("resConfUnit1"))?) } else { None },
+                rcu2: rcu(&fl.pp("resConfUnit2"))?,
+                out_conv: fl.conv("out_conv", f, f, 1, true)?,
+            })
+        };
+        Ok(DptHead {
+            norm: l.norm("norm", c2, 1e-5)?,
+            projects,
+            up4: rs.conv_transpose("0", oc[0], oc[0], 4)?,
+            up2: rs.conv_transpose("1", oc[1], oc[1], 2)?,
+            down2: rs.conv("3", oc[3], oc[3], 3, true)?,
+            rn,
+            fusion: [fusion("refinenet1", true)?, fusion("refinenet2", true)?, fusion("refinenet3", true)?, fusion("refinenet4", false)?],
+            out_conv1: sc.conv("output_conv1", f, f / 2, 3, true)?,
+            out_conv2a: sc.pp("output_conv2").conv("0", f / 2, HEAD_FEATURES_2, 3, true)?,
+            out_conv2b: sc.pp("output_conv2").conv("2", HEAD_FEATURES_2, main + 1, 1, true)?,
+            out_ch: oc,
+            features: f,
+            main,
+            activation,
+        })
+    }
+
+    /// Predicts the map (`h x w x main`) and its confidence (`h x w`) from the four kept layer
+    /// outputs (`P x 2C` each, patch tokens from row `special`).
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward(
+        &self,
+        par: &dyn Parallel,
+        cfg: &ModelConfig,
+        layers: [&[f32]; 4],
+        h: usize,
+        w: usize,
+        out: &mut [f32],
+        conf: &mut [f32],
+        ws: &mut Bump<'_>,
+        threads: usize,
+    ) -> Result<()> {
+        let lens = scratch_lens(cfg, h, w, threads);
+        let (gh, gw) = cfg.patch_grid(h, w);
+        let lv = level_hw(cfg, h, w);
+        let c2 = cfg.head_in_dim();
+        let f = self.features;
+        let g = gh * gw;
+        let start = cfg.special_tokens() * c2;
+        let toks = ws.take(lens[0])?;
+        let proj = ws.take(lens[1])?;
+        let level = ws.take(lens[2])?;
+        let ct = ws.take(lens[3])?;
+        let rn: [&mut [f32]; 4] = [ws.take(lens[4])?, ws.take(lens[5])?, ws.take(lens[6])?, ws.take(lens[7])?];
+        let tmp = ws.take(lens[8])?;
+        let big_a = ws.take(lens[9])?;
+        let big_b = ws.take(lens[10])?;
+        let gemm = ws.take(lens[11])?;
+
+        for i in 0..4 {
+            let oc = self.out_ch[i];
+            norm::layer_norm_into(&layers[i][start..start + g * c2], toks, &self.norm);
+            let proj = &mut proj[..g * oc];
+            matmul(par, &Dense::new(toks, g, c2), &self.projects[i].w, self.projects[i].b, proj, oc, gemm)?;
+            add_uv_pos_embed(proj, gh, gw, oc, w as f64 / h as f64);
+            let (lh, lw) = lv[i];
+            let src: &[f32] = match i {
+                0 => {
+                    conv_transpose(par, proj, gh, gw, &self.up4, 4, level, ct)?;
+                    &level[..lh * lw * oc]
+                }
+                1 => {
+                    conv_transpose(par, proj, gh, gw, &self.up2, 2, level, ct)?;
+                    &level[..lh * lw * oc]
+                }
+                2 => proj,
+                _ => {
+                    let s = ConvShape { h: gh, w: gw, cin: oc, k: 3, stride: 2, pad: 1 };
+                    conv2d(par, proj, s, &self.down2, level, gemm)?;
+                    &level[..lh * lw * oc]
+                }
+            };
+            let s = ConvShape { h: lh, w: lw, cin: oc, k: 3, stride: 1, pad: 1 };
+            conv2d(par, src, s, &self.rn[i], rn[i], gemm)?;
+        }
+
+        // Fusion, coarse to fine: refinenet4 on level 4 alone, then each finer level joins.
+        let (t_sum, rest) = tmp.split_at_mut(lv[0].0 * lv[0].1 * f);
+        let (t_a, t_b) = rest.split_at_mut(lv[0].0 * lv[0].1 * f);
+        let mut cur_hw = lv[3];
+        {
+            let n = cur_hw.0 * cur_hw.1 * f;
+            t_sum[..n].copy_from_slice(&rn[3][..n]);
+        }
+        for step in 0..4 {
+            let level_idx = 3 - step; // rn level joining (none for the first step)
+            let fu = &self.fusion[3 - step];
+            let (hh, ww) = cur_hw;
+            let n = hh * ww * f;
+            if let Some(r1) = &fu.rcu1 {
+                // `cur` (the coarser result, already at this size) + rcu1(rn level)
+                let lvl = &mut *rn[level_idx];
+                rcu(par, r1, lvl, hh, ww, f, &mut t_a[..n], &mut t_b[..n], gemm)?;
+                for (s, r) in t_sum[..n].iter_mut().zip(&t_b[..n]) {
+                    *s += *r;
+                }
+            }
+            rcu(par, &fu.rcu2, &mut t_sum[..n], hh, ww, f, &mut t_a[..n], &mut t_b[..n], gemm)?;
+            let next = if step < 3 { lv[level_idx - 1] } else { (2 * hh, 2 * ww) };
+            let m = next.0 * next.1 * f;
+            resize::bilinear_align_corners(&t_b[..n], hh, ww, f, &mut big_a[..m], next.0, next.1);
+            let dst: &mut [f32] = if step < 3 { &mut t_sum[..m] } else { &mut big_b[..m] };
+            matmul(par, &Dense::new(&big_a[..m], next.0 * next.1, f), &fu.out_conv.w, fu.out_conv.b, dst, f, gemm)?;
+            cur_hw = next;
+        }
+
+        // Output convolutions at full resolution.
+        let (fh, fw) = cur_hw;
+        let half = f / 2;
+        let s = ConvShape { h: fh, w: fw, cin: f, k: 3, stride: 1, pad: 1 };
+        conv2d(par, &big_b[..fh * fw * f], s, &self.out_conv1, &mut big_a[..fh * fw * half], gemm)?;
+        resize::bilinear_align_corners(&big_a[..fh * fw * half], fh, fw, half, &mut big_b[..h * w * half], h, w);
+        add_uv_pos_embed(&mut big_b[..h * w * half], h, w, half, w as f64 / h as f64);
+        let s = ConvShape { h, w, cin: half, k: 3, stride: 1, pad: 1 };
+        conv2d(par, &big_b[..h * w * half], s, &self.out_conv2a, &mut big_a[..h * w * HEAD_FEATURES_2], gemm)?;
+        act::relu(&mut big_a[..h * w * HEAD_FEATURES_2]);
+        let oc = self.main + 1;
+        let res = &mut big_b[..h * w * oc];
+        matmul(par, &Dense::new(&big_a[..h * w * HEAD_FEATURES_2], h * w, HEAD_FEATURES_2), &self.out_conv2b.w, self.out_conv2b.b, res, oc, gemm)?;
+        for p in 0..h * w {
+            let px = &res[p * oc..(p + 1) * oc];
+            for ch in 0..self.main {
+                out[p * self.main + ch] = match self.activation {
+                    Activation::Exp => libm::expf(px[ch]),
+                    Activation::InvLog => {
+                        let y = px[ch];
+                        libm::copysignf(libm::expm1f(y.abs()), y)
+                    }
+                };
+            }
+            conf[p] = 1.0 + libm::expf(px[self.main]);
+        }
+        Ok(())
+    }
+}
+
+/// Residual conv unit on `x` (`h x w x f`): `out = conv2(relu(conv1(relu(x)))) + relu(x)`,
+/// leaving `relu(x)` in `x` as upstream's in-place ReLU does. The result goes to `out`.
+#[allow(clippy::too_many_arguments)]
+fn rcu(par: &dyn Parallel, u: &Rcu<'_>, x: &mut [f32], h: usize, w: usize, f: usize, mid: &mut [f32], out: &mut [f32], gemm: &mut [f32]) -> Result<()> {
+    act::relu(x);
+    let s = ConvShape { h, w, cin: f, k: 3, stride: 1, pad: 1 };
+    conv2d(par, x, s, &u.conv1, mid, gemm)?;
+    act::relu(mid);
+    conv2d(par, mid, s, &u.conv2, out, gemm)?;
+    for (o, r) in out.iter_mut().zip(x.iter()) {
+        *o += *r;
+    }
+    Ok(())
+}
+
+/// Adds upstream's UV positional embedding (x 0.1) to an `h x w x c` map: pixel coordinates
+/// spread over `[-span, span]` normalised by the image diagonal, each axis embedded as
+/// `[sin, cos]` of `c/4` frequencies `100^(-j/(c/4))` (x first, then y).
+fn add_uv_pos_embed(map: &mut [f32], h: usize, w: usize, c: usize, aspect: f64) {
+    let diag = libm::sqrt(aspect * aspect + 1.0);
+    let (span_x, span_y) = (aspect / diag, 1.0 / diag);
+    let lin = |i: usize, n: usize, span: f64| -> f64 {
+        let lo = -span * (n as f64 - 1.0) / n as f64;
+        if n == 1 {
+            lo
+        } else {
+            lo + (2.0 * -lo) * i as f64 / (n as f64 - 1.0)
+        }
+    };
+    let q = c / 4;
+    for y in 0..h {
+        let v = lin(y, h, span_y) as f32 as f64;
+        for x in 0..w {
+            let u = lin(x, w, span_x) as f32 as f64;
+            let px = &mut map[(y * w + x) * c..(y * w + x + 1) * c];
+            for (axis, coord) in [(0usize, u), (1, v)] {
+                for j in 0..q {
+                    let omega = 1.0 / libm::pow(100.0, j as f64 / q as f64);
+                    let a = coord * omega;
+                    px[axis * 2 * q + j] += (0.1 * libm::sin(a)) as f32;
+                    px[axis * 2 * q + q + j] += (0.1 * libm::cos(a)) as f32;
+                }
+            }
+        }
+    }
+}
