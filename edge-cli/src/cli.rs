@@ -1,0 +1,208 @@
+//! The command line (clap derive).
+
+use crate::preprocess::Mode;
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use std::path::PathBuf;
+
+#[derive(Debug, Parser)]
+#[command(name = "ivggt", version, about = "Stream images into depth, points and cameras (InfiniteVGGT / StreamVGGT)")]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Stream a folder of images (png, jpg) through a model into per-frame depth, points and cameras.
+    Run(RunArgs),
+    /// Build a small untrained model, render a synthetic room and stream it (no files needed).
+    Demo(DemoArgs),
+    /// Show a model file's configuration, parameters, and the memory a stream would need.
+    Info(InfoArgs),
+    /// Convert a checkpoint (.pth or .safetensors) to an ivggt model file (f32, f16 or int8).
+    Convert(ConvertArgs),
+}
+
+/// Storage type of the KV caches.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum KvArg {
+    F32,
+    F16,
+}
+
+impl KvArg {
+    pub fn dtype(self) -> ivggt_core::kv::KvDtype {
+        match self {
+            KvArg::F32 => ivggt_core::kv::KvDtype::F32,
+            KvArg::F16 => ivggt_core::kv::KvDtype::F16,
+        }
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            KvArg::F32 => "f32",
+            KvArg::F16 => "f16",
+        }
+    }
+}
+
+/// The options `run` and `demo` share: memory, threads, outputs.
+#[derive(Debug, Clone, Args)]
+pub struct StreamArgs {
+    /// Total KV token budget over all layers (upstream's total_budget).
+    #[arg(long, value_name = "TOKENS", default_value_t = 1_200_000, conflicts_with = "kv_memory")]
+    pub budget: u64,
+    /// Instead of --budget: the largest budget whose KV arena fits in BYTES (suffixes K, M, G, Ki, Mi, Gi).
+    #[arg(long, value_name = "BYTES", value_parser = parse_bytes)]
+    pub kv_memory: Option<u64>,
+    /// Camera-head KV tokens kept per trunk block (upstream keeps all: 4 per frame).
+    #[arg(long, value_name = "TOKENS", default_value_t = 4096)]
+    pub camera_budget: u64,
+    /// Storage type of the KV caches.
+    #[arg(long, value_enum, default_value_t = KvArg::F16)]
+    pub kv: KvArg,
+    /// Worker threads (0 = one per core).
+    #[arg(long, value_name = "N", default_value_t = 0)]
+    pub threads: usize,
+    /// Stop after N frames.
+    #[arg(long, value_name = "N")]
+    pub max_frames: Option<u64>,
+    /// Points whose confidence is below X are left out of cloud.ply (default: each frame's median).
+    #[arg(long, value_name = "X")]
+    pub conf_threshold: Option<f32>,
+    /// Write into an output folder that is not empty (only ivggt's own file names are overwritten).
+    #[arg(long)]
+    pub force: bool,
+    /// Most voxels in cloud.ply; when full, the voxel size doubles.
+    #[arg(long, value_name = "N", default_value_t = 500_000)]
+    pub cloud_points: usize,
+    /// Rewrite cloud.ply and summary.json every N frames (and at the end).
+    #[arg(long, value_name = "N", default_value_t = 25)]
+    pub cloud_every: u64,
+    /// Plain progress lines even on a terminal.
+    #[arg(long)]
+    pub no_progress_bar: bool,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct RunArgs {
+    /// Model file (.safetensors from `ivggt convert`, or an upstream .pth / .safetensors checkpoint).
+    #[arg(long, short = 'm', value_name = "M")]
+    pub model: PathBuf,
+    /// Folder of frames, taken in lexicographic order of file name.
+    #[arg(long, short = 'i', value_name = "DIR")]
+    pub input: PathBuf,
+    /// Output folder.
+    #[arg(long, short = 'o', value_name = "OUT")]
+    pub output: PathBuf,
+    /// Target width (pad: longest side) in pixels, a multiple of 14.
+    #[arg(long, value_name = "PX", default_value_t = 518)]
+    pub width: usize,
+    /// crop: width = target, centre-crop the height; pad: longest side = target, pad to a white square.
+    #[arg(long, value_enum, default_value_t = Mode::Crop)]
+    pub mode: Mode,
+    /// Note and skip frames that do not decode, instead of stopping.
+    #[arg(long)]
+    pub skip_bad_frames: bool,
+    #[command(flatten)]
+    pub stream: StreamArgs,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct DemoArgs {
+    /// Output folder.
+    #[arg(long, short = 'o', value_name = "OUT")]
+    pub output: PathBuf,
+    /// Frames to render.
+    #[arg(long, value_name = "N", default_value_t = 8)]
+    pub frames: u64,
+    /// Frame width in pixels (a multiple of 14); the height is two thirds of it.
+    #[arg(long, value_name = "PX", default_value_t = 84)]
+    pub width: usize,
+    /// Seed of the synthetic weights.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[command(flatten)]
+    pub stream: StreamArgs,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct InfoArgs {
+    /// Model file.
+    #[arg(value_name = "M")]
+    pub model: PathBuf,
+    /// Total KV token budget to size the arena for.
+    #[arg(long, value_name = "TOKENS", default_value_t = 1_200_000)]
+    pub budget: u64,
+    #[arg(long, value_name = "TOKENS", default_value_t = 4096)]
+    pub camera_budget: u64,
+    /// Frame height in pixels.
+    #[arg(long, value_name = "PX", default_value_t = 392)]
+    pub height: usize,
+    /// Frame width in pixels.
+    #[arg(long, value_name = "PX", default_value_t = 518)]
+    pub width: usize,
+    #[arg(long, value_enum, default_value_t = KvArg::F16)]
+    pub kv: KvArg,
+    /// Stream length, when known (caps the arena).
+    #[arg(long, value_name = "N")]
+    pub frames: Option<u64>,
+    #[arg(long, value_name = "N", default_value_t = 0)]
+    pub threads: usize,
+}
+
+/// Target weight type of `convert`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum DtypeArg {
+    F32,
+    F16,
+    I8,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct ConvertArgs {
+    /// Upstream checkpoint (.pth or .safetensors).
+    #[arg(value_name = "INPUT")]
+    pub input: PathBuf,
+    /// Model file to write (.safetensors).
+    #[arg(value_name = "OUTPUT")]
+    pub output: PathBuf,
+    /// Weight type of the matrices.
+    #[arg(long, value_enum, default_value_t = DtypeArg::F16)]
+    pub dtype: DtypeArg,
+}
+
+/// `1200`, `512M`, `1.5G`, `64Ki`, `2GiB` → bytes.
+pub fn parse_bytes(s: &str) -> Result<u64, String> {
+    let t = s.trim();
+    let split = t.find(|c: char| !(c.is_ascii_digit() || c == '.')).unwrap_or(t.len());
+    let (num, unit) = t.split_at(split);
+    let v: f64 = num.parse().map_err(|_| format!("`{s}` is not a byte count (e.g. 800M, 2G, 1073741824)"))?;
+    let mul: f64 = match unit.trim().to_ascii_lowercase().as_str() {
+        "" | "b" => 1.0,
+        "k" | "kb" => 1e3,
+        "m" | "mb" => 1e6,
+        "g" | "gb" => 1e9,
+        "ki" | "kib" => 1024.0,
+        "mi" | "mib" => 1024.0 * 1024.0,
+        "gi" | "gib" => 1024.0 * 1024.0 * 1024.0,
+        _ => return Err(format!("`{s}`: unknown unit `{unit}` (use K, M, G, Ki, Mi, Gi)")),
+    };
+    let b = v * mul;
+    if !(b.is_finite() && b >= 0.0 && b < 1.8e19) {
+        return Err(format!("`{s}` is out of range"));
+    }
+    Ok(b as u64)
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn bytes() {
+        assert_eq!(super::parse_bytes("1200"), Ok(1200));
+        assert_eq!(super::parse_bytes("512M"), Ok(512_000_000));
+        assert_eq!(super::parse_bytes("1.5G"), Ok(1_500_000_000));
+        assert_eq!(super::parse_bytes("64Ki"), Ok(65536));
+        assert!(super::parse_bytes("lots").is_err());
+        assert!(super::parse_bytes("5X").is_err());
+    }
+}
