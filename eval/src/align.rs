@@ -4,15 +4,24 @@
 //!   between two point patterns": centre both sets, SVD of the cross-covariance, a sign fix so
 //!   the rotation is proper, scale = trace(D S) / source variance. Upstream uses the same
 //!   algorithm (numpy) for the 7-Scenes per-pixel fit and evo's for trajectories.
-//! * [`icp`] is point-to-point ICP: each iteration pairs every source point (under the current
-//!   transform) with its nearest target point, keeps pairs closer than `max_dist`, and re-solves
-//!   the whole transform from the original source points with [`umeyama`] (rigid, or with scale).
+//! * [`icp`] pairs every source point (under the current transform) with its nearest target
+//!   point, keeps pairs closer than `max_dist`, and updates the transform, in one of two ways:
+//!   - [`IcpMethod::PointToPoint`]: re-solve the whole transform from the original source points
+//!     with [`umeyama`] (rigid, or with scale). This is Open3D's
+//!     `TransformationEstimationPointToPoint` (upstream 7-Scenes, rigid there).
+//!   - [`IcpMethod::PointToPlane`]: minimise `Σ (n_q · (T(p) − q))²` with `n_q` the target's PCA
+//!     normal, linearised in a small rotation, translation and (optionally) a scale change about
+//!     the target centroid, solved as a 6x6 / 7x7 least-squares system and composed onto the
+//!     current transform. This is Open3D's `TransformationEstimationPointToPlane` (upstream
+//!     Long3D, rigid there) extended with a scale unknown. Tangential sliding along flat surfaces
+//!     costs nothing, so differently sampled clouds do not bias it the way they bias
+//!     point-to-point matching (whose nearest neighbours snap to the other grid).
+//!
 //!   It stops after `max_iter` iterations or when both the inlier fraction ("fitness") and the
-//!   inlier RMSE change by less than `rel_tol` (relative), which is Open3D's convergence test
-//!   (defaults 30 iterations, 1e-6). Upstream's 7-Scenes eval calls Open3D's point-to-point ICP
-//!   (rigid); its Long3D eval calls Open3D's point-to-plane ICP (rigid), after a scale guess that
-//!   it multiplies by a hard-coded 0.75. Here scale is estimated inside ICP instead, with no fudge
-//!   factor; point-to-plane is not implemented.
+//!   inlier RMSE change by less than `rel_tol` (relative), Open3D's convergence test (defaults
+//!   30 iterations, 1e-6). Upstream's Long3D eval multiplies its initial scale guess by a
+//!   hard-coded 0.75 and never refines scale; here scale is estimated inside ICP instead, with
+//!   no fudge factor.
 
 use crate::error::EvalError;
 use crate::knn::Knn;
@@ -141,6 +150,14 @@ pub fn umeyama(src: &[[f64; 3]], dst: &[[f64; 3]], with_scale: bool) -> Result<S
     Ok(Sim3 { scale: s, rotation: arr(&r), translation: [t[0], t[1], t[2]] })
 }
 
+/// The ICP error metric; see the module documentation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum IcpMethod {
+    PointToPoint,
+    PointToPlane,
+}
+
 /// ICP settings; see the module documentation.
 #[derive(Debug, Clone, Copy)]
 pub struct IcpParams {
@@ -149,11 +166,12 @@ pub struct IcpParams {
     pub max_iter: usize,
     pub with_scale: bool,
     pub rel_tol: f64,
+    pub method: IcpMethod,
 }
 
 impl Default for IcpParams {
     fn default() -> Self {
-        IcpParams { max_dist: 0.1, max_iter: 30, with_scale: false, rel_tol: 1e-6 }
+        IcpParams { max_dist: 0.1, max_iter: 30, with_scale: false, rel_tol: 1e-6, method: IcpMethod::PointToPoint }
     }
 }
 
@@ -167,46 +185,128 @@ pub struct IcpResult {
     pub inlier_rmse: f64,
 }
 
-fn pairs(src: &[[f64; 3]], tgt: &[[f64; 3]], tree: &Knn, t: &Sim3, max_dist: f64) -> (Vec<[f64; 3]>, Vec<[f64; 3]>, f64, f64) {
-    let mut a = Vec::new();
-    let mut b = Vec::new();
+/// Inlier pairs under `t`: (source index, target index), fitness and inlier RMSE.
+fn pairs(src: &[[f64; 3]], tree: &Knn, t: &Sim3, max_dist: f64) -> (Vec<(usize, usize)>, f64, f64) {
+    let mut v = Vec::new();
     let mut se = 0.0;
-    for p in src {
+    for (k, p) in src.iter().enumerate() {
         let q = t.apply(p);
         let (i, d) = tree.nearest(&q);
         if d <= max_dist {
-            a.push(*p);
-            b.push(tgt[i]);
+            v.push((k, i));
             se += d * d;
         }
     }
-    let n = a.len();
+    let n = v.len();
     let fitness = n as f64 / src.len().max(1) as f64;
     let rmse = if n > 0 { (se / n as f64).sqrt() } else { 0.0 };
-    (a, b, fitness, rmse)
+    (v, fitness, rmse)
 }
 
-/// Refines `init` so that `T(src)` fits `tgt`; `tgt_tree` must index `tgt`.
+/// One point-to-plane Gauss–Newton step from `t`; `None` if the system is singular.
+fn point_to_plane_step(
+    src: &[[f64; 3]],
+    tgt: &[[f64; 3]],
+    normals: &[[f64; 3]],
+    centre: &Vector3<f64>,
+    prs: &[(usize, usize)],
+    t: &Sim3,
+    with_scale: bool,
+) -> Option<Sim3> {
+    let dim = if with_scale { 7 } else { 6 };
+    let mut ata = nalgebra::DMatrix::<f64>::zeros(dim, dim);
+    let mut atb = nalgebra::DVector::<f64>::zeros(dim);
+    let mut row = [0.0f64; 7];
+    for &(i, j) in prs {
+        let n = Vector3::from(normals[j]);
+        if n.norm_squared() < 0.5 {
+            continue; // undefined normal
+        }
+        // Work about the target centroid so that scale and translation decouple.
+        let p = Vector3::from(t.apply(&src[i])) - centre;
+        let q = Vector3::from(tgt[j]) - centre;
+        let pxn = p.cross(&n);
+        row[..3].copy_from_slice(pxn.as_slice());
+        row[3..6].copy_from_slice(n.as_slice());
+        row[6] = n.dot(&p);
+        let r = n.dot(&(q - p));
+        for a in 0..dim {
+            atb[a] += row[a] * r;
+            for b in 0..dim {
+                ata[(a, b)] += row[a] * row[b];
+            }
+        }
+    }
+    let x = ata.cholesky()?.solve(&atb);
+    if !x.iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    let w = Vector3::new(x[0], x[1], x[2]);
+    let dr = nalgebra::Rotation3::new(w).into_inner();
+    let ds = if with_scale { 1.0 + x[6] } else { 1.0 };
+    if !(ds > 0.0) {
+        return None;
+    }
+    // Δ(x) = c + ds·dR·(x − c) + dt, applied after `t`.
+    let dt = Vector3::new(x[3], x[4], x[5]);
+    let tr = centre - dr * centre * ds + dt;
+    let delta = Sim3 { scale: ds, rotation: arr(&dr), translation: [tr[0], tr[1], tr[2]] };
+    Some(delta.compose(t))
+}
+
+/// Refines `init` so that `T(src)` fits `tgt`; `tgt_tree` must index `tgt`. `tgt_normals`
+/// (one per target point) are needed for point-to-plane; pass `None` to have them estimated.
 /// If no pair is within `max_dist` from the start, `init` is returned with fitness 0.
-pub fn icp(src: &[[f64; 3]], tgt: &[[f64; 3]], tgt_tree: &Knn, init: Sim3, p: &IcpParams) -> Result<IcpResult, EvalError> {
+pub fn icp(
+    src: &[[f64; 3]],
+    tgt: &[[f64; 3]],
+    tgt_tree: &Knn,
+    tgt_normals: Option<&[[f64; 3]]>,
+    init: Sim3,
+    p: &IcpParams,
+) -> Result<IcpResult, EvalError> {
+    let est;
+    let normals = match (p.method, tgt_normals) {
+        (IcpMethod::PointToPlane, None) => {
+            est = crate::normals::estimate_normals(tgt, tgt_tree, crate::normals::DEFAULT_K);
+            Some(est.as_slice())
+        }
+        (_, n) => n,
+    };
+    if let Some(n) = normals {
+        if n.len() != tgt.len() {
+            return Err(EvalError::input(format!("ICP: {} target normals for {} target points", n.len(), tgt.len())));
+        }
+    }
+    let (centre, _) = centroid_rms(tgt);
+    let centre = Vector3::from(centre);
     let mut t = init;
-    let (mut a, mut b, mut fitness, mut rmse) = pairs(src, tgt, tgt_tree, &t, p.max_dist);
+    let (mut prs, mut fitness, mut rmse) = pairs(src, tgt_tree, &t, p.max_dist);
     let mut it = 0;
-    while it < p.max_iter && a.len() >= 3 {
-        let next = match umeyama(&a, &b, p.with_scale) {
-            Ok(n) => n,
-            Err(_) => break, // degenerate inlier set: keep the last good transform
+    while it < p.max_iter && prs.len() >= 3 {
+        let next = match (p.method, normals) {
+            (IcpMethod::PointToPlane, Some(n)) => match point_to_plane_step(src, tgt, n, &centre, &prs, &t, p.with_scale) {
+                Some(n) => n,
+                None => break,
+            },
+            _ => {
+                let a: Vec<[f64; 3]> = prs.iter().map(|&(i, _)| src[i]).collect();
+                let b: Vec<[f64; 3]> = prs.iter().map(|&(_, j)| tgt[j]).collect();
+                match umeyama(&a, &b, p.with_scale) {
+                    Ok(n) => n,
+                    Err(_) => break, // degenerate inlier set: keep the last good transform
+                }
+            }
         };
         it += 1;
-        let (na, nb, nf, nr) = pairs(src, tgt, tgt_tree, &next, p.max_dist);
+        let (np, nf, nr) = pairs(src, tgt_tree, &next, p.max_dist);
         if nf == 0.0 {
             break;
         }
         t = next;
         let df = (nf - fitness).abs() / nf.max(1e-300);
         let dr = (nr - rmse).abs() / nr.max(1e-300);
-        a = na;
-        b = nb;
+        prs = np;
         fitness = nf;
         rmse = nr;
         if df < p.rel_tol && dr < p.rel_tol {

@@ -5,7 +5,7 @@
 //! removal, count equalisation and `--max-points` subsampling of each cloud → alignment
 //! (`--align`) → metrics on the aligned prediction against the ground truth.
 
-use crate::align::{centroid_rms_init, icp, umeyama, IcpParams, IcpResult, Sim3};
+use crate::align::{centroid_rms_init, icp, umeyama, IcpMethod, IcpParams, IcpResult, Sim3};
 use crate::cloud_io::{read_cloud, write_ply_binary};
 use crate::depth::{evaluate_depth_files, list_files, read_gt_depth, DepthAlign, DepthMetrics};
 use crate::error::{read_bytes, EvalError};
@@ -102,6 +102,10 @@ pub struct EvalArgs {
     /// ICP correspondence distance in ground-truth units (7-Scenes: 0.1, Long3D: 0.05).
     #[arg(long, value_name = "D", default_value_t = 0.1)]
     pub icp_threshold: f64,
+    /// ICP error metric [default: point-to-point for `--align gt-pose` (upstream 7-Scenes),
+    /// point-to-plane otherwise (upstream Long3D)].
+    #[arg(long, value_enum)]
+    pub icp_method: Option<IcpMethod>,
     /// Neighbours for PCA normal estimation.
     #[arg(long, value_name = "K", default_value_t = DEFAULT_K)]
     pub normal_k: usize,
@@ -141,6 +145,7 @@ impl EvalArgs {
             max_points: 1_000_000,
             icp_iters: 30,
             icp_threshold: 0.1,
+            icp_method: None,
             normal_k: DEFAULT_K,
             drop_nonfinite: false,
             seed: 42,
@@ -169,6 +174,7 @@ pub struct CloudDetails {
     /// Total transform applied to the prediction (after `--init-transform`).
     pub alignment: Sim3,
     pub icp: Option<IcpResult>,
+    pub icp_method: Option<IcpMethod>,
     pub pred_points: usize,
     pub gt_points: usize,
     pub pred_points_read: usize,
@@ -311,7 +317,13 @@ pub fn evaluate(args: &EvalArgs) -> Result<EvalReport, EvalError> {
             m => m,
         };
         let tree = Knn::new(&gt);
-        let mut icp_params = IcpParams { max_dist: args.icp_threshold, max_iter: args.icp_iters, with_scale: false, rel_tol: 1e-6 };
+        let method = args.icp_method.unwrap_or(if mode == AlignMode::GtPose {
+            IcpMethod::PointToPoint
+        } else {
+            IcpMethod::PointToPlane
+        });
+        let mut icp_params =
+            IcpParams { max_dist: args.icp_threshold, max_iter: args.icp_iters, with_scale: false, rel_tol: 1e-6, method };
         let init = match mode {
             AlignMode::GtPose => {
                 let r = need_run("--align gt-pose")?;
@@ -339,7 +351,7 @@ pub fn evaluate(args: &EvalArgs) -> Result<EvalReport, EvalError> {
             AlignMode::None | AlignMode::Auto => Sim3::identity(),
         };
         let (t, icp_res) = if mode != AlignMode::None && args.icp_iters > 0 {
-            let r = icp(&pred, &gt, &tree, init, &icp_params)?;
+            let r = icp(&pred, &gt, &tree, None, init, &icp_params)?;
             (r.transform, Some(r))
         } else {
             (init, None)
@@ -361,6 +373,7 @@ pub fn evaluate(args: &EvalArgs) -> Result<EvalReport, EvalError> {
             align_mode: mode,
             alignment: t,
             icp: icp_res,
+            icp_method: icp_res.map(|_| method),
             pred_points: aligned.len(),
             gt_points: gt.len(),
             pred_points_read: pred_read,

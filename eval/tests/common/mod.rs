@@ -60,8 +60,10 @@ pub fn mat(r: &[[f64; 3]; 3]) -> Matrix3<f64> {
 
 /// Angle in degrees between two rotations.
 pub fn rot_diff_deg(a: &[[f64; 3]; 3], b: &[[f64; 3]; 3]) -> f64 {
+    // atan2(sin, cos) keeps full precision for small angles, unlike acos near 1.
     let d = mat(a).transpose() * mat(b);
-    ((d.trace() - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees()
+    let s = ((d[(2, 1)] - d[(1, 2)]).powi(2) + (d[(0, 2)] - d[(2, 0)]).powi(2) + (d[(1, 0)] - d[(0, 1)]).powi(2)).sqrt() / 2.0;
+    s.atan2((d.trace() - 1.0) / 2.0).to_degrees()
 }
 
 /// Room dimensions used by the synthetic scenes (metres).
