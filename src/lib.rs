@@ -1,2 +1,119 @@
 //! Test and benchmark support for the workspace's top-level `tests/` and `benches/`: where the
-//! golden vectors live and how outputs are compared with them.
+//! golden vectors live, an owned tensor store to read them, and the parity comparison.
+
+use ivggt_core::weights::{DType, TensorRef, WeightSource};
+use std::collections::HashMap;
+use std::path::PathBuf;
+
+/// `../shared` beside the checkout (CI lays it there), or `$IVGGT_SHARED`.
+pub fn shared_dir() -> PathBuf {
+    match std::env::var_os("IVGGT_SHARED") {
+        Some(p) => PathBuf::from(p),
+        None => PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../shared")),
+    }
+}
+
+pub fn golden(name: &str) -> PathBuf {
+    shared_dir().join("golden").join(name)
+}
+
+/// One tensor, copied into storage aligned for its dtype.
+pub struct Owned {
+    pub dtype: DType,
+    pub shape: Vec<usize>,
+    words: Vec<u64>,
+    len: usize,
+}
+
+impl Owned {
+    pub fn from_f32(shape: &[usize], v: &[f32]) -> Owned {
+        let bytes: &[u8] = bytemuck::cast_slice(v);
+        let mut words = vec![0u64; bytes.len().div_ceil(8)];
+        bytemuck::cast_slice_mut::<u64, u8>(&mut words)[..bytes.len()].copy_from_slice(bytes);
+        Owned { dtype: DType::F32, shape: shape.to_vec(), words, len: bytes.len() }
+    }
+    pub fn bytes(&self) -> &[u8] {
+        &bytemuck::cast_slice(&self.words)[..self.len]
+    }
+    pub fn f32(&self) -> Vec<f32> {
+        assert_eq!(self.dtype, DType::F32, "not an f32 tensor");
+        bytemuck::cast_slice::<u8, f32>(self.bytes()).to_vec()
+    }
+    pub fn i64(&self) -> Vec<i64> {
+        assert_eq!(self.dtype, DType::I64, "not an i64 tensor");
+        bytemuck::cast_slice::<u8, i64>(self.bytes()).to_vec()
+    }
+}
+
+/// All tensors of a safetensors file, plus its metadata.
+pub struct Tensors {
+    pub map: HashMap<String, Owned>,
+    pub metadata: HashMap<String, String>,
+}
+
+impl Tensors {
+    pub fn load(path: &std::path::Path) -> Tensors {
+        let buf = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        let (_, meta) = safetensors::SafeTensors::read_metadata(&buf).expect("safetensors header");
+        let st = safetensors::SafeTensors::deserialize(&buf).expect("safetensors");
+        let mut map = HashMap::new();
+        for (name, view) in st.tensors() {
+            let dtype = match view.dtype() {
+                safetensors::Dtype::F32 => DType::F32,
+                safetensors::Dtype::F16 => DType::F16,
+                safetensors::Dtype::BF16 => DType::BF16,
+                safetensors::Dtype::I8 => DType::I8,
+                safetensors::Dtype::U8 => DType::U8,
+                safetensors::Dtype::I64 => DType::I64,
+                _ => DType::Other,
+            };
+            let data = view.data();
+            let mut words = vec![0u64; data.len().div_ceil(8)];
+            bytemuck::cast_slice_mut::<u64, u8>(&mut words)[..data.len()].copy_from_slice(data);
+            map.insert(name.to_string(), Owned { dtype, shape: view.shape().to_vec(), words, len: data.len() });
+        }
+        let metadata = meta.metadata().clone().unwrap_or_default();
+        Tensors { map, metadata }
+    }
+
+    pub fn get(&self, name: &str) -> &Owned {
+        self.map.get(name).unwrap_or_else(|| panic!("no tensor {name}"))
+    }
+    pub fn f32(&self, name: &str) -> Vec<f32> {
+        self.get(name).f32()
+    }
+}
+
+impl<'a> WeightSource<'a> for &'a Tensors {
+    fn tensor(&self, name: &str) -> Option<TensorRef<'a>> {
+        self.map.get(name).map(|t| TensorRef { dtype: t.dtype, shape: &t.shape, bytes: t.bytes() })
+    }
+}
+
+/// Worst error of `ours` against `reference` under `|a − r| ≤ tol·(1 + |r|)`.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Parity {
+    /// max |a − r| / (1 + |r|)
+    pub worst: f64,
+    pub worst_abs: f64,
+    pub at: usize,
+    pub count: usize,
+}
+
+pub fn parity(ours: &[f32], reference: &[f32]) -> Parity {
+    assert_eq!(ours.len(), reference.len(), "length mismatch");
+    let mut p = Parity { count: ours.len(), ..Default::default() };
+    for (i, (a, r)) in ours.iter().zip(reference).enumerate() {
+        let d = (*a as f64 - *r as f64).abs();
+        let rel = if d.is_nan() { f64::INFINITY } else { d / (1.0 + (*r as f64).abs()) };
+        if rel > p.worst {
+            p.worst = rel;
+            p.worst_abs = d;
+            p.at = i;
+        }
+    }
+    p
+}
+
+/// The parity tolerance of the golden vectors (their README): float64 reruns agree to 1e-5.
+pub const TOL: f64 = 1e-3;
