@@ -1,8 +1,9 @@
 //! Writing our model files: safetensors with upstream names, the configuration JSON in
 //! `__metadata__["config"]`, and weight matrices in f32, f16 or symmetric per-row int8.
 //!
-//! What gets narrowed: `*.weight` tensors of rank >= 2 (Linear and Conv2d weights) — the bulk
-//! of the bytes. Everything the core reads as f32 (norms, biases, LayerScale, tokens,
+//! What gets narrowed: the tensors the core binds as weight matrices
+//! (`StreamVggt::tensor_specs`; for any it does not bind, `*.weight` tensors of rank >= 2) —
+//! Linear and Conv2d weights, the bulk of the bytes. Everything the core reads as f32 (norms, biases, LayerScale, tokens,
 //! positional embeddings) stays f32, and so do the DPT heads' ConvTranspose weights in int8
 //! mode: they are `[Cin, Cout, k, k]`, so a per-output-channel scale would run along dim 1,
 //! and the core reads them k-major in f32 or f16 only.
@@ -13,9 +14,10 @@
 use crate::error::{Problem, QuantError};
 use crate::model_file::{f16s, f32s, ModelFile, TensorView};
 use half::f16;
+use ivggt_core::model::{StreamVggt, TensorRole};
 use ivggt_core::weights::DType;
 use ivggt_core::ModelConfig;
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 use std::fmt;
 use std::fs::{self, OpenOptions};
 use std::io::{BufWriter, Write};
@@ -131,6 +133,18 @@ impl fmt::Display for ConvertReport {
     }
 }
 
+/// The role of a tensor the core does not bind, from its name (and the same answer as the
+/// core's for every tensor it does bind: tested on the tiny model).
+pub fn name_role(name: &str, shape: &[usize]) -> TensorRole {
+    if is_conv_transpose(name) {
+        TensorRole::ConvTranspose
+    } else if is_matrix(name, shape) {
+        TensorRole::Matrix
+    } else {
+        TensorRole::Vector
+    }
+}
+
 /// Whether a tensor is a Linear/Conv2d weight (the tensors that get narrowed).
 pub fn is_matrix(name: &str, shape: &[usize]) -> bool {
     name.ends_with(".weight")
@@ -200,6 +214,8 @@ impl Out {
 struct Plan<'a> {
     src: TensorView<'a>,
     out: Out,
+    /// A weight matrix (reported by kind) rather than a tensor kept in f32.
+    matrix: bool,
     name: String,
     shape: Vec<usize>,
 }
@@ -242,6 +258,11 @@ pub fn convert_with_config(
         }
     };
 
+    // The core says which tensors it binds as matrices; the name rules cover the rest.
+    let mut roles: HashMap<String, TensorRole> = HashMap::new();
+    StreamVggt::tensor_specs(&cfg, &mut |name, _, role| {
+        roles.insert(name.to_string(), role);
+    });
     let mut plans = Vec::new();
     for t in src.tensors() {
         if t.dtype == DType::I8 {
@@ -250,15 +271,15 @@ pub fn convert_with_config(
                 Problem::Convert(format!("tensor `{}` is already int8; convert from the f32 or f16 original", t.name)),
             ));
         }
-        let narrow = is_matrix(t.name, t.shape);
-        let out = match dtype {
-            _ if !narrow => Out::F32,
-            TargetDtype::F32 => Out::F32,
-            TargetDtype::F16 => Out::F16,
-            TargetDtype::I8 if is_conv_transpose(t.name) => Out::F32,
-            TargetDtype::I8 => Out::I8,
+        let role = roles.get(t.name).copied().unwrap_or_else(|| name_role(t.name, t.shape));
+        let out = match (role, dtype) {
+            (TensorRole::Vector, _) | (_, TargetDtype::F32) => Out::F32,
+            (_, TargetDtype::F16) => Out::F16,
+            (TensorRole::ConvTranspose, TargetDtype::I8) => Out::F32,
+            (TensorRole::Matrix, TargetDtype::I8) => Out::I8,
         };
-        plans.push(Plan { src: t, out, name: t.name.to_string(), shape: t.shape.to_vec() });
+        let matrix = role != TensorRole::Vector;
+        plans.push(Plan { src: t, out, matrix, name: t.name.to_string(), shape: t.shape.to_vec() });
         if out == Out::I8 {
             let scale = format!("{}.scale", t.name);
             if src.get(&scale).is_some() {
@@ -267,7 +288,7 @@ pub fn convert_with_config(
                     Problem::Convert(format!("tensor `{scale}` already exists; it would clash with the int8 scales")),
                 ));
             }
-            plans.push(Plan { src: t, out: Out::Scale, name: scale, shape: vec![t.shape[0]] });
+            plans.push(Plan { src: t, out: Out::Scale, matrix, name: scale, shape: vec![t.shape[0]] });
         }
     }
     // Widest dtype first, so every tensor starts aligned for its dtype (the data section starts
@@ -403,7 +424,7 @@ pub fn int8_quantize(w: &[f32], scales: &[f32]) -> Vec<i8> {
 
 fn encode(p: &Plan<'_>, input: &Path, stats: &mut BTreeMap<&'static str, Acc>) -> Result<Vec<u8>, QuantError> {
     let t = &p.src;
-    let kind = if p.out == Out::F32 && !(is_matrix(t.name, t.shape)) { KEPT } else { tensor_kind(t.name) };
+    let kind = if p.matrix { tensor_kind(t.name) } else { KEPT };
     let cerr = |m: String| QuantError::new(input, Problem::Convert(m));
     // Bit-identity for f32 inputs kept as f32: copy the bytes, never round-trip through floats.
     if p.out == Out::F32 && t.dtype == DType::F32 {

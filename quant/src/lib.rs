@@ -14,7 +14,7 @@ mod model_file;
 pub mod pickle;
 
 pub use convert::{
-    convert, convert_with_config, int8_quantize, int8_scales, is_conv_transpose, is_matrix, tensor_kind,
+    convert, convert_with_config, int8_quantize, int8_scales, is_conv_transpose, is_matrix, name_role, tensor_kind,
     ConvertReport, KindStats, TargetDtype,
 };
 pub use error::{Problem, QuantError};

@@ -61,7 +61,9 @@ struct Entry {
 /// # use ivggt_quant::ModelFile;
 /// let file = ModelFile::open("model.safetensors".as_ref())?;
 /// let src = &file; // `&ModelFile` implements `WeightSource<'_>`
-/// let loader = ivggt_core::weights::Loader::new(&src);
+/// let model = ivggt_core::model::StreamVggt::load(file.config(), &src);
+/// let bound = ivggt_core::weights::Bound::default();
+/// let loader = ivggt_core::weights::Loader::new(&src, &bound);
 /// # Ok::<(), ivggt_quant::QuantError>(())
 /// ```
 pub struct ModelFile {

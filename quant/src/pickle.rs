@@ -139,20 +139,21 @@ enum Node {
 }
 
 impl Node {
+    /// What the value is, with its article, for messages ("a list", "an int").
     fn kind(&self) -> &'static str {
         match self {
             Node::None => "None",
-            Node::Bool => "bool",
-            Node::Int(_) => "int",
-            Node::Float => "float",
-            Node::Str(_) => "string",
-            Node::Bytes => "bytes",
-            Node::Tuple(_) => "tuple",
-            Node::List(_) => "list",
-            Node::Dict(_) => "dict",
-            Node::Global(_) => "global",
-            Node::Storage(_) => "storage",
-            Node::Tensor(_) => "tensor",
+            Node::Bool => "a bool",
+            Node::Int(_) => "an int",
+            Node::Float => "a float",
+            Node::Str(_) => "a string",
+            Node::Bytes => "a bytes object",
+            Node::Tuple(_) => "a tuple",
+            Node::List(_) => "a list",
+            Node::Dict(_) => "a dict",
+            Node::Global(_) => "a global",
+            Node::Storage(_) => "a storage",
+            Node::Tensor(_) => "a tensor",
         }
     }
 }
@@ -307,14 +308,14 @@ impl<'p> Machine<'p> {
         match self.nodes[id] {
             Node::Int(i) if i >= 0 => usize::try_from(i).map_err(|_| format!("{what} {i} is too large")),
             Node::Int(i) => Err(format!("{what} is negative ({i})")),
-            ref n => Err(format!("{what} is a {}, not an int", n.kind())),
+            ref n => Err(format!("{what} is {}, not an int", n.kind())),
         }
     }
     fn ints(&self, id: usize, what: &str) -> R<Vec<usize>> {
         match &self.nodes[id] {
             Node::Tuple(v) if v.len() <= MAX_RANK => v.iter().map(|&i| self.int(i, what)).collect(),
             Node::Tuple(v) => Err(format!("{what} has {} dims (at most {MAX_RANK})", v.len())),
-            n => Err(format!("{what} is a {}, not a tuple", n.kind())),
+            n => Err(format!("{what} is {}, not a tuple", n.kind())),
         }
     }
 
@@ -324,11 +325,11 @@ impl<'p> Machine<'p> {
         let at = self.pos;
         let g = match self.nodes[f] {
             Node::Global(g) => g,
-            ref n => return Err(format!("pickle REDUCE at byte {at} calls a {}", n.kind())),
+            ref n => return Err(format!("pickle REDUCE at byte {at} calls {}", n.kind())),
         };
         let a = match &self.nodes[args] {
             Node::Tuple(a) => a.clone(),
-            n => return Err(format!("pickle REDUCE at byte {at} has {} arguments, not a tuple", n.kind())),
+            n => return Err(format!("pickle REDUCE at byte {at} has {} as arguments, not a tuple", n.kind())),
         };
         let node = match g {
             Global::OrderedDict if a.is_empty() => Node::Dict(Vec::new()),
@@ -339,7 +340,7 @@ impl<'p> Machine<'p> {
                 }
                 let storage = match &self.nodes[a[0]] {
                     Node::Storage(s) => s.clone(),
-                    n => return Err(format!("_rebuild_tensor_v2 at byte {at} got a {}, not a storage", n.kind())),
+                    n => return Err(format!("_rebuild_tensor_v2 at byte {at} got {}, not a storage", n.kind())),
                 };
                 let offset = self.int(a[1], "tensor storage offset")?;
                 let shape = self.ints(a[2], "tensor shape")?;
@@ -524,7 +525,7 @@ impl<'p> Machine<'p> {
                     let l = self.top("APPEND")?;
                     match &mut self.nodes[l] {
                         Node::List(l) => l.push(v),
-                        n => return Err(format!("pickle APPEND at byte {at} to a {}", n.kind())),
+                        n => return Err(format!("pickle APPEND at byte {at} to {}", n.kind())),
                     }
                 }
                 b'e' => {
@@ -532,7 +533,7 @@ impl<'p> Machine<'p> {
                     let l = self.top("APPENDS")?;
                     match &mut self.nodes[l] {
                         Node::List(l) => l.extend(v),
-                        n => return Err(format!("pickle APPENDS at byte {at} to a {}", n.kind())),
+                        n => return Err(format!("pickle APPENDS at byte {at} to {}", n.kind())),
                     }
                 }
                 b's' => {
@@ -541,7 +542,7 @@ impl<'p> Machine<'p> {
                     let d = self.top("SETITEM")?;
                     match &mut self.nodes[d] {
                         Node::Dict(d) => d.push((k, v)),
-                        n => return Err(format!("pickle SETITEM at byte {at} on a {}", n.kind())),
+                        n => return Err(format!("pickle SETITEM at byte {at} on {}", n.kind())),
                     }
                 }
                 b'u' => {
@@ -550,7 +551,7 @@ impl<'p> Machine<'p> {
                     let d = self.top("SETITEMS")?;
                     match &mut self.nodes[d] {
                         Node::Dict(d) => d.extend(p),
-                        n => return Err(format!("pickle SETITEMS at byte {at} on a {}", n.kind())),
+                        n => return Err(format!("pickle SETITEMS at byte {at} on {}", n.kind())),
                     }
                 }
                 b'b' => {
@@ -559,7 +560,7 @@ impl<'p> Machine<'p> {
                     let o = self.top("BUILD")?;
                     match self.nodes[o] {
                         Node::Dict(_) | Node::Tensor(_) => {}
-                        ref n => return Err(format!("pickle BUILD at byte {at} on a {}", n.kind())),
+                        ref n => return Err(format!("pickle BUILD at byte {at} on {}", n.kind())),
                     }
                 }
                 b'q' => {
@@ -641,7 +642,7 @@ pub fn read_state_dict(pkl: &[u8]) -> Result<StateDict, String> {
     let nodes = &m.nodes;
     let entries = match &nodes[root] {
         Node::Dict(d) => d,
-        n => return Err(format!("the pickle holds a {}, not a state dict (a dict of tensors)", n.kind())),
+        n => return Err(format!("the pickle holds {}, not a state dict (a dict of tensors)", n.kind())),
     };
     let key = |k: usize| match &nodes[k] {
         Node::Str(s) => Some(s.as_str()),
@@ -676,10 +677,10 @@ pub fn read_state_dict(pkl: &[u8]) -> Result<StateDict, String> {
     }
     let mut seen = HashSet::new();
     for &(k, v) in dict {
-        let name = key(k).ok_or_else(|| format!("a state dict key is a {}, not a string", nodes[k].kind()))?;
+        let name = key(k).ok_or_else(|| format!("a state dict key is {}, not a string", nodes[k].kind()))?;
         let t = match &nodes[v] {
             Node::Tensor(t) => t,
-            n => return Err(format!("state dict entry `{name}` is a {}, not a tensor", n.kind())),
+            n => return Err(format!("state dict entry `{name}` is {}, not a tensor", n.kind())),
         };
         if !seen.insert(name) {
             return Err(format!("state dict entry `{name}` appears twice"));
