@@ -191,7 +191,7 @@ pub fn ply_bytes(points: &[[f64; 3]], format: &str, declared: Option<usize>) -> 
     out
 }
 
-/// A greedy LZF compressor (brute-force match search over the 8 KiB window), independent of
+/// A greedy LZF compressor (brute-force match search over the last 1 KiB), independent of
 /// the reader's decompressor; emits both literal runs and back-references.
 pub fn lzf_compress(input: &[u8]) -> Vec<u8> {
     let mut out = Vec::new();
@@ -207,7 +207,7 @@ pub fn lzf_compress(input: &[u8]) -> Vec<u8> {
     while i < input.len() {
         let mut best_len = 0;
         let mut best_off = 0;
-        let start = i.saturating_sub(8192);
+        let start = i.saturating_sub(1024); // a small window keeps the brute-force search quick
         for j in start..i {
             let mut l = 0;
             while i + l < input.len() && l < 264 && input[j + l] == input[i + l] {
