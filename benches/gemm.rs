@@ -1,2 +1,55 @@
-//! Placeholder until this bench is written.
-fn main() {}
+//! GEMM throughput on the transformer's shapes (1041 tokens = one 518x392 frame plus special
+//! tokens): qkv/fc1 (K=1024 -> N=3072/4096) and fc2 (K=4096 -> N=1024), with f32, f16 and
+//! int8 weights, on 1 and 2 threads. Criterion's "elem/s" is FLOP/s (2·M·N·K per call).
+//!
+//! `cargo bench --bench gemm` (all, < 3 min); `cargo bench --bench gemm -- f32/t1` filters.
+
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use half::f16;
+use ivggt_core::kernels::gemm::{gemm_scratch_len, matmul, Dense};
+use ivggt_core::weights::{Matrix, WeightData};
+use std::time::Duration;
+
+fn rand_vec(n: usize, seed: u64) -> Vec<f32> {
+    let mut s = seed | 1;
+    (0..n)
+        .map(|_| {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 40) as f32 / (1u64 << 24) as f32 - 0.5
+        })
+        .collect()
+}
+
+fn bench(c: &mut Criterion) {
+    const M: usize = 1041;
+    let mut g = c.benchmark_group("gemm");
+    g.sample_size(10).warm_up_time(Duration::from_millis(500)).measurement_time(Duration::from_secs(2));
+    for (k, n) in [(1024, 3072), (1024, 4096), (4096, 1024)] {
+        let a = rand_vec(M * k, 1);
+        let wf = rand_vec(n * k, 2);
+        let wh: Vec<f16> = wf.iter().map(|&x| f16::from_f32(x)).collect();
+        let wq: Vec<i8> = wf.iter().map(|&x| (x * 254.0) as i8).collect();
+        let sc = vec![1.0 / 254.0; n];
+        let bias = rand_vec(n, 3);
+        let mut y = vec![0.0f32; M * n];
+        for threads in [1, 2] {
+            let par = ivggt_cli::exec::executor(threads).unwrap();
+            let mut scratch = vec![0.0f32; gemm_scratch_len(threads)];
+            for (name, data) in
+                [("f32", WeightData::F32(&wf)), ("f16", WeightData::F16(&wh)), ("i8", WeightData::I8 { q: &wq, scale: &sc })]
+            {
+                let w = Matrix { data, rows: n, cols: k, k_major: false };
+                g.throughput(Throughput::Elements((2 * M * n * k) as u64));
+                g.bench_function(BenchmarkId::new(format!("{name}/t{threads}"), format!("{M}x{k}x{n}")), |b| {
+                    b.iter(|| matmul(par.as_ref(), &Dense::new(&a, M, k), &w, Some(&bias), &mut y, n, &mut scratch).unwrap())
+                });
+            }
+        }
+    }
+    g.finish();
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);

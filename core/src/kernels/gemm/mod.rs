@@ -173,7 +173,10 @@ impl GemmPath {
         match self {
             GemmPath::Scalar => (scalar::MR, scalar::NR),
             GemmPath::Avx2 => (6, 16),
-            GemmPath::Avx512 => (12, 32),
+            #[cfg(target_arch = "x86_64")]
+            GemmPath::Avx512 => (x86::MR512, x86::NR512),
+            #[cfg(not(target_arch = "x86_64"))]
+            GemmPath::Avx512 => (0, 0),
             GemmPath::Neon => (8, 12),
         }
     }
@@ -471,7 +474,7 @@ const TILE_MAX: usize = 12 * 32;
 unsafe fn tail_tile<K: Kernels>(m: usize, pn: usize, kc: usize, a: *const f32, w: *const f32, c: *mut f32, ldc: usize, st: Store) {
     let nr = K::NR;
     let mut tile = [0.0f32; TILE_MAX];
-    let mut bias = [0.0f32; 32];
+    let mut bias = [0.0f32; 64];
     let st = match st {
         Store::Bias(b) => {
             // SAFETY: the caller's bias has `pn` values left at `b`.

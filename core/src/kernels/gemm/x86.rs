@@ -76,9 +76,15 @@ unsafe fn xgetbv0() -> u64 {
 
 pub(super) struct Avx512;
 
+/// Tile rows and 16-lane vectors per tile row: MR x NV accumulators plus NV weight vectors
+/// and one broadcast must fit the 32 zmm registers.
+pub(super) const MR512: usize = 12;
+const NV512: usize = 2;
+pub(super) const NR512: usize = 16 * NV512;
+
 impl Kernels for Avx512 {
-    const MR: usize = 12;
-    const NR: usize = 32;
+    const MR: usize = MR512;
+    const NR: usize = NR512;
     unsafe fn tile(m: usize, kc: usize, a: *const f32, w: *const f32, c: *mut f32, ldc: usize, st: Store) {
         macro_rules! go {
             ($($m:literal)*) => {
@@ -89,7 +95,7 @@ impl Kernels for Avx512 {
                 }
             };
         }
-        go!(1 2 3 4 5 6 7 8 9 10 11 12)
+        go!(1 2 3 4 5 6 7 8 9 10 11 12 13 14)
     }
     unsafe fn pack_w(w: &Matrix<'_>, n0: usize, nr: usize, k0: usize, kc: usize, dst: &mut [f32]) {
         // SAFETY: forwarded contract.
@@ -101,35 +107,38 @@ impl Kernels for Avx512 {
 /// [`Kernels::tile`] with `m = M`, AVX-512F available.
 #[target_feature(enable = "avx512f")]
 unsafe fn k512<const M: usize>(kc: usize, a: *const f32, w: *const f32, c: *mut f32, ldc: usize, st: Store) {
-    let mut lo = [_mm512_setzero_ps(); M];
-    let mut hi = [_mm512_setzero_ps(); M];
+    let mut acc = [[_mm512_setzero_ps(); NV512]; M];
     let (mut a, mut w) = (a, w);
     for _ in 0..kc {
-        // SAFETY: `w` holds kc rows of 32, `a` M rows of kc at stride ASTRIDE; both pointers
+        // SAFETY: `w` holds kc rows of NR, `a` M rows of kc at stride ASTRIDE; both pointers
         // advance one k per iteration.
         unsafe {
-            let w0 = _mm512_loadu_ps(w);
-            let w1 = _mm512_loadu_ps(w.add(16));
-            for i in 0..M {
+            let mut wv = [_mm512_setzero_ps(); NV512];
+            for (v, wv) in wv.iter_mut().enumerate() {
+                *wv = _mm512_loadu_ps(w.add(16 * v));
+            }
+            for (i, acc) in acc.iter_mut().enumerate() {
                 let av = _mm512_set1_ps(*a.add(i * ASTRIDE));
-                lo[i] = _mm512_fmadd_ps(av, w0, lo[i]);
-                hi[i] = _mm512_fmadd_ps(av, w1, hi[i]);
+                for v in 0..NV512 {
+                    acc[v] = _mm512_fmadd_ps(av, wv[v], acc[v]);
+                }
             }
             a = a.add(1);
-            w = w.add(32);
+            w = w.add(NR512);
         }
     }
-    for i in 0..M {
-        // SAFETY: row i of the output tile holds 32 writable values; a Bias store points at 32.
-        unsafe {
-            let p = c.add(i * ldc);
-            let (l, h) = match st {
-                Store::Set => (lo[i], hi[i]),
-                Store::Add => (_mm512_add_ps(lo[i], _mm512_loadu_ps(p)), _mm512_add_ps(hi[i], _mm512_loadu_ps(p.add(16)))),
-                Store::Bias(b) => (_mm512_add_ps(lo[i], _mm512_loadu_ps(b)), _mm512_add_ps(hi[i], _mm512_loadu_ps(b.add(16)))),
-            };
-            _mm512_storeu_ps(p, l);
-            _mm512_storeu_ps(p.add(16), h);
+    for (i, acc) in acc.iter().enumerate() {
+        for (v, x) in acc.iter().enumerate() {
+            // SAFETY: row i of the output tile holds NR writable values; a Bias store points at NR.
+            unsafe {
+                let p = c.add(i * ldc + 16 * v);
+                let r = match st {
+                    Store::Set => *x,
+                    Store::Add => _mm512_add_ps(*x, _mm512_loadu_ps(p)),
+                    Store::Bias(b) => _mm512_add_ps(*x, _mm512_loadu_ps(b.add(16 * v))),
+                };
+                _mm512_storeu_ps(p, r);
+            }
         }
     }
 }
@@ -140,32 +149,26 @@ unsafe fn k512<const M: usize>(kc: usize, a: *const f32, w: *const f32, c: *mut 
 /// [`Kernels::pack_w`] contract, AVX-512F available.
 #[target_feature(enable = "avx512f")]
 unsafe fn pack512(w: &Matrix<'_>, n0: usize, nr: usize, k0: usize, kc: usize, dst: &mut [f32]) {
-    const NR: usize = 32;
+    const NR: usize = NR512;
     let dst = &mut dst[..kc * NR];
     if w.k_major && nr == NR {
-        // Stored [K, N]: the panel's 32 outputs of one k are contiguous.
+        // Stored [K, N]: the panel's NR outputs of one k are contiguous.
         let n = w.rows;
         for (kk, d) in dst.chunks_exact_mut(NR).enumerate() {
             let s = (k0 + kk) * n + n0;
-            // SAFETY: s + 32 <= K * N (checked by matmul); d has 32 elements.
-            unsafe {
-                let (v0, v1) = match w.data {
-                    WeightData::F32(v) => (_mm512_loadu_ps(v[s..s + 32].as_ptr()), _mm512_loadu_ps(v[s + 16..s + 32].as_ptr())),
-                    WeightData::F16(v) => {
-                        let p = v[s..s + 32].as_ptr() as *const __m256i;
-                        (_mm512_cvtph_ps(_mm256_loadu_si256(p)), _mm512_cvtph_ps(_mm256_loadu_si256(p.add(1))))
-                    }
-                    WeightData::I8 { q, scale } => {
-                        let p = q[s..s + 32].as_ptr() as *const __m128i;
-                        let sc = scale[n0..n0 + 32].as_ptr();
-                        (
-                            _mm512_mul_ps(_mm512_cvtepi32_ps(_mm512_cvtepi8_epi32(_mm_loadu_si128(p))), _mm512_loadu_ps(sc)),
-                            _mm512_mul_ps(_mm512_cvtepi32_ps(_mm512_cvtepi8_epi32(_mm_loadu_si128(p.add(1)))), _mm512_loadu_ps(sc.add(16))),
-                        )
-                    }
-                };
-                _mm512_storeu_ps(d.as_mut_ptr(), v0);
-                _mm512_storeu_ps(d.as_mut_ptr().add(16), v1);
+            for v in (0..NR).step_by(16) {
+                // SAFETY: s + NR <= K * N (checked by matmul); d has NR elements.
+                unsafe {
+                    let x = match w.data {
+                        WeightData::F32(x) => _mm512_loadu_ps(x[s + v..s + v + 16].as_ptr()),
+                        WeightData::F16(x) => _mm512_cvtph_ps(_mm256_loadu_si256(x[s + v..s + v + 16].as_ptr() as *const __m256i)),
+                        WeightData::I8 { q, scale } => {
+                            let x = _mm512_cvtepi8_epi32(_mm_loadu_si128(q[s + v..s + v + 16].as_ptr() as *const __m128i));
+                            _mm512_mul_ps(_mm512_cvtepi32_ps(x), _mm512_loadu_ps(scale[n0 + v..n0 + v + 16].as_ptr()))
+                        }
+                    };
+                    _mm512_storeu_ps(d[v..v + 16].as_mut_ptr(), x);
+                }
             }
         }
         return;
@@ -174,55 +177,108 @@ unsafe fn pack512(w: &Matrix<'_>, n0: usize, nr: usize, k0: usize, kc: usize, ds
         super::pack_w_generic::<NR>(w, n0, nr, k0, kc, dst);
         return;
     }
-    // Stored [N, K]: a transpose. Gather each k's 32 raw values across rows (scalar loads,
-    // which the core issues three per cycle), then widen them with one vector conversion.
-    let kd = w.cols;
-    match w.data {
-        WeightData::F32(v) => {
-            let v = &v[n0 * kd..(n0 + nr) * kd];
-            if nr < NR {
-                dst.fill(0.0);
+    // Stored [N, K]: a transpose. Reading the panel's 32 rows at one k at once would put all
+    // 32 lines in one L1 set (rows are 4 KiB apart) and cost ~8 cycles per element, so rows
+    // are read along k, 16 at a time, widened to f32, and transposed in registers 16 x 16.
+    for jb in (0..NR).step_by(16) {
+        let rows = nr.saturating_sub(jb).min(16);
+        if rows == 0 {
+            for d in dst.chunks_exact_mut(NR) {
+                d[jb..jb + 16].fill(0.0);
             }
-            for (kk, d) in dst.chunks_exact_mut(NR).enumerate() {
-                for (j, dj) in d[..nr].iter_mut().enumerate() {
-                    *dj = v[j * kd + k0 + kk];
+            continue;
+        }
+        let mut kk = 0;
+        while kk < kc {
+            let len = 16.min(kc - kk);
+            let mut r = [_mm512_setzero_ps(); 16];
+            for (j, rj) in r[..rows].iter_mut().enumerate() {
+                // SAFETY: row n0+jb+j < N, and k0+kk+len <= K, checked by matmul.
+                *rj = unsafe { load_row16(w, n0 + jb + j, k0 + kk, len) };
+            }
+            transpose16(&mut r);
+            for (q, rq) in r[..len].iter().enumerate() {
+                let o = (kk + q) * NR + jb;
+                // SAFETY: o + 16 <= kc * NR = dst.len().
+                unsafe { _mm512_storeu_ps(dst[o..o + 16].as_mut_ptr(), *rq) };
+            }
+            kk += len;
+        }
+    }
+}
+
+/// Inputs `k .. k + len` (`len <= 16`, zero beyond) of weight row `n`, as f32.
+///
+/// # Safety
+/// `n < w.rows`, `k + len <= w.cols`, row-major storage; AVX-512F available.
+#[inline]
+#[target_feature(enable = "avx512f")]
+unsafe fn load_row16(w: &Matrix<'_>, n: usize, k: usize, len: usize) -> __m512 {
+    let s = n * w.cols + k;
+    // SAFETY (all arms): full 16-lane loads read s .. s + 16 <= N * K; partial ones go
+    // through a masked load or a zeroed stack copy of `len` values.
+    unsafe {
+        match w.data {
+            WeightData::F32(v) => {
+                let p = v[s..s + len].as_ptr();
+                if len == 16 {
+                    _mm512_loadu_ps(p)
+                } else {
+                    _mm512_maskz_loadu_ps(((1u32 << len) - 1) as u16, p)
                 }
+            }
+            WeightData::F16(v) => {
+                let mut raw = [half::f16::ZERO; 16];
+                let p = if len == 16 {
+                    v[s..s + 16].as_ptr()
+                } else {
+                    raw[..len].copy_from_slice(&v[s..s + len]);
+                    raw.as_ptr()
+                };
+                _mm512_cvtph_ps(_mm256_loadu_si256(p as *const __m256i))
+            }
+            WeightData::I8 { q, scale } => {
+                let mut raw = [0i8; 16];
+                let p = if len == 16 {
+                    q[s..s + 16].as_ptr()
+                } else {
+                    raw[..len].copy_from_slice(&q[s..s + len]);
+                    raw.as_ptr()
+                };
+                let x = _mm512_cvtepi32_ps(_mm512_cvtepi8_epi32(_mm_loadu_si128(p as *const __m128i)));
+                _mm512_mul_ps(x, _mm512_set1_ps(scale[n]))
             }
         }
-        WeightData::F16(v) => {
-            let v = &v[n0 * kd..(n0 + nr) * kd];
-            let mut raw = [0u16; NR];
-            for (kk, d) in dst.chunks_exact_mut(NR).enumerate() {
-                for (j, r) in raw[..nr].iter_mut().enumerate() {
-                    *r = v[j * kd + k0 + kk].to_bits();
-                }
-                // SAFETY: raw holds 32 u16, d 32 f32.
-                unsafe {
-                    let p = raw.as_ptr() as *const __m256i;
-                    _mm512_storeu_ps(d.as_mut_ptr(), _mm512_cvtph_ps(_mm256_loadu_si256(p)));
-                    _mm512_storeu_ps(d.as_mut_ptr().add(16), _mm512_cvtph_ps(_mm256_loadu_si256(p.add(1))));
-                }
-            }
+    }
+}
+
+/// In-place 16 x 16 transpose: afterwards `r[q]` lane `j` is the old `r[j]` lane `q`.
+#[inline]
+#[target_feature(enable = "avx512f")]
+fn transpose16(r: &mut [__m512; 16]) {
+    let mut t = [_mm512_setzero_ps(); 16];
+    // Interleave row pairs, then quads, within each 128-bit lane...
+    for i in 0..8 {
+        t[2 * i] = _mm512_unpacklo_ps(r[2 * i], r[2 * i + 1]);
+        t[2 * i + 1] = _mm512_unpackhi_ps(r[2 * i], r[2 * i + 1]);
+    }
+    for g in 0..4 {
+        let b = 4 * g;
+        r[b] = _mm512_shuffle_ps::<0x44>(t[b], t[b + 2]);
+        r[b + 1] = _mm512_shuffle_ps::<0xEE>(t[b], t[b + 2]);
+        r[b + 2] = _mm512_shuffle_ps::<0x44>(t[b + 1], t[b + 3]);
+        r[b + 3] = _mm512_shuffle_ps::<0xEE>(t[b + 1], t[b + 3]);
+    }
+    // ...then move 128-bit lanes between row groups of 4 and 8.
+    for h in [0, 8] {
+        for i in 0..4 {
+            t[h + i] = _mm512_shuffle_f32x4::<0x88>(r[h + i], r[h + 4 + i]);
+            t[h + 4 + i] = _mm512_shuffle_f32x4::<0xDD>(r[h + i], r[h + 4 + i]);
         }
-        WeightData::I8 { q, scale } => {
-            let q = &q[n0 * kd..(n0 + nr) * kd];
-            let mut sc = [0.0f32; NR];
-            sc[..nr].copy_from_slice(&scale[n0..n0 + nr]);
-            let mut raw = [0i8; NR];
-            for (kk, d) in dst.chunks_exact_mut(NR).enumerate() {
-                for (j, r) in raw[..nr].iter_mut().enumerate() {
-                    *r = q[j * kd + k0 + kk];
-                }
-                // SAFETY: raw holds 32 i8, sc and d 32 f32.
-                unsafe {
-                    let p = raw.as_ptr() as *const __m128i;
-                    let v0 = _mm512_cvtepi32_ps(_mm512_cvtepi8_epi32(_mm_loadu_si128(p)));
-                    let v1 = _mm512_cvtepi32_ps(_mm512_cvtepi8_epi32(_mm_loadu_si128(p.add(1))));
-                    _mm512_storeu_ps(d.as_mut_ptr(), _mm512_mul_ps(v0, _mm512_loadu_ps(sc.as_ptr())));
-                    _mm512_storeu_ps(d.as_mut_ptr().add(16), _mm512_mul_ps(v1, _mm512_loadu_ps(sc.as_ptr().add(16))));
-                }
-            }
-        }
+    }
+    for i in 0..8 {
+        r[i] = _mm512_shuffle_f32x4::<0x88>(t[i], t[8 + i]);
+        r[8 + i] = _mm512_shuffle_f32x4::<0xDD>(t[i], t[8 + i]);
     }
 }
 
