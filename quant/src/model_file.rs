@@ -120,12 +120,12 @@ impl ModelFile {
         if map.starts_with(ZIP_MAGIC) {
             mf.format = Format::Pth;
             mf.load_pth(&map)?;
-        } else if map.len() >= 9 && map[8] == b'{' {
-            mf.load_safetensors(&map)?;
         } else if map.len() >= 2 && map[0] == 0x80 && map[1] <= 5 {
             return Err(err(
                 "a legacy (non-zip) torch.save pickle; re-save it with torch >= 1.6 (the default zip format)".into(),
             ));
+        } else if map.len() < 9 || map[8] == b'{' {
+            mf.load_safetensors(&map)?;
         } else {
             let head: Vec<String> = map.iter().take(8).map(|b| format!("{b:02x}")).collect();
             return Err(err(format!(

@@ -167,6 +167,8 @@ enum Item {
 struct Machine<'p> {
     p: &'p [u8],
     pos: usize,
+    /// Where the current opcode starts (for messages).
+    op_at: usize,
     nodes: Vec<Node>,
     stack: Vec<Item>,
     memo: HashMap<u32, usize>,
@@ -242,7 +244,7 @@ impl<'p> Machine<'p> {
         let nl = rest
             .iter()
             .position(|&c| c == b'\n')
-            .ok_or_else(|| format!("pickle GLOBAL at byte {} has no end of line", self.pos))?;
+            .ok_or_else(|| format!("pickle GLOBAL at byte {} has no end of line (truncated?)", self.op_at))?;
         self.text(nl).and_then(|s| {
             self.pos += 1;
             Ok(s)
@@ -256,14 +258,14 @@ impl<'p> Machine<'p> {
     fn pop(&mut self, op: &str) -> R<usize> {
         match self.stack.pop() {
             Some(Item::Val(v)) => Ok(v),
-            Some(Item::Mark) => Err(format!("pickle {op} at byte {} found a MARK instead of a value", self.pos)),
-            None => Err(format!("pickle {op} at byte {} on an empty stack", self.pos)),
+            Some(Item::Mark) => Err(format!("pickle {op} at byte {} found a MARK instead of a value", self.op_at)),
+            None => Err(format!("pickle {op} at byte {} on an empty stack", self.op_at)),
         }
     }
     fn top(&self, op: &str) -> R<usize> {
         match self.stack.last() {
             Some(Item::Val(v)) => Ok(*v),
-            _ => Err(format!("pickle {op} at byte {} needs a value on the stack", self.pos)),
+            _ => Err(format!("pickle {op} at byte {} needs a value on the stack", self.op_at)),
         }
     }
     /// Pops everything above the last MARK, and the MARK.
@@ -272,7 +274,7 @@ impl<'p> Machine<'p> {
             .stack
             .iter()
             .rposition(|i| matches!(i, Item::Mark))
-            .ok_or_else(|| format!("pickle {op} at byte {} without a MARK", self.pos))?;
+            .ok_or_else(|| format!("pickle {op} at byte {} without a MARK", self.op_at))?;
         let items = self.stack.split_off(m + 1);
         self.stack.pop();
         Ok(items
@@ -322,7 +324,7 @@ impl<'p> Machine<'p> {
     fn reduce(&mut self) -> R<()> {
         let args = self.pop("REDUCE")?;
         let f = self.pop("REDUCE")?;
-        let at = self.pos;
+        let at = self.op_at;
         let g = match self.nodes[f] {
             Node::Global(g) => g,
             ref n => return Err(format!("pickle REDUCE at byte {at} calls {}", n.kind())),
@@ -371,7 +373,7 @@ impl<'p> Machine<'p> {
 
     fn persid(&mut self) -> R<()> {
         let pid = self.pop("BINPERSID")?;
-        let at = self.pos;
+        let at = self.op_at;
         let bad = || format!("persistent id at byte {at} is not a torch storage reference");
         let t = match &self.nodes[pid] {
             Node::Tuple(t) if t.len() == 5 => t.clone(),
@@ -397,6 +399,7 @@ impl<'p> Machine<'p> {
     fn run(&mut self) -> R<usize> {
         loop {
             let at = self.pos;
+            self.op_at = at;
             let op = self.u8().map_err(|_| "pickle ends without STOP (truncated?)".to_string())?;
             match op {
                 0x80 => {
@@ -636,7 +639,7 @@ fn check_extent(s: &StorageRef, offset: usize, shape: &[usize], stride: &[usize]
 /// Runs the pickle and finds the state dict in it: the top-level dict of tensors, or the dict
 /// under a `model` / `state_dict` key of a training checkpoint.
 pub fn read_state_dict(pkl: &[u8]) -> Result<StateDict, String> {
-    let mut m = Machine { p: pkl, pos: 0, nodes: Vec::new(), stack: Vec::new(), memo: HashMap::new() };
+    let mut m = Machine { p: pkl, pos: 0, op_at: 0, nodes: Vec::new(), stack: Vec::new(), memo: HashMap::new() };
     let root = m.run()?;
     let mut out = StateDict::default();
     let nodes = &m.nodes;
