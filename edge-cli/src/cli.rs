@@ -21,6 +21,8 @@ pub enum Command {
     Info(InfoArgs),
     /// Convert a checkpoint (.pth or .safetensors) to an ivggt model file (f32, f16 or int8).
     Convert(ConvertArgs),
+    /// Score a run's outputs against ground truth (point cloud, depth, poses).
+    Eval(ivggt_eval::cli::EvalArgs),
 }
 
 /// Storage type of the KV caches.
@@ -55,7 +57,7 @@ pub struct StreamArgs {
     #[arg(long, value_name = "BYTES", value_parser = parse_bytes)]
     pub kv_memory: Option<u64>,
     /// Camera-head KV tokens kept per trunk block (upstream keeps all: 4 per frame).
-    #[arg(long, value_name = "TOKENS", default_value_t = 4096)]
+    #[arg(long, value_name = "TOKENS", default_value_t = ivggt_core::model::StreamOptions::DEFAULT.camera_budget)]
     pub camera_budget: u64,
     /// Storage type of the KV caches.
     #[arg(long, value_enum, default_value_t = KvArg::F16)]
@@ -78,6 +80,9 @@ pub struct StreamArgs {
     /// Rewrite cloud.ply and summary.json every N frames (and at the end).
     #[arg(long, value_name = "N", default_value_t = 25)]
     pub cloud_every: u64,
+    /// Note and skip frames that do not decode, instead of stopping.
+    #[arg(long)]
+    pub skip_bad_frames: bool,
     /// Plain progress lines even on a terminal.
     #[arg(long)]
     pub no_progress_bar: bool,
@@ -100,9 +105,6 @@ pub struct RunArgs {
     /// crop: width = target, centre-crop the height; pad: longest side = target, pad to a white square.
     #[arg(long, value_enum, default_value_t = Mode::Crop)]
     pub mode: Mode,
-    /// Note and skip frames that do not decode, instead of stopping.
-    #[arg(long)]
-    pub skip_bad_frames: bool,
     #[command(flatten)]
     pub stream: StreamArgs,
 }
@@ -133,7 +135,7 @@ pub struct InfoArgs {
     /// Total KV token budget to size the arena for.
     #[arg(long, value_name = "TOKENS", default_value_t = 1_200_000)]
     pub budget: u64,
-    #[arg(long, value_name = "TOKENS", default_value_t = 4096)]
+    #[arg(long, value_name = "TOKENS", default_value_t = ivggt_core::model::StreamOptions::DEFAULT.camera_budget)]
     pub camera_budget: u64,
     /// Frame height in pixels.
     #[arg(long, value_name = "PX", default_value_t = 392)]

@@ -31,12 +31,19 @@ impl Parallel for RayonExecutor {
             (0..tasks).for_each(job);
             return;
         }
-        self.pool.scope(|s| {
-            for t in 1..tasks {
-                s.spawn(move |_| job(t));
-            }
-            job(0);
-        });
+        // `join` keeps its jobs on the stack (a `scope` spawn boxes each one), so a frame
+        // allocates nothing after start-up, whatever the thread count.
+        self.pool.install(|| split(0..tasks, job));
+    }
+}
+
+#[cfg(feature = "parallel")]
+fn split(range: std::ops::Range<usize>, job: &(dyn Fn(usize) + Sync)) {
+    if range.len() == 1 {
+        job(range.start);
+    } else {
+        let mid = range.start + range.len() / 2;
+        rayon::join(|| split(range.start..mid, job), || split(mid..range.end, job));
     }
 }
 

@@ -1,1 +1,13 @@
-fn main() {}
+use clap::Parser;
+use std::process::ExitCode;
+
+fn main() -> ExitCode {
+    let cli = ivggt_cli::cli::Cli::parse();
+    match ivggt_cli::dispatch(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("ivggt: error: {e}");
+            ExitCode::from(1)
+        }
+    }
+}

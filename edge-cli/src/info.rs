@@ -1,0 +1,67 @@
+//! `ivggt info`: what a model file holds and what a stream with it would cost.
+
+use crate::cli::InfoArgs;
+use crate::error::{Error, Result};
+use ivggt_core::model::{stream_sizes, StreamOptions};
+use std::collections::BTreeMap;
+use std::fmt::Write;
+
+/// The report `info` prints.
+pub fn report(a: &InfoArgs) -> Result<String> {
+    let mf = crate::model::open(&a.model)?;
+    let model = crate::model::load(&mf)?;
+    let cfg = *model.config();
+    let mut s = String::new();
+    let file_bytes = std::fs::metadata(&a.model).map(|m| m.len()).unwrap_or(0);
+    let _ = writeln!(s, "model: {} ({:?}, {} tensors, {} bytes on disk)", a.model.display(), mf.format(), mf.len(), file_bytes);
+    let _ = writeln!(s, "configuration{}:", if mf.has_config() { "" } else { " (none in the file: the published one)" });
+    for l in ivggt_quant::config_to_json(&cfg).lines() {
+        let _ = writeln!(s, "  {l}");
+    }
+    let _ = writeln!(s, "parameters: {}", model.parameter_count());
+    let _ = writeln!(s, "weight bytes bound: {}", model.weight_bytes());
+    let mut by: BTreeMap<&'static str, (u64, u64, u64)> = BTreeMap::new();
+    for t in mf.tensors() {
+        let e = by.entry(t.dtype.as_str()).or_default();
+        e.0 += 1;
+        e.1 += t.shape.iter().product::<usize>() as u64;
+        e.2 += t.bytes.len() as u64;
+    }
+    let _ = writeln!(s, "bytes by dtype:");
+    for (d, (n, el, b)) in &by {
+        let _ = writeln!(s, "  {d:<5} {n:>6} tensors {el:>12} values {b:>13} bytes");
+    }
+    if a.height == 0 || a.width == 0 || a.height % cfg.patch_size != 0 || a.width % cfg.patch_size != 0 {
+        return Err(Error::new(format!(
+            "--height {} --width {}: frame sides must be positive multiples of the patch size {}",
+            a.height, a.width, cfg.patch_size
+        )));
+    }
+    let threads = crate::exec::executor(a.threads).map_err(Error::new)?.threads().max(1);
+    let opts = StreamOptions { total_budget: a.budget, camera_budget: a.camera_budget, kv_dtype: a.kv.dtype(), max_frames: a.frames };
+    let z = stream_sizes(&cfg, a.height, a.width, threads, &opts);
+    let anchor = cfg.depth as u64 * z.frame_tokens as u64;
+    let _ = writeln!(
+        s,
+        "stream of {}x{} frames ({} tokens each), budget {} tokens, camera budget {}, KV {}{}, {} threads:",
+        a.height,
+        a.width,
+        z.frame_tokens,
+        a.budget,
+        a.camera_budget,
+        a.kv.name(),
+        a.frames.map(|n| format!(", {n} frames")).unwrap_or_default(),
+        threads
+    );
+    let _ = writeln!(s, "  KV arena:        {:>14} bytes ({} tokens{})", z.kv_arena_bytes, z.kv_capacity_tokens, if z.bounded_by_frames { ", bounded by the stream length" } else { "" });
+    let _ = writeln!(s, "  camera arena:    {:>14} bytes ({} tokens)", z.camera_arena_bytes, z.camera_capacity_tokens);
+    let _ = writeln!(s, "  workspace:       {:>14} bytes", z.workspace_f32 as u64 * 4);
+    let _ = writeln!(s, "  weights + all:   {:>14} bytes", model.weight_bytes() + z.kv_arena_bytes + z.camera_arena_bytes + z.workspace_f32 as u64 * 4);
+    if a.budget < anchor {
+        let _ = writeln!(s, "  note: the budget is below the anchor frame ({anchor} tokens): a stream would refuse it");
+    }
+    for n in mf.notes() {
+        let _ = writeln!(s, "note: {n}");
+    }
+    Ok(s)
+}

@@ -1,0 +1,404 @@
+//! The pipeline `run` and `demo` share: allocate everything once (workspace, KV arenas, output
+//! maps, the cloud's grid), then per frame: preprocess → `forward_frame` → write the frame's
+//! files → fold its points into the bounded cloud. Nothing grows with the number of frames.
+
+use crate::cli::StreamArgs;
+use crate::error::{Error, Result};
+use crate::output::cameras::{CameraLine, CameraLog};
+use crate::output::cloud::VoxelCloud;
+use crate::output::summary::{peak_rss_bytes, Arena, LatencyStats, Summary};
+use crate::output::{self, npy, ply};
+use crate::preprocess::{self, Mode};
+use crate::progress::{FrameReport, Progress};
+use ivggt_core::model::{stream_sizes, FrameOutputs, Stream, StreamOptions, StreamSizes, StreamVggt};
+use ivggt_core::ModelConfig;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Where frames come from: a folder of images, or the demo's renderer.
+pub trait FrameSource {
+    /// `(height, width)` of every frame.
+    fn frame_size(&self) -> (usize, usize);
+    /// Number of frames, when known.
+    fn len(&self) -> Option<u64>;
+    /// Fills `rgb` (HWC, `frame_size`) with the next frame; `None` at the end. An `Err` of kind
+    /// [`Error::BadFrame`] concerns that frame only.
+    fn next_frame(&mut self, rgb: &mut [u8]) -> Option<(String, Result<()>)>;
+}
+
+/// The frames of a folder: png/jpg files in lexicographic order of name.
+pub struct FolderSource {
+    files: std::vec::IntoIter<(PathBuf, String)>,
+    n: u64,
+    h: usize,
+    w: usize,
+    target: usize,
+    mode: Mode,
+}
+
+impl FolderSource {
+    /// Lists `dir`, reads every frame's header to find the stream's frame size (upstream pads
+    /// frames of different sizes to the largest), and returns the source with notes to print.
+    /// Frames whose header does not read are an error, or skipped with `skip_bad`.
+    pub fn scan(dir: &Path, target: usize, mode: Mode, skip_bad: bool, max_frames: Option<u64>) -> Result<(Self, Vec<String>)> {
+        let mut notes = Vec::new();
+        if !dir.is_dir() {
+            return Err(Error::new(format!("input folder {} does not exist or is not a folder", dir.display())));
+        }
+        let rd = std::fs::read_dir(dir).map_err(|e| Error::io("cannot read input folder", dir, e))?;
+        let mut files = Vec::new();
+        let mut ignored = Vec::new();
+        for e in rd {
+            let e = e.map_err(|e| Error::io("cannot read input folder", dir, e))?;
+            let p = e.path();
+            if !p.is_file() {
+                continue;
+            }
+            let name = e.file_name().to_string_lossy().into_owned();
+            if preprocess::is_frame_file(&p) {
+                files.push((p, name));
+            } else {
+                ignored.push(name);
+            }
+        }
+        if !ignored.is_empty() {
+            ignored.sort();
+            let shown: Vec<&str> = ignored.iter().take(3).map(String::as_str).collect();
+            notes.push(format!(
+                "ignoring {} file(s) in {} that are not png or jpg ({}{})",
+                ignored.len(),
+                dir.display(),
+                shown.join(", "),
+                if ignored.len() > 3 { ", ..." } else { "" }
+            ));
+        }
+        files.sort_by(|a, b| a.0.file_name().cmp(&b.0.file_name()));
+        if files.is_empty() {
+            return Err(Error::new(format!("input folder {} has no png or jpg files", dir.display())));
+        }
+        let limit = max_frames.unwrap_or(u64::MAX);
+        let mut kept = Vec::new();
+        let mut shapes: Vec<(usize, usize)> = Vec::new();
+        for (p, name) in files {
+            if kept.len() as u64 >= limit {
+                break;
+            }
+            let g = preprocess::image_size(&p)
+                .and_then(|(w, h)| preprocess::geometry(w, h, target, mode).map_err(|m| Error::bad_frame(&p, m)));
+            match g {
+                Ok(g) => {
+                    if !shapes.contains(&(g.frame_h, g.frame_w)) {
+                        shapes.push((g.frame_h, g.frame_w));
+                    }
+                    kept.push((p, name));
+                }
+                Err(e @ Error::BadFrame { .. }) if skip_bad => notes.push(format!("skipping {e}")),
+                Err(e) => return Err(e),
+            }
+        }
+        if kept.is_empty() {
+            return Err(Error::new(format!("input folder {}: no frame could be read", dir.display())));
+        }
+        let h = shapes.iter().map(|s| s.0).max().unwrap_or(0);
+        let w = shapes.iter().map(|s| s.1).max().unwrap_or(0);
+        if shapes.len() > 1 {
+            let list: Vec<String> = shapes.iter().take(4).map(|(a, b)| format!("{a}x{b}")).collect();
+            notes.push(format!(
+                "frames have different sizes after preprocessing ({}{}): padding them with white to {h}x{w}, as upstream",
+                list.join(", "),
+                if shapes.len() > 4 { ", ..." } else { "" }
+            ));
+        }
+        let n = kept.len() as u64;
+        Ok((FolderSource { files: kept.into_iter(), n, h, w, target, mode }, notes))
+    }
+}
+
+impl FrameSource for FolderSource {
+    fn frame_size(&self) -> (usize, usize) {
+        (self.h, self.w)
+    }
+    fn len(&self) -> Option<u64> {
+        Some(self.n)
+    }
+    fn next_frame(&mut self, rgb: &mut [u8]) -> Option<(String, Result<()>)> {
+        let (p, name) = self.files.next()?;
+        let r = preprocess::load_frame(&p, self.target, self.mode, self.h, self.w, rgb).map(|_| ());
+        Some((name, r))
+    }
+}
+
+/// The options of a stream as the core takes them, with `--kv-memory` resolved to a budget.
+pub fn stream_options(cfg: &ModelConfig, h: usize, w: usize, threads: usize, a: &StreamArgs, known_len: Option<u64>) -> Result<StreamOptions> {
+    let mut opts = StreamOptions {
+        total_budget: a.budget,
+        camera_budget: a.camera_budget,
+        kv_dtype: a.kv.dtype(),
+        max_frames: known_len,
+    };
+    let anchor = cfg.depth as u64 * cfg.frame_tokens(h, w) as u64;
+    if let Some(bytes) = a.kv_memory {
+        opts.total_budget = budget_for_memory(cfg, h, w, threads, &opts, bytes).ok_or_else(|| {
+            let need = stream_sizes(cfg, h, w, threads, &StreamOptions { total_budget: anchor, max_frames: None, ..opts }).kv_arena_bytes;
+            Error::new(format!(
+                "--kv-memory {bytes}: too small for even the anchor frame ({anchor} tokens at {h}x{w} need {need} bytes of KV arena)"
+            ))
+        })?;
+    }
+    if opts.total_budget < anchor {
+        return Err(Error::new(format!(
+            "--budget {}: too small for even the anchor frame: {} layers x {} tokens of a {h}x{w} frame need at least {anchor}",
+            opts.total_budget,
+            cfg.depth,
+            cfg.frame_tokens(h, w)
+        )));
+    }
+    if opts.camera_budget < cfg.camera_iterations as u64 {
+        return Err(Error::new(format!(
+            "--camera-budget {}: must hold at least one frame's {} refinement tokens",
+            opts.camera_budget, cfg.camera_iterations
+        )));
+    }
+    Ok(opts)
+}
+
+/// The largest total budget whose KV arena (for an endless stream) fits in `bytes`, by binary
+/// search over the core's `const fn` sizes; `None` when not even the anchor frame fits.
+pub fn budget_for_memory(cfg: &ModelConfig, h: usize, w: usize, threads: usize, opts: &StreamOptions, bytes: u64) -> Option<u64> {
+    let anchor = cfg.depth as u64 * cfg.frame_tokens(h, w) as u64;
+    let fits = |b: u64| stream_sizes(cfg, h, w, threads, &StreamOptions { total_budget: b, max_frames: None, ..*opts }).kv_arena_bytes <= bytes;
+    if !fits(anchor) {
+        return None;
+    }
+    let (mut lo, mut hi) = (anchor, anchor.max(1));
+    while fits(hi) {
+        lo = hi;
+        if hi > u64::MAX / 4 {
+            return Some(hi);
+        }
+        hi *= 2;
+    }
+    // fits(lo), !fits(hi)
+    while hi - lo > 1 {
+        let mid = lo + (hi - lo) / 2;
+        if fits(mid) {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    Some(lo)
+}
+
+/// What the pipeline needs to know about the model besides the model itself.
+pub struct ModelLabel {
+    pub name: String,
+    pub bytes: u64,
+}
+
+fn alloc_f32(n: usize, what: &str) -> Result<Vec<f32>> {
+    let mut v = Vec::new();
+    v.try_reserve_exact(n)
+        .map_err(|_| Error::new(format!("cannot allocate {} bytes for the {what}", n as u64 * 4)))?;
+    v.resize(n, 0.0);
+    Ok(v)
+}
+
+fn alloc_u8(n: u64, what: &str) -> Result<Vec<u8>> {
+    let n = usize::try_from(n).map_err(|_| Error::new(format!("the {what} ({n} bytes) does not fit this machine's address space")))?;
+    let mut v = Vec::new();
+    v.try_reserve_exact(n).map_err(|_| Error::new(format!("cannot allocate {n} bytes for the {what}")))?;
+    v.resize(n, 0);
+    Ok(v)
+}
+
+/// Streams `source` through `model` into `out` (prepared by the caller).
+pub fn stream(
+    model: &StreamVggt<'_>,
+    label: &ModelLabel,
+    source: &mut dyn FrameSource,
+    a: &StreamArgs,
+    out: &Path,
+    progress: &Progress,
+) -> Result<Summary> {
+    let cfg = *model.config();
+    let (h, w) = source.frame_size();
+    let par = crate::exec::executor(a.threads).map_err(Error::new)?;
+    let threads = par.threads().max(1);
+    let known = match (source.len(), a.max_frames) {
+        (Some(n), Some(m)) => Some(n.min(m)),
+        (n, m) => n.or(m),
+    };
+    let opts = stream_options(&cfg, h, w, threads, a, known)?;
+    let sizes: StreamSizes = stream_sizes(&cfg, h, w, threads, &opts);
+    let unbounded = stream_sizes(&cfg, h, w, threads, &StreamOptions { max_frames: None, ..opts });
+
+    // Everything is allocated here, once.
+    let mut ws = alloc_f32(sizes.workspace_f32, "workspace")?;
+    let mut kv = alloc_u8(sizes.kv_arena_bytes, "KV arena")?;
+    let mut cam = alloc_u8(sizes.camera_arena_bytes, "camera KV arena")?;
+    let mut st = Stream::new(&cfg, h, w, &opts, &mut kv, &mut cam).map_err(|e| Error::new(format!("cannot start the stream: {e}")))?;
+    let n = h * w;
+    let mut depth = alloc_f32(n, "depth map")?;
+    let mut depth_conf = alloc_f32(n, "depth confidence map")?;
+    let mut points = alloc_f32(3 * n, "point map")?;
+    let mut points_conf = alloc_f32(n, "point confidence map")?;
+    let mut conf_scratch = alloc_f32(n, "confidence scratch")?;
+    let mut chw = alloc_f32(3 * n, "frame")?;
+    let mut rgb = vec![0u8; 3 * n];
+    let mut cloud = VoxelCloud::new(a.cloud_points, 0.0);
+    let mut cams = CameraLog::create(&out.join("cameras.jsonl"))?;
+
+    let mut lat = LatencyStats::default();
+    let mut frames = 0u64;
+    let mut skipped = 0u64;
+    let limit = a.max_frames.unwrap_or(u64::MAX);
+
+    let make_summary = |status: &'static str, error: Option<String>, frames: u64, skipped: u64, lat: &LatencyStats, st: &Stream<'_>, cloud: &VoxelCloud| Summary {
+        status,
+        error,
+        frames,
+        skipped_frames: skipped,
+        height: h,
+        width: w,
+        model: label.name.clone(),
+        model_bytes: label.bytes,
+        total_budget: opts.total_budget,
+        camera_budget: opts.camera_budget,
+        kv_dtype: a.kv.name(),
+        threads,
+        latency: lat.summary(),
+        arena: Arena {
+            kv_bytes: sizes.kv_arena_bytes,
+            camera_bytes: sizes.camera_arena_bytes,
+            kv_capacity_tokens: sizes.kv_capacity_tokens,
+            bound: if sizes.bounded_by_frames { "stream_length" } else { "budget" },
+            kv_bytes_for_budget: unbounded.kv_arena_bytes,
+            workspace_bytes: sizes.workspace_f32 as u64 * 4,
+            kv_tokens: st.kv_tokens() as u64,
+        },
+        peak_rss_bytes: peak_rss_bytes(),
+        final_layer_budgets: st.budgets().to_vec(),
+        final_cache_len: (0..cfg.depth).map(|l| st.cache_len(l)).collect(),
+        budget_tightened: st.tightened(),
+        cloud_points: cloud.len(),
+        cloud_voxel_size: cloud.voxel_size(),
+    };
+    let write_snapshot = |s: &Summary, cloud: &VoxelCloud| -> Result<()> {
+        ply::write(&out.join("cloud.ply"), cloud.len(), cloud.points())?;
+        let json = serde_json::to_vec_pretty(s).map_err(|e| Error::new(format!("cannot encode summary: {e}")))?;
+        crate::atomic::write_bytes(&out.join("summary.json"), &json)
+    };
+
+    let result: Result<()> = (|| {
+        while frames < limit {
+            let Some((name, r)) = source.next_frame(&mut rgb) else { break };
+            match r {
+                Ok(()) => {}
+                Err(e @ Error::BadFrame { .. }) if a.skip_bad_frames => {
+                    progress.note(&format!("skipping {e}"));
+                    skipped += 1;
+                    continue;
+                }
+                Err(e) => return Err(e),
+            }
+            preprocess::to_chw(&rgb, h, w, &mut chw);
+            let t0 = Instant::now();
+            let info = model
+                .forward_frame(
+                    &*par,
+                    &mut st,
+                    &chw,
+                    &mut ws,
+                    FrameOutputs { depth: &mut depth, depth_conf: &mut depth_conf, points: &mut points, points_conf: &mut points_conf },
+                )
+                .map_err(|e| Error::new(format!("frame {name}: {e}")))?;
+            let ms = t0.elapsed().as_secs_f64() * 1e3;
+            lat.add(ms);
+
+            // The maps first, then the camera line that marks the frame complete.
+            let [pd, pdc, pp, ppc] = output::map_paths(out, frames);
+            npy::write_f32(&pd, &[h, w], &depth)?;
+            npy::write_f32(&pdc, &[h, w], &depth_conf)?;
+            npy::write_f32(&pp, &[h, w, 3], &points)?;
+            npy::write_f32(&ppc, &[h, w], &points_conf)?;
+            for d in output::MAP_DIRS {
+                crate::atomic::sync_dir(&out.join(d));
+            }
+            cams.append(&CameraLine { frame: frames, file: name.clone(), pose_enc: info.pose_enc, extrinsic: info.extrinsic, intrinsic: info.intrinsic })?;
+
+            // The cloud: confident points, coloured by the input pixel.
+            let thr = match a.conf_threshold {
+                Some(t) => t,
+                None => {
+                    conf_scratch.copy_from_slice(&points_conf);
+                    let mid = n / 2;
+                    let (_, m, _) = conf_scratch.select_nth_unstable_by(mid, |x, y| x.total_cmp(y));
+                    *m
+                }
+            };
+            let keep = |i: usize| points_conf[i] >= thr;
+            let pt = |i: usize| [points[3 * i], points[3 * i + 1], points[3 * i + 2]];
+            cloud.seed_voxel((0..n).filter(|&i| keep(i)).map(pt).filter(|p| p.iter().all(|v| v.is_finite())));
+            for i in (0..n).filter(|&i| keep(i)) {
+                cloud.add(pt(i), [rgb[3 * i], rgb[3 * i + 1], rgb[3 * i + 2]]);
+            }
+
+            progress.frame(&FrameReport {
+                index: frames,
+                file: &name,
+                latency_ms: ms,
+                kv_tokens: st.kv_tokens() as u64,
+                kv_capacity: st.kv_capacity_tokens(),
+            });
+            frames += 1;
+            if a.cloud_every > 0 && frames % a.cloud_every == 0 {
+                write_snapshot(&make_summary("running", None, frames, skipped, &lat, &st, &cloud), &cloud)?;
+            }
+        }
+        Ok(())
+    })();
+    crate::atomic::sync_dir(out);
+    match result {
+        Ok(()) => {
+            if frames == 0 {
+                let s = make_summary("failed", Some("no frame could be processed".into()), 0, skipped, &lat, &st, &cloud);
+                write_snapshot(&s, &cloud)?;
+                return Err(Error::new("no frame could be processed (every frame was skipped)"));
+            }
+            let s = make_summary("complete", None, frames, skipped, &lat, &st, &cloud);
+            write_snapshot(&s, &cloud)?;
+            Ok(s)
+        }
+        Err(e) => {
+            // Leave a consistent record of what was done before the failure.
+            let s = make_summary("failed", Some(e.to_string()), frames, skipped, &lat, &st, &cloud);
+            let _ = write_snapshot(&s, &cloud);
+            Err(e)
+        }
+    }
+}
+
+/// `ivggt run`.
+pub fn run(args: &crate::cli::RunArgs) -> Result<Summary> {
+    if args.width == 0 || args.width % preprocess::PATCH != 0 {
+        return Err(Error::new(format!("--width {}: must be a positive multiple of {}", args.width, preprocess::PATCH)));
+    }
+    let mf = crate::model::open(&args.model)?;
+    let model = crate::model::load(&mf)?;
+    let (mut src, notes) = FolderSource::scan(&args.input, args.width, args.mode, args.stream.skip_bad_frames, args.stream.max_frames)?;
+    let progress = Progress::new(src.len(), !args.stream.no_progress_bar);
+    for n in mf.notes() {
+        progress.note(&format!("{}: {n}", args.model.display()));
+    }
+    for n in &notes {
+        progress.note(n);
+    }
+    for n in output::prepare(&args.output, args.stream.force)? {
+        progress.note(&n);
+    }
+    let label = ModelLabel { name: args.model.display().to_string(), bytes: model.weight_bytes() };
+    let r = stream(&model, &label, &mut src, &args.stream, &args.output, &progress);
+    progress.finish();
+    r
+}
