@@ -331,18 +331,16 @@ pub fn evaluate(args: &EvalArgs) -> Result<EvalReport, EvalError> {
                     return Err(EvalError::input("--align gt-pose needs --gt-depth, --gt-poses and --gt-intrinsics"));
                 };
                 let (src, dst) = pixel_correspondences(r, gd, gp, k, args.depth_scale, args.max_depth, 200_000)?;
-                umeyama(&src, &dst, true).map_err(|e| EvalError::input(format!("--align gt-pose: {e}")))?
+                let fit = umeyama(&src, &dst, true).map_err(|e| EvalError::input(format!("--align gt-pose: {e}")))?;
+                // The fit is for the untransformed point maps.
+                fit.compose(&pre.inverse())
             }
             AlignMode::Cameras => {
                 let pm = report.poses.as_ref().ok_or_else(|| {
                     EvalError::input("--align cameras needs --gt-poses and predicted cameras (an `ivggt run` folder)")
                 })?;
-                if args.init_transform.is_some() {
-                    // The camera fit is for the untransformed prediction.
-                    pm.alignment.compose(&pre.inverse())
-                } else {
-                    pm.alignment
-                }
+                // The camera fit is for the untransformed prediction.
+                pm.alignment.compose(&pre.inverse())
             }
             AlignMode::Cloud => {
                 icp_params.with_scale = true;
@@ -396,6 +394,9 @@ fn preprocess(mut c: Vec<[f64; 3]>, args: &EvalArgs, seed: u64) -> Vec<[f64; 3]>
     c
 }
 
+/// Paired point lists: `(source, target)`.
+pub type PointPairs = (Vec<[f64; 3]>, Vec<[f64; 3]>);
+
 /// Per-pixel (predicted point, ground-truth point) pairs for the 7-Scenes protocol. Pixel
 /// `(u, v)` of a predicted point map of size `W × H` is paired with ground-truth pixel
 /// `round((u + ½)·W_gt/W − ½)` (same for rows) — the resize convention of the depth metrics —
@@ -409,7 +410,7 @@ pub fn pixel_correspondences(
     png_scale: f64,
     max_depth: Option<f64>,
     max_pairs: usize,
-) -> Result<(Vec<[f64; 3]>, Vec<[f64; 3]>), EvalError> {
+) -> Result<PointPairs, EvalError> {
     let pts_files = run.points_files()?;
     let gt_files = list_files(gt_depth_dir, &["png", "npy"])?;
     if pts_files.len() != gt_files.len() || pts_files.len() != gt_poses.len() {

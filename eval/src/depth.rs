@@ -101,6 +101,9 @@ pub fn read_gt_depth(path: &Path, png_scale: f64) -> Result<DepthMap, EvalError>
     match img {
         image::DynamicImage::ImageLuma16(b) => {
             let (w, h) = (b.width() as usize, b.height() as usize);
+            if w == 0 || h == 0 {
+                return Err(EvalError::format(path, "depth map is empty"));
+            }
             let data = b.into_raw().into_iter().map(|v| (v as f64 / png_scale) as f32).collect();
             Ok(DepthMap { h, w, data })
         }

@@ -41,22 +41,22 @@ pub fn voxel_downsample(points: &[[f64; 3]], voxel: f64) -> Vec<[f64; 3]> {
     }
     let mut min = [f64::INFINITY; 3];
     for p in points {
-        for k in 0..3 {
-            min[k] = min[k].min(p[k]);
+        for (m, c) in min.iter_mut().zip(p) {
+            *m = m.min(*c);
         }
     }
     let mut cells: HashMap<[i64; 3], ([f64; 3], usize)> = HashMap::new();
     for p in points {
         let key = [0, 1, 2].map(|k| ((p[k] - min[k]) / voxel).floor() as i64);
         let e = cells.entry(key).or_insert(([0.0; 3], 0));
-        for k in 0..3 {
-            e.0[k] += p[k];
+        for (acc, c) in e.0.iter_mut().zip(p) {
+            *acc += c;
         }
         e.1 += 1;
     }
     let mut v: Vec<([i64; 3], [f64; 3])> =
         cells.into_iter().map(|(k, (s, n))| (k, [s[0] / n as f64, s[1] / n as f64, s[2] / n as f64])).collect();
-    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v.sort_by_key(|a| a.0);
     v.into_iter().map(|(_, p)| p).collect()
 }
 

@@ -3,6 +3,9 @@
 //! defined as upstream InfiniteVGGT's `src/eval` computes them. Each module documents its
 //! definitions and where they differ from upstream.
 
+// `!(x > 0.0)` is used on purpose throughout: unlike `x <= 0.0` it also rejects NaN.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 pub mod align;
 pub mod cli;
 pub mod cloud_io;

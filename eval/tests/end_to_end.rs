@@ -2,6 +2,7 @@
 //! prediction expressed in another world frame (known similarity, scale 1/2), ground-truth
 //! depth as 16-bit PNG in millimetres, a TUM trajectory and a PCD (binary_compressed) ground
 //! truth cloud unprojected from the ground-truth depth, as 7-Scenes builds its clouds.
+#![allow(clippy::needless_range_loop, clippy::manual_is_multiple_of)]
 
 mod common;
 use common::*;

@@ -1,5 +1,6 @@
 //! Readers: PLY (ascii, binary LE/BE) and PCD (ascii, binary, binary_compressed) round trips
 //! against independent writers, the LZF decoder, `.npy`, and exact error messages.
+#![allow(clippy::needless_range_loop, clippy::manual_is_multiple_of)]
 
 mod common;
 use common::*;

@@ -1,4 +1,5 @@
 //! ATE / RPE on synthetic trajectories with closed-form answers, TUM parsing, errors.
+#![allow(clippy::needless_range_loop, clippy::manual_is_multiple_of)]
 
 mod common;
 use common::*;
