@@ -1,2 +1,125 @@
-//! Placeholder until this bench is written.
-fn main() {}
+//! Global attention of one 518x392 frame (1041 tokens, 16 heads of 64) against a KV cache of
+//! 1k, 10k and 50k tokens held in 64-token head-major pages (the KV arena's layout), f32 and
+//! f16, on 1 and 2 threads. Throughput is reported in FLOPs (4·Nq·Nk·heads·d per call).
+//!
+//! `IVGGT_BENCH_KEYS=1000,10000` limits the cache sizes.
+
+use criterion::{
+    criterion_group, criterion_main, BenchmarkId, Criterion, SamplingMode, Throughput,
+};
+use half::f16;
+use ivggt_core::kernels::attention::{attention, attention_scratch_len, Heads, KvBlock, KvData};
+use std::time::Duration;
+
+const NQ: usize = 1041;
+const HEADS: usize = 16;
+const D: usize = 64;
+const PAGE: usize = 64;
+
+fn values(n: usize, seed: u64) -> Vec<f32> {
+    let mut s = seed;
+    (0..n)
+        .map(|_| {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((s >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 2.0
+        })
+        .collect()
+}
+
+enum Pages {
+    F32(Vec<f32>, Vec<f32>),
+    F16(Vec<f16>, Vec<f16>),
+}
+
+impl Pages {
+    /// One K and one V region of `pages * HEADS * PAGE * D` values; page p, head h, token t at
+    /// `((p * HEADS + h) * PAGE + t) * D`.
+    fn new(keys: usize, half: bool) -> Pages {
+        let n = keys.div_ceil(PAGE) * HEADS * PAGE * D;
+        let (k, v) = (values(n, 1), values(n, 2));
+        if half {
+            let c = |x: Vec<f32>| x.into_iter().map(f16::from_f32).collect();
+            Pages::F16(c(k), c(v))
+        } else {
+            Pages::F32(k, v)
+        }
+    }
+    fn blocks(&self, keys: usize) -> Vec<KvBlock<'_>> {
+        let pe = HEADS * PAGE * D;
+        (0..keys.div_ceil(PAGE))
+            .map(|p| {
+                let r = p * pe..(p + 1) * pe;
+                let (k, v) = match self {
+                    Pages::F32(k, v) => (KvData::F32(&k[r.clone()]), KvData::F32(&v[r])),
+                    Pages::F16(k, v) => (KvData::F16(&k[r.clone()]), KvData::F16(&v[r])),
+                };
+                KvBlock {
+                    k,
+                    v,
+                    len: PAGE.min(keys - p * PAGE),
+                    token_stride: D,
+                    head_stride: PAGE * D,
+                }
+            })
+            .collect()
+    }
+}
+
+fn bench(c: &mut Criterion) {
+    let keys: Vec<usize> = std::env::var("IVGGT_BENCH_KEYS")
+        .ok()
+        .map(|s| s.split(',').filter_map(|x| x.trim().parse().ok()).collect())
+        .unwrap_or_else(|| vec![1000, 10_000, 50_000]);
+    let q = values(NQ * HEADS * D, 3);
+    let mut out = vec![0.0f32; NQ * HEADS * D];
+    let pars: Vec<_> = [1, 2]
+        .iter()
+        .map(|&t| ivggt_cli::exec::executor(t).expect("thread pool"))
+        .collect();
+    let mut g = c.benchmark_group("attention_1041q_16h_64d");
+    // Each call at 50k keys takes seconds: one call per sample, ten samples.
+    g.sample_size(10)
+        .sampling_mode(SamplingMode::Flat)
+        .warm_up_time(Duration::from_millis(500))
+        .measurement_time(Duration::from_secs(2));
+    for &nk in &keys {
+        for half in [false, true] {
+            let pages = Pages::new(nk, half);
+            let blocks = pages.blocks(nk);
+            g.throughput(Throughput::Elements((4 * NQ * nk * HEADS * D) as u64));
+            for par in &pars {
+                let mut scratch = vec![0.0f32; attention_scratch_len(par.threads(), D)];
+                let id = BenchmarkId::new(
+                    format!("{}_{}t", if half { "f16" } else { "f32" }, par.threads()),
+                    nk,
+                );
+                g.bench_function(id, |b| {
+                    b.iter(|| {
+                        let shape = Heads {
+                            n: NQ,
+                            heads: HEADS,
+                            head_dim: D,
+                        };
+                        attention(
+                            par.as_ref(),
+                            shape,
+                            &q,
+                            HEADS * D,
+                            &&blocks[..],
+                            &mut out,
+                            HEADS * D,
+                            &mut scratch,
+                        )
+                        .unwrap();
+                    })
+                });
+            }
+        }
+    }
+    g.finish();
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);
