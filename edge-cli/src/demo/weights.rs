@@ -74,8 +74,8 @@ impl SynthWeights {
             if name == "camera_head.pose_branch.fc2.bias" && v.len() == 9 {
                 // The fields of view go through a ReLU and accumulate over the refinement
                 // iterations: start them positive (~70 degrees) so the demo's cameras are finite.
-                v[7] += 0.3;
-                v[8] += 0.3;
+                v[7] += 0.6;
+                v[8] += 0.6;
             }
             tensors.insert(name.to_string(), (shape.to_vec(), v));
         });
