@@ -4,7 +4,7 @@
 //! Tolerance: the kernels accumulate K products in f32 (the reference in f64 from the same
 //! dequantised weights, `Matrix::at`, so f16/int8 rounding is not part of the error). With
 //! random signs a length-K sum has magnitude ~sqrt(K)·max|a|·max|w|, and f32 summation keeps
-//! the error a small multiple of 2^-24·sqrt(K) times that for the K <= 1200 used here. A
+//! the error a small multiple of 2^-24·sqrt(K) times that for the K <= 1030 used here. A
 //! bound of 1e-5 · sqrt(K)·max|a|·max|w| (plus 1e-6·|bias|) is thus ~100x the expected
 //! rounding yet orders of magnitude below what any indexing, packing or tail bug produces
 //! (an error of one whole product, ~max|a|·max|w|/4).
@@ -130,8 +130,8 @@ impl RowSource for Gather<'_> {
     }
 }
 
-/// (m, k, n): tiny, odd, tails for every tile size, K > KC (384) and not a multiple of it,
-/// N > NC (384), M > MC (1056, two row blocks), and a convolution-like K = Cin*9.
+/// (m, k, n): tiny, odd, tails for every tile size, K > KC (512) and not a multiple of it,
+/// N > NC (256), M > MC (1056, two row blocks), and a convolution-like K = Cin*9.
 const SHAPES: &[(usize, usize, usize)] = &[
     (1, 9, 9),
     (1, 1, 1),
@@ -139,7 +139,7 @@ const SHAPES: &[(usize, usize, usize)] = &[
     (7, 17, 33),
     (13, 33, 35),
     (25, 72, 48),
-    (37, 385, 70),
+    (37, 1030, 70),
     (12, 800, 32),
     (30, 50, 450),
     (61, 130, 97),

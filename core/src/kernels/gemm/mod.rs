@@ -104,21 +104,23 @@ impl RowSource for Dense<'_> {
 }
 
 /// Depth (K) of a packed block.
-pub(crate) const KC: usize = 384;
+pub(crate) const KC: usize = 512;
 /// Row stride of the packed A block: KC plus one cache line, so the MR rows a micro-kernel
 /// reads at once fall into different L1 sets.
 pub(crate) const ASTRIDE: usize = KC + 16;
 /// Rows of a packed A block (a multiple of every path's MR: 12, 6, 4, 8). Large enough that
 /// a whole frame's tokens (~1041) form one block, so each weight panel is packed only once.
 pub(crate) const MC: usize = 1056;
-/// Outputs of a packed weight block (a multiple of every path's NR: 32, 16, 12): NC x KC f32
-/// is 576 KiB, which stays in a 1 MiB L2 while all MC rows stream past it.
-pub(crate) const NC: usize = 384;
+/// Outputs of a packed weight block (a multiple of every path's NR: 32, 16, 8 except NEON's
+/// 12, which uses 252): NC x KC f32 is 512 KiB, which stays in a 1 MiB L2 while all MC rows
+/// stream past it. (KC = 512 halves the passes over `y` for K = 1024 against KC = 384, worth
+/// ~4% on the 1041 x 1024 x 3072 shape; larger KC measured no better.)
+pub(crate) const NC: usize = 256;
 /// Scratch per task: the A block, the W block, and slack to align both to 64 bytes.
 const TASK_SCRATCH: usize = MC * ASTRIDE + NC * KC + 32;
 
 /// Scratch (in f32 elements) that [`matmul`] needs for `threads` parallel tasks
-/// (about 2.3 MB per thread).
+/// (about 2.75 MB per thread).
 pub const fn gemm_scratch_len(threads: usize) -> usize {
     threads * TASK_SCRATCH
 }

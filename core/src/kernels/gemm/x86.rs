@@ -108,6 +108,15 @@ impl Kernels for Avx512 {
 #[target_feature(enable = "avx512f")]
 unsafe fn k512<const M: usize>(kc: usize, a: *const f32, w: *const f32, c: *mut f32, ldc: usize, st: Store) {
     let mut acc = [[_mm512_setzero_ps(); NV512]; M];
+    // The output tile is read or written only after the k loop: start fetching it now so
+    // that its (likely L3 or DRAM) latency overlaps the arithmetic.
+    for i in 0..M {
+        // SAFETY: prefetches never fault; the addresses are inside the tile anyway.
+        unsafe {
+            _mm_prefetch::<_MM_HINT_T0>(c.add(i * ldc) as *const i8);
+            _mm_prefetch::<_MM_HINT_T0>(c.add(i * ldc + NR512 - 1) as *const i8);
+        }
+    }
     let (mut a, mut w) = (a, w);
     for _ in 0..kc {
         // SAFETY: `w` holds kc rows of NR, `a` M rows of kc at stride ASTRIDE; both pointers
@@ -351,12 +360,43 @@ unsafe fn k256<const M: usize>(kc: usize, a: *const f32, w: *const f32, c: *mut 
 unsafe fn pack256(w: &Matrix<'_>, n0: usize, nr: usize, k0: usize, kc: usize, dst: &mut [f32]) {
     const NR: usize = 16;
     let dst = &mut dst[..kc * NR];
-    let (rs, ks) = if w.k_major { (1, w.rows) } else { (w.cols, 1) };
+    if !w.k_major {
+        // Row-major: read rows along k, 8 at a time, and transpose 8 x 8 in registers (see
+        // `pack512` for why not gather).
+        for jb in [0, 8] {
+            let rows = nr.saturating_sub(jb).min(8);
+            if rows == 0 {
+                for d in dst.chunks_exact_mut(NR) {
+                    d[jb..jb + 8].fill(0.0);
+                }
+                continue;
+            }
+            let mut kk = 0;
+            while kk < kc {
+                let len = 8.min(kc - kk);
+                let mut r = [_mm256_setzero_ps(); 8];
+                for (j, rj) in r[..rows].iter_mut().enumerate() {
+                    // SAFETY: row n0+jb+j < N, and k0+kk+len <= K, checked by matmul.
+                    *rj = unsafe { load_row8(w, n0 + jb + j, k0 + kk, len) };
+                }
+                transpose8(&mut r);
+                for (q, rq) in r[..len].iter().enumerate() {
+                    let o = (kk + q) * NR + jb;
+                    // SAFETY: o + 8 <= kc * NR = dst.len().
+                    unsafe { _mm256_storeu_ps(dst[o..o + 8].as_mut_ptr(), *rq) };
+                }
+                kk += len;
+            }
+        }
+        return;
+    }
+    // k-major: the panel's outputs of one k are contiguous (gathered with stride 1).
+    let rs = 1;
+    let ks = w.rows;
     let mut sc = [1.0f32; NR];
     if let WeightData::I8 { scale, .. } = w.data {
         sc[..nr].copy_from_slice(&scale[n0..n0 + nr]);
     }
-    // Same gather-then-widen scheme as `pack512`, for either storage order.
     for (kk, d) in dst.chunks_exact_mut(NR).enumerate() {
         let base = n0 * rs + (k0 + kk) * ks;
         // SAFETY: every index is below N * K (checked by matmul); raw buffers hold 16 lanes.
@@ -392,4 +432,73 @@ unsafe fn pack256(w: &Matrix<'_>, n0: usize, nr: usize, k0: usize, kc: usize, ds
             _mm256_storeu_ps(d.as_mut_ptr().add(8), v1);
         }
     }
+}
+
+/// Inputs `k .. k + len` (`len <= 8`, zero beyond) of weight row `n`, as f32.
+///
+/// # Safety
+/// `n < w.rows`, `k + len <= w.cols`, row-major storage; AVX2 and F16C available.
+#[inline]
+#[target_feature(enable = "avx2,fma,f16c")]
+unsafe fn load_row8(w: &Matrix<'_>, n: usize, k: usize, len: usize) -> __m256 {
+    let s = n * w.cols + k;
+    // SAFETY (all arms): full loads read s .. s + 8 <= N * K; partial ones go through a
+    // zeroed stack copy of `len` values.
+    unsafe {
+        match w.data {
+            WeightData::F32(v) => {
+                let mut raw = [0.0f32; 8];
+                let p = if len == 8 {
+                    v[s..s + 8].as_ptr()
+                } else {
+                    raw[..len].copy_from_slice(&v[s..s + len]);
+                    raw.as_ptr()
+                };
+                _mm256_loadu_ps(p)
+            }
+            WeightData::F16(v) => {
+                let mut raw = [half::f16::ZERO; 8];
+                let p = if len == 8 {
+                    v[s..s + 8].as_ptr()
+                } else {
+                    raw[..len].copy_from_slice(&v[s..s + len]);
+                    raw.as_ptr()
+                };
+                _mm256_cvtph_ps(_mm_loadu_si128(p as *const __m128i))
+            }
+            WeightData::I8 { q, scale } => {
+                let mut raw = [0i8; 8];
+                let p = if len == 8 {
+                    q[s..s + 8].as_ptr()
+                } else {
+                    raw[..len].copy_from_slice(&q[s..s + len]);
+                    raw.as_ptr()
+                };
+                let x = _mm256_cvtepi32_ps(_mm256_cvtepi8_epi32(_mm_loadl_epi64(p as *const __m128i)));
+                _mm256_mul_ps(x, _mm256_set1_ps(scale[n]))
+            }
+        }
+    }
+}
+
+/// In-place 8 x 8 transpose: afterwards `r[q]` lane `j` is the old `r[j]` lane `q`.
+#[inline]
+#[target_feature(enable = "avx2")]
+fn transpose8(r: &mut [__m256; 8]) {
+    let mut t = [_mm256_setzero_ps(); 8];
+    for i in 0..4 {
+        t[2 * i] = _mm256_unpacklo_ps(r[2 * i], r[2 * i + 1]);
+        t[2 * i + 1] = _mm256_unpackhi_ps(r[2 * i], r[2 * i + 1]);
+    }
+    for b in [0, 4] {
+        r[b] = _mm256_shuffle_ps::<0x44>(t[b], t[b + 2]);
+        r[b + 1] = _mm256_shuffle_ps::<0xEE>(t[b], t[b + 2]);
+        r[b + 2] = _mm256_shuffle_ps::<0x44>(t[b + 1], t[b + 3]);
+        r[b + 3] = _mm256_shuffle_ps::<0xEE>(t[b + 1], t[b + 3]);
+    }
+    for i in 0..4 {
+        t[i] = _mm256_permute2f128_ps::<0x20>(r[i], r[4 + i]);
+        t[4 + i] = _mm256_permute2f128_ps::<0x31>(r[i], r[4 + i]);
+    }
+    *r = t;
 }
