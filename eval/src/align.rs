@@ -17,9 +17,10 @@
 //!     costs nothing, so differently sampled clouds do not bias it the way they bias
 //!     point-to-point matching (whose nearest neighbours snap to the other grid).
 //!
-//!   It stops after `max_iter` iterations or when both the inlier fraction ("fitness") and the
-//!   inlier RMSE change by less than `rel_tol` (relative), Open3D's convergence test (defaults
-//!   30 iterations, 1e-6). Upstream's Long3D eval multiplies its initial scale guess by a
+//!   It stops after `max_iter` iterations, or for point-to-point when both the inlier fraction
+//!   ("fitness") and the inlier RMSE change by less than `rel_tol` (relative), Open3D's
+//!   convergence test (defaults 30 iterations, 1e-6); for point-to-plane when the update of
+//!   the iteration is below `rel_tol` (see [`icp`]'s code comment for why). Upstream's Long3D eval multiplies its initial scale guess by a
 //!   hard-coded 0.75 and never refines scale; here scale is estimated inside ICP instead, with
 //!   no fudge factor.
 
@@ -78,6 +79,13 @@ impl Sim3 {
     /// Rotation angle of `R` in degrees.
     pub fn rotation_angle_deg(&self) -> f64 {
         rotation_angle_deg(&self.rotation)
+    }
+
+    /// Rotation angle of `R` in radians, accurate also for tiny angles (atan2 of sin and cos).
+    pub fn rotation_angle_rad(&self) -> f64 {
+        let r = &self.rotation;
+        let s = ((r[2][1] - r[1][2]).powi(2) + (r[0][2] - r[2][0]).powi(2) + (r[1][0] - r[0][1]).powi(2)).sqrt() / 2.0;
+        s.atan2((r[0][0] + r[1][1] + r[2][2] - 1.0) / 2.0)
     }
 }
 
@@ -278,7 +286,7 @@ pub fn icp(
             return Err(EvalError::input(format!("ICP: {} target normals for {} target points", n.len(), tgt.len())));
         }
     }
-    let (centre, _) = centroid_rms(tgt);
+    let (centre, radius) = centroid_rms(tgt);
     let centre = Vector3::from(centre);
     let mut t = init;
     let (mut prs, mut fitness, mut rmse) = pairs(src, tgt_tree, &t, p.max_dist);
@@ -303,13 +311,26 @@ pub fn icp(
         if nf == 0.0 {
             break;
         }
+        // Size of this iteration's update, for the point-to-plane stopping rule.
+        let step = next.compose(&t.inverse());
+        let moved = step.rotation_angle_rad()
+            .max((step.scale - 1.0).abs())
+            .max(Vector3::from(step.translation).norm() / radius.max(1e-300));
         t = next;
         let df = (nf - fitness).abs() / nf.max(1e-300);
         let dr = (nr - rmse).abs() / nr.max(1e-300);
         prs = np;
         fitness = nf;
         rmse = nr;
-        if df < p.rel_tol && dr < p.rel_tol {
+        let converged = match p.method {
+            IcpMethod::PointToPoint => df < p.rel_tol && dr < p.rel_tol,
+            // Sliding along surfaces barely changes nearest-neighbour distances, so Open3D's
+            // fitness/RMSE test stops point-to-plane early on differently sampled clouds; stop
+            // instead when the update itself is negligible (rotation in radians, relative scale
+            // change, translation relative to the target's RMS radius all below `rel_tol`).
+            IcpMethod::PointToPlane => moved < p.rel_tol,
+        };
+        if converged {
             break;
         }
     }

@@ -11,7 +11,8 @@ use crate::depth::{evaluate_depth_files, list_files, read_gt_depth, DepthAlign, 
 use crate::error::{read_bytes, EvalError};
 use crate::filter::{random_subsample, remove_statistical_outliers, validate, voxel_downsample};
 use crate::knn::Knn;
-use crate::metrics::{cloud_metrics, CloudMetrics};
+use crate::metrics::{cloud_metrics_with, CloudMetrics};
+use crate::normals::estimate_normals;
 use crate::normals::DEFAULT_K;
 use crate::npy::read_npy;
 use crate::pose::{pose_metrics, read_tum, Pose, PoseMetrics};
@@ -348,8 +349,10 @@ pub fn evaluate(args: &EvalArgs) -> Result<EvalReport, EvalError> {
             }
             AlignMode::None | AlignMode::Auto => Sim3::identity(),
         };
+        // Ground-truth normals serve both point-to-plane ICP and normal consistency.
+        let gt_normals = estimate_normals(&gt, &tree, args.normal_k);
         let (t, icp_res) = if mode != AlignMode::None && args.icp_iters > 0 {
-            let r = icp(&pred, &gt, &tree, None, init, &icp_params)?;
+            let r = icp(&pred, &gt, &tree, Some(&gt_normals), init, &icp_params)?;
             (r.transform, Some(r))
         } else {
             (init, None)
@@ -358,7 +361,7 @@ pub fn evaluate(args: &EvalArgs) -> Result<EvalReport, EvalError> {
         if let Some(p) = &args.save_aligned {
             write_ply_binary(p, &aligned, None)?;
         }
-        let m = cloud_metrics(&aligned, &gt, args.normal_k);
+        let m = cloud_metrics_with(&aligned, &gt, &tree, &gt_normals, args.normal_k);
         report.acc_mean = Some(m.acc_mean);
         report.acc_median = Some(m.acc_median);
         report.comp_mean = Some(m.comp_mean);

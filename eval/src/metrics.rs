@@ -63,11 +63,17 @@ fn abs_dot(a: &[f64; 3], b: &[f64; 3]) -> f64 {
 /// estimated with `normal_k` neighbours in each cloud.
 pub fn cloud_metrics(pred: &[[f64; 3]], gt: &[[f64; 3]], normal_k: usize) -> CloudMetrics {
     let gt_tree = Knn::new(gt);
+    let n_gt = estimate_normals(gt, &gt_tree, normal_k);
+    cloud_metrics_with(pred, gt, &gt_tree, &n_gt, normal_k)
+}
+
+/// [`cloud_metrics`] reusing a k-d tree over `gt` and its normals (estimated with `normal_k`
+/// neighbours), e.g. those point-to-plane ICP already computed.
+pub fn cloud_metrics_with(pred: &[[f64; 3]], gt: &[[f64; 3]], gt_tree: &Knn, n_gt: &[[f64; 3]], normal_k: usize) -> CloudMetrics {
     let pred_tree = Knn::new(pred);
-    let (acc_d, acc_i) = nearest_all(&gt_tree, pred);
+    let (acc_d, acc_i) = nearest_all(gt_tree, pred);
     let (comp_d, comp_i) = nearest_all(&pred_tree, gt);
     let n_pred = estimate_normals(pred, &pred_tree, normal_k);
-    let n_gt = estimate_normals(gt, &gt_tree, normal_k);
     let nc_acc: Vec<f64> = n_pred.iter().zip(&acc_i).map(|(n, &j)| abs_dot(n, &n_gt[j])).collect();
     let nc_comp: Vec<f64> = n_gt.iter().zip(&comp_i).map(|(n, &j)| abs_dot(n, &n_pred[j])).collect();
     let acc_mean = mean(&acc_d);
