@@ -401,9 +401,10 @@ fn preprocess(mut c: Vec<[f64; 3]>, args: &EvalArgs, seed: u64) -> Vec<[f64; 3]>
 pub type PointPairs = (Vec<[f64; 3]>, Vec<[f64; 3]>);
 
 /// Per-pixel (predicted point, ground-truth point) pairs for the 7-Scenes protocol. Pixel
-/// `(u, v)` of a predicted point map of size `W × H` is paired with ground-truth pixel
-/// `round((u + ½)·W_gt/W − ½)` (same for rows) — the resize convention of the depth metrics —
-/// whose depth is unprojected with `k` and moved to the world by the ground-truth pose. Pixels
+/// `(u, v)` of a predicted point map of size `W × H` corresponds to the ground-truth image
+/// position `x = (u + ½)·W_gt/W − ½` (same for rows; the resize convention of the depth
+/// metrics); the depth of the nearest ground-truth pixel is unprojected along the ray through
+/// `x` with `k` and moved to the world by the ground-truth pose. Pixels
 /// are taken on a regular stride so that at most about `max_pairs` pairs are used.
 pub fn pixel_correspondences(
     run: &RunDir,
@@ -442,8 +443,13 @@ pub fn pixel_correspondences(
         }
         for v in (0..h).step_by(stride) {
             for u in (0..w).step_by(stride) {
-                let ug = ((u as f64 + 0.5) * g.w as f64 / w as f64 - 0.5).round().clamp(0.0, g.w as f64 - 1.0) as usize;
-                let vg = ((v as f64 + 0.5) * g.h as f64 / h as f64 - 0.5).round().clamp(0.0, g.h as f64 - 1.0) as usize;
+                // Continuous ground-truth pixel coordinates of this pixel's centre; the depth is
+                // taken from the nearest ground-truth pixel but unprojected along the exact ray,
+                // so a resolution change does not tilt the correspondences by half a pixel.
+                let xg = (u as f64 + 0.5) * g.w as f64 / w as f64 - 0.5;
+                let yg = (v as f64 + 0.5) * g.h as f64 / h as f64 - 0.5;
+                let ug = xg.round().clamp(0.0, g.w as f64 - 1.0) as usize;
+                let vg = yg.round().clamp(0.0, g.h as f64 - 1.0) as usize;
                 let d = g.data[vg * g.w + ug] as f64;
                 if !(d.is_finite() && d > 0.0 && max_depth.is_none_or(|m| d < m)) {
                     continue;
@@ -453,7 +459,7 @@ pub fn pixel_correspondences(
                 if !p.iter().all(|x| x.is_finite()) {
                     continue;
                 }
-                let xc = [(ug as f64 - k[2]) / k[0] * d, (vg as f64 - k[3]) / k[1] * d, d];
+                let xc = [(xg - k[2]) / k[0] * d, (yg - k[3]) / k[1] * d, d];
                 let r = &pose.r;
                 let xw = [0, 1, 2].map(|i| r[i][0] * xc[0] + r[i][1] * xc[1] + r[i][2] * xc[2] + pose.t[i]);
                 src.push(p);

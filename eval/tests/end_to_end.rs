@@ -64,30 +64,39 @@ fn cast(o: &Vector3<f64>, d: &Vector3<f64>) -> f64 {
     }
 }
 
-/// Depth (along the optical axis) of every pixel of camera `i`.
-fn render(i: usize) -> Vec<f64> {
+/// Intrinsics of an image `m` times the prediction's resolution: `(w, h, f, cx, cy)`, with
+/// pixel centres mapped as `x_m = (x + ½)·m − ½`.
+fn intrinsics(m: usize) -> (usize, usize, f64, f64, f64) {
+    let mf = m as f64;
+    (W * m, H * m, F * mf, (CX + 0.5) * mf - 0.5, (CY + 0.5) * mf - 0.5)
+}
+
+/// Depth (along the optical axis) of every pixel of camera `i` at `m` times the resolution.
+fn render(i: usize, m: usize) -> Vec<f64> {
+    let (w, h, f, cx, cy) = intrinsics(m);
     let (r, c) = camera(i);
     let rm = mat(&r);
     let o = Vector3::from(c);
-    let mut out = Vec::with_capacity(W * H);
-    for v in 0..H {
-        for u in 0..W {
-            let dc = Vector3::new((u as f64 - CX) / F, (v as f64 - CY) / F, 1.0);
+    let mut out = Vec::with_capacity(w * h);
+    for v in 0..h {
+        for u in 0..w {
+            let dc = Vector3::new((u as f64 - cx) / f, (v as f64 - cy) / f, 1.0);
             out.push(cast(&o, &(rm * dc))); // z of dc is 1, so the ray parameter is the depth
         }
     }
     out
 }
 
-fn unproject(i: usize, depth: &[f64]) -> Vec<[f64; 3]> {
+fn unproject(i: usize, depth: &[f64], m: usize) -> Vec<[f64; 3]> {
+    let (w, h, f, cx, cy) = intrinsics(m);
     let (r, c) = camera(i);
     let rm = mat(&r);
     let mut pts = Vec::new();
-    for v in 0..H {
-        for u in 0..W {
-            let d = depth[v * W + u];
+    for v in 0..h {
+        for u in 0..w {
+            let d = depth[v * w + u];
             if d > 0.0 {
-                let x = rm * Vector3::new((u as f64 - CX) / F * d, (v as f64 - CY) / F * d, d) + Vector3::from(c);
+                let x = rm * Vector3::new((u as f64 - cx) / f * d, (v as f64 - cy) / f * d, d) + Vector3::from(c);
                 pts.push([x[0], x[1], x[2]]);
             }
         }
@@ -110,7 +119,9 @@ struct Scene {
     pred_depth: Vec<Vec<f32>>,
 }
 
-fn build(dir: &Path) -> Scene {
+/// The scene with ground-truth depth at `m` times the prediction's resolution.
+fn build(dir: &Path, m: usize) -> Scene {
+    let (gw, gh, ..) = intrinsics(m);
     let s = truth();
     let inv = s.inverse();
     let run = dir.join("run");
@@ -126,22 +137,22 @@ fn build(dir: &Path) -> Scene {
     let mut gt_mm = Vec::new();
     let mut pred_depth = Vec::new();
     for i in 0..FRAMES {
-        let depth = render(i);
+        let depth = render(i, 1);
         // Ground truth: millimetre PNG; its cloud is unprojected from the stored values.
-        let mm: Vec<u16> = depth.iter().map(|d| (d * 1000.0).round() as u16).collect();
+        let mm: Vec<u16> = render(i, m).iter().map(|d| (d * 1000.0).round() as u16).collect();
         let stored: Vec<f64> = mm.iter().map(|&v| v as f64 / 1000.0).collect();
-        image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(W as u32, H as u32, mm)
+        image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(gw as u32, gh as u32, mm)
             .unwrap()
             .save(gt_depth.join(format!("frame-{i:06}.depth.png")))
             .unwrap();
-        gt_cloud.extend(unproject(i, &stored));
+        gt_cloud.extend(unproject(i, &stored, m));
         gt_mm.push(stored);
         // Prediction: exact depth in the prediction's units (gt / scale), its point map in the
         // prediction's world, and its cameras there.
         let pd: Vec<f32> = depth.iter().map(|d| (d / s.scale) as f32).collect();
         write_npy_f32(&run.join(format!("depth/{i:06}.npy")), &[H, W], &pd).unwrap();
         write_npy_f32(&run.join(format!("depth_conf/{i:06}.npy")), &[H, W], &vec![1.0; W * H]).unwrap();
-        let pts: Vec<[f64; 3]> = inv.apply_all(&unproject(i, &depth));
+        let pts: Vec<[f64; 3]> = inv.apply_all(&unproject(i, &depth, 1));
         let flat: Vec<f32> = pts.iter().flat_map(|p| p.map(|c| c as f32)).collect();
         write_npy_f32(&run.join(format!("points/{i:06}.npy")), &[H, W, 3], &flat).unwrap();
         cloud.extend(pts);
@@ -173,12 +184,13 @@ fn build(dir: &Path) -> Scene {
     Scene { run, gt_cloud: gt_path, gt_depth, traj, gt_mm, pred_depth }
 }
 
-fn args(sc: &Scene, json: &Path) -> EvalArgs {
+fn args(sc: &Scene, json: &Path, m: usize) -> EvalArgs {
+    let (_, _, f, cx, cy) = intrinsics(m);
     let mut a = EvalArgs::new(&sc.run, json);
     a.gt_cloud = Some(sc.gt_cloud.clone());
     a.gt_depth = Some(sc.gt_depth.clone());
     a.gt_poses = Some(sc.traj.clone());
-    a.gt_intrinsics = Some([F, F, CX, CY]);
+    a.gt_intrinsics = Some([f, f, cx, cy]);
     a
 }
 
@@ -200,9 +212,9 @@ fn assert_sim_close(est: &Sim3, truth: &Sim3, ds: f64, dr: f64, dt: f64) {
 #[test]
 fn full_run_with_gt_pose_alignment() {
     let dir = tmpdir("e2e");
-    let sc = build(&dir);
+    let sc = build(&dir, 1);
     let json = dir.join("metrics.json");
-    let rep = run(&args(&sc, &json)).unwrap();
+    let rep = run(&args(&sc, &json, 1)).unwrap();
 
     // JSON: written atomically (no temporary left behind) with every field.
     let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
@@ -213,11 +225,12 @@ fn full_run_with_gt_pose_alignment() {
     assert!(leftovers.is_empty());
 
     // Alignment: auto picks the 7-Scenes protocol, which recovers the known similarity. The
-    // per-pixel pairs differ only by the ground truth's 1 mm quantisation and f32 rounding,
-    // so the fit is accurate to ~1e-4; the tolerances are 10x that.
+    // per-pixel pairs differ only by the ground truth's 1 mm quantisation (uniform, ±0.5 mm) and
+    // f32 rounding; averaged over ~6000 pairs that moves the fit by ~1e-5 (observed: 4e-6 in
+    // scale, 5e-5° in rotation, 0.02 mm in translation); the tolerances allow ~10-25x that.
     let c = rep.cloud.as_ref().unwrap();
     assert_eq!(c.align_mode, AlignMode::GtPose);
-    assert_sim_close(&c.alignment, &truth(), 1e-3, 0.05, 5e-3);
+    assert_sim_close(&c.alignment, &truth(), 1e-4, 1e-3, 5e-4);
 
     // Cloud metrics equal a brute-force evaluation under the reported transform.
     let pred = read_cloud(&sc.run.join("cloud.ply")).unwrap();
@@ -254,12 +267,36 @@ fn full_run_with_gt_pose_alignment() {
 }
 
 #[test]
+fn ground_truth_at_twice_the_resolution() {
+    // GT depth at 64x48 (f = 48): the depth metrics go through the bicubic resize and the
+    // per-pixel pairs through the resolution mapping.
+    let dir = tmpdir("e2e-2x");
+    let sc = build(&dir, 2);
+    let rep = run(&args(&sc, &dir.join("m.json"), 2)).unwrap();
+    let c = rep.cloud.as_ref().unwrap();
+    assert_eq!(c.align_mode, AlignMode::GtPose);
+    // Pairs now differ by up to half a ground-truth pixel in where depth is sampled (the ray is
+    // exact, the depth is the nearest pixel's); on these slanted walls that is millimetres, and
+    // point-to-point ICP against the denser GT cloud then settles within its sampling bias.
+    // Observed: 2e-4 in scale, 0.01° in rotation, 1.4 mm in translation; ~10x margins.
+    assert_sim_close(&c.alignment, &truth(), 2e-3, 0.1, 0.015);
+    // The clouds now sample different rays: a GT pixel covers 2.5 m / 48 ≈ 5 cm of wall (more at
+    // grazing angles), so nearest-neighbour distances of ~half that are pure sampling.
+    assert!(rep.acc_mean.unwrap() < 0.03, "acc {}", rep.acc_mean.unwrap());
+    // Upsampled depth matches except near creases and the furniture's silhouette.
+    let dm = rep.depth.unwrap();
+    assert_eq!(dm.valid_pixels, W * H * FRAMES * 4);
+    assert!((dm.scale - 2.0).abs() < 0.01, "scale {}", dm.scale);
+    assert!(rep.abs_rel.unwrap() < 0.02 && rep.delta_1_25.unwrap() > 0.97, "{dm:?}");
+}
+
+#[test]
 fn cloud_only_alignment_with_init_transform() {
     // Cloud file as PRED, no poses: the prediction is pre-rotated by a file transform that is
     // 3° off the true rotation (like Long3D's fixed camera-to-LiDAR extrinsic), then centroid /
     // RMS initialisation and point-to-plane ICP with scale must find the rest.
     let dir = tmpdir("e2e-cloud");
-    let sc = build(&dir);
+    let sc = build(&dir, 1);
     let s = truth();
     let approx = sim3(1.0, [0.3, 1.0, -0.4], 72.0, [0.0; 3]);
     let m = &approx.rotation;
@@ -282,8 +319,9 @@ fn cloud_only_alignment_with_init_transform() {
     let c = rep.cloud.as_ref().unwrap();
     assert_eq!(c.align_mode, AlignMode::Cloud);
     let total = c.alignment.compose(&approx);
-    // Point-to-plane with identical pixel sampling on both sides: only quantisation noise.
-    assert_sim_close(&total, &s, 2e-3, 0.1, 0.01);
+    // Point-to-plane with identical pixel sampling on both sides: only quantisation noise
+    // remains (observed: 2.5e-6 in scale, 0.0024°, 0.13 mm); ~10-40x margins.
+    assert_sim_close(&total, &s, 1e-4, 0.03, 2e-3);
     assert!(rep.acc_mean.unwrap() < 5e-3, "acc {}", rep.acc_mean.unwrap());
     assert!(rep.abs_rel.is_none() && rep.ate.is_none());
     let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
@@ -293,7 +331,7 @@ fn cloud_only_alignment_with_init_transform() {
 #[test]
 fn end_to_end_errors() {
     let dir = tmpdir("e2e-err");
-    let sc = build(&dir);
+    let sc = build(&dir, 1);
     let json = dir.join("m.json");
 
     // Mismatched frame counts, naming both folders and counts.
