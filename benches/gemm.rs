@@ -3,6 +3,11 @@
 //! int8 weights, on 1 and 2 threads. Criterion's "elem/s" is FLOP/s (2·M·N·K per call).
 //!
 //! `cargo bench --bench gemm` (all, < 3 min); `cargo bench --bench gemm -- f32/t1` filters.
+//!
+//! On a shared machine wall time mostly measures the other tenants. With `IVGGT_BENCH_CPU=1`
+//! (Linux) each call is timed by CPU time instead: the calling thread's for 1 thread, the
+//! process's divided by the thread count for 2 (an estimate of uncontended wall time, which
+//! counts any pool spinning as work).
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use half::f16;
@@ -22,7 +27,31 @@ fn rand_vec(n: usize, seed: u64) -> Vec<f32> {
         .collect()
 }
 
+#[cfg(target_os = "linux")]
+fn cpu_time(threads: usize) -> Duration {
+    #[repr(C)]
+    struct Timespec {
+        sec: i64,
+        nsec: i64,
+    }
+    extern "C" {
+        fn clock_gettime(clock: i32, t: *mut Timespec) -> i32;
+    }
+    // CLOCK_PROCESS_CPUTIME_ID = 2, CLOCK_THREAD_CPUTIME_ID = 3.
+    let clock = if threads == 1 { 3 } else { 2 };
+    let mut t = Timespec { sec: 0, nsec: 0 };
+    // SAFETY: clock_gettime writes one timespec through a valid pointer.
+    unsafe { clock_gettime(clock, &mut t) };
+    Duration::new(t.sec as u64, t.nsec as u32) / threads as u32
+}
+
+#[cfg(not(target_os = "linux"))]
+fn cpu_time(_threads: usize) -> Duration {
+    unimplemented!("IVGGT_BENCH_CPU needs Linux")
+}
+
 fn bench(c: &mut Criterion) {
+    let use_cpu = std::env::var_os("IVGGT_BENCH_CPU").is_some_and(|v| v != "0");
     const M: usize = 1041;
     let mut g = c.benchmark_group("gemm");
     g.sample_size(10).warm_up_time(Duration::from_millis(500)).measurement_time(Duration::from_secs(2));
@@ -42,8 +71,20 @@ fn bench(c: &mut Criterion) {
             {
                 let w = Matrix { data, rows: n, cols: k, k_major: false };
                 g.throughput(Throughput::Elements((2 * M * n * k) as u64));
+                let src = Dense::new(&a, M, k);
+                let mut call = || matmul(par.as_ref(), &src, &w, Some(&bias), &mut y, n, &mut scratch).unwrap();
                 g.bench_function(BenchmarkId::new(format!("{name}/t{threads}"), format!("{M}x{k}x{n}")), |b| {
-                    b.iter(|| matmul(par.as_ref(), &Dense::new(&a, M, k), &w, Some(&bias), &mut y, n, &mut scratch).unwrap())
+                    if use_cpu {
+                        b.iter_custom(|iters| {
+                            let t0 = cpu_time(threads);
+                            for _ in 0..iters {
+                                call();
+                            }
+                            cpu_time(threads) - t0
+                        })
+                    } else {
+                        b.iter(&mut call)
+                    }
                 });
             }
         }
