@@ -215,6 +215,10 @@ pub struct EvalReport {
     pub depth: Option<DepthMetrics>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub poses: Option<PoseMetrics>,
+    /// Things a reader of the numbers should know (subsampling, dropped points, the alignment
+    /// `auto` chose); also printed under the table.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub notes: Vec<String>,
 }
 
 /// Runs the evaluation, prints the table (unless `quiet`) and writes the JSON report.
@@ -290,12 +294,25 @@ pub fn evaluate(args: &EvalArgs) -> Result<EvalReport, EvalError> {
         if args.init_transform.is_some() {
             pred = pre.apply_all(&pred);
         }
+        for (name, read, kept) in [("prediction", pred_read, pred.len()), ("ground truth", gt_read, gt.len())] {
+            if kept < read {
+                report.notes.push(format!("{name}: dropped {} non-finite of {read} points", read - kept));
+            }
+        }
+        let before = (pred.len(), gt.len());
         pred = preprocess(pred, args, args.seed);
         gt = preprocess(gt, args, args.seed.wrapping_add(1));
         if args.equalize_counts {
             let n = pred.len().min(gt.len());
             pred = random_subsample(&pred, n, args.seed.wrapping_add(2));
             gt = random_subsample(&gt, n, args.seed.wrapping_add(3));
+        }
+        for (name, b, a) in [("prediction", before.0, pred.len()), ("ground truth", before.1, gt.len())] {
+            if a != b {
+                report.notes.push(format!(
+                    "{name}: {b} points reduced to {a} by preprocessing (--voxel-size, --outlier-neighbors, --equalize-counts, --max-points)"
+                ));
+            }
         }
         for (name, c) in [(pred_path.display().to_string(), &pred), (gc.display().to_string(), &gt)] {
             if c.len() < 3 {
@@ -317,6 +334,9 @@ pub fn evaluate(args: &EvalArgs) -> Result<EvalReport, EvalError> {
             AlignMode::Auto => AlignMode::Cloud,
             m => m,
         };
+        if args.align == AlignMode::Auto {
+            report.notes.push(format!("--align auto chose {}", align_name(mode)));
+        }
         let tree = Knn::new(&gt);
         let method = args.icp_method.unwrap_or(if mode == AlignMode::GtPose {
             IcpMethod::PointToPoint
@@ -382,6 +402,16 @@ pub fn evaluate(args: &EvalArgs) -> Result<EvalReport, EvalError> {
         });
     }
     Ok(report)
+}
+
+fn align_name(m: AlignMode) -> &'static str {
+    match m {
+        AlignMode::Auto => "auto",
+        AlignMode::GtPose => "gt-pose",
+        AlignMode::Cameras => "cameras",
+        AlignMode::Cloud => "cloud",
+        AlignMode::None => "none",
+    }
 }
 
 fn preprocess(mut c: Vec<[f64; 3]>, args: &EvalArgs, seed: u64) -> Vec<[f64; 3]> {
@@ -526,15 +556,19 @@ pub fn format_table(r: &EvalReport) -> String {
     let mut head = String::from("ivggt eval\n");
     if let Some(c) = &r.cloud {
         head.push_str(&format!(
-            "  cloud: {} pred / {} gt points, align {:?}, scale {:.6}{}\n",
+            "  cloud: {} pred / {} gt points, align {}, scale {:.6}{}\n",
             c.pred_points,
             c.gt_points,
-            c.align_mode,
+            align_name(c.align_mode),
             c.alignment.scale,
             c.icp.map(|i| format!(", ICP {} it, fitness {:.3}", i.iterations, i.fitness)).unwrap_or_default()
         ));
     }
-    head + &s
+    let mut out = head + &s;
+    for n in &r.notes {
+        out.push_str(&format!("  note: {n}\n"));
+    }
+    out
 }
 
 /// Writes `report` as pretty JSON to `path` via a temporary file in the same folder and a rename.

@@ -263,7 +263,7 @@ fn full_run_with_gt_pose_alignment() {
     assert_sim_close(&rep.poses.unwrap().alignment, &truth(), 1e-9, 1e-6, 1e-9);
 
     let table = format_table(&rep);
-    assert!(table.contains("acc_mean") && table.contains("rpe_rot (deg)") && table.contains("GtPose"), "{table}");
+    assert!(table.contains("acc_mean") && table.contains("rpe_rot (deg)") && table.contains("align gt-pose") && table.contains("note: --align auto chose gt-pose"), "{table}");
 }
 
 #[test]
@@ -324,6 +324,7 @@ fn cloud_only_alignment_with_init_transform() {
     assert_sim_close(&total, &s, 1e-4, 0.03, 2e-3);
     assert!(rep.acc_mean.unwrap() < 5e-3, "acc {}", rep.acc_mean.unwrap());
     assert!(rep.abs_rel.is_none() && rep.ate.is_none());
+    assert_eq!(rep.notes, vec!["--align auto chose cloud".to_string()]);
     let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     assert!(v.get("abs_rel").is_none() && v.get("ate").is_none() && v["chamfer"].is_number());
 }
@@ -399,4 +400,38 @@ fn end_to_end_errors() {
     let e = run(&a).unwrap_err().to_string();
     assert!(e.starts_with(&format!("{}: ", dir.join("nope.ply").display())), "{e}");
     assert!(!json.exists(), "no report is written when evaluation fails");
+}
+
+#[test]
+fn notes_report_dropped_and_subsampled_points() {
+    let dir = tmpdir("e2e-notes");
+    let gt = room(0.1, 0.5);
+    let mut pred = room(0.1, 0.25);
+    pred.push([f64::NAN, 0.0, 0.0]);
+    let (pp, gp) = (dir.join("pred.ply"), dir.join("gt.ply"));
+    write(&pp, &ply_bytes(&pred, "binary_little_endian", None));
+    write(&gp, &ply_bytes(&gt, "ascii", None));
+    let mut a = EvalArgs::new(&pp, dir.join("m.json"));
+    a.gt_cloud = Some(gp);
+    a.drop_nonfinite = true;
+    a.max_points = 1000;
+    a.align = AlignMode::None;
+    let rep = run(&a).unwrap();
+    assert_eq!(
+        rep.notes,
+        vec![
+            format!("prediction: dropped 1 non-finite of {} points", pred.len()),
+            format!(
+                "prediction: {} points reduced to 1000 by preprocessing (--voxel-size, --outlier-neighbors, --equalize-counts, --max-points)",
+                pred.len() - 1
+            ),
+            format!(
+                "ground truth: {} points reduced to 1000 by preprocessing (--voxel-size, --outlier-neighbors, --equalize-counts, --max-points)",
+                gt.len()
+            ),
+        ]
+    );
+    let c = rep.cloud.unwrap();
+    assert_eq!((c.pred_points, c.gt_points, c.pred_points_read), (1000, 1000, pred.len()));
+    assert!(c.icp.is_none() && c.alignment == Sim3::identity());
 }
