@@ -226,7 +226,8 @@ fn parse_ply(bytes: &[u8]) -> Result<Vec<[f64; 3]>, String> {
             }
         }
         let el = &elements[vi];
-        let mut pts = Vec::with_capacity(el.count.min(1 << 26));
+        // Each value takes at least two bytes ("0 "): never reserve more than the file can hold.
+        let mut pts = Vec::with_capacity(el.count.min(body.len() / (2 * el.props.len()).max(1)));
         let mut vals = vec![0f64; el.props.len()];
         for r in 0..el.count {
             for (k, p) in el.props.iter().enumerate() {
@@ -271,7 +272,8 @@ fn parse_ply(bytes: &[u8]) -> Result<Vec<[f64; 3]>, String> {
         } else {
             None
         };
-        let mut pts = Vec::with_capacity(el.count.min(1 << 26));
+        let min_rec: usize = el.props.iter().map(|p| p.list.map_or(p.ty.size(), |(c, _)| c.size())).sum();
+        let mut pts = Vec::with_capacity(el.count.min(body.len() / min_rec.max(1)));
         if let Some(offs) = fixed {
             // Fast path: fixed-size records.
             let stride = *offs.last().unwrap_or(&0);
@@ -408,7 +410,7 @@ fn parse_pcd(bytes: &[u8]) -> Result<Vec<[f64; 3]>, String> {
     }
     let rec = o;
     let body = &bytes[body_start..];
-    let mut pts = Vec::with_capacity(n.min(1 << 26));
+    let mut pts = Vec::with_capacity(n.min(body.len() / rec.max(1)));
     match data.as_str() {
         "ascii" => {
             let text = String::from_utf8_lossy(body);
@@ -462,6 +464,13 @@ fn parse_pcd(bytes: &[u8]) -> Result<Vec<[f64; 3]>, String> {
             if usize_ != need {
                 return Err(format!(
                     "binary_compressed data declares {usize_} uncompressed bytes but {n} points of {rec} bytes need {need}"
+                ));
+            }
+            // LZF expands at most ~88x (3 input bytes for 264 output bytes): a larger
+            // declared size is corrupt, and must not be allocated.
+            if usize_ > csize.saturating_mul(90).saturating_add(64) {
+                return Err(format!(
+                    "binary_compressed data declares {usize_} uncompressed bytes from only {csize} compressed bytes"
                 ));
             }
             let raw = crate::lzf::decompress(&body[8..8 + csize], usize_)?;

@@ -160,3 +160,103 @@ fn npy_round_trip_and_errors() {
     assert_eq!(parse_npy(&f).unwrap_err(), "header declares 3 elements of >f8 but the file ends after 2");
     assert_eq!(parse_npy(b"PK\x03\x04zipzipzip").unwrap_err(), "not a .npy file (missing \\x93NUMPY magic)");
 }
+
+#[test]
+fn ply_with_leading_element_double_coords_and_vertex_lists() {
+    // A binary big-endian file whose vertex element comes second and carries a list.
+    let mut b = b"ply\nformat binary_big_endian 1.0\nelement camera 2\nproperty float k\nproperty list uchar float dist\nelement vertex 2\nproperty uchar flag\nproperty double x\nproperty list ushort int adj\nproperty double y\nproperty double z\nend_header\n".to_vec();
+    for (k, n) in [(1.5f32, 2u8), (2.5, 0)] {
+        b.extend_from_slice(&k.to_be_bytes());
+        b.push(n);
+        for i in 0..n {
+            b.extend_from_slice(&(i as f32).to_be_bytes());
+        }
+    }
+    for (x, y, z, adj) in [(0.1f64, 0.2f64, 0.3f64, 3u16), (-1.0, -2.0, -3.0, 0)] {
+        b.push(7);
+        b.extend_from_slice(&x.to_be_bytes());
+        b.extend_from_slice(&adj.to_be_bytes());
+        for i in 0..adj {
+            b.extend_from_slice(&(i as i32).to_be_bytes());
+        }
+        b.extend_from_slice(&y.to_be_bytes());
+        b.extend_from_slice(&z.to_be_bytes());
+    }
+    assert_eq!(parse_cloud(&b).unwrap(), vec![[0.1, 0.2, 0.3], [-1.0, -2.0, -3.0]]);
+    // The same content in ascii.
+    let a = b"ply\nformat ascii 1.0\nelement camera 2\nproperty float k\nproperty list uchar float dist\nelement vertex 2\nproperty uchar flag\nproperty double x\nproperty list ushort int adj\nproperty double y\nproperty double z\nend_header\n1.5 2 0 1\n2.5 0\n7 0.1 3 0 1 2 0.2 0.3\n7 -1 0 -2 -3\n";
+    assert_eq!(parse_cloud(a).unwrap(), vec![[0.1, 0.2, 0.3], [-1.0, -2.0, -3.0]]);
+}
+
+#[test]
+fn pcd_nan_points_are_kept_for_the_caller() {
+    // Organised PCL clouds mark missing points with NaN; the reader returns them and the
+    // pipeline rejects or drops them (see `filter::validate`).
+    let b = b"VERSION .7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nWIDTH 2\nHEIGHT 2\nPOINTS 4\nDATA ascii\n1 2 3\nnan nan nan\n4 5 6\n7 8 9\n";
+    let p = parse_cloud(b).unwrap();
+    assert_eq!(p.len(), 4);
+    assert!(p[1].iter().all(|c| c.is_nan()) && p[3] == [7.0, 8.0, 9.0]);
+}
+
+#[test]
+fn readers_never_panic_on_truncated_or_corrupted_files() {
+    // Every prefix, and single-byte corruptions at many offsets, of every fixture format must
+    // give Ok or Err, never a panic (the test harness would report one).
+    let pts = f32ify(&(0..40).map(|i| [i as f64 * 0.1, (i % 3) as f64, -(i as f64)]).collect::<Vec<_>>());
+    let mut files = vec![
+        ply_bytes(&pts, "ascii", None),
+        ply_bytes(&pts, "binary_little_endian", None),
+        ply_bytes(&pts, "binary_big_endian", None),
+        pcd_bytes(&pts, "ascii"),
+        pcd_bytes(&pts, "binary"),
+        pcd_bytes(&pts, "binary_compressed"),
+    ];
+    let d = tmpdir("fuzz");
+    let np = d.join("a.npy");
+    write_npy_f32(&np, &[4, 5], &[1.0; 20]).unwrap();
+    let npy = std::fs::read(&np).unwrap();
+    for n in 0..npy.len() {
+        let _ = parse_npy(&npy[..n]);
+    }
+    let mut rng = Rng::new(99);
+    for f in files.drain(..) {
+        for n in 0..f.len() {
+            let _ = parse_cloud(&f[..n]);
+        }
+        for _ in 0..300 {
+            let mut g = f.clone();
+            let at = (rng.u64() % g.len() as u64) as usize;
+            g[at] = rng.u64() as u8;
+            let _ = parse_cloud(&g);
+        }
+    }
+    for _ in 0..300 {
+        let mut g = npy.clone();
+        let at = (rng.u64() % g.len() as u64) as usize;
+        g[at] = rng.u64() as u8;
+        let _ = parse_npy(&g);
+    }
+}
+
+#[test]
+fn absurd_declared_sizes_fail_fast_without_huge_allocations() {
+    let pts = [[1.0, 2.0, 3.0]];
+    let n = 1_000_000_000_000_000usize;
+    assert_eq!(
+        parse_cloud(&ply_bytes(&pts, "binary_little_endian", Some(n))).unwrap_err(),
+        format!("header declares {n} vertices but the file ends after 1")
+    );
+    assert_eq!(
+        parse_cloud(&ply_bytes(&pts, "ascii", Some(n))).unwrap_err(),
+        format!("header declares {n} vertices but the file ends after 1")
+    );
+    // binary_compressed whose size header claims 4 GiB of output from 10 bytes.
+    let mut b = b"VERSION .7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 357913941\nHEIGHT 1\nPOINTS 357913941\nDATA binary_compressed\n".to_vec();
+    b.extend_from_slice(&10u32.to_le_bytes());
+    b.extend_from_slice(&(357913941u32 * 12).to_le_bytes());
+    b.extend_from_slice(&[0u8; 10]);
+    assert_eq!(
+        parse_cloud(&b).unwrap_err(),
+        "binary_compressed data declares 4294967292 uncompressed bytes from only 10 compressed bytes"
+    );
+}
