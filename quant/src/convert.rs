@@ -316,9 +316,7 @@ pub fn convert_with_config(
         off += n;
     }
     let mut htext = serde_json::to_string(&header).unwrap_or_default().into_bytes();
-    while htext.len() % 8 != 0 {
-        htext.push(b' ');
-    }
+    htext.resize(htext.len().div_ceil(8) * 8, b' ');
 
     let tmp = temp_path(output);
     let result = (|| {

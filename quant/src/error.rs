@@ -28,7 +28,7 @@ pub enum Problem {
     /// A tensor cannot be converted (non-finite values, out of the f16 range, ...).
     Convert(String),
     /// The core refused to bind a tensor from this file.
-    Core(ivggt_core::Error),
+    Core(Box<ivggt_core::Error>),
 }
 
 impl QuantError {

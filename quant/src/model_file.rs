@@ -78,6 +78,7 @@ pub struct ModelFile {
     config: ModelConfig,
     config_from_file: bool,
     notes: Vec<String>,
+    skipped: usize,
 }
 
 impl std::fmt::Debug for ModelFile {
@@ -116,6 +117,7 @@ impl ModelFile {
             config: ModelConfig::PUBLISHED,
             config_from_file: false,
             notes: Vec::new(),
+            skipped: 0,
         };
         if map.starts_with(ZIP_MAGIC) {
             mf.format = Format::Pth;
@@ -147,6 +149,10 @@ impl ModelFile {
         let mut widened = 0usize;
         let mut copied = 0usize;
         for t in h.tensors {
+            if unused(&t.name) {
+                self.skipped += 1;
+                continue;
+            }
             let start = h.data_start + t.start;
             let end = h.data_start + t.end;
             let bytes = &map[start..end];
@@ -212,6 +218,11 @@ impl ModelFile {
         let mut widened = 0usize;
         let mut copied = 0usize;
         for t in sd.tensors {
+            // Before any storage is read: the track head's tensors cost neither memory nor errors.
+            if unused(&t.name) {
+                self.skipped += 1;
+                continue;
+            }
             let dtype = match t.storage.dtype {
                 TorchDtype::F32 => DType::F32,
                 TorchDtype::F16 => DType::F16,
@@ -328,13 +339,8 @@ impl ModelFile {
                 self.notes.push(format!("stripped the `{p}` prefix from every tensor name"));
             }
         }
-        let before = self.entries.len();
-        self.entries.retain(|e| !e.name.starts_with("track_head."));
-        if self.entries.len() < before {
-            self.notes.push(format!(
-                "skipped {} track_head.* tensors: the track head is not used",
-                before - self.entries.len()
-            ));
+        if self.skipped > 0 {
+            self.notes.push(format!("skipped {} track_head.* tensors: the track head is not used", self.skipped));
         }
         for (i, e) in self.entries.iter().enumerate() {
             if self.index.insert(e.name.clone(), i).is_some() {
@@ -462,6 +468,13 @@ impl<'a> WeightSource<'a> for &'a ModelFile {
         let f: &'a ModelFile = self;
         f.get(name).map(|t| TensorRef { dtype: t.dtype, shape: t.shape, bytes: t.bytes })
     }
+}
+
+/// Tensors of modules the core does not have (after any `module.`/`model.` prefix).
+fn unused(name: &str) -> bool {
+    let n = name.strip_prefix("module.").unwrap_or(name);
+    let n = n.strip_prefix("model.").unwrap_or(n);
+    n.starts_with("track_head.")
 }
 
 #[derive(Debug, Clone, Copy)]

@@ -245,10 +245,9 @@ impl<'p> Machine<'p> {
             .iter()
             .position(|&c| c == b'\n')
             .ok_or_else(|| format!("pickle GLOBAL at byte {} has no end of line (truncated?)", self.op_at))?;
-        self.text(nl).and_then(|s| {
-            self.pos += 1;
-            Ok(s)
-        })
+        let s = self.text(nl)?;
+        self.pos += 1; // the newline
+        Ok(s)
     }
 
     fn push(&mut self, n: Node) {
@@ -608,7 +607,7 @@ impl<'p> Machine<'p> {
 }
 
 fn pairs(v: Vec<usize>, at: usize) -> R<Vec<(usize, usize)>> {
-    if v.len() % 2 != 0 {
+    if v.len() & 1 == 1 {
         return Err(format!("pickle dict items at byte {at} are not key/value pairs"));
     }
     Ok(v.chunks_exact(2).map(|c| (c[0], c[1])).collect())

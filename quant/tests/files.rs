@@ -321,6 +321,8 @@ fn pth_variants_prefix_wrapper_deflate_bf16_strided() {
     p.str("module.a.weight").tensor("FloatStorage", "0", 6, 0, &[2, 3], &[3, 1]);
     p.str("module.a.t").tensor("FloatStorage", "0", 6, 0, &[3, 2], &[1, 3]);
     p.str("module.track_head.x").tensor("FloatStorage", "0", 6, 2, &[2], &[1]);
+    // Skipped before its storage is looked at: neither its dtype nor its missing entry matter.
+    p.str("module.track_head.y").tensor("LongStorage", "9", 6, 2, &[2], &[1]);
     p.str("module.b").tensor("BFloat16Storage", "1", 2, 0, &[2], &[1]);
     p.op(b'u').op(b'}').op(b'b'); // SETITEMS, then an OrderedDict BUILD state as torch writes
     p.str("epoch").int(3).op(b'u');
@@ -339,7 +341,7 @@ fn pth_variants_prefix_wrapper_deflate_bf16_strided() {
     for n in [
         "used the `model` entry of the checkpoint as the state dict; ignored [\"epoch\"]",
         "stripped the `module.` prefix from every tensor name",
-        "skipped 1 track_head.* tensors: the track head is not used",
+        "skipped 2 track_head.* tensors: the track head is not used",
         "widened 1 BF16 tensors to F32 at load",
         "copied 1 strided or unaligned tensors",
     ] {

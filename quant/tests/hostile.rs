@@ -325,3 +325,27 @@ fn truncated_pickles_at_every_byte() {
         assert!(e.contains("truncated") || e.contains("without") || e.contains("empty stack"), "cut at {n}: {e}");
     }
 }
+
+#[test]
+fn fuzz_seeds_are_accepted() {
+    let seeds = Path::new(env!("CARGO_MANIFEST_DIR")).join("../fuzz/seeds");
+    for e in std::fs::read_dir(seeds.join("safetensors_header")).unwrap() {
+        let b = std::fs::read(e.unwrap().path()).unwrap();
+        header::parse(&b).unwrap();
+    }
+    for e in std::fs::read_dir(seeds.join("pickle")).unwrap() {
+        let p = e.unwrap().path();
+        let sd = pickle::read_state_dict(&std::fs::read(&p).unwrap()).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+        assert!(!sd.tensors.is_empty());
+    }
+}
+
+#[test]
+fn fuzz_model_file_seeds_open() {
+    let seeds = Path::new(env!("CARGO_MANIFEST_DIR")).join("../fuzz/seeds/model_file");
+    for e in std::fs::read_dir(seeds).unwrap() {
+        let p = e.unwrap().path();
+        let m = ModelFile::open(&p).unwrap_or_else(|e| panic!("{e}"));
+        assert!(!m.is_empty(), "{}", p.display());
+    }
+}

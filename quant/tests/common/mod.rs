@@ -44,7 +44,8 @@ pub fn safetensors(tensors: &[(&str, &str, &[usize], Vec<u8>)], meta: Option<&st
         data.extend_from_slice(bytes);
     }
     let mut text = serde_json::to_string(&h).unwrap();
-    while text.len() % 8 != 0 {
+    let padded = text.len().div_ceil(8) * 8;
+    while text.len() < padded {
         text.push(' ');
     }
     raw_safetensors(&text, &data)
