@@ -93,6 +93,9 @@ pub struct RunArgs {
     /// Model file (.safetensors from `ivggt convert`, or an upstream .pth / .safetensors checkpoint).
     #[arg(long, short = 'm', value_name = "M")]
     pub model: PathBuf,
+    /// Model configuration JSON (upstream's config fields), for a checkpoint that has none.
+    #[arg(long, value_name = "JSON")]
+    pub config: Option<PathBuf>,
     /// Folder of frames, taken in lexicographic order of file name.
     #[arg(long, short = 'i', value_name = "DIR")]
     pub input: PathBuf,
@@ -132,6 +135,9 @@ pub struct InfoArgs {
     /// Model file.
     #[arg(value_name = "M")]
     pub model: PathBuf,
+    /// Model configuration JSON (upstream's config fields), for a checkpoint that has none.
+    #[arg(long, value_name = "JSON")]
+    pub config: Option<PathBuf>,
     /// Total KV token budget to size the arena for.
     #[arg(long, value_name = "TOKENS", default_value_t = 1_200_000)]
     pub budget: u64,
@@ -171,6 +177,9 @@ pub struct ConvertArgs {
     /// Weight type of the matrices.
     #[arg(long, value_enum, default_value_t = DtypeArg::F16)]
     pub dtype: DtypeArg,
+    /// Model configuration JSON (upstream's config fields), for a checkpoint that has none.
+    #[arg(long, value_name = "JSON")]
+    pub config: Option<PathBuf>,
 }
 
 /// `1200`, `512M`, `1.5G`, `64Ki`, `2GiB` → bytes.

@@ -8,13 +8,14 @@ use std::fmt::Write;
 
 /// The report `info` prints.
 pub fn report(a: &InfoArgs) -> Result<String> {
-    let mf = crate::model::open(&a.model)?;
-    let model = crate::model::load(&mf)?;
+    let opened = crate::model::open(&a.model, a.config.as_deref())?;
+    let model = crate::model::load(&opened)?;
+    let mf = &opened.file;
     let cfg = *model.config();
     let mut s = String::new();
     let file_bytes = std::fs::metadata(&a.model).map(|m| m.len()).unwrap_or(0);
     let _ = writeln!(s, "model: {} ({:?}, {} tensors, {} bytes on disk)", a.model.display(), mf.format(), mf.len(), file_bytes);
-    let _ = writeln!(s, "configuration{}:", if mf.has_config() { "" } else { " (none in the file: the published one)" });
+    let _ = writeln!(s, "configuration{}:", if a.config.is_some() { " (from --config)" } else if mf.has_config() { "" } else { " (none in the file: the published one)" });
     for l in ivggt_quant::config_to_json(&cfg).lines() {
         let _ = writeln!(s, "  {l}");
     }

@@ -57,7 +57,8 @@ pub fn dispatch(cli: Cli) -> Result<()> {
                 DtypeArg::F16 => ivggt_quant::TargetDtype::F16,
                 DtypeArg::I8 => ivggt_quant::TargetDtype::I8,
             };
-            let r = ivggt_quant::convert(&a.input, &a.output, dtype).map_err(|e| Error::new(e.to_string()))?;
+            let cfg = a.config.as_deref().map(model::read_config).transpose()?;
+            let r = ivggt_quant::convert_with_config(&a.input, &a.output, dtype, cfg.as_ref()).map_err(|e| Error::new(e.to_string()))?;
             let _ = write!(std::io::stdout(), "{r}");
         }
         Command::Eval(a) => {

@@ -93,7 +93,7 @@ impl FolderSource {
                     kept.push((p, name));
                 }
                 Err(e @ Error::BadFrame { .. }) if skip_bad => notes.push(format!("skipping {e}")),
-                Err(e) => return Err(e),
+                Err(e) => return Err(with_skip_hint(e)),
             }
         }
         if kept.is_empty() {
@@ -125,6 +125,13 @@ impl FrameSource for FolderSource {
         let (p, name) = self.files.next()?;
         let r = preprocess::load_frame(&p, self.target, self.mode, self.h, self.w, rgb).map(|_| ());
         Some((name, r))
+    }
+}
+
+fn with_skip_hint(e: Error) -> Error {
+    match e {
+        Error::BadFrame { .. } => Error::new(format!("{e} (use --skip-bad-frames to skip such frames)")),
+        e => e,
     }
 }
 
@@ -212,7 +219,8 @@ fn alloc_u8(n: u64, what: &str) -> Result<Vec<u8>> {
     Ok(v)
 }
 
-/// Streams `source` through `model` into `out` (prepared by the caller).
+/// Streams `source` through `model` into `out`, which is created (or, with `--force`, reused)
+/// only once the options are checked and the memory is allocated.
 pub fn stream(
     model: &StreamVggt<'_>,
     label: &ModelLabel,
@@ -247,6 +255,10 @@ pub fn stream(
     let mut chw = alloc_f32(3 * n, "frame")?;
     let mut rgb = vec![0u8; 3 * n];
     let mut cloud = VoxelCloud::new(a.cloud_points, 0.0);
+    // Only now that every input is checked and everything is allocated: the output folder.
+    for n in output::prepare(out, a.force)? {
+        progress.note(&n);
+    }
     let mut cams = CameraLog::create(&out.join("cameras.jsonl"))?;
 
     let mut lat = LatencyStats::default();
@@ -300,7 +312,7 @@ pub fn stream(
                     skipped += 1;
                     continue;
                 }
-                Err(e) => return Err(e),
+                Err(e) => return Err(with_skip_hint(e)),
             }
             preprocess::to_chw(&rgb, h, w, &mut chw);
             let t0 = Instant::now();
@@ -384,21 +396,35 @@ pub fn run(args: &crate::cli::RunArgs) -> Result<Summary> {
     if args.width == 0 || args.width % preprocess::PATCH != 0 {
         return Err(Error::new(format!("--width {}: must be a positive multiple of {}", args.width, preprocess::PATCH)));
     }
-    let mf = crate::model::open(&args.model)?;
+    let mf = crate::model::open(&args.model, args.config.as_deref())?;
     let model = crate::model::load(&mf)?;
     let (mut src, notes) = FolderSource::scan(&args.input, args.width, args.mode, args.stream.skip_bad_frames, args.stream.max_frames)?;
     let progress = Progress::new(src.len(), !args.stream.no_progress_bar);
-    for n in mf.notes() {
+    for n in mf.file.notes() {
         progress.note(&format!("{}: {n}", args.model.display()));
     }
     for n in &notes {
         progress.note(n);
     }
-    for n in output::prepare(&args.output, args.stream.force)? {
-        progress.note(&n);
-    }
     let label = ModelLabel { name: args.model.display().to_string(), bytes: model.weight_bytes() };
     let r = stream(&model, &label, &mut src, &args.stream, &args.output, &progress);
     progress.finish();
     r
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn kv_memory_budget_is_the_largest_that_fits() {
+        let cfg = ModelConfig::TINY;
+        let opts = StreamOptions::DEFAULT;
+        for bytes in [2_000_000u64, 10_000_000, 123_456_789] {
+            let b = budget_for_memory(&cfg, 56, 84, 2, &opts, bytes).unwrap();
+            let size = |b: u64| stream_sizes(&cfg, 56, 84, 2, &StreamOptions { total_budget: b, ..opts }).kv_arena_bytes;
+            assert!(size(b) <= bytes && size(b + 1) > bytes, "{bytes}: {b}");
+        }
+        assert_eq!(budget_for_memory(&cfg, 56, 84, 2, &opts, 1000), None);
+    }
 }

@@ -21,12 +21,16 @@ fn close(what: &str, ours: &[f32], theirs: &[f32]) {
 }
 
 fn check_stream(frames_dir: &str, reference: &str, width: usize, budget: u64) {
+    check_stream_with("tiny_model.safetensors", frames_dir, reference, width, budget)
+}
+
+fn check_stream_with(model: &str, frames_dir: &str, reference: &str, width: usize, budget: u64) {
     let gold = common::golden(reference);
-    let out = common::scratch(&format!("{reference}-{budget}"));
+    let out = common::scratch(&format!("{reference}-{budget}-{model}"));
     let o = common::ivggt_p(&[
         "run".as_ref(),
         "--model".as_ref(),
-        common::golden("tiny_model.safetensors").as_path(),
+        common::golden(model).as_path(),
         "--input".as_ref(),
         common::golden(frames_dir).as_path(),
         "--output".as_ref(),
@@ -37,6 +41,8 @@ fn check_stream(frames_dir: &str, reference: &str, width: usize, budget: u64) {
         "f32".as_ref(),
         "--budget".as_ref(),
         budget.to_string().as_ref(),
+        "--config".as_ref(),
+        common::golden("tiny_config.json").as_path(),
     ]);
     assert!(o.status.success(), "ivggt run failed:\n{}", common::stderr(&o));
 
@@ -105,6 +111,12 @@ fn tiny_stream_full() {
     check_stream("tiny_frames_56x84", "tiny_stream_full.safetensors", 84, 1_000_000_000);
 }
 
+/// The same stream from the upstream-style `.pth` checkpoint (torch zip pickle).
+#[test]
+fn tiny_stream_full_from_pth() {
+    check_stream_with("tiny_model.pth", "tiny_frames_56x84", "tiny_stream_full.safetensors", 84, 1_000_000_000);
+}
+
 #[test]
 fn tiny_stream_evict() {
     check_stream("tiny_frames_56x84", "tiny_stream_evict.safetensors", 84, 1680);
@@ -150,8 +162,10 @@ fn building_photos_with_tiny_model() {
         common::shared().join("images/building").as_path(),
         "--output".as_ref(),
         out.as_path(),
+        // 252 rather than the default 518 to keep the test short on a shared 2-core machine;
+        // 384 * 252 / 512 / 14 = 13.5 exactly, which Python's round() takes to 14 (196 rows).
         "--width".as_ref(),
-        "518".as_ref(),
+        "252".as_ref(),
         "--max-frames".as_ref(),
         "3".as_ref(),
     ]);
@@ -161,11 +175,16 @@ fn building_photos_with_tiny_model() {
     let cams = cameras::read(&out.join("cameras.jsonl")).unwrap();
     assert_eq!(cams.iter().map(|c| c.file.as_str()).collect::<Vec<_>>(), ["0.jpg", "1.jpg", "2.jpg"]);
     for c in &cams {
-        assert!(c.pose_enc.iter().chain(c.extrinsic.iter().flatten()).all(|v| v.is_finite()));
+        assert!(c.pose_enc.iter().chain(c.extrinsic.iter().flatten()).all(|v| v.is_finite()), "{c:?}");
+        // The untrained-for-photos tiny model can predict a zero field of view (upstream's ReLU):
+        // its focal length is then infinite, written as null. Otherwise finite.
+        let (fy, fx) = (c.intrinsic[1][1], c.intrinsic[0][0]);
+        assert!(fy.is_finite() || c.pose_enc[7] == 0.0, "{c:?}");
+        assert!(fx.is_finite() || c.pose_enc[8] == 0.0, "{c:?}");
     }
     for i in 0..3 {
         let f = format!("{i:06}.npy");
-        for (dir, shape) in [("depth", vec![392, 518]), ("depth_conf", vec![392, 518]), ("points", vec![392, 518, 3]), ("points_conf", vec![392, 518])] {
+        for (dir, shape) in [("depth", vec![196, 252]), ("depth_conf", vec![196, 252]), ("points", vec![196, 252, 3]), ("points_conf", vec![196, 252])] {
             let (sh, v) = npy::read_f32(&out.join(dir).join(&f)).unwrap();
             assert_eq!(sh, shape, "{dir}/{f}");
             assert!(v.iter().all(|x| x.is_finite()), "{dir}/{f} has non-finite values");

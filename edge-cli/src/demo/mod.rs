@@ -75,9 +75,6 @@ pub fn run(args: &DemoArgs) -> Result<Summary> {
         src.frame_size().1,
         args.seed
     ));
-    for n in crate::output::prepare(&args.output, args.stream.force)? {
-        progress.note(&n);
-    }
     let label = ModelLabel { name: format!("demo (untrained, seed {})", args.seed), bytes: model.weight_bytes() };
     let r = crate::run::stream(&model, &label, &mut src, &args.stream, &args.output, &progress);
     progress.finish();

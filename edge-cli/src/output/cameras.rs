@@ -12,8 +12,9 @@ use std::fs::{File, OpenOptions};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-/// One line of `cameras.jsonl`.
-#[derive(Debug, Clone, Serialize, serde::Deserialize, PartialEq)]
+/// One line of `cameras.jsonl`. JSON has no infinity: a non-finite value (a zero field of view
+/// gives an infinite focal length) is written as `null`.
+#[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct CameraLine {
     pub frame: u64,
     pub file: String,
@@ -55,16 +56,42 @@ impl CameraLog {
     }
 }
 
-/// Reads the complete lines of a `cameras.jsonl` (a cut-short last line is skipped).
+/// Reads the complete lines of a `cameras.jsonl` (a cut-short last line is skipped; `null`
+/// values read as NaN).
 pub fn read(path: &Path) -> Result<Vec<CameraLine>> {
     let s = std::fs::read_to_string(path).map_err(|e| Error::io("cannot read", path, e))?;
-    let mut out = Vec::new();
     let complete = match s.rfind('\n') {
         Some(i) => &s[..i + 1],
         None => "",
     };
+    let mut out = Vec::new();
     for (i, l) in complete.lines().enumerate() {
-        out.push(serde_json::from_str(l).map_err(|e| Error::new(format!("{} line {}: {e}", path.display(), i + 1)))?);
+        let bad = |m: &str| Error::new(format!("{} line {}: {m}", path.display(), i + 1));
+        let v: serde_json::Value = serde_json::from_str(l).map_err(|e| bad(&e.to_string()))?;
+        let num = |x: &serde_json::Value| -> Result<f32> {
+            match x {
+                serde_json::Value::Null => Ok(f32::NAN),
+                x => x.as_f64().map(|f| f as f32).ok_or_else(|| bad("not a number")),
+            }
+        };
+        let arr = |x: &serde_json::Value, n: usize| -> Result<Vec<f32>> {
+            let a = x.as_array().filter(|a| a.len() == n).ok_or_else(|| bad("wrong array length"))?;
+            a.iter().map(num).collect()
+        };
+        let pose = arr(&v["pose_enc"], 9)?;
+        let mut extrinsic = [[0f32; 4]; 3];
+        let mut intrinsic = [[0f32; 3]; 3];
+        for r in 0..3 {
+            extrinsic[r].copy_from_slice(&arr(&v["extrinsic"][r], 4)?);
+            intrinsic[r].copy_from_slice(&arr(&v["intrinsic"][r], 3)?);
+        }
+        out.push(CameraLine {
+            frame: v["frame"].as_u64().ok_or_else(|| bad("no frame index"))?,
+            file: v["file"].as_str().ok_or_else(|| bad("no file name"))?.to_string(),
+            pose_enc: pose.try_into().map_err(|_| bad("pose_enc"))?,
+            extrinsic,
+            intrinsic,
+        });
     }
     Ok(out)
 }
