@@ -298,3 +298,70 @@ fn bad_shapes_and_short_buffers_are_errors() {
     assert_eq!(matmul(&Sequential, &Dense::new(&a, 0, 64), &w, None, &mut untouched, 96, &mut []), Ok(()));
     assert_eq!(untouched, [7.0; 4]);
 }
+
+/// The experimental VNNI path against an exact integer reference on the same quantised
+/// activations (so the only error is the final f32 scaling), and its quantisation error
+/// against f32 reported (and loosely bounded: 8-bit activations give ~0.5% RMS).
+#[cfg(target_arch = "x86_64")]
+#[test]
+fn vnni_int8_matches_quantised_reference() {
+    use ivggt_core::kernels::gemm::{matmul_i8_vnni, vnni_available, vnni_scratch_len};
+    if !vnni_available() {
+        eprintln!("no AVX-512 VNNI: skipped");
+        return;
+    }
+    let mut rng = Rng(99);
+    for &(m, k, n) in &[(1, 9, 9), (13, 37, 70), (30, 130, 33), (100, 515, 64), (1100, 20, 40)] {
+        let w = W::new(&mut rng, Dt::I8, n, k, false);
+        let wm = w.m();
+        let a = rng.vec(m * k, 1.5);
+        let b = rng.vec(n, 0.5);
+        let mut want = vec![0.0f64; m * n];
+        let mut bound = vec![0.0f64; m * n];
+        for r in 0..m {
+            let row = &a[r * k..(r + 1) * k];
+            let amax = max_abs(row.iter().copied());
+            let (s, inv) = if amax > 0.0 { (amax / 127.0, 127.0 / amax) } else { (0.0, 0.0) };
+            let qa: Vec<i64> = row.iter().map(|&x| (x * inv).round_ties_even() as i64).collect();
+            for j in 0..n {
+                let (dot, abs) = (0..k).fold((0i64, 0i64), |(d, t), q| {
+                    let p = qa[q] * w.q[j * k + q] as i64;
+                    (d + p, t + p.abs())
+                });
+                let sc = s as f64 * w.scale[j] as f64;
+                want[r * n + j] = dot as f64 * sc + b[j] as f64;
+                bound[r * n + j] = 1e-6 * (abs as f64 * sc + b[j].abs() as f64) + 1e-30;
+            }
+        }
+        let f32_ref = reference(&a, k, m, &wm, Some(&b));
+        for threads in [1, 2, 3] {
+            let par = ivggt_cli::exec::executor(threads).unwrap();
+            let mut y = vec![f32::NAN; m * n];
+            let mut scratch = vec![0.0f32; vnni_scratch_len(m, k, threads)];
+            matmul_i8_vnni(par.as_ref(), &a, m, k, &wm, Some(&b), &mut y, n, &mut scratch).unwrap();
+            for i in 0..m * n {
+                assert!((y[i] as f64 - want[i]).abs() <= bound[i], "m={m} k={k} n={n} threads={threads}: y[{i}] = {}, want {}", y[i], want[i]);
+            }
+            let (mut e2, mut r2) = (0.0f64, 0.0f64);
+            for i in 0..m * n {
+                e2 += (y[i] as f64 - f32_ref[i]).powi(2);
+                r2 += f32_ref[i].powi(2);
+            }
+            let rel = (e2 / r2).sqrt();
+            assert!(rel < 0.02, "m={m} k={k} n={n}: relative RMS error vs f32 {rel}");
+            if threads == 1 {
+                eprintln!("vnni {m}x{k}x{n}: relative RMS error vs f32 activations {rel:.2e}");
+            }
+        }
+        let mut y = vec![0.0f32; m * n];
+        let short = vnni_scratch_len(m, k, 1) - 1;
+        assert!(matches!(
+            matmul_i8_vnni(&Sequential, &a, m, k, &wm, None, &mut y, n, &mut vec![0.0; short]),
+            Err(Error::BufferTooSmall { .. })
+        ));
+    }
+    let wf = W::new(&mut rng, Dt::F32, 4, 4, false);
+    let mut y = [0.0f32; 4];
+    let mut s = vec![0.0f32; vnni_scratch_len(1, 4, 1)];
+    assert!(matches!(matmul_i8_vnni(&Sequential, &[0.0; 4], 1, 4, &wf.m(), None, &mut y, 4, &mut s), Err(Error::BadInput { .. })));
+}

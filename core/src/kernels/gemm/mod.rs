@@ -38,7 +38,12 @@ use core::ops::Range;
 mod neon;
 mod scalar;
 #[cfg(target_arch = "x86_64")]
+mod vnni;
+#[cfg(target_arch = "x86_64")]
 mod x86;
+
+#[cfg(target_arch = "x86_64")]
+pub use vnni::{matmul_i8_vnni, vnni_available, vnni_scratch_len};
 
 /// Rows of the left operand, produced on demand.
 pub trait RowSource: Sync {
