@@ -40,6 +40,7 @@ pub enum DepthAlign {
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct DepthMetrics {
+    pub align: DepthAlign,
     pub abs_rel: f64,
     pub delta_1_25: f64,
     pub sq_rel: f64,
@@ -267,6 +268,7 @@ pub fn depth_metrics(d: &[f64], g: &[f64], mode: DepthAlign, frames: usize) -> R
         }
     }
     Ok(DepthMetrics {
+        align: mode,
         abs_rel: ar / n,
         delta_1_25: good as f64 / n,
         sq_rel: sr / n,
