@@ -71,24 +71,31 @@ pub fn parse(file: &[u8]) -> Result<Header, Problem> {
     let data_start = 8 + n as usize;
     let text = std::str::from_utf8(&file[8..data_start])
         .map_err(|e| fmt(format!("header is not UTF-8 (byte {})", 8 + e.valid_up_to())))?;
-    let obj: serde_json::Map<String, serde_json::Value> =
-        serde_json::from_str(text).map_err(|e| fmt(format!("header is not a JSON object: {e}")))?;
+    let obj: Object = serde_json::from_str(text).map_err(|e| fmt(format!("header is not a JSON object: {e}")))?;
     let data_len = file.len() - data_start;
 
     let mut metadata = BTreeMap::new();
-    let mut tensors = Vec::with_capacity(obj.len());
-    for (name, v) in &obj {
+    let mut tensors = Vec::with_capacity(obj.0.len());
+    for (name, raw) in &obj.0 {
         if name == "__metadata__" {
-            let m = v.as_object().ok_or_else(|| fmt("`__metadata__` is not a JSON object".into()))?;
-            for (k, v) in m {
-                let s = v
-                    .as_str()
-                    .ok_or_else(|| fmt(format!("`__metadata__` entry `{k}` is not a string")))?;
-                metadata.insert(k.clone(), s.to_string());
+            let m: Object = serde_json::from_str(raw.get())
+                .map_err(|e| fmt(format!("`__metadata__` is not a JSON object: {e}")))?;
+            for (k, v) in m.0 {
+                let s: String = serde_json::from_str(v.get())
+                    .map_err(|_| fmt(format!("`__metadata__` entry `{k}` is not a string")))?;
+                metadata.insert(k, s);
             }
             continue;
         }
-        tensors.push(entry(name, v, data_len)?);
+        let o: Object = serde_json::from_str(raw.get())
+            .map_err(|e| fmt(format!("tensor `{name}`: entry is not a JSON object: {e}")))?;
+        let mut fields = serde_json::Map::new();
+        for (k, v) in o.0 {
+            let v: serde_json::Value = serde_json::from_str(v.get())
+                .map_err(|e| fmt(format!("tensor `{name}`: field `{k}`: {e}")))?;
+            fields.insert(k, v);
+        }
+        tensors.push(entry(name, &serde_json::Value::Object(fields), data_len)?);
     }
 
     tensors.sort_by_key(|t| (t.start, t.end));
@@ -120,6 +127,34 @@ pub fn parse(file: &[u8]) -> Result<Header, Problem> {
         )));
     }
     Ok(Header { metadata, tensors, data_start })
+}
+
+/// A JSON object read key by key: a repeated key is an error, not "the last one wins" (a
+/// header with two entries for one tensor is ambiguous, and readers disagree on it).
+struct Object(Vec<(String, Box<serde_json::value::RawValue>)>);
+
+impl<'de> serde::Deserialize<'de> for Object {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct V;
+        impl<'de> serde::de::Visitor<'de> for V {
+            type Value = Object;
+            fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str("a JSON object")
+            }
+            fn visit_map<A: serde::de::MapAccess<'de>>(self, mut m: A) -> Result<Object, A::Error> {
+                let mut v: Vec<(String, Box<serde_json::value::RawValue>)> = Vec::new();
+                let mut seen = std::collections::HashSet::new();
+                while let Some((k, raw)) = m.next_entry::<String, Box<serde_json::value::RawValue>>()? {
+                    if !seen.insert(k.clone()) {
+                        return Err(serde::de::Error::custom(format!("key `{k}` appears twice")));
+                    }
+                    v.push((k, raw));
+                }
+                Ok(Object(v))
+            }
+        }
+        d.deserialize_map(V)
+    }
 }
 
 fn entry(name: &str, v: &serde_json::Value, data_len: usize) -> Result<HeaderTensor, Problem> {

@@ -441,3 +441,30 @@ fn name_rules_agree_with_the_core_roles() {
     assert!(n > 1000, "{n}");
     let _ = TensorRole::Matrix;
 }
+
+/// Pickles written by Python's own pickler, shaped like torch.save's (see tests/data/make_pickles.py).
+#[test]
+fn python_written_pickles_protocol_2_and_4() {
+    let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data");
+    let d = scratch("python_pickles");
+    let s0: Vec<f32> = (0..12).map(|i| i as f32).collect();
+    let s1: Vec<u8> = [0.5f32, 1.5, 2.5, 3.5].iter().flat_map(|&x| f16::from_f32(x).to_le_bytes()).collect();
+    for f in ["state_dict_p2.pkl", "state_dict_p4.pkl", "wrapped_p2.pkl"] {
+        let pkl = std::fs::read(data.join(f)).unwrap();
+        let sd = pickle::read_state_dict(&pkl).unwrap_or_else(|e| panic!("{f}: {e}"));
+        let names: Vec<&str> = sd.tensors.iter().map(|t| t.name.as_str()).collect();
+        assert_eq!(names, ["module.blocks.0.weight", "module.blocks.0.bias", "module.blocks.1.weight", "module.half"], "{f}");
+        assert_eq!(sd.tensors[2].stride, vec![1, 2]);
+        assert_eq!(sd.tensors[3].storage, pickle::StorageRef { key: "1".into(), dtype: pickle::TorchDtype::F16, numel: 4 });
+        let p = write(&d, &format!("{f}.pth"), &torch_zip(Some(&pkl), &[("0", f32_bytes(&s0)), ("1", s1.clone())], false));
+        let m = ModelFile::open(&p).unwrap();
+        assert_eq!(m.to_f32("blocks.0.weight").unwrap(), s0[..6].to_vec());
+        assert_eq!(m.to_f32("blocks.0.bias").unwrap(), s0[6..9].to_vec());
+        assert_eq!(m.to_f32("blocks.1.weight").unwrap(), vec![0.0, 2.0, 4.0, 1.0, 3.0, 5.0]);
+        assert_eq!(m.get("half").unwrap().dtype, DType::F16);
+        assert_eq!(m.to_f32("half").unwrap(), vec![1.5, 2.5, 3.5]);
+        if f.starts_with("wrapped") {
+            assert!(m.notes()[0].starts_with("used the `state_dict` entry of the checkpoint as the state dict"), "{:?}", m.notes());
+        }
+    }
+}

@@ -151,6 +151,18 @@ fn lying_safetensors_headers() {
         &hdr(r#"{"a":{"dtype":"Q7","shape":[2],"data_offsets":[0,16]}}"#),
         "tensor `a` has dtype Q7, which is not supported",
     );
+    expect(
+        &d,
+        "dupkey.safetensors",
+        &hdr(r#"{"a":{"dtype":"F32","shape":[4],"data_offsets":[0,16]},"a":{"dtype":"F32","shape":[4],"data_offsets":[0,16]}}"#),
+        "header is not a JSON object: key `a` appears twice",
+    );
+    expect(
+        &d,
+        "dupfield.safetensors",
+        &hdr(r#"{"a":{"dtype":"F32","dtype":"F16","shape":[4],"data_offsets":[0,16]}}"#),
+        "tensor `a`: entry is not a JSON object: key `dtype` appears twice",
+    );
     expect(&d, "json.safetensors", &hdr(r#"{"a": [1, 2"#), "header is not a JSON object");
     expect(&d, "notobj.safetensors", &hdr(r#"{"a": 5}"#), "tensor `a`: entry is not a JSON object");
     expect(&d, "noshape.safetensors", &hdr(r#"{"a":{"dtype":"F32","data_offsets":[0,16]}}"#), "tensor `a`: missing or non-array `shape`");
@@ -348,4 +360,14 @@ fn fuzz_model_file_seeds_open() {
         let m = ModelFile::open(&p).unwrap_or_else(|e| panic!("{e}"));
         assert!(!m.is_empty(), "{}", p.display());
     }
+}
+
+#[test]
+fn fuzz_finds_stay_fixed() {
+    // Found by the safetensors_header target: a tensor named twice, the first entry malformed.
+    // serde_json's map keeps the last entry; the reference parser fails on the first.
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/fuzz-duplicate-key.safetensors");
+    let e = open_err(&p);
+    assert!(e.contains("header is not a JSON object: key `b` appears twice"), "{e}");
+    assert!(safetensors::SafeTensors::deserialize(&std::fs::read(&p).unwrap()).is_err());
 }
