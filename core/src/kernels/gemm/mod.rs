@@ -394,6 +394,8 @@ pub(crate) trait Kernels {
     /// # Safety
     /// The ranges are inside `w` (checked by `matmul`); the CPU has the path's features.
     unsafe fn pack_w(w: &Matrix<'_>, n0: usize, nr: usize, k0: usize, kc: usize, dst: &mut [f32]);
+    /// Hints that the line holding `p` will be needed soon (into L2). Never faults.
+    fn prefetch_l2(_p: *const f32) {}
 }
 
 /// Splits a task's scratch into its A block and W block, each 64-byte aligned.
@@ -439,6 +441,22 @@ unsafe fn drive<K: Kernels>(job: &Job<'_, '_>, rows: Range<usize>, cols: Range<u
                 while i0 < mb {
                     let im = mr.min(mb - i0);
                     let a_ptr = ap[i0 * ASTRIDE..].as_ptr();
+                    // The next row panel's A (from L3: the A block exceeds L2) and output rows
+                    // (L3 or DRAM) are fetched to L2 while this panel computes; without this
+                    // the kernel stalls ~10% on them. Addresses past the end are harmless.
+                    let next = i0 + im;
+                    if next < mb {
+                        let rows = mr.min(mb - next);
+                        for r in next..next + rows {
+                            for q in (0..kc).step_by(16) {
+                                K::prefetch_l2(ap[r * ASTRIDE + q..].as_ptr());
+                            }
+                            let yrow = (m0 + r) * job.ldy + n0;
+                            for q in (0..nb).step_by(16) {
+                                K::prefetch_l2(job.out.0.wrapping_add(yrow + q));
+                            }
+                        }
+                    }
                     for p in 0..panels {
                         let col = n0 + p * nr;
                         let pn = nr.min(nb - p * nr);

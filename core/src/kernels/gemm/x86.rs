@@ -101,6 +101,10 @@ impl Kernels for Avx512 {
         // SAFETY: forwarded contract.
         unsafe { pack512(w, n0, nr, k0, kc, dst) }
     }
+    fn prefetch_l2(p: *const f32) {
+        // SAFETY: prefetches never fault, whatever the address.
+        unsafe { _mm_prefetch::<_MM_HINT_T1>(p as *const i8) }
+    }
 }
 
 /// # Safety
@@ -108,17 +112,19 @@ impl Kernels for Avx512 {
 #[target_feature(enable = "avx512f")]
 unsafe fn k512<const M: usize>(kc: usize, a: *const f32, w: *const f32, c: *mut f32, ldc: usize, st: Store) {
     let mut acc = [[_mm512_setzero_ps(); NV512]; M];
-    // The output tile is read or written only after the k loop: start fetching it now so
-    // that its (likely L3 or DRAM) latency overlaps the arithmetic.
-    for i in 0..M {
-        // SAFETY: prefetches never fault; the addresses are inside the tile anyway.
-        unsafe {
-            _mm_prefetch::<_MM_HINT_T0>(c.add(i * ldc) as *const i8);
-            _mm_prefetch::<_MM_HINT_T0>(c.add(i * ldc + NR512 - 1) as *const i8);
-        }
-    }
     let (mut a, mut w) = (a, w);
-    for _ in 0..kc {
+    for k in 0..kc {
+        // The output tile is only touched after the loop. The driver prefetched it to L2; pull
+        // it into L1 now, late enough that the streaming weights do not evict it again.
+        if k + 32 == kc {
+            for i in 0..M {
+                // SAFETY: prefetches never fault; the addresses are inside the tile anyway.
+                unsafe {
+                    _mm_prefetch::<_MM_HINT_T0>(c.add(i * ldc) as *const i8);
+                    _mm_prefetch::<_MM_HINT_T0>(c.add(i * ldc + NR512 - 1) as *const i8);
+                }
+            }
+        }
         // SAFETY: `w` holds kc rows of NR, `a` M rows of kc at stride ASTRIDE; both pointers
         // advance one k per iteration.
         unsafe {
@@ -315,6 +321,10 @@ impl Kernels for Avx2 {
     unsafe fn pack_w(w: &Matrix<'_>, n0: usize, nr: usize, k0: usize, kc: usize, dst: &mut [f32]) {
         // SAFETY: forwarded contract.
         unsafe { pack256(w, n0, nr, k0, kc, dst) }
+    }
+    fn prefetch_l2(p: *const f32) {
+        // SAFETY: prefetches never fault, whatever the address.
+        unsafe { _mm_prefetch::<_MM_HINT_T1>(p as *const i8) }
     }
 }
 
