@@ -154,6 +154,7 @@ impl Isa {
 ///
 /// With no keys at all the output is zero. `out_stride` must be at least `heads * head_dim`
 /// when `n > 1` (rows of different tasks must not overlap).
+#[allow(clippy::too_many_arguments)]
 pub fn attention(
     par: &dyn Parallel,
     shape: Heads,
@@ -179,6 +180,7 @@ pub fn attention(
 
 /// [`attention`] on a chosen instruction set (for tests and benchmarks); fails if the CPU
 /// lacks it.
+#[allow(clippy::too_many_arguments)]
 pub fn attention_isa(
     isa: Isa,
     par: &dyn Parallel,
@@ -489,7 +491,7 @@ unsafe trait Lanes: Copy {
 /// Coefficients of 2^f on [-1/2, 1/2] (Taylor series of e^(f ln 2) to degree 7; error < 1e-8,
 /// below f32 rounding).
 const EXP2_C: [f32; 7] = [
-    0.693_147_2,
+    core::f32::consts::LN_2,
     0.240_226_5,
     0.055_504_11,
     0.009_618_129,
@@ -527,6 +529,8 @@ fn exp2_lane(x: f32) -> f32 {
 /// # Safety
 /// As for [`Kernels::chunk`]: `b` holds the buffers split off in `Ctx::item`, `c` valid rows,
 /// and `L` must be usable on this CPU.
+// Index loops over the register blocks are meant to be fully unrolled.
+#[allow(clippy::needless_range_loop)]
 #[inline(always)]
 unsafe fn chunk_generic<L: Lanes, const KB: usize, const EB: usize>(
     b: &Bufs,

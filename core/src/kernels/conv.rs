@@ -43,22 +43,57 @@ impl RowSource for Im2col<'_> {
     fn cols(&self) -> usize {
         self.s.cin * self.s.k * self.s.k
     }
+    /// Walks the columns as runs of consecutive `kx` (one kernel row of one channel): the run's
+    /// input row is found once, and only its ends can fall into the padding, so the inner loop
+    /// is a plain strided copy with no division or bounds test per element.
     fn row_segment(&self, r: usize, k0: usize, dst: &mut [f32]) {
         let s = &self.s;
+        let (k, cin, w) = (s.k, s.cin, s.w);
         let (oy, ox) = (r / self.ow, r % self.ow);
-        let kk = s.k * s.k;
-        for (i, d) in dst.iter_mut().enumerate() {
-            let col = k0 + i;
-            let (ci, rem) = (col / kk, col % kk);
-            let (ky, kx) = (rem / s.k, rem % s.k);
-            let iy = (oy * s.stride + ky) as isize - s.pad as isize;
-            let ix = (ox * s.stride + kx) as isize - s.pad as isize;
-            *d = if iy < 0 || ix < 0 || iy >= s.h as isize || ix >= s.w as isize {
-                0.0
+        let (mut ci, rem) = (k0 / (k * k), k0 % (k * k));
+        let (mut ky, mut kx) = (rem / k, rem % k);
+        // Input coordinates of kernel tap (0, 0), shifted by the padding so they stay unsigned.
+        let y0 = oy * s.stride;
+        let x0 = ox * s.stride;
+        let mut i = 0;
+        while i < dst.len() {
+            let run = (k - kx).min(dst.len() - i);
+            let out = &mut dst[i..i + run];
+            let iy = y0 + ky; // padded coordinate: the image row is iy - pad
+            if iy < s.pad || iy - s.pad >= s.h {
+                out.fill(0.0);
             } else {
-                self.x[(iy as usize * s.w + ix as usize) * s.cin + ci]
-            };
+                let row = &self.x[(iy - s.pad) * w * cin..(iy - s.pad + 1) * w * cin];
+                // Taps j of the run read padded column x0 + kx + j; in-image ones are lo..hi.
+                let first = x0 + kx;
+                let lo = s.pad.saturating_sub(first).min(run);
+                let hi = (s.pad + w).saturating_sub(first).clamp(lo, run);
+                out[..lo].fill(0.0);
+                out[hi..].fill(0.0);
+                if hi > lo {
+                    let start = (first + lo - s.pad) * cin + ci;
+                    let src = row[start..].iter().step_by(cin);
+                    for (d, v) in out[lo..hi].iter_mut().zip(src) {
+                        *d = *v;
+                    }
+                }
+            }
+            i += run;
+            kx = 0;
+            ky += 1;
+            if ky == k {
+                ky = 0;
+                ci += 1;
+            }
         }
+    }
+    fn validate(&self) -> Result<()> {
+        if self.x.len() < self.s.h * self.s.w * self.s.cin {
+            return Err(Error::BadInput {
+                what: "conv2d: input shorter than h*w*cin",
+            });
+        }
+        Ok(())
     }
 }
 
@@ -71,16 +106,36 @@ pub fn conv2d(
     out: &mut [f32],
     scratch: &mut [f32],
 ) -> Result<()> {
-    if x.len() < s.h * s.w * s.cin || conv.in_dim() != s.cin * s.k * s.k || s.stride == 0 || s.h + 2 * s.pad < s.k || s.w + 2 * s.pad < s.k {
-        return Err(Error::BadInput { what: "conv2d: input does not match the convolution" });
+    if x.len() < s.h * s.w * s.cin
+        || s.k == 0
+        || s.cin == 0
+        || conv.in_dim() != s.cin * s.k * s.k
+        || s.stride == 0
+        || s.h + 2 * s.pad < s.k
+        || s.w + 2 * s.pad < s.k
+    {
+        return Err(Error::BadInput {
+            what: "conv2d: input does not match the convolution",
+        });
     }
     let (oh, ow) = s.out_hw();
-    let src = Im2col { x, s, ow, rows: oh * ow };
+    let src = Im2col {
+        x,
+        s,
+        ow,
+        rows: oh * ow,
+    };
     matmul(par, &src, &conv.w, conv.b, out, conv.out_dim(), scratch)
 }
 
 /// Scratch for [`conv_transpose`]: the GEMM's plus the unscattered product.
-pub const fn conv_transpose_scratch_len(threads: usize, h: usize, w: usize, cout: usize, k: usize) -> usize {
+pub const fn conv_transpose_scratch_len(
+    threads: usize,
+    h: usize,
+    w: usize,
+    cout: usize,
+    k: usize,
+) -> usize {
     gemm_scratch_len(threads) + h * w * cout * k * k
 }
 
@@ -98,30 +153,56 @@ pub fn conv_transpose(
     let cin = ct.in_dim();
     let n = ct.out_dim();
     if k == 0 || n % (k * k) != 0 || x.len() < h * w * cin {
-        return Err(Error::BadInput { what: "conv_transpose: input does not match the layer" });
+        return Err(Error::BadInput {
+            what: "conv_transpose: input does not match the layer",
+        });
     }
     let cout = n / (k * k);
+    if ct.b.is_some_and(|b| b.len() < cout) {
+        return Err(Error::BadInput {
+            what: "conv_transpose: bias shorter than cout",
+        });
+    }
     if out.len() < h * w * n {
-        return Err(Error::BufferTooSmall { what: "conv_transpose output", needed: (h * w * n) as u64, got: out.len() as u64 });
+        return Err(Error::BufferTooSmall {
+            what: "conv_transpose output",
+            needed: (h * w * n) as u64,
+            got: out.len() as u64,
+        });
     }
     if scratch.len() < h * w * n {
-        return Err(Error::BufferTooSmall { what: "conv_transpose scratch", needed: (h * w * n) as u64, got: scratch.len() as u64 });
+        return Err(Error::BufferTooSmall {
+            what: "conv_transpose scratch",
+            needed: (h * w * n) as u64,
+            got: scratch.len() as u64,
+        });
     }
     let (prod, gs) = scratch.split_at_mut(h * w * n);
     let src = super::gemm::Dense::new(&x[..h * w * cin], h * w, cin);
     matmul(par, &src, &ct.w, None, prod, n, gs)?;
-    // Column n of the product is (co, a, b) = weight layout [cin][cout][kh][kw].
+    // Column n of the product is (co, a, b) = weight layout [cin][cout][kh][kw]. Output row
+    // (iy*k + a) is written left to right, so the stores are sequential.
     let ow = w * k;
+    let kk = k * k;
     for iy in 0..h {
-        for ix in 0..w {
-            let p = &prod[(iy * w + ix) * n..(iy * w + ix + 1) * n];
-            for co in 0..cout {
-                let bias = ct.b.map_or(0.0, |b| b[co]);
-                for a in 0..k {
-                    for b in 0..k {
-                        let oy = iy * k + a;
-                        let ox = ix * k + b;
-                        out[(oy * ow + ox) * cout + co] = p[co * k * k + a * k + b] + bias;
+        for a in 0..k {
+            let orow = &mut out[(iy * k + a) * ow * cout..(iy * k + a + 1) * ow * cout];
+            for ix in 0..w {
+                let p = &prod[(iy * w + ix) * n..(iy * w + ix + 1) * n];
+                for b in 0..k {
+                    let o = &mut orow[(ix * k + b) * cout..(ix * k + b + 1) * cout];
+                    let taps = p[a * k + b..].iter().step_by(kk);
+                    match ct.b {
+                        Some(bias) => {
+                            for ((o, t), bv) in o.iter_mut().zip(taps).zip(bias) {
+                                *o = t + bv;
+                            }
+                        }
+                        None => {
+                            for (o, t) in o.iter_mut().zip(taps) {
+                                *o = *t;
+                            }
+                        }
                     }
                 }
             }

@@ -1,34 +1,112 @@
 //! LayerNorm over the last dimension (torch `nn.LayerNorm`: biased variance, eps inside the root).
 
+use crate::error::{Error, Result};
 use crate::weights::Norm;
 
-/// Normalises each `norm.dim`-wide row of `x` in place.
+/// Lanes of the partial sums: independent accumulators let LLVM vectorise the reductions
+/// (a single running f32 sum cannot be reordered).
+const ACC: usize = 16;
+
+/// Normalises each `norm.dim`-wide row of `x` in place. Does nothing if the parameters are
+/// unusable; [`try_layer_norm`] reports them.
 pub fn layer_norm(x: &mut [f32], norm: &Norm<'_>) {
+    let _ = try_layer_norm(x, norm);
+}
+
+/// [`layer_norm`], failing on a zero width, short affine parameters, or a length that is not
+/// a whole number of rows.
+pub fn try_layer_norm(x: &mut [f32], norm: &Norm<'_>) -> Result<()> {
+    check(x.len(), norm)?;
     for row in x.chunks_exact_mut(norm.dim) {
-        layer_norm_row(row, norm);
+        let (mean, inv) = moments(row, norm.eps);
+        apply(row, mean, inv, norm);
     }
+    Ok(())
 }
 
-/// Normalises each row of `src` into the matching row of `dst`.
+/// Normalises each row of `src` into the matching row of `dst`. Does nothing if the parameters
+/// are unusable; [`try_layer_norm_into`] reports them.
 pub fn layer_norm_into(src: &[f32], dst: &mut [f32], norm: &Norm<'_>) {
-    for (s, d) in src.chunks_exact(norm.dim).zip(dst.chunks_exact_mut(norm.dim)) {
-        d.copy_from_slice(s);
-        layer_norm_row(d, norm);
-    }
+    let _ = try_layer_norm_into(src, dst, norm);
 }
 
-fn layer_norm_row(row: &mut [f32], norm: &Norm<'_>) {
+/// [`layer_norm_into`] with the checks of [`try_layer_norm`]; `dst` must be as long as `src`.
+pub fn try_layer_norm_into(src: &[f32], dst: &mut [f32], norm: &Norm<'_>) -> Result<()> {
+    check(src.len(), norm)?;
+    if dst.len() < src.len() {
+        return Err(Error::BufferTooSmall {
+            what: "layer_norm output",
+            needed: src.len() as u64,
+            got: dst.len() as u64,
+        });
+    }
+    for (s, d) in src
+        .chunks_exact(norm.dim)
+        .zip(dst.chunks_exact_mut(norm.dim))
+    {
+        d.copy_from_slice(s);
+        let (mean, inv) = moments(d, norm.eps);
+        apply(d, mean, inv, norm);
+    }
+    Ok(())
+}
+
+fn check(len: usize, norm: &Norm<'_>) -> Result<()> {
+    let short = |p: Option<&[f32]>| p.is_some_and(|p| p.len() < norm.dim);
+    if norm.dim == 0 || len % norm.dim != 0 || short(norm.weight) || short(norm.bias) {
+        return Err(Error::BadInput {
+            what: "layer_norm: width, affine parameters or length mismatch",
+        });
+    }
+    Ok(())
+}
+
+/// Sum of a row in `ACC` interleaved partial sums.
+#[inline]
+fn sum(row: &[f32], f: impl Fn(f32) -> f32) -> f32 {
+    let mut acc = [0.0f32; ACC];
+    let chunks = row.chunks_exact(ACC);
+    let tail = chunks.remainder();
+    for c in chunks {
+        for i in 0..ACC {
+            acc[i] += f(c[i]);
+        }
+    }
+    for (a, v) in acc.iter_mut().zip(tail) {
+        *a += f(*v);
+    }
+    acc.iter().sum()
+}
+
+/// Mean and 1/sqrt(var + eps), two-pass (no cancellation for rows with a large mean).
+#[inline]
+fn moments(row: &[f32], eps: f32) -> (f32, f32) {
     let n = row.len() as f32;
-    let mean = row.iter().sum::<f32>() / n;
-    let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
-    let inv = 1.0 / libm::sqrtf(var + norm.eps);
+    let mean = sum(row, |v| v) / n;
+    let var = sum(row, |v| (v - mean) * (v - mean)) / n;
+    (mean, 1.0 / libm::sqrtf(var + eps))
+}
+
+#[inline]
+fn apply(row: &mut [f32], mean: f32, inv: f32, norm: &Norm<'_>) {
+    let d = row.len();
     match (norm.weight, norm.bias) {
         (Some(w), Some(b)) => {
-            for ((v, w), b) in row.iter_mut().zip(w).zip(b) {
+            for ((v, w), b) in row.iter_mut().zip(&w[..d]).zip(&b[..d]) {
                 *v = (*v - mean) * inv * w + b;
             }
         }
-        _ => {
+        (Some(w), None) => {
+            for (v, w) in row.iter_mut().zip(&w[..d]) {
+                *v = (*v - mean) * inv * w;
+            }
+        }
+        (None, Some(b)) => {
+            for (v, b) in row.iter_mut().zip(&b[..d]) {
+                *v = (*v - mean) * inv + b;
+            }
+        }
+        (None, None) => {
             for v in row.iter_mut() {
                 *v = (*v - mean) * inv;
             }

@@ -2,13 +2,31 @@
 //! head rotates by the token's row, the second half by its column; within a half, element `j`
 //! pairs with `j + half/2` at frequency `base^(-2j/half)`.
 
+use crate::error::{Error, Result};
+
 /// Length of the cos/sin table for positions `0..=max_pos` and `head_dim`.
 pub const fn rope_table_len(head_dim: usize, max_pos: usize) -> usize {
     2 * (max_pos + 1) * (head_dim / 4)
 }
 
 /// Fills `table` with `[cos | sin]` rows, one per position, `head_dim/4` frequencies each.
+/// Does nothing if `table` is shorter than [`rope_table_len`]; [`try_rope_table`] reports it.
 pub fn rope_table(base: f32, head_dim: usize, max_pos: usize, table: &mut [f32]) {
+    let _ = try_rope_table(base, head_dim, max_pos, table);
+}
+
+/// [`rope_table`], failing on a short table or a head width that is not a multiple of 4.
+pub fn try_rope_table(base: f32, head_dim: usize, max_pos: usize, table: &mut [f32]) -> Result<()> {
+    if head_dim % 4 != 0
+        || max_pos
+            .checked_add(1)
+            .and_then(|p| p.checked_mul(head_dim / 2))
+            .is_none_or(|n| table.len() < n)
+    {
+        return Err(Error::BadInput {
+            what: "rope_table: head_dim not a multiple of 4, or table too short",
+        });
+    }
     let nf = head_dim / 4;
     let half = (head_dim / 2) as f32;
     for p in 0..=max_pos {
@@ -20,10 +38,12 @@ pub fn rope_table(base: f32, head_dim: usize, max_pos: usize, table: &mut [f32])
             table[2 * p * nf + nf + j] = libm::sinf(angle);
         }
     }
+    Ok(())
 }
 
 /// Rotates `heads` heads of `tokens` rows of `x` (row stride `stride`, head `h` at `h*head_dim`).
 /// `pos(t)` gives token `t`'s (row, column) position, both `<= max_pos` of `table`.
+/// Does nothing if the shapes or positions are unusable; [`try_apply_rope_2d`] reports them.
 pub fn apply_rope_2d(
     x: &mut [f32],
     tokens: usize,
@@ -33,10 +53,50 @@ pub fn apply_rope_2d(
     table: &[f32],
     pos: &dyn Fn(usize) -> (usize, usize),
 ) {
+    let _ = try_apply_rope_2d(x, tokens, stride, heads, head_dim, table, pos);
+}
+
+/// [`apply_rope_2d`], failing (before touching `x`) on a head width that is not a multiple of
+/// 4, a short `x`, or a position past the end of `table`.
+pub fn try_apply_rope_2d(
+    x: &mut [f32],
+    tokens: usize,
+    stride: usize,
+    heads: usize,
+    head_dim: usize,
+    table: &[f32],
+    pos: &dyn Fn(usize) -> (usize, usize),
+) -> Result<()> {
+    if tokens == 0 {
+        return Ok(());
+    }
+    let width = heads.checked_mul(head_dim);
+    let need = width.and_then(|w| (tokens - 1).checked_mul(stride)?.checked_add(w));
+    if head_dim % 4 != 0 || need.is_none_or(|n| x.len() < n) {
+        return Err(Error::BadInput {
+            what: "rope: head_dim not a multiple of 4, or x too short",
+        });
+    }
+    let rows = if head_dim == 0 {
+        usize::MAX
+    } else {
+        table.len() / (head_dim / 2)
+    };
+    if (0..tokens).any(|t| {
+        let (py, px) = pos(t);
+        py.max(px) >= rows
+    }) {
+        return Err(Error::BadInput {
+            what: "rope: position past the end of the table",
+        });
+    }
     let nf = head_dim / 4;
     let half = head_dim / 2;
     for t in 0..tokens {
         let (py, px) = pos(t);
+        if py.max(px) >= rows {
+            continue; // only if `pos` changed its answer since the check
+        }
         let row = &mut x[t * stride..t * stride + heads * head_dim];
         for h in 0..heads {
             let head = &mut row[h * head_dim..(h + 1) * head_dim];
@@ -52,4 +112,5 @@ pub fn apply_rope_2d(
             }
         }
     }
+    Ok(())
 }
