@@ -199,7 +199,7 @@ pub fn parse_bytes(s: &str) -> Result<u64, String> {
         _ => return Err(format!("`{s}`: unknown unit `{unit}` (use K, M, G, Ki, Mi, Gi)")),
     };
     let b = v * mul;
-    if !(b.is_finite() && b >= 0.0 && b < 1.8e19) {
+    if !(0.0..1.8e19).contains(&b) {
         return Err(format!("`{s}` is out of range"));
     }
     Ok(b as u64)

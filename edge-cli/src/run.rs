@@ -20,7 +20,7 @@ pub trait FrameSource {
     /// `(height, width)` of every frame.
     fn frame_size(&self) -> (usize, usize);
     /// Number of frames, when known.
-    fn len(&self) -> Option<u64>;
+    fn len_hint(&self) -> Option<u64>;
     /// Fills `rgb` (HWC, `frame_size`) with the next frame; `None` at the end. An `Err` of kind
     /// [`Error::BadFrame`] concerns that frame only.
     fn next_frame(&mut self, rgb: &mut [u8]) -> Option<(String, Result<()>)>;
@@ -118,7 +118,7 @@ impl FrameSource for FolderSource {
     fn frame_size(&self) -> (usize, usize) {
         (self.h, self.w)
     }
-    fn len(&self) -> Option<u64> {
+    fn len_hint(&self) -> Option<u64> {
         Some(self.n)
     }
     fn next_frame(&mut self, rgb: &mut [u8]) -> Option<(String, Result<()>)> {
@@ -233,7 +233,7 @@ pub fn stream(
     let (h, w) = source.frame_size();
     let par = crate::exec::executor(a.threads).map_err(Error::new)?;
     let threads = par.threads().max(1);
-    let known = match (source.len(), a.max_frames) {
+    let known = match (source.len_hint(), a.max_frames) {
         (Some(n), Some(m)) => Some(n.min(m)),
         (n, m) => n.or(m),
     };
@@ -399,7 +399,7 @@ pub fn run(args: &crate::cli::RunArgs) -> Result<Summary> {
     let mf = crate::model::open(&args.model, args.config.as_deref())?;
     let model = crate::model::load(&mf)?;
     let (mut src, notes) = FolderSource::scan(&args.input, args.width, args.mode, args.stream.skip_bad_frames, args.stream.max_frames)?;
-    let progress = Progress::new(src.len(), !args.stream.no_progress_bar);
+    let progress = Progress::new(src.len_hint(), !args.stream.no_progress_bar);
     for n in mf.file.notes() {
         progress.note(&format!("{}: {n}", args.model.display()));
     }

@@ -73,7 +73,7 @@ fn memory_does_not_grow_with_the_stream() {
         assert!(ply::read(&out.join("cloud.ply")).unwrap().len() <= 3000);
     }
     assert_eq!(rss[0].0, rss[1].0, "KV arena size depends on the stream length");
-    assert!(rss[1].1 < rss[0].1 + 8 << 20, "peak RSS grew from {} to {} bytes", rss[0].1, rss[1].1);
+    assert!(rss[1].1 < rss[0].1 + (8 << 20), "peak RSS grew from {} to {} bytes", rss[0].1, rss[1].1);
 }
 
 #[test]

@@ -38,7 +38,7 @@ impl FrameSource for DemoSource {
     fn frame_size(&self) -> (usize, usize) {
         (self.g.frame_h, self.g.frame_w)
     }
-    fn len(&self) -> Option<u64> {
+    fn len_hint(&self) -> Option<u64> {
         Some(self.n)
     }
     fn next_frame(&mut self, rgb: &mut [u8]) -> Option<(String, Result<()>)> {

@@ -53,9 +53,8 @@ fn init(name: &str, shape: &[usize], role: TensorRole, rng: &mut Rng) -> Vec<f32
                 (0.1, 0.02)
             } else if leaf == "weight" && (parent.contains("norm") || parent.starts_with("ln")) {
                 (1.0, 0.05)
-            } else if leaf == "bias" {
-                (0.0, 0.02)
             } else {
+                // Biases, tokens, positional embeddings.
                 (0.0, 0.02)
             };
             v.extend((0..n).map(|_| base + spread * rng.sym()));
