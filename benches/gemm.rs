@@ -54,7 +54,9 @@ fn bench(c: &mut Criterion) {
     let use_cpu = std::env::var_os("IVGGT_BENCH_CPU").is_some_and(|v| v != "0");
     const M: usize = 1041;
     let mut g = c.benchmark_group("gemm");
-    g.sample_size(10).warm_up_time(Duration::from_millis(500)).measurement_time(Duration::from_secs(2));
+    g.sample_size(10)
+        .warm_up_time(Duration::from_millis(500))
+        .measurement_time(Duration::from_secs(2));
     for (k, n) in [(1024, 3072), (1024, 4096), (4096, 1024)] {
         let a = rand_vec(M * k, 1);
         let wf = rand_vec(n * k, 2);
@@ -66,30 +68,42 @@ fn bench(c: &mut Criterion) {
         for threads in [1, 2] {
             let par = ivggt_cli::exec::executor(threads).unwrap();
             let mut scratch = vec![0.0f32; gemm_scratch_len(threads)];
-            for (name, data) in
-                [("f32", WeightData::F32(&wf)), ("f16", WeightData::F16(&wh)), ("i8", WeightData::I8 { q: &wq, scale: &sc })]
-            {
-                let w = Matrix { data, rows: n, cols: k, k_major: false };
+            for (name, data) in [
+                ("f32", WeightData::F32(&wf)),
+                ("f16", WeightData::F16(&wh)),
+                ("i8", WeightData::I8 { q: &wq, scale: &sc }),
+            ] {
+                let w = Matrix {
+                    data,
+                    rows: n,
+                    cols: k,
+                    k_major: false,
+                };
                 g.throughput(Throughput::Elements((2 * M * n * k) as u64));
                 let src = Dense::new(&a, M, k);
                 #[cfg(target_arch = "x86_64")]
                 if name == "i8" && ivggt_core::kernels::gemm::vnni_available() {
                     bench_vnni(&mut g, par.as_ref(), threads, &a, M, k, &w, &bias, use_cpu);
                 }
-                let mut call = || matmul(par.as_ref(), &src, &w, Some(&bias), &mut y, n, &mut scratch).unwrap();
-                g.bench_function(BenchmarkId::new(format!("{name}/t{threads}"), format!("{M}x{k}x{n}")), |b| {
-                    if use_cpu {
-                        b.iter_custom(|iters| {
-                            let t0 = cpu_time(threads);
-                            for _ in 0..iters {
-                                call();
-                            }
-                            cpu_time(threads) - t0
-                        })
-                    } else {
-                        b.iter(&mut call)
-                    }
-                });
+                let mut call = || {
+                    matmul(par.as_ref(), &src, &w, Some(&bias), &mut y, n, &mut scratch).unwrap()
+                };
+                g.bench_function(
+                    BenchmarkId::new(format!("{name}/t{threads}"), format!("{M}x{k}x{n}")),
+                    |b| {
+                        if use_cpu {
+                            b.iter_custom(|iters| {
+                                let t0 = cpu_time(threads);
+                                for _ in 0..iters {
+                                    call();
+                                }
+                                cpu_time(threads) - t0
+                            })
+                        } else {
+                            b.iter(&mut call)
+                        }
+                    },
+                );
             }
         }
     }
@@ -117,7 +131,16 @@ fn bench_vnni(
     let mut scratch = vec![0.0f32; vnni_scratch_len(m, k, threads).max(gemm_scratch_len(threads))];
     if threads == 1 {
         let mut yf = vec![0.0f32; m * n];
-        matmul(par, &Dense::new(a, m, k), w, Some(bias), &mut yf, n, &mut scratch).unwrap();
+        matmul(
+            par,
+            &Dense::new(a, m, k),
+            w,
+            Some(bias),
+            &mut yf,
+            n,
+            &mut scratch,
+        )
+        .unwrap();
         matmul_i8_vnni(par, a, m, k, w, Some(bias), &mut y, n, &mut scratch).unwrap();
         let (mut e2, mut r2, mut emax, mut ymax) = (0.0f64, 0.0f64, 0.0f32, 0.0f32);
         for (q, f) in y.iter().zip(&yf) {
@@ -134,19 +157,22 @@ fn bench_vnni(
         );
     }
     let mut call = || matmul_i8_vnni(par, a, m, k, w, Some(bias), &mut y, n, &mut scratch).unwrap();
-    g.bench_function(BenchmarkId::new(format!("i8vnni/t{threads}"), format!("{m}x{k}x{n}")), |b| {
-        if use_cpu {
-            b.iter_custom(|iters| {
-                let t0 = cpu_time(threads);
-                for _ in 0..iters {
-                    call();
-                }
-                cpu_time(threads) - t0
-            })
-        } else {
-            b.iter(&mut call)
-        }
-    });
+    g.bench_function(
+        BenchmarkId::new(format!("i8vnni/t{threads}"), format!("{m}x{k}x{n}")),
+        |b| {
+            if use_cpu {
+                b.iter_custom(|iters| {
+                    let t0 = cpu_time(threads);
+                    for _ in 0..iters {
+                        call();
+                    }
+                    cpu_time(threads) - t0
+                })
+            } else {
+                b.iter(&mut call)
+            }
+        },
+    );
 }
 
 criterion_group!(benches, bench);

@@ -10,7 +10,9 @@
 //! (an error of one whole product, ~max|a|·max|w|/4).
 
 use half::f16;
-use ivggt_core::kernels::gemm::{gemm_scratch_len, matmul, matmul_with, Dense, GemmPath, RowSource};
+use ivggt_core::kernels::gemm::{
+    gemm_scratch_len, matmul, matmul_with, Dense, GemmPath, RowSource,
+};
 use ivggt_core::weights::{Matrix, WeightData};
 use ivggt_core::{Error, Parallel, Sequential};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -52,16 +54,35 @@ impl W {
         let f32 = rng.vec(n * k, 0.5);
         let f16 = f32.iter().map(|&x| f16::from_f32(x)).collect();
         let q = (0..n * k).map(|_| (rng.next() * 127.0) as i8).collect();
-        let scale = (0..n).map(|_| 0.5 / 127.0 * (0.5 + rng.next().abs())).collect();
-        W { f32, f16, q, scale, dt, rows: n, cols: k, k_major }
+        let scale = (0..n)
+            .map(|_| 0.5 / 127.0 * (0.5 + rng.next().abs()))
+            .collect();
+        W {
+            f32,
+            f16,
+            q,
+            scale,
+            dt,
+            rows: n,
+            cols: k,
+            k_major,
+        }
     }
     fn m(&self) -> Matrix<'_> {
         let data = match self.dt {
             Dt::F32 => WeightData::F32(&self.f32),
             Dt::F16 => WeightData::F16(&self.f16),
-            Dt::I8 => WeightData::I8 { q: &self.q, scale: &self.scale },
+            Dt::I8 => WeightData::I8 {
+                q: &self.q,
+                scale: &self.scale,
+            },
         };
-        Matrix { data, rows: self.rows, cols: self.cols, k_major: self.k_major }
+        Matrix {
+            data,
+            rows: self.rows,
+            cols: self.cols,
+            k_major: self.k_major,
+        }
     }
 }
 
@@ -103,7 +124,10 @@ impl Parallel for Recorder {
 }
 
 fn paths() -> Vec<GemmPath> {
-    let p: Vec<_> = GemmPath::ALL.into_iter().filter(|p| p.is_available()).collect();
+    let p: Vec<_> = GemmPath::ALL
+        .into_iter()
+        .filter(|p| p.is_available())
+        .collect();
     assert!(p.contains(&GemmPath::Scalar));
     p
 }
@@ -149,8 +173,10 @@ const SHAPES: &[(usize, usize, usize)] = &[
 #[test]
 fn every_path_dtype_thread_count_and_shape_matches_reference() {
     let mut rng = Rng(0x9e3779b97f4a7c15);
-    let pools: Vec<(usize, Box<dyn Parallel>)> =
-        [1, 2, 3].into_iter().map(|t| (t, ivggt_cli::exec::executor(t).unwrap())).collect();
+    let pools: Vec<(usize, Box<dyn Parallel>)> = [1, 2, 3]
+        .into_iter()
+        .map(|t| (t, ivggt_cli::exec::executor(t).unwrap()))
+        .collect();
     let mut checked = 0;
     for &(m, k, n) in SHAPES {
         for dt in [Dt::F32, Dt::F16, Dt::I8] {
@@ -163,20 +189,43 @@ fn every_path_dtype_thread_count_and_shape_matches_reference() {
                 for bias in [None, Some(&b[..])] {
                     let want = reference(&a, lda, m, &wm, bias);
                     let amax = max_abs(a.iter().copied());
-                    let wmax = max_abs((0..n).flat_map(|j| (0..k).map(move |q| (j, q))).map(|(j, q)| wm.at(j, q)));
-                    let tol = 1e-5 * (k as f32).sqrt() * amax * wmax + 1e-6 * bias.map_or(0.0, |b| max_abs(b.iter().copied()));
+                    let wmax = max_abs(
+                        (0..n)
+                            .flat_map(|j| (0..k).map(move |q| (j, q)))
+                            .map(|(j, q)| wm.at(j, q)),
+                    );
+                    let tol = 1e-5 * (k as f32).sqrt() * amax * wmax
+                        + 1e-6 * bias.map_or(0.0, |b| max_abs(b.iter().copied()));
                     for ldy in [n, n + 3] {
                         for path in paths() {
                             for (threads, par) in &pools {
                                 let mut y = vec![f32::NAN; (m - 1) * ldy + n];
                                 let mut scratch = vec![0.0f32; gemm_scratch_len(*threads)];
-                                let src = Dense { data: &a, rows: m, cols: k, stride: lda };
-                                matmul_with(path, par.as_ref(), &src, &wm, bias, &mut y, ldy, &mut scratch).unwrap();
+                                let src = Dense {
+                                    data: &a,
+                                    rows: m,
+                                    cols: k,
+                                    stride: lda,
+                                };
+                                matmul_with(
+                                    path,
+                                    par.as_ref(),
+                                    &src,
+                                    &wm,
+                                    bias,
+                                    &mut y,
+                                    ldy,
+                                    &mut scratch,
+                                )
+                                .unwrap();
                                 for r in 0..m {
                                     for j in 0..ldy.min(y.len() - r * ldy) {
                                         let got = y[r * ldy + j];
                                         if j >= n {
-                                            assert!(got.is_nan(), "{path:?} wrote padding ({r},{j}) of ldy {ldy}");
+                                            assert!(
+                                                got.is_nan(),
+                                                "{path:?} wrote padding ({r},{j}) of ldy {ldy}"
+                                            );
                                             continue;
                                         }
                                         let e = want[r * n + j];
@@ -210,15 +259,29 @@ fn default_pack_rows_and_task_order_independence() {
     let tol = 1e-5 * (k as f32).sqrt() * max_abs(a.iter().copied()) * 0.5;
     for path in paths() {
         for threads in 1..=5 {
-            let par = Recorder { threads, max_tasks: AtomicUsize::new(0) };
+            let par = Recorder {
+                threads,
+                max_tasks: AtomicUsize::new(0),
+            };
             let mut y = vec![f32::NAN; m * n];
             let mut scratch = vec![0.0f32; gemm_scratch_len(threads)];
-            let src = Gather { data: &a, rows: m, cols: k, lda };
+            let src = Gather {
+                data: &a,
+                rows: m,
+                cols: k,
+                lda,
+            };
             matmul_with(path, &par, &src, &wm, None, &mut y, n, &mut scratch).unwrap();
             let tasks = par.max_tasks.load(Ordering::Relaxed);
-            assert!(tasks >= 1 && tasks <= threads, "{path:?}: {tasks} tasks for {threads} threads");
+            assert!(
+                tasks >= 1 && tasks <= threads,
+                "{path:?}: {tasks} tasks for {threads} threads"
+            );
             for (i, (g, e)) in y.iter().zip(&want).enumerate() {
-                assert!((*g as f64 - e).abs() <= tol as f64, "{path:?} threads={threads} y[{i}] = {g}, want {e}");
+                assert!(
+                    (*g as f64 - e).abs() <= tol as f64,
+                    "{path:?} threads={threads} y[{i}] = {g}, want {e}"
+                );
             }
         }
     }
@@ -228,13 +291,36 @@ fn default_pack_rows_and_task_order_independence() {
 fn matmul_uses_an_available_path_and_k_zero_gives_bias() {
     let b = [1.0f32, -2.0, 3.0];
     let wd: [f32; 0] = [];
-    let w = Matrix { data: WeightData::F32(&wd), rows: 3, cols: 0, k_major: false };
+    let w = Matrix {
+        data: WeightData::F32(&wd),
+        rows: 3,
+        cols: 0,
+        k_major: false,
+    };
     let a: [f32; 0] = [];
     let mut y = [f32::NAN; 6];
     let mut scratch = vec![0.0; gemm_scratch_len(1)];
-    matmul(&Sequential, &Dense::new(&a, 2, 0), &w, Some(&b), &mut y, 3, &mut scratch).unwrap();
+    matmul(
+        &Sequential,
+        &Dense::new(&a, 2, 0),
+        &w,
+        Some(&b),
+        &mut y,
+        3,
+        &mut scratch,
+    )
+    .unwrap();
     assert_eq!(y, [1.0, -2.0, 3.0, 1.0, -2.0, 3.0]);
-    matmul(&Sequential, &Dense::new(&a, 2, 0), &w, None, &mut y, 3, &mut scratch).unwrap();
+    matmul(
+        &Sequential,
+        &Dense::new(&a, 2, 0),
+        &w,
+        None,
+        &mut y,
+        3,
+        &mut scratch,
+    )
+    .unwrap();
     assert_eq!(y, [0.0; 6]);
     assert!(GemmPath::best().is_available());
 }
@@ -242,9 +328,14 @@ fn matmul_uses_an_available_path_and_k_zero_gives_bias() {
 #[cfg(target_arch = "x86_64")]
 #[test]
 fn runtime_detection_agrees_with_std() {
-    let avx2 = is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") && is_x86_feature_detected!("f16c");
+    let avx2 = is_x86_feature_detected!("avx2")
+        && is_x86_feature_detected!("fma")
+        && is_x86_feature_detected!("f16c");
     assert_eq!(GemmPath::Avx2.is_available(), avx2);
-    assert_eq!(GemmPath::Avx512.is_available(), avx2 && is_x86_feature_detected!("avx512f"));
+    assert_eq!(
+        GemmPath::Avx512.is_available(),
+        avx2 && is_x86_feature_detected!("avx512f")
+    );
     assert!(!GemmPath::Neon.is_available());
 }
 
@@ -252,7 +343,12 @@ fn runtime_detection_agrees_with_std() {
 fn bad_shapes_and_short_buffers_are_errors() {
     let a = vec![0.5f32; 40 * 64];
     let wd = vec![0.25f32; 96 * 64];
-    let w = Matrix { data: WeightData::F32(&wd), rows: 96, cols: 64, k_major: false };
+    let w = Matrix {
+        data: WeightData::F32(&wd),
+        rows: 96,
+        cols: 64,
+        k_major: false,
+    };
     let src = Dense::new(&a, 40, 64);
     let mut y = vec![0.0f32; 40 * 96];
     let b = vec![0.0f32; 96];
@@ -266,36 +362,148 @@ fn bad_shapes_and_short_buffers_are_errors() {
     let is_small = |r: ivggt_core::Result<()>| matches!(r, Err(Error::BufferTooSmall { .. }));
     // Inner dimensions differ.
     let w63 = Matrix { cols: 63, ..w };
-    assert!(is_bad(matmul(&Sequential, &src, &w63, None, &mut y, 96, &mut scratch)));
+    assert!(is_bad(matmul(
+        &Sequential,
+        &src,
+        &w63,
+        None,
+        &mut y,
+        96,
+        &mut scratch
+    )));
     // Weight data shorter than rows x cols; int8 scales missing.
     let w97 = Matrix { rows: 97, ..w };
-    assert!(is_bad(matmul(&Sequential, &src, &w97, None, &mut y, 97, &mut scratch)));
+    assert!(is_bad(matmul(
+        &Sequential,
+        &src,
+        &w97,
+        None,
+        &mut y,
+        97,
+        &mut scratch
+    )));
     let q = vec![1i8; 96 * 64];
     let s = vec![1.0f32; 95];
-    let wq = Matrix { data: WeightData::I8 { q: &q, scale: &s }, rows: 96, cols: 64, k_major: false };
-    assert!(is_bad(matmul(&Sequential, &src, &wq, None, &mut y, 96, &mut scratch)));
+    let wq = Matrix {
+        data: WeightData::I8 { q: &q, scale: &s },
+        rows: 96,
+        cols: 64,
+        k_major: false,
+    };
+    assert!(is_bad(matmul(
+        &Sequential,
+        &src,
+        &wq,
+        None,
+        &mut y,
+        96,
+        &mut scratch
+    )));
     // Bias too short.
-    assert!(is_bad(matmul(&Sequential, &src, &w, Some(&b[..95]), &mut y, 96, &mut scratch)));
+    assert!(is_bad(matmul(
+        &Sequential,
+        &src,
+        &w,
+        Some(&b[..95]),
+        &mut y,
+        96,
+        &mut scratch
+    )));
     // Output too short, or a row stride below the width.
-    assert!(is_small(matmul(&Sequential, &src, &w, None, &mut y[..40 * 96 - 1], 96, &mut scratch)));
-    assert!(is_small(matmul(&Sequential, &src, &w, None, &mut y, 95, &mut scratch)));
+    assert!(is_small(matmul(
+        &Sequential,
+        &src,
+        &w,
+        None,
+        &mut y[..40 * 96 - 1],
+        96,
+        &mut scratch
+    )));
+    assert!(is_small(matmul(
+        &Sequential,
+        &src,
+        &w,
+        None,
+        &mut y,
+        95,
+        &mut scratch
+    )));
     // Dense input shorter than it claims, or with a stride below its width.
-    assert!(is_bad(matmul(&Sequential, &Dense::new(&a[..40 * 64 - 1], 40, 64), &w, None, &mut y, 96, &mut scratch)));
-    let narrow = Dense { data: &a, rows: 40, cols: 64, stride: 63 };
-    assert!(is_bad(matmul(&Sequential, &narrow, &w, None, &mut y, 96, &mut scratch)));
+    assert!(is_bad(matmul(
+        &Sequential,
+        &Dense::new(&a[..40 * 64 - 1], 40, 64),
+        &w,
+        None,
+        &mut y,
+        96,
+        &mut scratch
+    )));
+    let narrow = Dense {
+        data: &a,
+        rows: 40,
+        cols: 64,
+        stride: 63,
+    };
+    assert!(is_bad(matmul(
+        &Sequential,
+        &narrow,
+        &w,
+        None,
+        &mut y,
+        96,
+        &mut scratch
+    )));
     // Scratch: one element short of what the call's tasks need (this shape splits over 2).
     let short = gemm_scratch_len(2) - 1;
-    assert!(is_small(matmul(par2.as_ref(), &src, &w, None, &mut y, 96, &mut scratch[..short])));
-    assert!(is_small(matmul(&Sequential, &src, &w, None, &mut y, 96, &mut scratch[..gemm_scratch_len(1) - 1])));
-    assert!(is_small(matmul(&Sequential, &src, &w, None, &mut y, 96, &mut [])));
+    assert!(is_small(matmul(
+        par2.as_ref(),
+        &src,
+        &w,
+        None,
+        &mut y,
+        96,
+        &mut scratch[..short]
+    )));
+    assert!(is_small(matmul(
+        &Sequential,
+        &src,
+        &w,
+        None,
+        &mut y,
+        96,
+        &mut scratch[..gemm_scratch_len(1) - 1]
+    )));
+    assert!(is_small(matmul(
+        &Sequential,
+        &src,
+        &w,
+        None,
+        &mut y,
+        96,
+        &mut []
+    )));
     // A path this CPU cannot run.
     let missing = GemmPath::ALL.into_iter().find(|p| !p.is_available());
     if let Some(p) = missing {
-        assert!(matches!(matmul_with(p, &Sequential, &src, &w, None, &mut y, 96, &mut scratch), Err(Error::Config { .. })));
+        assert!(matches!(
+            matmul_with(p, &Sequential, &src, &w, None, &mut y, 96, &mut scratch),
+            Err(Error::Config { .. })
+        ));
     }
     // Empty products are fine and touch nothing.
     let mut untouched = [7.0f32; 4];
-    assert_eq!(matmul(&Sequential, &Dense::new(&a, 0, 64), &w, None, &mut untouched, 96, &mut []), Ok(()));
+    assert_eq!(
+        matmul(
+            &Sequential,
+            &Dense::new(&a, 0, 64),
+            &w,
+            None,
+            &mut untouched,
+            96,
+            &mut []
+        ),
+        Ok(())
+    );
     assert_eq!(untouched, [7.0; 4]);
 }
 
@@ -311,7 +519,13 @@ fn vnni_int8_matches_quantised_reference() {
         return;
     }
     let mut rng = Rng(99);
-    for &(m, k, n) in &[(1, 9, 9), (13, 37, 70), (30, 130, 33), (100, 515, 64), (1100, 20, 40)] {
+    for &(m, k, n) in &[
+        (1, 9, 9),
+        (13, 37, 70),
+        (30, 130, 33),
+        (100, 515, 64),
+        (1100, 20, 40),
+    ] {
         let w = W::new(&mut rng, Dt::I8, n, k, false);
         let wm = w.m();
         let a = rng.vec(m * k, 1.5);
@@ -321,8 +535,15 @@ fn vnni_int8_matches_quantised_reference() {
         for r in 0..m {
             let row = &a[r * k..(r + 1) * k];
             let amax = max_abs(row.iter().copied());
-            let (s, inv) = if amax > 0.0 { (amax / 127.0, 127.0 / amax) } else { (0.0, 0.0) };
-            let qa: Vec<i64> = row.iter().map(|&x| (x * inv).round_ties_even() as i64).collect();
+            let (s, inv) = if amax > 0.0 {
+                (amax / 127.0, 127.0 / amax)
+            } else {
+                (0.0, 0.0)
+            };
+            let qa: Vec<i64> = row
+                .iter()
+                .map(|&x| (x * inv).round_ties_even() as i64)
+                .collect();
             for j in 0..n {
                 let (dot, abs) = (0..k).fold((0i64, 0i64), |(d, t), q| {
                     let p = qa[q] * w.q[j * k + q] as i64;
@@ -338,9 +559,25 @@ fn vnni_int8_matches_quantised_reference() {
             let par = ivggt_cli::exec::executor(threads).unwrap();
             let mut y = vec![f32::NAN; m * n];
             let mut scratch = vec![0.0f32; vnni_scratch_len(m, k, threads)];
-            matmul_i8_vnni(par.as_ref(), &a, m, k, &wm, Some(&b), &mut y, n, &mut scratch).unwrap();
+            matmul_i8_vnni(
+                par.as_ref(),
+                &a,
+                m,
+                k,
+                &wm,
+                Some(&b),
+                &mut y,
+                n,
+                &mut scratch,
+            )
+            .unwrap();
             for i in 0..m * n {
-                assert!((y[i] as f64 - want[i]).abs() <= bound[i], "m={m} k={k} n={n} threads={threads}: y[{i}] = {}, want {}", y[i], want[i]);
+                assert!(
+                    (y[i] as f64 - want[i]).abs() <= bound[i],
+                    "m={m} k={k} n={n} threads={threads}: y[{i}] = {}, want {}",
+                    y[i],
+                    want[i]
+                );
             }
             let (mut e2, mut r2) = (0.0f64, 0.0f64);
             for i in 0..m * n {
@@ -348,7 +585,10 @@ fn vnni_int8_matches_quantised_reference() {
                 r2 += f32_ref[i].powi(2);
             }
             let rel = (e2 / r2).sqrt();
-            assert!(rel < 0.02, "m={m} k={k} n={n}: relative RMS error vs f32 {rel}");
+            assert!(
+                rel < 0.02,
+                "m={m} k={k} n={n}: relative RMS error vs f32 {rel}"
+            );
             if threads == 1 {
                 eprintln!("vnni {m}x{k}x{n}: relative RMS error vs f32 activations {rel:.2e}");
             }
@@ -356,12 +596,35 @@ fn vnni_int8_matches_quantised_reference() {
         let mut y = vec![0.0f32; m * n];
         let short = vnni_scratch_len(m, k, 1) - 1;
         assert!(matches!(
-            matmul_i8_vnni(&Sequential, &a, m, k, &wm, None, &mut y, n, &mut vec![0.0; short]),
+            matmul_i8_vnni(
+                &Sequential,
+                &a,
+                m,
+                k,
+                &wm,
+                None,
+                &mut y,
+                n,
+                &mut vec![0.0; short]
+            ),
             Err(Error::BufferTooSmall { .. })
         ));
     }
     let wf = W::new(&mut rng, Dt::F32, 4, 4, false);
     let mut y = [0.0f32; 4];
     let mut s = vec![0.0f32; vnni_scratch_len(1, 4, 1)];
-    assert!(matches!(matmul_i8_vnni(&Sequential, &[0.0; 4], 1, 4, &wf.m(), None, &mut y, 4, &mut s), Err(Error::BadInput { .. })));
+    assert!(matches!(
+        matmul_i8_vnni(
+            &Sequential,
+            &[0.0; 4],
+            1,
+            4,
+            &wf.m(),
+            None,
+            &mut y,
+            4,
+            &mut s
+        ),
+        Err(Error::BadInput { .. })
+    ));
 }

@@ -77,7 +77,12 @@ pub struct Dense<'a> {
 
 impl<'a> Dense<'a> {
     pub fn new(data: &'a [f32], rows: usize, cols: usize) -> Self {
-        Dense { data, rows, cols, stride: cols }
+        Dense {
+            data,
+            rows,
+            cols,
+            stride: cols,
+        }
     }
 }
 
@@ -96,11 +101,18 @@ impl RowSource for Dense<'_> {
         if self.rows == 0 || self.cols == 0 {
             return Ok(());
         }
-        let bad = Error::BadInput { what: "matmul: dense input shorter than rows x stride" };
+        let bad = Error::BadInput {
+            what: "matmul: dense input shorter than rows x stride",
+        };
         if self.rows > 1 && self.stride < self.cols {
-            return Err(Error::BadInput { what: "matmul: dense input stride smaller than its width" });
+            return Err(Error::BadInput {
+                what: "matmul: dense input stride smaller than its width",
+            });
         }
-        let need = (self.rows - 1).checked_mul(self.stride).and_then(|v| v.checked_add(self.cols)).ok_or(bad.clone())?;
+        let need = (self.rows - 1)
+            .checked_mul(self.stride)
+            .and_then(|v| v.checked_add(self.cols))
+            .ok_or(bad.clone())?;
         if self.data.len() < need {
             return Err(bad);
         }
@@ -144,7 +156,12 @@ pub enum GemmPath {
 }
 
 impl GemmPath {
-    pub const ALL: [GemmPath; 4] = [GemmPath::Scalar, GemmPath::Avx2, GemmPath::Avx512, GemmPath::Neon];
+    pub const ALL: [GemmPath; 4] = [
+        GemmPath::Scalar,
+        GemmPath::Avx2,
+        GemmPath::Avx512,
+        GemmPath::Neon,
+    ];
 
     /// True when this CPU (and OS) can run the path.
     pub fn is_available(self) -> bool {
@@ -163,7 +180,10 @@ impl GemmPath {
 
     /// The fastest available path.
     pub fn best() -> GemmPath {
-        [GemmPath::Avx512, GemmPath::Avx2, GemmPath::Neon].into_iter().find(|p| p.is_available()).unwrap_or(GemmPath::Scalar)
+        [GemmPath::Avx512, GemmPath::Avx2, GemmPath::Neon]
+            .into_iter()
+            .find(|p| p.is_available())
+            .unwrap_or(GemmPath::Scalar)
     }
 
     pub const fn name(self) -> &'static str {
@@ -218,7 +238,9 @@ pub fn matmul_with(
     scratch: &mut [f32],
 ) -> Result<()> {
     if !path.is_available() {
-        return Err(Error::Config { what: "matmul: this GEMM path is not available on this CPU" });
+        return Err(Error::Config {
+            what: "matmul: this GEMM path is not available on this CPU",
+        });
     }
     let (m, k, n) = (a.rows(), a.cols(), w.rows);
     check(a, w, bias, y.len(), ldy)?;
@@ -240,10 +262,21 @@ pub fn matmul_with(
     let tasks = p.tm * p.tn;
     let need = gemm_scratch_len(tasks);
     if scratch.len() < need {
-        return Err(Error::BufferTooSmall { what: "matmul scratch", needed: need as u64, got: scratch.len() as u64 });
+        return Err(Error::BufferTooSmall {
+            what: "matmul scratch",
+            needed: need as u64,
+            got: scratch.len() as u64,
+        });
     }
     let out = OutPtr(y.as_mut_ptr());
-    let job = Job { a, w, bias, out, ldy, path };
+    let job = Job {
+        a,
+        w,
+        bias,
+        out,
+        ldy,
+        path,
+    };
     let scr = SharedMut::new(&mut scratch[..need]);
     par.run(tasks, &|t| {
         // SAFETY: task t alone uses [t * TASK_SCRATCH, (t + 1) * TASK_SCRATCH) of the scratch,
@@ -260,13 +293,23 @@ pub fn matmul_with(
 }
 
 /// Rejects every shape the kernels could not handle without indexing out of bounds.
-fn check(a: &dyn RowSource, w: &Matrix<'_>, bias: Option<&[f32]>, ylen: usize, ldy: usize) -> Result<()> {
+fn check(
+    a: &dyn RowSource,
+    w: &Matrix<'_>,
+    bias: Option<&[f32]>,
+    ylen: usize,
+    ldy: usize,
+) -> Result<()> {
     let (m, k, n) = (a.rows(), a.cols(), w.rows);
     if w.cols != k {
-        return Err(Error::BadInput { what: "matmul: inner dimensions differ" });
+        return Err(Error::BadInput {
+            what: "matmul: inner dimensions differ",
+        });
     }
     a.validate()?;
-    let too_large = Error::TooLarge { what: "matmul operand size" };
+    let too_large = Error::TooLarge {
+        what: "matmul operand size",
+    };
     let wlen = n.checked_mul(k).ok_or(too_large.clone())?;
     let short = match w.data {
         WeightData::F32(d) => d.len() < wlen,
@@ -274,17 +317,28 @@ fn check(a: &dyn RowSource, w: &Matrix<'_>, bias: Option<&[f32]>, ylen: usize, l
         WeightData::I8 { q, scale } => q.len() < wlen || scale.len() < n,
     };
     if short {
-        return Err(Error::BadInput { what: "matmul: weight data shorter than rows x cols" });
+        return Err(Error::BadInput {
+            what: "matmul: weight data shorter than rows x cols",
+        });
     }
     if bias.is_some_and(|b| b.len() < n) {
-        return Err(Error::BadInput { what: "matmul: bias shorter than output width" });
+        return Err(Error::BadInput {
+            what: "matmul: bias shorter than output width",
+        });
     }
     if m == 0 || n == 0 {
         return Ok(());
     }
-    let ylen_need = (m - 1).checked_mul(ldy).and_then(|v| v.checked_add(n)).ok_or(too_large)?;
+    let ylen_need = (m - 1)
+        .checked_mul(ldy)
+        .and_then(|v| v.checked_add(n))
+        .ok_or(too_large)?;
     if ldy < n || ylen < ylen_need {
-        return Err(Error::BufferTooSmall { what: "matmul output", needed: ylen_need as u64, got: ylen as u64 });
+        return Err(Error::BufferTooSmall {
+            what: "matmul output",
+            needed: ylen_need as u64,
+            got: ylen as u64,
+        });
     }
     Ok(())
 }
@@ -387,7 +441,15 @@ pub(crate) trait Kernels {
     /// # Safety
     /// `1 <= m <= MR`; `a` readable for `m` rows of `kc`, `w` for `kc * NR`, `c` writable for
     /// `m` rows of `NR` with stride `ldc`; the CPU has the path's features.
-    unsafe fn tile(m: usize, kc: usize, a: *const f32, w: *const f32, c: *mut f32, ldc: usize, st: Store);
+    unsafe fn tile(
+        m: usize,
+        kc: usize,
+        a: *const f32,
+        w: *const f32,
+        c: *mut f32,
+        ldc: usize,
+        st: Store,
+    );
     /// Packs outputs `n0 .. n0 + nr` (`nr <= NR`), inputs `k0 .. k0 + kc` of `w` into
     /// `dst[k * NR + j]` as f32, zero for `j >= nr`.
     ///
@@ -412,7 +474,12 @@ fn split_scratch(s: &mut [f32]) -> (&mut [f32], &mut [f32]) {
 /// # Safety
 /// The CPU supports `K`'s features; `rows x cols` is inside the checked output and no other
 /// task writes it.
-unsafe fn drive<K: Kernels>(job: &Job<'_, '_>, rows: Range<usize>, cols: Range<usize>, s: &mut [f32]) {
+unsafe fn drive<K: Kernels>(
+    job: &Job<'_, '_>,
+    rows: Range<usize>,
+    cols: Range<usize>,
+    s: &mut [f32],
+) {
     let (ap, wp) = split_scratch(s);
     let k = job.a.cols();
     let (mr, nr) = (K::MR, K::NR);
@@ -420,7 +487,11 @@ unsafe fn drive<K: Kernels>(job: &Job<'_, '_>, rows: Range<usize>, cols: Range<u
     let nc = NC / nr * nr;
     // Equal row blocks (rounded to MR) so that a 1100-row tile is not cut 1056 + 44.
     let mblocks = rows.len().div_ceil(mc_max);
-    let mc = rows.len().div_ceil(mblocks).next_multiple_of(mr).min(mc_max);
+    let mc = rows
+        .len()
+        .div_ceil(mblocks)
+        .next_multiple_of(mr)
+        .min(mc_max);
     let mut m0 = rows.start;
     while m0 < rows.end {
         let mb = mc.min(rows.end - m0);
@@ -435,7 +506,16 @@ unsafe fn drive<K: Kernels>(job: &Job<'_, '_>, rows: Range<usize>, cols: Range<u
                 for p in 0..panels {
                     let pn = nr.min(nb - p * nr);
                     // SAFETY: n0 + p*nr + pn <= n and k0 + kc <= k, checked in `matmul`.
-                    unsafe { K::pack_w(job.w, n0 + p * nr, pn, k0, kc, &mut wp[p * kc * nr..(p + 1) * kc * nr]) };
+                    unsafe {
+                        K::pack_w(
+                            job.w,
+                            n0 + p * nr,
+                            pn,
+                            k0,
+                            kc,
+                            &mut wp[p * kc * nr..(p + 1) * kc * nr],
+                        )
+                    };
                 }
                 let mut i0 = 0;
                 while i0 < mb {
@@ -496,7 +576,16 @@ const TILE_MAX: usize = 12 * 32;
 /// # Safety
 /// As [`Kernels::tile`], with `c` valid for `m` rows of `pn`.
 #[allow(clippy::too_many_arguments)]
-unsafe fn tail_tile<K: Kernels>(m: usize, pn: usize, kc: usize, a: *const f32, w: *const f32, c: *mut f32, ldc: usize, st: Store) {
+unsafe fn tail_tile<K: Kernels>(
+    m: usize,
+    pn: usize,
+    kc: usize,
+    a: *const f32,
+    w: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    st: Store,
+) {
     let nr = K::NR;
     let mut tile = [0.0f32; TILE_MAX];
     let mut bias = [0.0f32; 64];
@@ -527,7 +616,14 @@ unsafe fn tail_tile<K: Kernels>(m: usize, pn: usize, kc: usize, a: *const f32, w
 
 /// Portable weight packing (the scalar and NEON paths; x86 has converting versions).
 #[inline(always)]
-pub(crate) fn pack_w_generic<const NR: usize>(w: &Matrix<'_>, n0: usize, nr: usize, k0: usize, kc: usize, dst: &mut [f32]) {
+pub(crate) fn pack_w_generic<const NR: usize>(
+    w: &Matrix<'_>,
+    n0: usize,
+    nr: usize,
+    k0: usize,
+    kc: usize,
+    dst: &mut [f32],
+) {
     let dst = &mut dst[..kc * NR];
     if nr < NR {
         dst.fill(0.0);

@@ -13,7 +13,15 @@ const NR: usize = 12;
 impl Kernels for Neon {
     const MR: usize = 8;
     const NR: usize = NR;
-    unsafe fn tile(m: usize, kc: usize, a: *const f32, w: *const f32, c: *mut f32, ldc: usize, st: Store) {
+    unsafe fn tile(
+        m: usize,
+        kc: usize,
+        a: *const f32,
+        w: *const f32,
+        c: *mut f32,
+        ldc: usize,
+        st: Store,
+    ) {
         macro_rules! go {
             ($($m:literal)*) => {
                 match m {
@@ -33,7 +41,14 @@ impl Kernels for Neon {
 /// # Safety
 /// [`Kernels::tile`] with `m = M`.
 #[target_feature(enable = "neon")]
-unsafe fn kneon<const M: usize>(kc: usize, a: *const f32, w: *const f32, c: *mut f32, ldc: usize, st: Store) {
+unsafe fn kneon<const M: usize>(
+    kc: usize,
+    a: *const f32,
+    w: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    st: Store,
+) {
     let mut acc = [[vdupq_n_f32(0.0); 3]; M];
     let (mut a, mut w) = (a, w);
     for _ in 0..kc {

@@ -12,7 +12,15 @@ pub(super) struct Scalar;
 impl Kernels for Scalar {
     const MR: usize = MR;
     const NR: usize = NR;
-    unsafe fn tile(m: usize, kc: usize, a: *const f32, w: *const f32, c: *mut f32, ldc: usize, st: Store) {
+    unsafe fn tile(
+        m: usize,
+        kc: usize,
+        a: *const f32,
+        w: *const f32,
+        c: *mut f32,
+        ldc: usize,
+        st: Store,
+    ) {
         // SAFETY: forwarded contract of `Kernels::tile`.
         unsafe {
             match m {
@@ -30,9 +38,21 @@ impl Kernels for Scalar {
 
 /// # Safety
 /// See [`Kernels::tile`] with `m = M`.
-unsafe fn kernel<const M: usize>(kc: usize, a: *const f32, w: *const f32, c: *mut f32, ldc: usize, st: Store) {
+unsafe fn kernel<const M: usize>(
+    kc: usize,
+    a: *const f32,
+    w: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    st: Store,
+) {
     // SAFETY: the caller guarantees `a` holds M rows of kc (stride ASTRIDE) and `w` kc x NR.
-    let (a, w) = unsafe { (core::slice::from_raw_parts(a, (M - 1) * ASTRIDE + kc), core::slice::from_raw_parts(w, kc * NR)) };
+    let (a, w) = unsafe {
+        (
+            core::slice::from_raw_parts(a, (M - 1) * ASTRIDE + kc),
+            core::slice::from_raw_parts(w, kc * NR),
+        )
+    };
     let mut acc = [[0.0f32; NR]; M];
     for (k, wk) in w.chunks_exact(NR).enumerate() {
         for i in 0..M {
@@ -51,7 +71,10 @@ unsafe fn kernel<const M: usize>(kc: usize, a: *const f32, w: *const f32, c: *mu
             Store::Bias(b) => {
                 // SAFETY: a Bias store points at NR bias values.
                 let b = unsafe { core::slice::from_raw_parts(b, NR) };
-                out.iter_mut().zip(row).zip(b).for_each(|((o, v), b)| *o = v + b);
+                out.iter_mut()
+                    .zip(row)
+                    .zip(b)
+                    .for_each(|((o, v), b)| *o = v + b);
             }
         }
     }

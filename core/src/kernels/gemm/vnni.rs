@@ -67,26 +67,47 @@ pub fn matmul_i8_vnni(
     scratch: &mut [f32],
 ) -> Result<()> {
     if !vnni_available() {
-        return Err(Error::Config { what: "matmul_i8_vnni: CPU lacks AVX-512 VNNI" });
+        return Err(Error::Config {
+            what: "matmul_i8_vnni: CPU lacks AVX-512 VNNI",
+        });
     }
     let (q, sw) = match w.data {
         WeightData::I8 { q, scale } if !w.k_major => (q, scale),
-        _ => return Err(Error::BadInput { what: "matmul_i8_vnni: weights must be row-major int8" }),
+        _ => {
+            return Err(Error::BadInput {
+                what: "matmul_i8_vnni: weights must be row-major int8",
+            })
+        }
     };
     let n = w.rows;
-    if w.cols != k || a.len() < m * k || q.len() < n * k || sw.len() < n || bias.is_some_and(|b| b.len() < n) {
-        return Err(Error::BadInput { what: "matmul_i8_vnni: operand shapes differ" });
+    if w.cols != k
+        || a.len() < m * k
+        || q.len() < n * k
+        || sw.len() < n
+        || bias.is_some_and(|b| b.len() < n)
+    {
+        return Err(Error::BadInput {
+            what: "matmul_i8_vnni: operand shapes differ",
+        });
     }
     if m == 0 || n == 0 {
         return Ok(());
     }
     if ldy < n || y.len() < (m - 1) * ldy + n {
-        return Err(Error::BufferTooSmall { what: "matmul_i8_vnni output", needed: ((m - 1) * ldy + n) as u64, got: y.len() as u64 });
+        return Err(Error::BufferTooSmall {
+            what: "matmul_i8_vnni output",
+            needed: ((m - 1) * ldy + n) as u64,
+            got: y.len() as u64,
+        });
     }
     let tasks = par.threads().clamp(1, n.div_ceil(NR));
     let need = vnni_scratch_len(m, k, tasks);
     if scratch.len() < need || k == 0 {
-        return Err(Error::BufferTooSmall { what: "matmul_i8_vnni scratch", needed: need as u64, got: scratch.len() as u64 });
+        return Err(Error::BufferTooSmall {
+            what: "matmul_i8_vnni scratch",
+            needed: need as u64,
+            got: scratch.len() as u64,
+        });
     }
     let kp = kpad(k);
     let bytes: &mut [u8] = bytemuck::cast_slice_mut(&mut scratch[..need]);
@@ -102,10 +123,16 @@ pub fn matmul_i8_vnni(
         par.run(tasks, &|t| {
             let rows = split_range(m, tasks, t);
             // SAFETY: task t alone owns rows `rows` of both buffers.
-            let (aq, sa) = unsafe { (aq.slice(rows.start * kp..rows.end * kp), sa.slice(rows.clone())) };
+            let (aq, sa) = unsafe {
+                (
+                    aq.slice(rows.start * kp..rows.end * kp),
+                    sa.slice(rows.clone()),
+                )
+            };
             for (i, r) in rows.enumerate() {
                 // SAFETY: VNNI (hence AVX-512F) checked above.
-                sa[i] = unsafe { quantise_row(&a[r * k..(r + 1) * k], &mut aq[i * kp..(i + 1) * kp]) };
+                sa[i] =
+                    unsafe { quantise_row(&a[r * k..(r + 1) * k], &mut aq[i * kp..(i + 1) * kp]) };
             }
         });
     }
@@ -136,7 +163,11 @@ pub fn matmul_i8_vnni(
 #[target_feature(enable = "avx512f")]
 unsafe fn quantise_row(src: &[f32], dst: &mut [u8]) -> f32 {
     let amax = src.iter().fold(0.0f32, |m, x| m.max(x.abs()));
-    let (scale, inv) = if amax > 0.0 { (amax / 127.0, 127.0 / amax) } else { (0.0, 0.0) };
+    let (scale, inv) = if amax > 0.0 {
+        (amax / 127.0, 127.0 / amax)
+    } else {
+        (0.0, 0.0)
+    };
     let inv_v = _mm512_set1_ps(inv);
     let mut chunks = src.chunks_exact(16);
     let mut o = 0;
@@ -146,7 +177,10 @@ unsafe fn quantise_row(src: &[f32], dst: &mut [u8]) -> f32 {
             let x = _mm512_mul_ps(_mm512_loadu_ps(c.as_ptr()), inv_v);
             // Round to nearest even; |x| <= 127 by construction, +128 fits a byte.
             let qi = _mm512_add_epi32(_mm512_cvtps_epi32(x), _mm512_set1_epi32(128));
-            _mm_storeu_si128(dst[o..o + 16].as_mut_ptr() as *mut __m128i, _mm512_cvtepi32_epi8(qi));
+            _mm_storeu_si128(
+                dst[o..o + 16].as_mut_ptr() as *mut __m128i,
+                _mm512_cvtepi32_epi8(qi),
+            );
         }
         o += 16;
     }
@@ -256,7 +290,15 @@ struct Epilogue {
 /// VNNI available; `a` holds M rows of `4 * k4` bytes at stride `lda`, `w` `k4 * 128` bytes,
 /// the epilogue pointers 32 values (`sa` M), `c` M rows of `e.nr` writable outputs.
 #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
-unsafe fn kernel<const M: usize>(k4: usize, a: *const u8, lda: usize, w: *const i8, c: *mut f32, ldc: usize, e: &Epilogue) {
+unsafe fn kernel<const M: usize>(
+    k4: usize,
+    a: *const u8,
+    lda: usize,
+    w: *const i8,
+    c: *mut f32,
+    ldc: usize,
+    e: &Epilogue,
+) {
     let mut acc = [[_mm512_setzero_si512(); 2]; M];
     for t in 0..k4 {
         // SAFETY: in bounds per the contract.
@@ -280,7 +322,10 @@ unsafe fn kernel<const M: usize>(k4: usize, a: *const u8, lda: usize, w: *const 
             // SAFETY: per the contract; the masked store writes only `lanes` outputs.
             unsafe {
                 let ws = _mm512_loadu_si512(e.wsum.add(16 * v) as *const _);
-                let sc = _mm512_mul_ps(_mm512_loadu_ps(e.wsc.add(16 * v)), _mm512_set1_ps(*e.sa.add(i)));
+                let sc = _mm512_mul_ps(
+                    _mm512_loadu_ps(e.wsc.add(16 * v)),
+                    _mm512_set1_ps(*e.sa.add(i)),
+                );
                 let mut r = _mm512_mul_ps(_mm512_cvtepi32_ps(_mm512_sub_epi32(*x, ws)), sc);
                 if !e.bias.is_null() {
                     r = _mm512_add_ps(r, _mm512_maskz_loadu_ps(mask, e.bias.add(16 * v)));

@@ -59,7 +59,9 @@ fn detect() -> u8 {
     let avx2 = ymm_saved && bit(l1.ecx, 28) && bit(l1.ecx, 12) && bit(l1.ecx, 29) && bit(l7.ebx, 5);
     let avx512 = avx2 && zmm_saved && bit(l7.ebx, 16);
     let vnni = avx512 && bit(l7.ebx, 30) && bit(l7.ecx, 11);
-    (if avx2 { AVX2 } else { 0 }) | (if avx512 { AVX512 } else { 0 }) | (if vnni { VNNI } else { 0 })
+    (if avx2 { AVX2 } else { 0 })
+        | (if avx512 { AVX512 } else { 0 })
+        | (if vnni { VNNI } else { 0 })
 }
 
 /// # Safety
@@ -85,7 +87,15 @@ pub(super) const NR512: usize = 16 * NV512;
 impl Kernels for Avx512 {
     const MR: usize = MR512;
     const NR: usize = NR512;
-    unsafe fn tile(m: usize, kc: usize, a: *const f32, w: *const f32, c: *mut f32, ldc: usize, st: Store) {
+    unsafe fn tile(
+        m: usize,
+        kc: usize,
+        a: *const f32,
+        w: *const f32,
+        c: *mut f32,
+        ldc: usize,
+        st: Store,
+    ) {
         macro_rules! go {
             ($($m:literal)*) => {
                 match m {
@@ -110,7 +120,14 @@ impl Kernels for Avx512 {
 /// # Safety
 /// [`Kernels::tile`] with `m = M`, AVX-512F available.
 #[target_feature(enable = "avx512f")]
-unsafe fn k512<const M: usize>(kc: usize, a: *const f32, w: *const f32, c: *mut f32, ldc: usize, st: Store) {
+unsafe fn k512<const M: usize>(
+    kc: usize,
+    a: *const f32,
+    w: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    st: Store,
+) {
     let mut acc = [[_mm512_setzero_ps(); NV512]; M];
     let (mut a, mut w) = (a, w);
     for k in 0..kc {
@@ -176,10 +193,17 @@ unsafe fn pack512(w: &Matrix<'_>, n0: usize, nr: usize, k0: usize, kc: usize, ds
                 unsafe {
                     let x = match w.data {
                         WeightData::F32(x) => _mm512_loadu_ps(x[s + v..s + v + 16].as_ptr()),
-                        WeightData::F16(x) => _mm512_cvtph_ps(_mm256_loadu_si256(x[s + v..s + v + 16].as_ptr() as *const __m256i)),
+                        WeightData::F16(x) => _mm512_cvtph_ps(_mm256_loadu_si256(
+                            x[s + v..s + v + 16].as_ptr() as *const __m256i,
+                        )),
                         WeightData::I8 { q, scale } => {
-                            let x = _mm512_cvtepi8_epi32(_mm_loadu_si128(q[s + v..s + v + 16].as_ptr() as *const __m128i));
-                            _mm512_mul_ps(_mm512_cvtepi32_ps(x), _mm512_loadu_ps(scale[n0 + v..n0 + v + 16].as_ptr()))
+                            let x = _mm512_cvtepi8_epi32(_mm_loadu_si128(
+                                q[s + v..s + v + 16].as_ptr() as *const __m128i,
+                            ));
+                            _mm512_mul_ps(
+                                _mm512_cvtepi32_ps(x),
+                                _mm512_loadu_ps(scale[n0 + v..n0 + v + 16].as_ptr()),
+                            )
                         }
                     };
                     _mm512_storeu_ps(d[v..v + 16].as_mut_ptr(), x);
@@ -260,7 +284,8 @@ unsafe fn load_row16(w: &Matrix<'_>, n: usize, k: usize, len: usize) -> __m512 {
                     raw[..len].copy_from_slice(&q[s..s + len]);
                     raw.as_ptr()
                 };
-                let x = _mm512_cvtepi32_ps(_mm512_cvtepi8_epi32(_mm_loadu_si128(p as *const __m128i)));
+                let x =
+                    _mm512_cvtepi32_ps(_mm512_cvtepi8_epi32(_mm_loadu_si128(p as *const __m128i)));
                 _mm512_mul_ps(x, _mm512_set1_ps(scale[n]))
             }
         }
@@ -306,7 +331,15 @@ pub(super) struct Avx2;
 impl Kernels for Avx2 {
     const MR: usize = 6;
     const NR: usize = 16;
-    unsafe fn tile(m: usize, kc: usize, a: *const f32, w: *const f32, c: *mut f32, ldc: usize, st: Store) {
+    unsafe fn tile(
+        m: usize,
+        kc: usize,
+        a: *const f32,
+        w: *const f32,
+        c: *mut f32,
+        ldc: usize,
+        st: Store,
+    ) {
         macro_rules! go {
             ($($m:literal)*) => {
                 match m {
@@ -331,7 +364,14 @@ impl Kernels for Avx2 {
 /// # Safety
 /// [`Kernels::tile`] with `m = M`, AVX2 and FMA available.
 #[target_feature(enable = "avx2,fma")]
-unsafe fn k256<const M: usize>(kc: usize, a: *const f32, w: *const f32, c: *mut f32, ldc: usize, st: Store) {
+unsafe fn k256<const M: usize>(
+    kc: usize,
+    a: *const f32,
+    w: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    st: Store,
+) {
     let mut lo = [_mm256_setzero_ps(); M];
     let mut hi = [_mm256_setzero_ps(); M];
     let (mut a, mut w) = (a, w);
@@ -355,8 +395,14 @@ unsafe fn k256<const M: usize>(kc: usize, a: *const f32, w: *const f32, c: *mut 
             let p = c.add(i * ldc);
             let (l, h) = match st {
                 Store::Set => (lo[i], hi[i]),
-                Store::Add => (_mm256_add_ps(lo[i], _mm256_loadu_ps(p)), _mm256_add_ps(hi[i], _mm256_loadu_ps(p.add(8)))),
-                Store::Bias(b) => (_mm256_add_ps(lo[i], _mm256_loadu_ps(b)), _mm256_add_ps(hi[i], _mm256_loadu_ps(b.add(8)))),
+                Store::Add => (
+                    _mm256_add_ps(lo[i], _mm256_loadu_ps(p)),
+                    _mm256_add_ps(hi[i], _mm256_loadu_ps(p.add(8))),
+                ),
+                Store::Bias(b) => (
+                    _mm256_add_ps(lo[i], _mm256_loadu_ps(b)),
+                    _mm256_add_ps(hi[i], _mm256_loadu_ps(b.add(8))),
+                ),
             };
             _mm256_storeu_ps(p, l);
             _mm256_storeu_ps(p.add(8), h);
@@ -417,7 +463,10 @@ unsafe fn pack256(w: &Matrix<'_>, n0: usize, nr: usize, k0: usize, kc: usize, ds
                     for (j, r) in raw[..nr].iter_mut().enumerate() {
                         *r = v[base + j * rs];
                     }
-                    (_mm256_loadu_ps(raw.as_ptr()), _mm256_loadu_ps(raw.as_ptr().add(8)))
+                    (
+                        _mm256_loadu_ps(raw.as_ptr()),
+                        _mm256_loadu_ps(raw.as_ptr().add(8)),
+                    )
                 }
                 WeightData::F16(v) => {
                     let mut raw = [0u16; NR];
@@ -425,7 +474,10 @@ unsafe fn pack256(w: &Matrix<'_>, n0: usize, nr: usize, k0: usize, kc: usize, ds
                         *r = v[base + j * rs].to_bits();
                     }
                     let p = raw.as_ptr() as *const __m128i;
-                    (_mm256_cvtph_ps(_mm_loadu_si128(p)), _mm256_cvtph_ps(_mm_loadu_si128(p.add(1))))
+                    (
+                        _mm256_cvtph_ps(_mm_loadu_si128(p)),
+                        _mm256_cvtph_ps(_mm_loadu_si128(p.add(1))),
+                    )
                 }
                 WeightData::I8 { q, .. } => {
                     let mut raw = [0i8; NR];
@@ -435,7 +487,10 @@ unsafe fn pack256(w: &Matrix<'_>, n0: usize, nr: usize, k0: usize, kc: usize, ds
                     let x = _mm_loadu_si128(raw.as_ptr() as *const __m128i);
                     let lo = _mm256_cvtepi32_ps(_mm256_cvtepi8_epi32(x));
                     let hi = _mm256_cvtepi32_ps(_mm256_cvtepi8_epi32(_mm_srli_si128::<8>(x)));
-                    (_mm256_mul_ps(lo, _mm256_loadu_ps(sc.as_ptr())), _mm256_mul_ps(hi, _mm256_loadu_ps(sc.as_ptr().add(8))))
+                    (
+                        _mm256_mul_ps(lo, _mm256_loadu_ps(sc.as_ptr())),
+                        _mm256_mul_ps(hi, _mm256_loadu_ps(sc.as_ptr().add(8))),
+                    )
                 }
             };
             _mm256_storeu_ps(d.as_mut_ptr(), v0);
@@ -484,7 +539,8 @@ unsafe fn load_row8(w: &Matrix<'_>, n: usize, k: usize, len: usize) -> __m256 {
                     raw[..len].copy_from_slice(&q[s..s + len]);
                     raw.as_ptr()
                 };
-                let x = _mm256_cvtepi32_ps(_mm256_cvtepi8_epi32(_mm_loadl_epi64(p as *const __m128i)));
+                let x =
+                    _mm256_cvtepi32_ps(_mm256_cvtepi8_epi32(_mm_loadl_epi64(p as *const __m128i)));
                 _mm256_mul_ps(x, _mm256_set1_ps(scale[n]))
             }
         }
