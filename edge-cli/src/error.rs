@@ -11,6 +11,8 @@ pub enum Error {
     BadFrame { file: String, msg: String },
     /// Anything else: the run stops.
     Fatal(String),
+    /// Stopped by SIGINT / SIGTERM after finishing the frame in hand.
+    Interrupted(String),
 }
 
 pub type Result<T> = std::result::Result<T, Error>;
@@ -31,6 +33,7 @@ impl Error {
         match self {
             Error::BadFrame { file, msg } => Error::BadFrame { file, msg: format!("{ctx}: {msg}") },
             Error::Fatal(m) => Error::Fatal(format!("{ctx}: {m}")),
+            Error::Interrupted(m) => Error::Interrupted(format!("{ctx}: {m}")),
         }
     }
 }
@@ -39,7 +42,7 @@ impl fmt::Display for Error {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
             Error::BadFrame { file, msg } => write!(f, "frame {file}: {msg}"),
-            Error::Fatal(m) => f.write_str(m),
+            Error::Fatal(m) | Error::Interrupted(m) => f.write_str(m),
         }
     }
 }

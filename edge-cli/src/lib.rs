@@ -14,6 +14,7 @@ pub mod output;
 pub mod preprocess;
 pub mod progress;
 pub mod run;
+pub mod signal;
 
 use cli::{Cli, Command, DtypeArg};
 use error::{Error, Result};

@@ -302,8 +302,15 @@ pub fn stream(
         crate::atomic::write_bytes(&out.join("summary.json"), &json)
     };
 
+    crate::signal::install();
     let result: Result<()> = (|| {
         while frames < limit {
+            if crate::signal::stop_requested() {
+                return Err(Error::Interrupted(format!(
+                    "interrupted after {frames} frame(s); every file in {} is complete up to there",
+                    out.display()
+                )));
+            }
             let Some((name, r)) = source.next_frame(&mut rgb) else { break };
             match r {
                 Ok(()) => {}
@@ -384,7 +391,8 @@ pub fn stream(
         }
         Err(e) => {
             // Leave a consistent record of what was done before the failure.
-            let s = make_summary("failed", Some(e.to_string()), frames, skipped, &lat, &st, &cloud);
+            let status = if matches!(e, Error::Interrupted(_)) { "interrupted" } else { "failed" };
+            let s = make_summary(status, Some(e.to_string()), frames, skipped, &lat, &st, &cloud);
             let _ = write_snapshot(&s, &cloud);
             Err(e)
         }

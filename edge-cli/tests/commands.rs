@@ -127,3 +127,39 @@ fn help_lists_every_command() {
     }
     assert!(ivggt(&["eval", "--help"]).status.success());
 }
+
+/// SIGINT stops after the frame in hand: exit 130, and cloud.ply, summary.json and the frames
+/// done are all complete.
+#[cfg(unix)]
+#[test]
+fn interrupt_finishes_cleanly() {
+    let out = scratch("interrupt").join("out");
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_ivggt"))
+        .args(["demo", "--frames", "100000", "--output"])
+        .arg(&out)
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    // Wait (by polling the output, not the clock) until two frames are done.
+    let cams = out.join("cameras.jsonl");
+    loop {
+        let n = std::fs::read_to_string(&cams).map(|s| s.lines().count()).unwrap_or(0);
+        if n >= 2 {
+            break;
+        }
+        assert!(child.try_wait().unwrap().is_none(), "demo ended early");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    // SAFETY: plain kill(2) on our own child.
+    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    let status = child.wait().unwrap();
+    assert_eq!(status.code(), Some(130));
+    let s = summary(&out);
+    assert_eq!(s["status"], "interrupted");
+    let n = cameras::read(&cams).unwrap().len();
+    assert_eq!(s["frames"], n as u64);
+    for i in 0..n {
+        npy::read_f32(&out.join(format!("points/{i:06}.npy"))).unwrap();
+    }
+    ply::read(&out.join("cloud.ply")).unwrap();
+}
