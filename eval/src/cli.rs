@@ -11,7 +11,7 @@ use crate::depth::{evaluate_depth_files, list_files, read_gt_depth, DepthAlign, 
 use crate::error::{read_bytes, EvalError};
 use crate::filter::{random_subsample, remove_statistical_outliers, validate, voxel_downsample};
 use crate::knn::Knn;
-use crate::metrics::{cloud_metrics_with, CloudMetrics};
+use crate::metrics::{cloud_metrics_with, median, CloudMetrics};
 use crate::normals::estimate_normals;
 use crate::normals::DEFAULT_K;
 use crate::npy::read_npy;
@@ -34,6 +34,12 @@ pub enum AlignMode {
     GtPose,
     /// Umeyama Sim(3) on camera centres (predicted `cameras.jsonl` vs `--gt-poses`), then rigid ICP.
     Cameras,
+    /// Upstream's default 7-Scenes / NRGBD path (`Regr3D_t_ScaleShiftInv`, no `--use_proj`):
+    /// both clouds in their first camera's frame (first predicted camera, first `--gt-poses`
+    /// pose), each shifted by its median depth (z), the prediction scaled by the ratio of median
+    /// distances to the per-axis median centre, then rigid ICP. Upstream takes the medians over
+    /// the same masked pixels of both; here over each cloud's points.
+    FirstCamera,
     /// Cloud only: centroid and RMS-scale initialisation (identity rotation; see
     /// `--init-transform`), then ICP that also refines scale.
     Cloud,
@@ -103,8 +109,8 @@ pub struct EvalArgs {
     /// ICP correspondence distance in ground-truth units (7-Scenes: 0.1, Long3D: 0.05).
     #[arg(long, value_name = "D", default_value_t = 0.1)]
     pub icp_threshold: f64,
-    /// ICP error metric [default: point-to-point for `--align gt-pose` (upstream 7-Scenes),
-    /// point-to-plane otherwise (upstream Long3D)].
+    /// ICP error metric [default: point-to-point for `--align gt-pose` and `first-camera`
+    /// (upstream 7-Scenes), point-to-plane otherwise (upstream Long3D)].
     #[arg(long, value_enum)]
     pub icp_method: Option<IcpMethod>,
     /// Neighbours for PCA normal estimation.
@@ -338,7 +344,7 @@ pub fn evaluate(args: &EvalArgs) -> Result<EvalReport, EvalError> {
             report.notes.push(format!("--align auto chose {}", align_name(mode)));
         }
         let tree = Knn::new(&gt);
-        let method = args.icp_method.unwrap_or(if mode == AlignMode::GtPose {
+        let method = args.icp_method.unwrap_or(if matches!(mode, AlignMode::GtPose | AlignMode::FirstCamera) {
             IcpMethod::PointToPoint
         } else {
             IcpMethod::PointToPlane
@@ -362,6 +368,14 @@ pub fn evaluate(args: &EvalArgs) -> Result<EvalReport, EvalError> {
                 })?;
                 // The camera fit is for the untransformed prediction.
                 pm.alignment.compose(&pre.inverse())
+            }
+            AlignMode::FirstCamera => {
+                let (Some(cams), Some(gp)) = (&cameras, &gt_poses) else {
+                    return Err(EvalError::input(
+                        "--align first-camera needs --gt-poses and predicted cameras (an `ivggt run` folder)",
+                    ));
+                };
+                first_camera_init(&pre.inverse().apply_all(&pred), &gt, &cams[0].pose, &gp[0])?.compose(&pre.inverse())
             }
             AlignMode::Cloud => {
                 icp_params.with_scale = true;
@@ -409,9 +423,43 @@ fn align_name(m: AlignMode) -> &'static str {
         AlignMode::Auto => "auto",
         AlignMode::GtPose => "gt-pose",
         AlignMode::Cameras => "cameras",
+        AlignMode::FirstCamera => "first-camera",
         AlignMode::Cloud => "cloud",
         AlignMode::None => "none",
     }
+}
+
+fn pose_sim(p: &Pose) -> Sim3 {
+    Sim3 { scale: 1.0, rotation: p.r, translation: p.t }
+}
+
+fn shift_z(z: f64) -> Sim3 {
+    Sim3 { translation: [0.0, 0.0, z], ..Sim3::identity() }
+}
+
+/// Median depth and median distance to the per-axis median centre, after the depth shift.
+fn median_shift_scale(pts: &[[f64; 3]]) -> (f64, f64) {
+    let col = |k: usize| pts.iter().map(|p| p[k]).collect::<Vec<f64>>();
+    let z0 = median(&col(2));
+    let c = [median(&col(0)), median(&col(1)), median(&col(2)) - z0];
+    let d: Vec<f64> = pts.iter().map(|p| ((p[0] - c[0]).powi(2) + (p[1] - c[1]).powi(2) + (p[2] - z0 - c[2]).powi(2)).sqrt()).collect();
+    (z0, median(&d))
+}
+
+/// The `first-camera` initial transform (prediction world → ground-truth world); see
+/// [`AlignMode::FirstCamera`]. `pred_cam0` and `gt_cam0` are world-from-camera.
+pub fn first_camera_init(pred: &[[f64; 3]], gt: &[[f64; 3]], pred_cam0: &Pose, gt_cam0: &Pose) -> Result<Sim3, EvalError> {
+    let to_pc = pose_sim(pred_cam0).inverse();
+    let to_gc = pose_sim(gt_cam0).inverse();
+    let (zp, sp) = median_shift_scale(&to_pc.apply_all(pred));
+    let (zg, sg) = median_shift_scale(&to_gc.apply_all(gt));
+    if !(sp > 0.0) || !(sg > 0.0) {
+        return Err(EvalError::input("--align first-camera: a cloud has no spread around its median"));
+    }
+    // Upstream clips the predicted scale to [1e-3, 1e3].
+    let s = sg / sp.clamp(1e-3, 1e3);
+    let scale = Sim3 { scale: s, ..Sim3::identity() };
+    Ok(pose_sim(gt_cam0).compose(&shift_z(zg)).compose(&scale).compose(&shift_z(-zp)).compose(&to_pc))
 }
 
 fn preprocess(mut c: Vec<[f64; 3]>, args: &EvalArgs, seed: u64) -> Vec<[f64; 3]> {

@@ -70,7 +70,7 @@ fn every_flag_parses() {
     assert_eq!((a.icp_iters, a.icp_threshold, a.icp_method), (200, 0.05, Some(IcpMethod::PointToPlane)));
     assert_eq!((a.normal_k, a.drop_nonfinite, a.seed, a.quiet), (20, true, 7, true));
     assert_eq!(a.save_aligned, Some(PathBuf::from("aligned.ply")));
-    for (flag, v) in [("--align", "cameras"), ("--align", "cloud"), ("--align", "none"), ("--depth-align", "lstsq"), ("--depth-align", "none"), ("--depth-align", "scale"), ("--icp-method", "point-to-point")] {
+    for (flag, v) in [("--align", "cameras"), ("--align", "first-camera"), ("--align", "cloud"), ("--align", "none"), ("--depth-align", "lstsq"), ("--depth-align", "none"), ("--depth-align", "scale"), ("--icp-method", "point-to-point")] {
         parse(&["--pred", "p", "--json", "j", flag, v]).unwrap_or_else(|e| panic!("{flag} {v}: {e}"));
     }
 }

@@ -291,6 +291,22 @@ fn ground_truth_at_twice_the_resolution() {
 }
 
 #[test]
+fn first_camera_alignment_recovers_the_similarity() {
+    // The prediction is the ground truth scaled by 1/2 in another frame, so in the first
+    // cameras' frames the clouds differ by exactly that scale, which the median statistics
+    // recover; rigid ICP then has nothing left but f32 and millimetre rounding to fix.
+    let dir = tmpdir("e2e-first");
+    let sc = build(&dir, 1);
+    let mut a = args(&sc, &dir.join("m.json"), 1);
+    a.align = AlignMode::FirstCamera;
+    let rep = run(&a).unwrap();
+    let c = rep.cloud.as_ref().unwrap();
+    assert_eq!(c.align_mode, AlignMode::FirstCamera);
+    assert_sim_close(&c.alignment, &truth(), 1e-4, 1e-3, 5e-4);
+    assert!(rep.acc_mean.unwrap() < 3e-3);
+}
+
+#[test]
 fn cloud_only_alignment_with_init_transform() {
     // Cloud file as PRED, no poses: the prediction is pre-rotated by a file transform that is
     // 3° off the true rotation (like Long3D's fixed camera-to-LiDAR extrinsic), then centroid /
