@@ -57,6 +57,15 @@ pub struct EvalArgs {
     /// Ground-truth point cloud (PLY ascii/binary, PCD ascii/binary/binary_compressed).
     #[arg(long, value_name = "G")]
     pub gt_cloud: Option<PathBuf>,
+    /// Build both clouds from per-pixel maps instead of files, as upstream's 7-Scenes / NRGBD
+    /// eval does: the prediction from `PRED/points/`, the ground truth by unprojecting
+    /// `--gt-depth` with `--gt-poses` and `--gt-intrinsics`, at the pixels where both are valid.
+    #[arg(long, conflicts_with = "gt_cloud")]
+    pub clouds_from_maps: bool,
+    /// With `--clouds-from-maps` and `--align gt-pose`: use only the central N×N pixels of each
+    /// predicted map (upstream: 224).
+    #[arg(long, value_name = "N")]
+    pub center_crop: Option<usize>,
     /// Folder of ground-truth depth maps, one per frame, paired with the predictions in sorted
     /// order: 16-bit PNG (divided by --depth-scale; 0 = invalid) or .npy in metres.
     #[arg(long, value_name = "DIR")]
@@ -136,6 +145,8 @@ impl EvalArgs {
         EvalArgs {
             pred: pred.into(),
             gt_cloud: None,
+            clouds_from_maps: false,
+            center_crop: None,
             gt_depth: None,
             depth_scale: 1000.0,
             max_depth: None,
@@ -239,8 +250,11 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport, EvalError> {
 
 /// The evaluation without any output.
 pub fn evaluate(args: &EvalArgs) -> Result<EvalReport, EvalError> {
-    if args.gt_cloud.is_none() && args.gt_depth.is_none() && args.gt_poses.is_none() {
+    if args.gt_cloud.is_none() && !args.clouds_from_maps && args.gt_depth.is_none() && args.gt_poses.is_none() {
         return Err(EvalError::input("nothing to evaluate: give --gt-cloud, --gt-depth and/or --gt-poses"));
+    }
+    if args.clouds_from_maps && args.gt_cloud.is_some() {
+        return Err(EvalError::input("--clouds-from-maps builds both clouds; do not also give --gt-cloud"));
     }
     if !(args.depth_scale > 0.0) || !args.depth_scale.is_finite() {
         return Err(EvalError::input(format!("--depth-scale must be positive, got {}", args.depth_scale)));
@@ -283,16 +297,24 @@ pub fn evaluate(args: &EvalArgs) -> Result<EvalReport, EvalError> {
         report.depth = Some(dm);
     }
 
-    if let Some(gc) = &args.gt_cloud {
-        let pred_path = match &run {
-            Some(r) => r.cloud(),
-            None => args.pred.clone(),
+    if args.gt_cloud.is_some() || args.clouds_from_maps {
+        let (pred_raw, gt_raw, pred_name, gt_name) = if let Some(gc) = &args.gt_cloud {
+            let pred_path = match &run {
+                Some(r) => r.cloud(),
+                None => args.pred.clone(),
+            };
+            (read_cloud(&pred_path)?, read_cloud(gc)?, pred_path.display().to_string(), gc.display().to_string())
+        } else {
+            let r = need_run("--clouds-from-maps")?;
+            let (Some(gd), Some(gp), Some(k)) = (&args.gt_depth, &gt_poses, args.gt_intrinsics) else {
+                return Err(EvalError::input("--clouds-from-maps needs --gt-depth, --gt-poses and --gt-intrinsics"));
+            };
+            let (p, g) = pixel_correspondences(r, gd, gp, k, args.depth_scale, args.max_depth, usize::MAX, args.center_crop)?;
+            (p, g, r.points_dir().display().to_string(), gd.display().to_string())
         };
-        let pred_raw = read_cloud(&pred_path)?;
-        let gt_raw = read_cloud(gc)?;
         let (pred_read, gt_read) = (pred_raw.len(), gt_raw.len());
-        let mut pred = validate(&pred_path.display().to_string(), pred_raw, args.drop_nonfinite)?;
-        let mut gt = validate(&gc.display().to_string(), gt_raw, args.drop_nonfinite)?;
+        let mut pred = validate(&pred_name, pred_raw, args.drop_nonfinite)?;
+        let mut gt = validate(&gt_name, gt_raw, args.drop_nonfinite)?;
         let pre = match &args.init_transform {
             Some(p) => read_transform(p)?,
             None => Sim3::identity(),
@@ -320,7 +342,7 @@ pub fn evaluate(args: &EvalArgs) -> Result<EvalReport, EvalError> {
                 ));
             }
         }
-        for (name, c) in [(pred_path.display().to_string(), &pred), (gc.display().to_string(), &gt)] {
+        for (name, c) in [(&pred_name, &pred), (&gt_name, &gt)] {
             if c.len() < 3 {
                 return Err(EvalError::input(format!(
                     "{name}: {} point{} after preprocessing; at least 3 are needed to estimate normals and align",
@@ -357,7 +379,8 @@ pub fn evaluate(args: &EvalArgs) -> Result<EvalReport, EvalError> {
                 let (Some(gd), Some(gp), Some(k)) = (&args.gt_depth, &gt_poses, args.gt_intrinsics) else {
                     return Err(EvalError::input("--align gt-pose needs --gt-depth, --gt-poses and --gt-intrinsics"));
                 };
-                let (src, dst) = pixel_correspondences(r, gd, gp, k, args.depth_scale, args.max_depth, 200_000)?;
+                let (src, dst) =
+                    pixel_correspondences(r, gd, gp, k, args.depth_scale, args.max_depth, 200_000, args.center_crop)?;
                 let fit = umeyama(&src, &dst, true).map_err(|e| EvalError::input(format!("--align gt-pose: {e}")))?;
                 // The fit is for the untransformed point maps.
                 fit.compose(&pre.inverse())
@@ -483,7 +506,10 @@ pub type PointPairs = (Vec<[f64; 3]>, Vec<[f64; 3]>);
 /// position `x = (u + ½)·W_gt/W − ½` (same for rows; the resize convention of the depth
 /// metrics); the depth of the nearest ground-truth pixel is unprojected along the ray through
 /// `x` with `k` and moved to the world by the ground-truth pose. Pixels
-/// are taken on a regular stride so that at most about `max_pairs` pairs are used.
+/// are taken on a regular stride so that at most about `max_pairs` pairs are used, and, with
+/// `center_crop = Some(n)`, only from the central `n × n` pixels (`[W/2 − n/2, W/2 + n/2)`, as
+/// upstream crops 224x224).
+#[allow(clippy::too_many_arguments)]
 pub fn pixel_correspondences(
     run: &RunDir,
     gt_depth_dir: &Path,
@@ -492,6 +518,7 @@ pub fn pixel_correspondences(
     png_scale: f64,
     max_depth: Option<f64>,
     max_pairs: usize,
+    center_crop: Option<usize>,
 ) -> Result<PointPairs, EvalError> {
     let pts_files = run.points_files()?;
     let gt_files = list_files(gt_depth_dir, &["png", "npy"])?;
@@ -516,11 +543,16 @@ pub fn pixel_correspondences(
         };
         let g = read_gt_depth(gf, png_scale)?;
         if stride == 0 {
-            let total = h * w * pts_files.len();
+            let total = h.min(center_crop.unwrap_or(h)) * w.min(center_crop.unwrap_or(w)) * pts_files.len();
             stride = ((total as f64 / max_pairs.max(1) as f64).sqrt().ceil() as usize).max(1);
         }
-        for v in (0..h).step_by(stride) {
-            for u in (0..w).step_by(stride) {
+        let span = |n: usize| match center_crop {
+            Some(c) => ((n / 2).saturating_sub(c / 2), (n / 2 + c / 2).min(n)),
+            None => (0, n),
+        };
+        let ((u0, u1), (v0, v1)) = (span(w), span(h));
+        for v in (v0..v1).step_by(stride) {
+            for u in (u0..u1).step_by(stride) {
                 // Continuous ground-truth pixel coordinates of this pixel's centre; the depth is
                 // taken from the nearest ground-truth pixel but unprojected along the exact ray,
                 // so a resolution change does not tilt the correspondences by half a pixel.

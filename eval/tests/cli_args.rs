@@ -81,6 +81,9 @@ fn bad_flags_are_rejected_by_clap() {
     assert!(parse(&["--pred", "p"]).is_err(), "--json is required");
     let e = parse(&["--pred", "p", "--json", "j", "--gt-intrinsics", "585,585,320"]).unwrap_err().to_string();
     assert!(e.contains("expected fx,fy,cx,cy with positive focal lengths"), "{e}");
+    assert!(parse(&["--pred", "p", "--json", "j", "--gt-cloud", "g", "--clouds-from-maps"]).is_err());
+    let m = parse(&["--pred", "p", "--json", "j", "--clouds-from-maps", "--center-crop", "224"]).unwrap();
+    assert!(m.clouds_from_maps && m.center_crop == Some(224));
     let e = parse(&["--pred", "p", "--json", "j", "--align", "icp"]).unwrap_err().to_string();
     assert!(e.contains("gt-pose") && e.contains("cloud"), "{e}");
 }

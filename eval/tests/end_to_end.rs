@@ -307,6 +307,37 @@ fn first_camera_alignment_recovers_the_similarity() {
 }
 
 #[test]
+fn clouds_from_maps_with_center_crop() {
+    // Upstream's 7-Scenes construction: both clouds from the per-pixel maps. Without a crop the
+    // GT cloud is exactly the one the fixture wrote (same pixels, same unprojection); with a
+    // 16x16 centre crop each frame contributes 256 pairs.
+    let dir = tmpdir("e2e-maps");
+    let sc = build(&dir, 1);
+    let mut a = args(&sc, &dir.join("m.json"), 1);
+    a.gt_cloud = None;
+    a.clouds_from_maps = true;
+    let full = run(&a).unwrap();
+    let c = full.cloud.as_ref().unwrap();
+    assert_eq!((c.pred_points_read, c.gt_points_read), (W * H * FRAMES, W * H * FRAMES));
+    assert_sim_close(&c.alignment, &truth(), 1e-4, 1e-3, 5e-4);
+    let gt_file = read_cloud(&sc.gt_cloud).unwrap();
+    let (_, _, cm, _) = brute(&read_cloud(&sc.run.join("cloud.ply")).unwrap(), &gt_file, &c.alignment);
+    assert!((full.comp_mean.unwrap() - cm).abs() < 1e-6, "{} vs {cm}", full.comp_mean.unwrap());
+
+    a.center_crop = Some(16);
+    let crop = run(&a).unwrap();
+    let c = crop.cloud.as_ref().unwrap();
+    assert_eq!((c.pred_points_read, c.gt_points_read), (16 * 16 * FRAMES, 16 * 16 * FRAMES));
+    assert_sim_close(&c.alignment, &truth(), 1e-4, 2e-3, 1e-3);
+
+    a.gt_cloud = Some(sc.gt_cloud.clone());
+    assert_eq!(run(&a).unwrap_err().to_string(), "--clouds-from-maps builds both clouds; do not also give --gt-cloud");
+    let mut b = EvalArgs::new(&sc.run, dir.join("m.json"));
+    b.clouds_from_maps = true;
+    assert_eq!(run(&b).unwrap_err().to_string(), "--clouds-from-maps needs --gt-depth, --gt-poses and --gt-intrinsics");
+}
+
+#[test]
 fn cloud_only_alignment_with_init_transform() {
     // Cloud file as PRED, no poses: the prediction is pre-rotated by a file transform that is
     // 3° off the true rotation (like Long3D's fixed camera-to-LiDAR extrinsic), then centroid /
