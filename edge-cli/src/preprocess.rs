@@ -331,6 +331,15 @@ fn decode_other(path: &Path, bytes: &[u8]) -> Result<(Vec<u8>, usize, usize)> {
         .map_err(|e| Error::bad_frame(path, format!("cannot read: {e}")))?;
     let img = r.decode().map_err(|e| Error::bad_frame(path, format!("does not decode: {e}")))?;
     let (w, h) = (img.width() as usize, img.height() as usize);
+    // Pillow composites only true RGBA images (PNG colour type 6). A palette or RGB PNG with a
+    // tRNS chunk opens as "P"/"RGB" there and `convert("RGB")` drops the transparency; the png
+    // decoder here expands tRNS to an alpha channel, which is dropped the same way.
+    let png_rgba = bytes.len() > 25 && bytes.starts_with(b"\x89PNG") && bytes[25] == 6;
+    let img = match img {
+        D::ImageRgba8(b) if !png_rgba && bytes.starts_with(b"\x89PNG") => D::ImageRgb8(D::ImageRgba8(b).to_rgb8()),
+        D::ImageRgba16(b) if !png_rgba && bytes.starts_with(b"\x89PNG") => D::ImageRgb16(D::ImageRgba16(b).to_rgb16()),
+        other => other,
+    };
     let rgb = match img {
         D::ImageRgb8(b) => b.into_raw(),
         D::ImageRgba8(b) => b.pixels().flat_map(|p| [over_white(p[0], p[3]), over_white(p[1], p[3]), over_white(p[2], p[3])]).collect(),
@@ -436,6 +445,21 @@ mod tests {
         // Extreme downscale beyond the core's tap array.
         let wide = vec![200u8; 2000 * 2 * 3];
         assert!(resize_rgb8(&wide, 2000, 2, 50, 1).iter().all(|&v| v == 200));
+    }
+
+    #[test]
+    fn png_alpha_as_pillow() {
+        let dir = std::env::temp_dir().join(format!("ivggt-pre-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        // RGBA: composited on white.
+        let p = dir.join("rgba.png");
+        image::RgbaImage::from_raw(2, 1, vec![10, 20, 30, 0, 10, 20, 30, 255]).unwrap().save(&p).unwrap();
+        assert_eq!(decode_rgb8(&p).unwrap(), (vec![255, 255, 255, 10, 20, 30], 2, 1));
+        // Gray + alpha: Pillow's LA -> RGB drops the alpha.
+        let p = dir.join("la.png");
+        image::GrayAlphaImage::from_raw(1, 1, vec![77, 0]).unwrap().save(&p).unwrap();
+        assert_eq!(decode_rgb8(&p).unwrap(), (vec![77, 77, 77], 1, 1));
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
