@@ -463,7 +463,9 @@ fn notes_report_dropped_and_subsampled_points() {
     a.drop_nonfinite = true;
     a.max_points = 1000;
     a.align = AlignMode::None;
+    a.save_aligned = Some(dir.join("aligned.ply"));
     let rep = run(&a).unwrap();
+    assert_eq!(read_cloud(&dir.join("aligned.ply")).unwrap().len(), 1000);
     assert_eq!(
         rep.notes,
         vec![
