@@ -5,7 +5,11 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 use std::path::PathBuf;
 
 #[derive(Debug, Parser)]
-#[command(name = "ivggt", version, about = "Stream images into depth, points and cameras (InfiniteVGGT / StreamVGGT)")]
+#[command(
+    name = "ivggt",
+    version,
+    about = "Stream images into depth, points and cameras (InfiniteVGGT / StreamVGGT)"
+)]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,
@@ -51,7 +55,12 @@ impl KvArg {
 #[derive(Debug, Clone, Args)]
 pub struct StreamArgs {
     /// Total KV token budget over all layers (upstream's total_budget).
-    #[arg(long, value_name = "TOKENS", default_value_t = 1_200_000, conflicts_with = "kv_memory")]
+    #[arg(
+        long,
+        value_name = "TOKENS",
+        default_value_t = 1_200_000,
+        conflicts_with = "kv_memory"
+    )]
     pub budget: u64,
     /// Instead of --budget: the largest budget whose KV arena fits in BYTES (suffixes K, M, G, Ki, Mi, Gi).
     #[arg(long, value_name = "BYTES", value_parser = parse_bytes)]
@@ -185,9 +194,13 @@ pub struct ConvertArgs {
 /// `1200`, `512M`, `1.5G`, `64Ki`, `2GiB` → bytes.
 pub fn parse_bytes(s: &str) -> Result<u64, String> {
     let t = s.trim();
-    let split = t.find(|c: char| !(c.is_ascii_digit() || c == '.')).unwrap_or(t.len());
+    let split = t
+        .find(|c: char| !(c.is_ascii_digit() || c == '.'))
+        .unwrap_or(t.len());
     let (num, unit) = t.split_at(split);
-    let v: f64 = num.parse().map_err(|_| format!("`{s}` is not a byte count (e.g. 800M, 2G, 1073741824)"))?;
+    let v: f64 = num
+        .parse()
+        .map_err(|_| format!("`{s}` is not a byte count (e.g. 800M, 2G, 1073741824)"))?;
     let mul: f64 = match unit.trim().to_ascii_lowercase().as_str() {
         "" | "b" => 1.0,
         "k" | "kb" => 1e3,
@@ -196,7 +209,11 @@ pub fn parse_bytes(s: &str) -> Result<u64, String> {
         "ki" | "kib" => 1024.0,
         "mi" | "mib" => 1024.0 * 1024.0,
         "gi" | "gib" => 1024.0 * 1024.0 * 1024.0,
-        _ => return Err(format!("`{s}`: unknown unit `{unit}` (use K, M, G, Ki, Mi, Gi)")),
+        _ => {
+            return Err(format!(
+                "`{s}`: unknown unit `{unit}` (use K, M, G, Ki, Mi, Gi)"
+            ))
+        }
     };
     let b = v * mul;
     if !(0.0..1.8e19).contains(&b) {

@@ -26,12 +26,18 @@ impl Error {
         Error::Fatal(format!("{what} {}: {e}", path.display()))
     }
     pub fn bad_frame(file: &Path, msg: impl Into<String>) -> Self {
-        Error::BadFrame { file: file.display().to_string(), msg: msg.into() }
+        Error::BadFrame {
+            file: file.display().to_string(),
+            msg: msg.into(),
+        }
     }
     /// Adds context in front of the message.
     pub fn context(self, ctx: impl fmt::Display) -> Self {
         match self {
-            Error::BadFrame { file, msg } => Error::BadFrame { file, msg: format!("{ctx}: {msg}") },
+            Error::BadFrame { file, msg } => Error::BadFrame {
+                file,
+                msg: format!("{ctx}: {msg}"),
+            },
             Error::Fatal(m) => Error::Fatal(format!("{ctx}: {m}")),
             Error::Interrupted(m) => Error::Interrupted(format!("{ctx}: {m}")),
         }

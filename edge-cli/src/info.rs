@@ -14,8 +14,25 @@ pub fn report(a: &InfoArgs) -> Result<String> {
     let cfg = *model.config();
     let mut s = String::new();
     let file_bytes = std::fs::metadata(&a.model).map(|m| m.len()).unwrap_or(0);
-    let _ = writeln!(s, "model: {} ({:?}, {} tensors, {} bytes on disk)", a.model.display(), mf.format(), mf.len(), file_bytes);
-    let _ = writeln!(s, "configuration{}:", if a.config.is_some() { " (from --config)" } else if mf.has_config() { "" } else { " (none in the file: the published one)" });
+    let _ = writeln!(
+        s,
+        "model: {} ({:?}, {} tensors, {} bytes on disk)",
+        a.model.display(),
+        mf.format(),
+        mf.len(),
+        file_bytes
+    );
+    let _ = writeln!(
+        s,
+        "configuration{}:",
+        if a.config.is_some() {
+            " (from --config)"
+        } else if mf.has_config() {
+            ""
+        } else {
+            " (none in the file: the published one)"
+        }
+    );
     for l in ivggt_quant::config_to_json(&cfg).lines() {
         let _ = writeln!(s, "  {l}");
     }
@@ -32,14 +49,26 @@ pub fn report(a: &InfoArgs) -> Result<String> {
     for (d, (n, el, b)) in &by {
         let _ = writeln!(s, "  {d:<5} {n:>6} tensors {el:>12} values {b:>13} bytes");
     }
-    if a.height == 0 || a.width == 0 || a.height % cfg.patch_size != 0 || a.width % cfg.patch_size != 0 {
+    if a.height == 0
+        || a.width == 0
+        || a.height % cfg.patch_size != 0
+        || a.width % cfg.patch_size != 0
+    {
         return Err(Error::new(format!(
             "--height {} --width {}: frame sides must be positive multiples of the patch size {}",
             a.height, a.width, cfg.patch_size
         )));
     }
-    let threads = crate::exec::executor(a.threads).map_err(Error::new)?.threads().max(1);
-    let opts = StreamOptions { total_budget: a.budget, camera_budget: a.camera_budget, kv_dtype: a.kv.dtype(), max_frames: a.frames };
+    let threads = crate::exec::executor(a.threads)
+        .map_err(Error::new)?
+        .threads()
+        .max(1);
+    let opts = StreamOptions {
+        total_budget: a.budget,
+        camera_budget: a.camera_budget,
+        kv_dtype: a.kv.dtype(),
+        max_frames: a.frames,
+    };
     let z = stream_sizes(&cfg, a.height, a.width, threads, &opts);
     let anchor = cfg.depth as u64 * z.frame_tokens as u64;
     let _ = writeln!(
@@ -54,10 +83,32 @@ pub fn report(a: &InfoArgs) -> Result<String> {
         a.frames.map(|n| format!(", {n} frames")).unwrap_or_default(),
         threads
     );
-    let _ = writeln!(s, "  KV arena:        {:>14} bytes ({} tokens{})", z.kv_arena_bytes, z.kv_capacity_tokens, if z.bounded_by_frames { ", bounded by the stream length" } else { "" });
-    let _ = writeln!(s, "  camera arena:    {:>14} bytes ({} tokens)", z.camera_arena_bytes, z.camera_capacity_tokens);
-    let _ = writeln!(s, "  workspace:       {:>14} bytes", z.workspace_f32 as u64 * 4);
-    let _ = writeln!(s, "  weights + all:   {:>14} bytes", model.weight_bytes() + z.kv_arena_bytes + z.camera_arena_bytes + z.workspace_f32 as u64 * 4);
+    let _ = writeln!(
+        s,
+        "  KV arena:        {:>14} bytes ({} tokens{})",
+        z.kv_arena_bytes,
+        z.kv_capacity_tokens,
+        if z.bounded_by_frames {
+            ", bounded by the stream length"
+        } else {
+            ""
+        }
+    );
+    let _ = writeln!(
+        s,
+        "  camera arena:    {:>14} bytes ({} tokens)",
+        z.camera_arena_bytes, z.camera_capacity_tokens
+    );
+    let _ = writeln!(
+        s,
+        "  workspace:       {:>14} bytes",
+        z.workspace_f32 as u64 * 4
+    );
+    let _ = writeln!(
+        s,
+        "  weights + all:   {:>14} bytes",
+        model.weight_bytes() + z.kv_arena_bytes + z.camera_arena_bytes + z.workspace_f32 as u64 * 4
+    );
     if a.budget < anchor {
         let _ = writeln!(s, "  note: the budget is below the anchor frame ({anchor} tokens): a stream would refuse it");
     }

@@ -8,8 +8,10 @@ use std::path::Path;
 
 /// Reads a configuration JSON (the fields of upstream's model config, as `tiny_config.json`).
 pub fn read_config(path: &Path) -> Result<ModelConfig> {
-    let s = std::fs::read_to_string(path).map_err(|e| Error::io("cannot read configuration", path, e))?;
-    ivggt_quant::config_from_json(&s).map_err(|e| Error::new(format!("configuration {}: {}", path.display(), e.problem)))
+    let s = std::fs::read_to_string(path)
+        .map_err(|e| Error::io("cannot read configuration", path, e))?;
+    ivggt_quant::config_from_json(&s)
+        .map_err(|e| Error::new(format!("configuration {}: {}", path.display(), e.problem)))
 }
 
 /// An opened model file and the configuration to bind it with.
@@ -22,10 +24,16 @@ pub struct Opened {
 /// own configuration (needed for an upstream checkpoint of other than the published shapes).
 pub fn open(path: &Path, config: Option<&Path>) -> Result<Opened> {
     if !path.exists() {
-        return Err(Error::new(format!("model {}: no such file", path.display())));
+        return Err(Error::new(format!(
+            "model {}: no such file",
+            path.display()
+        )));
     }
     if path.is_dir() {
-        return Err(Error::new(format!("model {}: is a folder, not a model file", path.display())));
+        return Err(Error::new(format!(
+            "model {}: is a folder, not a model file",
+            path.display()
+        )));
     }
     let explicit = config.map(read_config).transpose()?;
     let file = ModelFile::open(path).map_err(|e| Error::new(format!("model {e}")))?;
@@ -47,5 +55,6 @@ pub fn open(path: &Path, config: Option<&Path>) -> Result<Opened> {
 /// Binds the model's weights from an opened file.
 pub fn load(o: &Opened) -> Result<StreamVggt<'_>> {
     let src = &o.file;
-    StreamVggt::load(o.config, &src).map_err(|e| Error::new(format!("model {}: {e}", o.file.path().display())))
+    StreamVggt::load(o.config, &src)
+        .map_err(|e| Error::new(format!("model {}: {e}", o.file.path().display())))
 }

@@ -54,7 +54,12 @@ pub fn round_half_even(x: f64) -> f64 {
 pub const PATCH: usize = 14;
 
 /// Upstream's sizes for a `src_w x src_h` image and target size `target`.
-pub fn geometry(src_w: usize, src_h: usize, target: usize, mode: Mode) -> std::result::Result<Geometry, String> {
+pub fn geometry(
+    src_w: usize,
+    src_h: usize,
+    target: usize,
+    mode: Mode,
+) -> std::result::Result<Geometry, String> {
     if src_w == 0 || src_h == 0 {
         return Err(format!("image is empty ({src_w}x{src_h})"));
     }
@@ -83,9 +88,25 @@ pub fn geometry(src_w: usize, src_h: usize, target: usize, mode: Mode) -> std::r
     };
     let (frame_h, frame_w, pad_top, pad_left) = match mode {
         Mode::Crop => (kept_h, resize_w, 0, 0),
-        Mode::Pad => (target.max(kept_h), target.max(resize_w), (target.saturating_sub(kept_h)) / 2, (target.saturating_sub(resize_w)) / 2),
+        Mode::Pad => (
+            target.max(kept_h),
+            target.max(resize_w),
+            (target.saturating_sub(kept_h)) / 2,
+            (target.saturating_sub(resize_w)) / 2,
+        ),
     };
-    Ok(Geometry { src_w, src_h, resize_w, resize_h, crop_top, kept_h, frame_h, frame_w, pad_top, pad_left })
+    Ok(Geometry {
+        src_w,
+        src_h,
+        resize_w,
+        resize_h,
+        crop_top,
+        kept_h,
+        frame_h,
+        frame_w,
+        pad_top,
+        pad_left,
+    })
 }
 
 /// Fixed-point resampling coefficients of one axis, as Pillow's `precompute_coeffs` followed by
@@ -119,7 +140,9 @@ fn wide_taps(in_size: usize, out_size: usize, i: usize, weights: &mut Vec<f64>) 
     let inv = if scale >= 1.0 { 1.0 / scale } else { 1.0 };
     let center = scale * (i as f64 + 0.5);
     let xmin = ((center - support + 0.5) as i64).max(0) as usize;
-    let xmax = ((center + support + 0.5) as i64).min(in_size as i64).max(xmin as i64) as usize;
+    let xmax = ((center + support + 0.5) as i64)
+        .min(in_size as i64)
+        .max(xmin as i64) as usize;
     weights.clear();
     let mut total = 0.0;
     for j in 0..xmax - xmin {
@@ -156,7 +179,11 @@ impl Coeffs {
             for (dst, &wv) in k[i * ksize..i * ksize + n].iter_mut().zip(w) {
                 let s = wv * (1u32 << PRECISION_BITS) as f64;
                 // C's `(int)(±0.5 + x)`: round half away from zero, truncating.
-                *dst = if wv < 0.0 { (s - 0.5) as i32 } else { (s + 0.5) as i32 };
+                *dst = if wv < 0.0 {
+                    (s - 0.5) as i32
+                } else {
+                    (s + 0.5) as i32
+                };
             }
             bounds.push((x0, n));
         }
@@ -269,7 +296,9 @@ pub fn image_size(path: &Path) -> Result<(usize, usize)> {
         .map_err(|e| Error::bad_frame(path, format!("cannot open: {e}")))?
         .with_guessed_format()
         .map_err(|e| Error::bad_frame(path, format!("cannot read: {e}")))?;
-    let (w, h) = r.into_dimensions().map_err(|e| Error::bad_frame(path, format!("not a readable image: {e}")))?;
+    let (w, h) = r
+        .into_dimensions()
+        .map_err(|e| Error::bad_frame(path, format!("not a readable image: {e}")))?;
     Ok((w as usize, h as usize))
 }
 
@@ -278,7 +307,8 @@ pub fn image_size(path: &Path) -> Result<(usize, usize)> {
 /// JPEG goes through libjpeg-turbo's decoder (islow IDCT, fancy upsampling: Pillow's defaults);
 /// PNG and JPEG colour spaces libjpeg cannot turn into RGB (CMYK) through the `image` crate.
 pub fn decode_rgb8(path: &Path) -> Result<(Vec<u8>, usize, usize)> {
-    let bytes = std::fs::read(path).map_err(|e| Error::bad_frame(path, format!("cannot read: {e}")))?;
+    let bytes =
+        std::fs::read(path).map_err(|e| Error::bad_frame(path, format!("cannot read: {e}")))?;
     if bytes.starts_with(&[0xFF, 0xD8, 0xFF]) {
         if let Some(r) = decode_jpeg(path, &bytes)? {
             return Ok(r);
@@ -294,12 +324,18 @@ fn decode_jpeg(path: &Path, bytes: &[u8]) -> Result<Option<(Vec<u8>, usize, usiz
     // padding may follow); FF D9 cannot occur inside entropy-coded data.
     let tail = &bytes[bytes.len().saturating_sub(4096)..];
     if !tail.windows(2).any(|w| w == [0xFF, 0xD9]) {
-        return Err(Error::bad_frame(path, "does not decode: truncated JPEG (no end-of-image marker)"));
+        return Err(Error::bad_frame(
+            path,
+            "does not decode: truncated JPEG (no end-of-image marker)",
+        ));
     }
     let res = std::panic::catch_unwind(|| -> std::io::Result<Option<(Vec<u8>, usize, usize)>> {
         let d = mozjpeg::Decompress::new_mem(bytes)?;
         use mozjpeg::ColorSpace as C;
-        if !matches!(d.color_space(), C::JCS_YCbCr | C::JCS_RGB | C::JCS_GRAYSCALE) {
+        if !matches!(
+            d.color_space(),
+            C::JCS_YCbCr | C::JCS_RGB | C::JCS_GRAYSCALE
+        ) {
             return Ok(None);
         }
         let mut s = d.rgb()?;
@@ -329,30 +365,53 @@ fn decode_other(path: &Path, bytes: &[u8]) -> Result<(Vec<u8>, usize, usize)> {
     let r = image::ImageReader::new(std::io::Cursor::new(bytes))
         .with_guessed_format()
         .map_err(|e| Error::bad_frame(path, format!("cannot read: {e}")))?;
-    let img = r.decode().map_err(|e| Error::bad_frame(path, format!("does not decode: {e}")))?;
+    let img = r
+        .decode()
+        .map_err(|e| Error::bad_frame(path, format!("does not decode: {e}")))?;
     let (w, h) = (img.width() as usize, img.height() as usize);
     // Pillow composites only true RGBA images (PNG colour type 6). A palette or RGB PNG with a
     // tRNS chunk opens as "P"/"RGB" there and `convert("RGB")` drops the transparency; the png
     // decoder here expands tRNS to an alpha channel, which is dropped the same way.
     let png_rgba = bytes.len() > 25 && bytes.starts_with(b"\x89PNG") && bytes[25] == 6;
     let img = match img {
-        D::ImageRgba8(b) if !png_rgba && bytes.starts_with(b"\x89PNG") => D::ImageRgb8(D::ImageRgba8(b).to_rgb8()),
-        D::ImageRgba16(b) if !png_rgba && bytes.starts_with(b"\x89PNG") => D::ImageRgb16(D::ImageRgba16(b).to_rgb16()),
+        D::ImageRgba8(b) if !png_rgba && bytes.starts_with(b"\x89PNG") => {
+            D::ImageRgb8(D::ImageRgba8(b).to_rgb8())
+        }
+        D::ImageRgba16(b) if !png_rgba && bytes.starts_with(b"\x89PNG") => {
+            D::ImageRgb16(D::ImageRgba16(b).to_rgb16())
+        }
         other => other,
     };
     let rgb = match img {
         D::ImageRgb8(b) => b.into_raw(),
-        D::ImageRgba8(b) => b.pixels().flat_map(|p| [over_white(p[0], p[3]), over_white(p[1], p[3]), over_white(p[2], p[3])]).collect(),
+        D::ImageRgba8(b) => b
+            .pixels()
+            .flat_map(|p| {
+                [
+                    over_white(p[0], p[3]),
+                    over_white(p[1], p[3]),
+                    over_white(p[2], p[3]),
+                ]
+            })
+            .collect(),
         // Pillow keeps the high byte of 16-bit samples.
         D::ImageRgb16(b) => b.into_raw().iter().map(|&v| (v >> 8) as u8).collect(),
         D::ImageRgba16(b) => b
             .pixels()
             .flat_map(|p| {
                 let a = (p[3] >> 8) as u8;
-                [over_white((p[0] >> 8) as u8, a), over_white((p[1] >> 8) as u8, a), over_white((p[2] >> 8) as u8, a)]
+                [
+                    over_white((p[0] >> 8) as u8, a),
+                    over_white((p[1] >> 8) as u8, a),
+                    over_white((p[2] >> 8) as u8, a),
+                ]
             })
             .collect(),
-        D::ImageLuma16(b) => b.into_raw().iter().flat_map(|&v| [(v >> 8) as u8; 3]).collect(),
+        D::ImageLuma16(b) => b
+            .into_raw()
+            .iter()
+            .flat_map(|&v| [(v >> 8) as u8; 3])
+            .collect(),
         D::ImageLumaA16(b) => b.pixels().flat_map(|p| [(p[0] >> 8) as u8; 3]).collect(),
         // Gray (with or without alpha: Pillow's LA -> RGB drops alpha), and anything else.
         other => other.to_rgb8().into_raw(),
@@ -365,7 +424,14 @@ fn decode_other(path: &Path, bytes: &[u8]) -> Result<(Vec<u8>, usize, usize)> {
 
 /// Decodes `path` and places it, preprocessed, into a `canvas_h x canvas_w` RGB canvas (HWC),
 /// white around it, centred as upstream pads frames of different sizes to the largest.
-pub fn load_frame(path: &Path, target: usize, mode: Mode, canvas_h: usize, canvas_w: usize, canvas: &mut [u8]) -> Result<Geometry> {
+pub fn load_frame(
+    path: &Path,
+    target: usize,
+    mode: Mode,
+    canvas_h: usize,
+    canvas_w: usize,
+    canvas: &mut [u8],
+) -> Result<Geometry> {
     let (rgb, w, h) = decode_rgb8(path)?;
     let g = geometry(w, h, target, mode).map_err(|m| Error::bad_frame(path, m))?;
     if g.frame_h > canvas_h || g.frame_w > canvas_w {
@@ -422,9 +488,15 @@ mod tests {
     fn geometry_as_upstream() {
         // 512x384 at 518: height 384*518/512/14 = 27.75 -> 28*14 = 392.
         let g = geometry(512, 384, 518, Mode::Crop).unwrap();
-        assert_eq!((g.resize_w, g.resize_h, g.frame_h, g.frame_w), (518, 392, 392, 518));
+        assert_eq!(
+            (g.resize_w, g.resize_h, g.frame_h, g.frame_w),
+            (518, 392, 392, 518)
+        );
         let g = geometry(512, 384, 518, Mode::Pad).unwrap();
-        assert_eq!((g.frame_h, g.frame_w, g.pad_top, g.pad_left), (518, 518, 63, 0));
+        assert_eq!(
+            (g.frame_h, g.frame_w, g.pad_top, g.pad_left),
+            (518, 518, 63, 0)
+        );
         // Portrait, crop: 384x512 -> 518 x 690.67 -> round(49.33)*14 = 686, crop to 518 from 84.
         let g = geometry(384, 512, 518, Mode::Crop).unwrap();
         assert_eq!((g.resize_h, g.crop_top, g.kept_h), (686, 84, 518));
@@ -440,7 +512,10 @@ mod tests {
         assert_eq!(resize_rgb8(&src, 5, 4, 5, 4), src);
         let flat = vec![77u8; 13 * 9 * 3];
         for (ow, oh) in [(5, 3), (26, 20), (13, 4), (2, 9), (1, 1)] {
-            assert!(resize_rgb8(&flat, 13, 9, ow, oh).iter().all(|&v| v == 77), "{ow}x{oh}");
+            assert!(
+                resize_rgb8(&flat, 13, 9, ow, oh).iter().all(|&v| v == 77),
+                "{ow}x{oh}"
+            );
         }
         // Extreme downscale beyond the core's tap array.
         let wide = vec![200u8; 2000 * 2 * 3];
@@ -453,11 +528,20 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         // RGBA: composited on white.
         let p = dir.join("rgba.png");
-        image::RgbaImage::from_raw(2, 1, vec![10, 20, 30, 0, 10, 20, 30, 255]).unwrap().save(&p).unwrap();
-        assert_eq!(decode_rgb8(&p).unwrap(), (vec![255, 255, 255, 10, 20, 30], 2, 1));
+        image::RgbaImage::from_raw(2, 1, vec![10, 20, 30, 0, 10, 20, 30, 255])
+            .unwrap()
+            .save(&p)
+            .unwrap();
+        assert_eq!(
+            decode_rgb8(&p).unwrap(),
+            (vec![255, 255, 255, 10, 20, 30], 2, 1)
+        );
         // Gray + alpha: Pillow's LA -> RGB drops the alpha.
         let p = dir.join("la.png");
-        image::GrayAlphaImage::from_raw(1, 1, vec![77, 0]).unwrap().save(&p).unwrap();
+        image::GrayAlphaImage::from_raw(1, 1, vec![77, 0])
+            .unwrap()
+            .save(&p)
+            .unwrap();
         assert_eq!(decode_rgb8(&p).unwrap(), (vec![77, 77, 77], 1, 1));
         std::fs::remove_dir_all(&dir).unwrap();
     }

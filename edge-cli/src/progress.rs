@@ -27,12 +27,18 @@ impl Progress {
                 Some(n) => ProgressBar::with_draw_target(Some(n), ProgressDrawTarget::stderr()),
                 None => ProgressBar::with_draw_target(None, ProgressDrawTarget::stderr()),
             };
-            let style = ProgressStyle::with_template("{bar:30.cyan/blue} {pos}/{len} frames  {msg}  [{elapsed_precise}]")
-                .unwrap_or_else(|_| ProgressStyle::default_bar());
+            let style = ProgressStyle::with_template(
+                "{bar:30.cyan/blue} {pos}/{len} frames  {msg}  [{elapsed_precise}]",
+            )
+            .unwrap_or_else(|_| ProgressStyle::default_bar());
             b.set_style(style);
             b
         });
-        Progress { bar, total, start: Instant::now() }
+        Progress {
+            bar,
+            total,
+            start: Instant::now(),
+        }
     }
 
     pub fn note(&self, msg: &str) {
@@ -54,7 +60,10 @@ impl Progress {
             }
             None => {
                 let of = self.total.map(|t| format!("/{t}")).unwrap_or_default();
-                eprintln!("frame {done}{of} {}: {:.1} ms, {fps:.2} frames/s, {kv}", r.file, r.latency_ms);
+                eprintln!(
+                    "frame {done}{of} {}: {:.1} ms, {fps:.2} frames/s, {kv}",
+                    r.file, r.latency_ms
+                );
             }
         }
     }

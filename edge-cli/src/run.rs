@@ -10,7 +10,9 @@ use crate::output::summary::{peak_rss_bytes, Arena, LatencyStats, Summary};
 use crate::output::{self, npy, ply};
 use crate::preprocess::{self, Mode};
 use crate::progress::{FrameReport, Progress};
-use ivggt_core::model::{stream_sizes, FrameOutputs, Stream, StreamOptions, StreamSizes, StreamVggt};
+use ivggt_core::model::{
+    stream_sizes, FrameOutputs, Stream, StreamOptions, StreamSizes, StreamVggt,
+};
 use ivggt_core::ModelConfig;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -40,12 +42,22 @@ impl FolderSource {
     /// Lists `dir`, reads every frame's header to find the stream's frame size (upstream pads
     /// frames of different sizes to the largest), and returns the source with notes to print.
     /// Frames whose header does not read are an error, or skipped with `skip_bad`.
-    pub fn scan(dir: &Path, target: usize, mode: Mode, skip_bad: bool, max_frames: Option<u64>) -> Result<(Self, Vec<String>)> {
+    pub fn scan(
+        dir: &Path,
+        target: usize,
+        mode: Mode,
+        skip_bad: bool,
+        max_frames: Option<u64>,
+    ) -> Result<(Self, Vec<String>)> {
         let mut notes = Vec::new();
         if !dir.is_dir() {
-            return Err(Error::new(format!("input folder {} does not exist or is not a folder", dir.display())));
+            return Err(Error::new(format!(
+                "input folder {} does not exist or is not a folder",
+                dir.display()
+            )));
         }
-        let rd = std::fs::read_dir(dir).map_err(|e| Error::io("cannot read input folder", dir, e))?;
+        let rd =
+            std::fs::read_dir(dir).map_err(|e| Error::io("cannot read input folder", dir, e))?;
         let mut files = Vec::new();
         let mut ignored = Vec::new();
         for e in rd {
@@ -74,7 +86,10 @@ impl FolderSource {
         }
         files.sort_by(|a, b| a.0.file_name().cmp(&b.0.file_name()));
         if files.is_empty() {
-            return Err(Error::new(format!("input folder {} has no png or jpg files", dir.display())));
+            return Err(Error::new(format!(
+                "input folder {} has no png or jpg files",
+                dir.display()
+            )));
         }
         let limit = max_frames.unwrap_or(u64::MAX);
         let mut kept = Vec::new();
@@ -83,8 +98,9 @@ impl FolderSource {
             if kept.len() as u64 >= limit {
                 break;
             }
-            let g = preprocess::image_size(&p)
-                .and_then(|(w, h)| preprocess::geometry(w, h, target, mode).map_err(|m| Error::bad_frame(&p, m)));
+            let g = preprocess::image_size(&p).and_then(|(w, h)| {
+                preprocess::geometry(w, h, target, mode).map_err(|m| Error::bad_frame(&p, m))
+            });
             match g {
                 Ok(g) => {
                     if !shapes.contains(&(g.frame_h, g.frame_w)) {
@@ -97,12 +113,19 @@ impl FolderSource {
             }
         }
         if kept.is_empty() {
-            return Err(Error::new(format!("input folder {}: no frame could be read", dir.display())));
+            return Err(Error::new(format!(
+                "input folder {}: no frame could be read",
+                dir.display()
+            )));
         }
         let h = shapes.iter().map(|s| s.0).max().unwrap_or(0);
         let w = shapes.iter().map(|s| s.1).max().unwrap_or(0);
         if shapes.len() > 1 {
-            let list: Vec<String> = shapes.iter().take(4).map(|(a, b)| format!("{a}x{b}")).collect();
+            let list: Vec<String> = shapes
+                .iter()
+                .take(4)
+                .map(|(a, b)| format!("{a}x{b}"))
+                .collect();
             notes.push(format!(
                 "frames have different sizes after preprocessing ({}{}): padding them with white to {h}x{w}, as upstream",
                 list.join(", "),
@@ -110,7 +133,17 @@ impl FolderSource {
             ));
         }
         let n = kept.len() as u64;
-        Ok((FolderSource { files: kept.into_iter(), n, h, w, target, mode }, notes))
+        Ok((
+            FolderSource {
+                files: kept.into_iter(),
+                n,
+                h,
+                w,
+                target,
+                mode,
+            },
+            notes,
+        ))
     }
 }
 
@@ -130,13 +163,22 @@ impl FrameSource for FolderSource {
 
 fn with_skip_hint(e: Error) -> Error {
     match e {
-        Error::BadFrame { .. } => Error::new(format!("{e} (use --skip-bad-frames to skip such frames)")),
+        Error::BadFrame { .. } => {
+            Error::new(format!("{e} (use --skip-bad-frames to skip such frames)"))
+        }
         e => e,
     }
 }
 
 /// The options of a stream as the core takes them, with `--kv-memory` resolved to a budget.
-pub fn stream_options(cfg: &ModelConfig, h: usize, w: usize, threads: usize, a: &StreamArgs, known_len: Option<u64>) -> Result<StreamOptions> {
+pub fn stream_options(
+    cfg: &ModelConfig,
+    h: usize,
+    w: usize,
+    threads: usize,
+    a: &StreamArgs,
+    known_len: Option<u64>,
+) -> Result<StreamOptions> {
     let mut opts = StreamOptions {
         total_budget: a.budget,
         camera_budget: a.camera_budget,
@@ -171,9 +213,30 @@ pub fn stream_options(cfg: &ModelConfig, h: usize, w: usize, threads: usize, a: 
 
 /// The largest total budget whose KV arena (for an endless stream) fits in `bytes`, by binary
 /// search over the core's `const fn` sizes; `None` when not even the anchor frame fits.
-pub fn budget_for_memory(cfg: &ModelConfig, h: usize, w: usize, threads: usize, opts: &StreamOptions, bytes: u64) -> Option<u64> {
+pub fn budget_for_memory(
+    cfg: &ModelConfig,
+    h: usize,
+    w: usize,
+    threads: usize,
+    opts: &StreamOptions,
+    bytes: u64,
+) -> Option<u64> {
     let anchor = cfg.depth as u64 * cfg.frame_tokens(h, w) as u64;
-    let fits = |b: u64| stream_sizes(cfg, h, w, threads, &StreamOptions { total_budget: b, max_frames: None, ..*opts }).kv_arena_bytes <= bytes;
+    let fits = |b: u64| {
+        stream_sizes(
+            cfg,
+            h,
+            w,
+            threads,
+            &StreamOptions {
+                total_budget: b,
+                max_frames: None,
+                ..*opts
+            },
+        )
+        .kv_arena_bytes
+            <= bytes
+    };
     if !fits(anchor) {
         return None;
     }
@@ -205,16 +268,25 @@ pub struct ModelLabel {
 
 fn alloc_f32(n: usize, what: &str) -> Result<Vec<f32>> {
     let mut v = Vec::new();
-    v.try_reserve_exact(n)
-        .map_err(|_| Error::new(format!("cannot allocate {} bytes for the {what}", n as u64 * 4)))?;
+    v.try_reserve_exact(n).map_err(|_| {
+        Error::new(format!(
+            "cannot allocate {} bytes for the {what}",
+            n as u64 * 4
+        ))
+    })?;
     v.resize(n, 0.0);
     Ok(v)
 }
 
 fn alloc_u8(n: u64, what: &str) -> Result<Vec<u8>> {
-    let n = usize::try_from(n).map_err(|_| Error::new(format!("the {what} ({n} bytes) does not fit this machine's address space")))?;
+    let n = usize::try_from(n).map_err(|_| {
+        Error::new(format!(
+            "the {what} ({n} bytes) does not fit this machine's address space"
+        ))
+    })?;
     let mut v = Vec::new();
-    v.try_reserve_exact(n).map_err(|_| Error::new(format!("cannot allocate {n} bytes for the {what}")))?;
+    v.try_reserve_exact(n)
+        .map_err(|_| Error::new(format!("cannot allocate {n} bytes for the {what}")))?;
     v.resize(n, 0);
     Ok(v)
 }
@@ -239,13 +311,23 @@ pub fn stream(
     };
     let opts = stream_options(&cfg, h, w, threads, a, known)?;
     let sizes: StreamSizes = stream_sizes(&cfg, h, w, threads, &opts);
-    let unbounded = stream_sizes(&cfg, h, w, threads, &StreamOptions { max_frames: None, ..opts });
+    let unbounded = stream_sizes(
+        &cfg,
+        h,
+        w,
+        threads,
+        &StreamOptions {
+            max_frames: None,
+            ..opts
+        },
+    );
 
     // Everything is allocated here, once.
     let mut ws = alloc_f32(sizes.workspace_f32, "workspace")?;
     let mut kv = alloc_u8(sizes.kv_arena_bytes, "KV arena")?;
     let mut cam = alloc_u8(sizes.camera_arena_bytes, "camera KV arena")?;
-    let mut st = Stream::new(&cfg, h, w, &opts, &mut kv, &mut cam).map_err(|e| Error::new(format!("cannot start the stream: {e}")))?;
+    let mut st = Stream::new(&cfg, h, w, &opts, &mut kv, &mut cam)
+        .map_err(|e| Error::new(format!("cannot start the stream: {e}")))?;
     let n = h * w;
     let mut depth = alloc_f32(n, "depth map")?;
     let mut depth_conf = alloc_f32(n, "depth confidence map")?;
@@ -266,7 +348,13 @@ pub fn stream(
     let mut skipped = 0u64;
     let limit = a.max_frames.unwrap_or(u64::MAX);
 
-    let make_summary = |status: &'static str, error: Option<String>, frames: u64, skipped: u64, lat: &LatencyStats, st: &Stream<'_>, cloud: &VoxelCloud| Summary {
+    let make_summary = |status: &'static str,
+                        error: Option<String>,
+                        frames: u64,
+                        skipped: u64,
+                        lat: &LatencyStats,
+                        st: &Stream<'_>,
+                        cloud: &VoxelCloud| Summary {
         status,
         error,
         frames,
@@ -284,7 +372,11 @@ pub fn stream(
             kv_bytes: sizes.kv_arena_bytes,
             camera_bytes: sizes.camera_arena_bytes,
             kv_capacity_tokens: sizes.kv_capacity_tokens,
-            bound: if sizes.bounded_by_frames { "stream_length" } else { "budget" },
+            bound: if sizes.bounded_by_frames {
+                "stream_length"
+            } else {
+                "budget"
+            },
             kv_bytes_for_budget: unbounded.kv_arena_bytes,
             workspace_bytes: sizes.workspace_f32 as u64 * 4,
             kv_tokens: st.kv_tokens() as u64,
@@ -298,7 +390,8 @@ pub fn stream(
     };
     let write_snapshot = |s: &Summary, cloud: &VoxelCloud| -> Result<()> {
         ply::write(&out.join("cloud.ply"), cloud.len(), cloud.points())?;
-        let json = serde_json::to_vec_pretty(s).map_err(|e| Error::new(format!("cannot encode summary: {e}")))?;
+        let json = serde_json::to_vec_pretty(s)
+            .map_err(|e| Error::new(format!("cannot encode summary: {e}")))?;
         crate::atomic::write_bytes(&out.join("summary.json"), &json)
     };
 
@@ -311,7 +404,9 @@ pub fn stream(
                     out.display()
                 )));
             }
-            let Some((name, r)) = source.next_frame(&mut rgb) else { break };
+            let Some((name, r)) = source.next_frame(&mut rgb) else {
+                break;
+            };
             match r {
                 Ok(()) => {}
                 Err(e @ Error::BadFrame { .. }) if a.skip_bad_frames => {
@@ -329,7 +424,12 @@ pub fn stream(
                     &mut st,
                     &chw,
                     &mut ws,
-                    FrameOutputs { depth: &mut depth, depth_conf: &mut depth_conf, points: &mut points, points_conf: &mut points_conf },
+                    FrameOutputs {
+                        depth: &mut depth,
+                        depth_conf: &mut depth_conf,
+                        points: &mut points,
+                        points_conf: &mut points_conf,
+                    },
                 )
                 .map_err(|e| Error::new(format!("frame {name}: {e}")))?;
             let ms = t0.elapsed().as_secs_f64() * 1e3;
@@ -344,7 +444,13 @@ pub fn stream(
             for d in output::MAP_DIRS {
                 crate::atomic::sync_dir(&out.join(d));
             }
-            cams.append(&CameraLine { frame: frames, file: name.clone(), pose_enc: info.pose_enc, extrinsic: info.extrinsic, intrinsic: info.intrinsic })?;
+            cams.append(&CameraLine {
+                frame: frames,
+                file: name.clone(),
+                pose_enc: info.pose_enc,
+                extrinsic: info.extrinsic,
+                intrinsic: info.intrinsic,
+            })?;
 
             // The cloud: confident points, coloured by the input pixel.
             let thr = match a.conf_threshold {
@@ -358,7 +464,12 @@ pub fn stream(
             };
             let keep = |i: usize| points_conf[i] >= thr;
             let pt = |i: usize| [points[3 * i], points[3 * i + 1], points[3 * i + 2]];
-            cloud.seed_voxel((0..n).filter(|&i| keep(i)).map(pt).filter(|p| p.iter().all(|v| v.is_finite())));
+            cloud.seed_voxel(
+                (0..n)
+                    .filter(|&i| keep(i))
+                    .map(pt)
+                    .filter(|p| p.iter().all(|v| v.is_finite())),
+            );
             for i in (0..n).filter(|&i| keep(i)) {
                 cloud.add(pt(i), [rgb[3 * i], rgb[3 * i + 1], rgb[3 * i + 2]]);
             }
@@ -372,7 +483,10 @@ pub fn stream(
             });
             frames += 1;
             if a.cloud_every > 0 && frames % a.cloud_every == 0 {
-                write_snapshot(&make_summary("running", None, frames, skipped, &lat, &st, &cloud), &cloud)?;
+                write_snapshot(
+                    &make_summary("running", None, frames, skipped, &lat, &st, &cloud),
+                    &cloud,
+                )?;
             }
         }
         Ok(())
@@ -381,9 +495,19 @@ pub fn stream(
     match result {
         Ok(()) => {
             if frames == 0 {
-                let s = make_summary("failed", Some("no frame could be processed".into()), 0, skipped, &lat, &st, &cloud);
+                let s = make_summary(
+                    "failed",
+                    Some("no frame could be processed".into()),
+                    0,
+                    skipped,
+                    &lat,
+                    &st,
+                    &cloud,
+                );
                 write_snapshot(&s, &cloud)?;
-                return Err(Error::new("no frame could be processed (every frame was skipped)"));
+                return Err(Error::new(
+                    "no frame could be processed (every frame was skipped)",
+                ));
             }
             let s = make_summary("complete", None, frames, skipped, &lat, &st, &cloud);
             write_snapshot(&s, &cloud)?;
@@ -391,8 +515,20 @@ pub fn stream(
         }
         Err(e) => {
             // Leave a consistent record of what was done before the failure.
-            let status = if matches!(e, Error::Interrupted(_)) { "interrupted" } else { "failed" };
-            let s = make_summary(status, Some(e.to_string()), frames, skipped, &lat, &st, &cloud);
+            let status = if matches!(e, Error::Interrupted(_)) {
+                "interrupted"
+            } else {
+                "failed"
+            };
+            let s = make_summary(
+                status,
+                Some(e.to_string()),
+                frames,
+                skipped,
+                &lat,
+                &st,
+                &cloud,
+            );
             let _ = write_snapshot(&s, &cloud);
             Err(e)
         }
@@ -402,11 +538,21 @@ pub fn stream(
 /// `ivggt run`.
 pub fn run(args: &crate::cli::RunArgs) -> Result<Summary> {
     if args.width == 0 || args.width % preprocess::PATCH != 0 {
-        return Err(Error::new(format!("--width {}: must be a positive multiple of {}", args.width, preprocess::PATCH)));
+        return Err(Error::new(format!(
+            "--width {}: must be a positive multiple of {}",
+            args.width,
+            preprocess::PATCH
+        )));
     }
     let mf = crate::model::open(&args.model, args.config.as_deref())?;
     let model = crate::model::load(&mf)?;
-    let (mut src, notes) = FolderSource::scan(&args.input, args.width, args.mode, args.stream.skip_bad_frames, args.stream.max_frames)?;
+    let (mut src, notes) = FolderSource::scan(
+        &args.input,
+        args.width,
+        args.mode,
+        args.stream.skip_bad_frames,
+        args.stream.max_frames,
+    )?;
     let progress = Progress::new(src.len_hint(), !args.stream.no_progress_bar);
     for n in mf.file.notes() {
         progress.note(&format!("{}: {n}", args.model.display()));
@@ -414,8 +560,18 @@ pub fn run(args: &crate::cli::RunArgs) -> Result<Summary> {
     for n in &notes {
         progress.note(n);
     }
-    let label = ModelLabel { name: args.model.display().to_string(), bytes: model.weight_bytes() };
-    let r = stream(&model, &label, &mut src, &args.stream, &args.output, &progress);
+    let label = ModelLabel {
+        name: args.model.display().to_string(),
+        bytes: model.weight_bytes(),
+    };
+    let r = stream(
+        &model,
+        &label,
+        &mut src,
+        &args.stream,
+        &args.output,
+        &progress,
+    );
     progress.finish();
     r
 }
@@ -430,7 +586,19 @@ mod tests {
         let opts = StreamOptions::DEFAULT;
         for bytes in [2_000_000u64, 10_000_000, 123_456_789] {
             let b = budget_for_memory(&cfg, 56, 84, 2, &opts, bytes).unwrap();
-            let size = |b: u64| stream_sizes(&cfg, 56, 84, 2, &StreamOptions { total_budget: b, ..opts }).kv_arena_bytes;
+            let size = |b: u64| {
+                stream_sizes(
+                    &cfg,
+                    56,
+                    84,
+                    2,
+                    &StreamOptions {
+                        total_budget: b,
+                        ..opts
+                    },
+                )
+                .kv_arena_bytes
+            };
             assert!(size(b) <= bytes && size(b + 1) > bytes, "{bytes}: {b}");
         }
         assert_eq!(budget_for_memory(&cfg, 56, 84, 2, &opts, 1000), None);

@@ -40,16 +40,30 @@ fn run(input: &Path, output: &Path, extra: &[&str]) -> std::process::Output {
 fn missing_model() {
     let d = frames("missing_model", 1);
     let out = d.parent().unwrap().join("out");
-    let o = ivggt_p(&["run".as_ref(), "--model".as_ref(), "/nonexistent/m.safetensors".as_ref(), "--input".as_ref(), &d, "--output".as_ref(), &out]);
+    let o = ivggt_p(&[
+        "run".as_ref(),
+        "--model".as_ref(),
+        "/nonexistent/m.safetensors".as_ref(),
+        "--input".as_ref(),
+        &d,
+        "--output".as_ref(),
+        &out,
+    ]);
     assert_fails_with(&o, &["model /nonexistent/m.safetensors: no such file"]);
-    assert!(!out.exists(), "nothing is written before the inputs are checked");
+    assert!(
+        !out.exists(),
+        "nothing is written before the inputs are checked"
+    );
 }
 
 #[test]
 fn model_is_a_folder() {
     let d = scratch("model_folder");
     let o = ivggt_p(&["info".as_ref(), &d]);
-    assert_fails_with(&o, &["is a folder, not a model file", &d.display().to_string()]);
+    assert_fails_with(
+        &o,
+        &["is a folder, not a model file", &d.display().to_string()],
+    );
 }
 
 #[test]
@@ -61,7 +75,10 @@ fn truncated_model() {
     let o = ivggt_p(&["info".as_ref(), &m]);
     assert_fails_with(&o, &[&m.display().to_string(), "data section has"]);
     std::fs::write(&m, &b[..5]).unwrap();
-    assert_fails_with(&ivggt_p(&["info".as_ref(), &m]), &[&m.display().to_string()]);
+    assert_fails_with(
+        &ivggt_p(&["info".as_ref(), &m]),
+        &[&m.display().to_string()],
+    );
 }
 
 #[test]
@@ -74,7 +91,10 @@ fn lying_model() {
     let header = std::str::from_utf8(&b[8..8 + n]).unwrap();
     let key = "\"aggregator.camera_token\":{\"dtype\":\"F32\",\"shape\":[1,2,1,32]";
     assert!(header.contains(key), "golden header layout changed");
-    let lied = header.replace(key, "\"aggregator.camera_token\":{\"dtype\":\"F32\",\"shape\":[1,2,1,64]");
+    let lied = header.replace(
+        key,
+        "\"aggregator.camera_token\":{\"dtype\":\"F32\",\"shape\":[1,2,1,64]",
+    );
     let mut out = b[..8].to_vec();
     out.extend_from_slice(lied.as_bytes());
     out.extend_from_slice(&b[8 + n..]);
@@ -88,7 +108,10 @@ fn not_a_model() {
     let d = scratch("not_a_model");
     let m = d.join("m.safetensors");
     std::fs::write(&m, b"hello, I am not a model file at all").unwrap();
-    assert_fails_with(&ivggt_p(&["info".as_ref(), &m]), &[&m.display().to_string()]);
+    assert_fails_with(
+        &ivggt_p(&["info".as_ref(), &m]),
+        &[&m.display().to_string()],
+    );
 }
 
 #[test]
@@ -107,9 +130,14 @@ fn image_that_does_not_decode_is_skipped_on_request() {
     let out = d.parent().unwrap().join("out");
     let o = run(&d, &out, &["--skip-bad-frames"]);
     assert!(o.status.success(), "{}", common::stderr(&o));
-    assert!(common::stderr(&o).contains("skipping frame") && common::stderr(&o).contains("000001.png"));
+    assert!(
+        common::stderr(&o).contains("skipping frame") && common::stderr(&o).contains("000001.png")
+    );
     let cams = cameras::read(&out.join("cameras.jsonl")).unwrap();
-    assert_eq!(cams.iter().map(|c| c.file.as_str()).collect::<Vec<_>>(), ["000000.png", "000002.png"]);
+    assert_eq!(
+        cams.iter().map(|c| c.file.as_str()).collect::<Vec<_>>(),
+        ["000000.png", "000002.png"]
+    );
     assert!(out.join("depth/000001.npy").exists() && !out.join("depth/000002.npy").exists());
 }
 
@@ -131,7 +159,8 @@ fn truncated_image_mid_stream_keeps_earlier_outputs_valid() {
         assert!(v.iter().all(|x| x.is_finite()));
     }
     assert!(!out.join("depth/000002.npy").exists());
-    let s: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    let s: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(s["status"], "failed");
     assert_eq!(s["frames"], 2);
     assert!(s["error"].as_str().unwrap().contains("000002.png"));
@@ -148,11 +177,19 @@ fn truncated_image_mid_stream_keeps_earlier_outputs_valid() {
 #[test]
 fn frames_of_different_sizes_are_padded_as_upstream() {
     let d = frames("mixed_sizes", 2);
-    std::fs::copy(common::golden("tiny_frames_98x98/000000.png"), d.join("000002.png")).unwrap();
+    std::fs::copy(
+        common::golden("tiny_frames_98x98/000000.png"),
+        d.join("000002.png"),
+    )
+    .unwrap();
     let out = d.parent().unwrap().join("out");
     let o = run(&d, &out, &[]);
     assert!(o.status.success(), "{}", common::stderr(&o));
-    assert!(common::stderr(&o).contains("different sizes"), "{}", common::stderr(&o));
+    assert!(
+        common::stderr(&o).contains("different sizes"),
+        "{}",
+        common::stderr(&o)
+    );
     for i in 0..3 {
         let (s, _) = npy::read_f32(&out.join(format!("depth/{i:06}.npy"))).unwrap();
         assert_eq!(s, [84, 84]);
@@ -165,7 +202,10 @@ fn empty_folder() {
     std::fs::create_dir_all(&d).unwrap();
     std::fs::write(d.join("notes.txt"), b"x").unwrap();
     let out = d.parent().unwrap().join("out");
-    assert_fails_with(&run(&d, &out, &[]), &["has no png or jpg files", &d.display().to_string()]);
+    assert_fails_with(
+        &run(&d, &out, &[]),
+        &["has no png or jpg files", &d.display().to_string()],
+    );
     let missing = d.join("nope");
     assert_fails_with(&run(&missing, &out, &[]), &["does not exist", "nope"]);
 }
@@ -175,8 +215,14 @@ fn budget_too_small_for_the_anchor_frame() {
     let d = frames("small_budget", 2);
     let out = d.parent().unwrap().join("out");
     // 24 layers x 29 tokens of a 56x84 frame = 696.
-    assert_fails_with(&run(&d, &out, &["--budget", "695"]), &["--budget 695", "anchor frame", "696"]);
-    assert_fails_with(&run(&d, &out, &["--kv-memory", "1000"]), &["--kv-memory 1000", "anchor frame"]);
+    assert_fails_with(
+        &run(&d, &out, &["--budget", "695"]),
+        &["--budget 695", "anchor frame", "696"],
+    );
+    assert_fails_with(
+        &run(&d, &out, &["--kv-memory", "1000"]),
+        &["--kv-memory 1000", "anchor frame"],
+    );
     assert!(!out.exists());
 }
 
@@ -195,7 +241,8 @@ fn kv_memory_picks_a_budget_that_fits() {
     let out = d.parent().unwrap().join("out");
     let o = run(&d, &out, &["--kv-memory", "2M"]);
     assert!(o.status.success(), "{}", common::stderr(&o));
-    let s: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    let s: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
     assert!(s["arena"]["kv_bytes_for_budget"].as_u64().unwrap() <= 2_000_000);
     assert!(s["total_budget"].as_u64().unwrap() >= 696);
 }
@@ -206,7 +253,10 @@ fn output_folder_not_empty() {
     let out = d.parent().unwrap().join("out");
     std::fs::create_dir_all(&out).unwrap();
     std::fs::write(out.join("precious.txt"), b"keep me").unwrap();
-    assert_fails_with(&run(&d, &out, &[]), &["is not empty", "--force", &out.display().to_string()]);
+    assert_fails_with(
+        &run(&d, &out, &[]),
+        &["is not empty", "--force", &out.display().to_string()],
+    );
     assert_eq!(std::fs::read_dir(&out).unwrap().count(), 1);
     // With --force: our files are written, the foreign file is left alone.
     let o = run(&d, &out, &["--force"]);

@@ -22,15 +22,28 @@ fn demo_writes_every_output_deterministically() {
     assert_eq!(cams.len(), 8);
     for (i, c) in cams.iter().enumerate() {
         assert_eq!(c.frame, i as u64);
-        let all = c.pose_enc.iter().chain(c.extrinsic.iter().flatten()).chain(c.intrinsic.iter().flatten());
+        let all = c
+            .pose_enc
+            .iter()
+            .chain(c.extrinsic.iter().flatten())
+            .chain(c.intrinsic.iter().flatten());
         assert!(all.clone().all(|v| v.is_finite()), "frame {i}: {c:?}");
         let f = format!("{i:06}.npy");
-        for (dir, shape) in [("depth", vec![56, 84]), ("depth_conf", vec![56, 84]), ("points", vec![56, 84, 3]), ("points_conf", vec![56, 84])] {
+        for (dir, shape) in [
+            ("depth", vec![56, 84]),
+            ("depth_conf", vec![56, 84]),
+            ("points", vec![56, 84, 3]),
+            ("points_conf", vec![56, 84]),
+        ] {
             let (s, v) = npy::read_f32(&a.join(dir).join(&f)).unwrap();
             assert_eq!(s, shape);
             assert!(v.iter().all(|x| x.is_finite()), "{dir}/{f}");
             // Deterministic: the second run wrote the same bytes.
-            assert_eq!(std::fs::read(a.join(dir).join(&f)).unwrap(), std::fs::read(b.join(dir).join(&f)).unwrap(), "{dir}/{f}");
+            assert_eq!(
+                std::fs::read(a.join(dir).join(&f)).unwrap(),
+                std::fs::read(b.join(dir).join(&f)).unwrap(),
+                "{dir}/{f}"
+            );
         }
     }
     let cloud = ply::read(&a.join("cloud.ply")).unwrap();
@@ -41,7 +54,9 @@ fn demo_writes_every_output_deterministically() {
     assert_eq!(s["arena"]["bound"], "stream_length");
     assert_eq!(s["final_layer_budgets"].as_array().unwrap().len(), 24);
     assert!(s["peak_rss_bytes"].as_u64().unwrap() > 0);
-    assert!(s["latency"]["min_ms"].as_f64().unwrap() <= s["latency"]["median_ms"].as_f64().unwrap());
+    assert!(
+        s["latency"]["min_ms"].as_f64().unwrap() <= s["latency"]["median_ms"].as_f64().unwrap()
+    );
 }
 
 /// Memory does not grow with the stream: with a budget smaller than the stream, the arena and
@@ -69,11 +84,22 @@ fn memory_does_not_grow_with_the_stream() {
         assert_eq!(s["frames"], n);
         assert_eq!(s["arena"]["bound"], "budget");
         assert!(s["cloud_points"].as_u64().unwrap() <= 3000);
-        rss.push((s["arena"]["kv_bytes"].as_u64().unwrap(), s["peak_rss_bytes"].as_u64().unwrap()));
+        rss.push((
+            s["arena"]["kv_bytes"].as_u64().unwrap(),
+            s["peak_rss_bytes"].as_u64().unwrap(),
+        ));
         assert!(ply::read(&out.join("cloud.ply")).unwrap().len() <= 3000);
     }
-    assert_eq!(rss[0].0, rss[1].0, "KV arena size depends on the stream length");
-    assert!(rss[1].1 < rss[0].1 + (8 << 20), "peak RSS grew from {} to {} bytes", rss[0].1, rss[1].1);
+    assert_eq!(
+        rss[0].0, rss[1].0,
+        "KV arena size depends on the stream length"
+    );
+    assert!(
+        rss[1].1 < rss[0].1 + (8 << 20),
+        "peak RSS grew from {} to {} bytes",
+        rss[0].1,
+        rss[1].1
+    );
 }
 
 #[test]
@@ -101,7 +127,13 @@ fn info_reports_config_parameters_and_arena() {
     };
     let threads = ivggt_cli::exec::executor(0).unwrap().threads();
     let z = ivggt_core::model::stream_sizes(&cfg, 56, 84, threads, &opts);
-    for needle in ["\"embed_dim\": 32", "parameters: ", "F32", "KV arena:", &z.kv_arena_bytes.to_string()] {
+    for needle in [
+        "\"embed_dim\": 32",
+        "parameters: ",
+        "F32",
+        "KV arena:",
+        &z.kv_arena_bytes.to_string(),
+    ] {
         assert!(t.contains(needle), "info lacks `{needle}`:\n{t}");
     }
 }
@@ -110,9 +142,24 @@ fn info_reports_config_parameters_and_arena() {
 fn convert_then_info() {
     let d = scratch("convert");
     let out = d.join("tiny_f16.safetensors");
-    let o = ivggt_p(&["convert".as_ref(), common::golden("tiny_model.pth").as_path(), out.as_path(), "--dtype".as_ref(), "f16".as_ref(), "--config".as_ref(), common::golden("tiny_config.json").as_path()]);
+    let o = ivggt_p(&[
+        "convert".as_ref(),
+        common::golden("tiny_model.pth").as_path(),
+        out.as_path(),
+        "--dtype".as_ref(),
+        "f16".as_ref(),
+        "--config".as_ref(),
+        common::golden("tiny_config.json").as_path(),
+    ]);
     assert!(o.status.success(), "{}", common::stderr(&o));
-    let o = ivggt_p(&["info".as_ref(), out.as_path(), "--height".as_ref(), "56".as_ref(), "--width".as_ref(), "84".as_ref()]);
+    let o = ivggt_p(&[
+        "info".as_ref(),
+        out.as_path(),
+        "--height".as_ref(),
+        "56".as_ref(),
+        "--width".as_ref(),
+        "84".as_ref(),
+    ]);
     assert!(o.status.success(), "{}", common::stderr(&o));
     assert!(String::from_utf8_lossy(&o.stdout).contains("F16"));
 }
@@ -143,7 +190,9 @@ fn interrupt_finishes_cleanly() {
     // Wait (by polling the output, not the clock) until two frames are done.
     let cams = out.join("cameras.jsonl");
     loop {
-        let n = std::fs::read_to_string(&cams).map(|s| s.lines().count()).unwrap_or(0);
+        let n = std::fs::read_to_string(&cams)
+            .map(|s| s.lines().count())
+            .unwrap_or(0);
         if n >= 2 {
             break;
         }

@@ -11,17 +11,32 @@ fn close(what: &str, ours: &[f32], theirs: &[f32]) {
     for (i, (a, b)) in ours.iter().zip(theirs).enumerate() {
         let tol = 1e-3 * (1.0 + b.abs());
         let d = (a - b).abs();
-        assert!(d.is_finite() || (a == b), "{what}[{i}]: ours {a}, reference {b}");
+        assert!(
+            d.is_finite() || (a == b),
+            "{what}[{i}]: ours {a}, reference {b}"
+        );
         if d / tol > worst.0 {
             worst = (d / tol, i);
         }
     }
     let i = worst.1;
-    assert!(worst.0 <= 1.0, "{what}[{i}]: ours {}, reference {} (|d| = {:.3} x tolerance)", ours[i], theirs[i], worst.0);
+    assert!(
+        worst.0 <= 1.0,
+        "{what}[{i}]: ours {}, reference {} (|d| = {:.3} x tolerance)",
+        ours[i],
+        theirs[i],
+        worst.0
+    );
 }
 
 fn check_stream(frames_dir: &str, reference: &str, width: usize, budget: u64) {
-    check_stream_with("tiny_model.safetensors", frames_dir, reference, width, budget)
+    check_stream_with(
+        "tiny_model.safetensors",
+        frames_dir,
+        reference,
+        width,
+        budget,
+    )
 }
 
 fn check_stream_with(model: &str, frames_dir: &str, reference: &str, width: usize, budget: u64) {
@@ -44,7 +59,11 @@ fn check_stream_with(model: &str, frames_dir: &str, reference: &str, width: usiz
         "--config".as_ref(),
         common::golden("tiny_config.json").as_path(),
     ]);
-    assert!(o.status.success(), "ivggt run failed:\n{}", common::stderr(&o));
+    assert!(
+        o.status.success(),
+        "ivggt run failed:\n{}",
+        common::stderr(&o)
+    );
 
     let (shape, depth) = common::tensor_f32(&gold, "depth");
     let (s, h, w) = (shape[0], shape[1], shape[2]);
@@ -65,7 +84,11 @@ fn check_stream_with(model: &str, frames_dir: &str, reference: &str, width: usiz
             let (sh, v) = npy::read_f32(&out.join(dir).join(&f)).unwrap();
             assert_eq!(sh, shape, "{dir}/{f}");
             let k: usize = shape.iter().product();
-            close(&format!("{reference}-{budget} {dir}/{f}"), &v, &want[i * k..(i + 1) * k]);
+            close(
+                &format!("{reference}-{budget} {dir}/{f}"),
+                &v,
+                &want[i * k..(i + 1) * k],
+            );
         }
     }
     let cams = cameras::read(&out.join("cameras.jsonl")).unwrap();
@@ -73,22 +96,50 @@ fn check_stream_with(model: &str, frames_dir: &str, reference: &str, width: usiz
     for (i, c) in cams.iter().enumerate() {
         assert_eq!(c.frame, i as u64);
         assert_eq!(c.file, format!("{i:06}.png"));
-        close(&format!("{reference} pose_enc {i}"), &c.pose_enc, &pose[i * 9..(i + 1) * 9]);
+        close(
+            &format!("{reference} pose_enc {i}"),
+            &c.pose_enc,
+            &pose[i * 9..(i + 1) * 9],
+        );
         let e: Vec<f32> = c.extrinsic.iter().flatten().copied().collect();
-        close(&format!("{reference} extrinsic {i}"), &e, &extr[i * 12..(i + 1) * 12]);
+        close(
+            &format!("{reference} extrinsic {i}"),
+            &e,
+            &extr[i * 12..(i + 1) * 12],
+        );
         let k: Vec<f32> = c.intrinsic.iter().flatten().copied().collect();
-        close(&format!("{reference} intrinsic {i}"), &k, &intr[i * 9..(i + 1) * 9]);
+        close(
+            &format!("{reference} intrinsic {i}"),
+            &k,
+            &intr[i * 9..(i + 1) * 9],
+        );
     }
     // The memory the reference ended with: per-layer budgets and cache lengths of the last frame.
-    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["status"], "complete");
     assert_eq!(summary["frames"], s as u64);
     let (bshape, budgets) = common::tensor_f32(&gold, "budgets");
     let (_, cache_len) = common::tensor_f32(&gold, "cache_len");
     let layers = bshape[1];
-    let last = |v: &[f32]| -> Vec<u64> { v[(s - 1) * layers..s * layers].iter().map(|&x| x as u64).collect() };
-    let ours_b: Vec<u64> = summary["final_layer_budgets"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect();
-    let ours_c: Vec<u64> = summary["final_cache_len"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect();
+    let last = |v: &[f32]| -> Vec<u64> {
+        v[(s - 1) * layers..s * layers]
+            .iter()
+            .map(|&x| x as u64)
+            .collect()
+    };
+    let ours_b: Vec<u64> = summary["final_layer_budgets"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap())
+        .collect();
+    let ours_c: Vec<u64> = summary["final_cache_len"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap())
+        .collect();
     assert_eq!(ours_b, last(&budgets), "final layer budgets");
     assert_eq!(ours_c, last(&cache_len), "final cache lengths");
     // A short stream with a huge budget allocates for the stream, not for the budget.
@@ -108,33 +159,64 @@ fn check_cloud(out: &Path) {
 
 #[test]
 fn tiny_stream_full() {
-    check_stream("tiny_frames_56x84", "tiny_stream_full.safetensors", 84, 1_000_000_000);
+    check_stream(
+        "tiny_frames_56x84",
+        "tiny_stream_full.safetensors",
+        84,
+        1_000_000_000,
+    );
 }
 
 /// The same stream from the upstream-style `.pth` checkpoint (torch zip pickle).
 #[test]
 fn tiny_stream_full_from_pth() {
-    check_stream_with("tiny_model.pth", "tiny_frames_56x84", "tiny_stream_full.safetensors", 84, 1_000_000_000);
+    check_stream_with(
+        "tiny_model.pth",
+        "tiny_frames_56x84",
+        "tiny_stream_full.safetensors",
+        84,
+        1_000_000_000,
+    );
 }
 
 #[test]
 fn tiny_stream_evict() {
-    check_stream("tiny_frames_56x84", "tiny_stream_evict.safetensors", 84, 1680);
+    check_stream(
+        "tiny_frames_56x84",
+        "tiny_stream_evict.safetensors",
+        84,
+        1680,
+    );
 }
 
 #[test]
 fn tiny_stream_evict_tight() {
-    check_stream("tiny_frames_56x84", "tiny_stream_evict_tight.safetensors", 84, 1440);
+    check_stream(
+        "tiny_frames_56x84",
+        "tiny_stream_evict_tight.safetensors",
+        84,
+        1440,
+    );
 }
 
 #[test]
 fn tiny_stream_98x98() {
-    check_stream("tiny_frames_98x98", "tiny_stream_98x98.safetensors", 98, 1_000_000_000);
+    check_stream(
+        "tiny_frames_98x98",
+        "tiny_stream_98x98.safetensors",
+        98,
+        1_000_000_000,
+    );
 }
 
 #[test]
 fn tiny_stream_126x154() {
-    check_stream("tiny_frames_126x154", "tiny_stream_126x154.safetensors", 154, 1_000_000_000);
+    check_stream(
+        "tiny_frames_126x154",
+        "tiny_stream_126x154.safetensors",
+        154,
+        1_000_000_000,
+    );
 }
 
 #[test]
@@ -145,7 +227,11 @@ fn budgets_in_metadata_are_the_ones_tested() {
         ("tiny_stream_evict_tight.safetensors", 1440.0),
     ] {
         let m = common::metadata(&common::golden(f));
-        let v: f64 = m.get("total_budget").unwrap_or_else(|| panic!("{f}: {m:?}")).parse().unwrap();
+        let v: f64 = m
+            .get("total_budget")
+            .unwrap_or_else(|| panic!("{f}: {m:?}"))
+            .parse()
+            .unwrap();
         assert_eq!(v, b, "{f}");
     }
 }
@@ -171,11 +257,24 @@ fn building_photos_with_tiny_model() {
     ]);
     assert!(o.status.success(), "{}", common::stderr(&o));
     // SOURCE.md is not an image: it is noted and ignored.
-    assert!(common::stderr(&o).contains("SOURCE.md"), "{}", common::stderr(&o));
+    assert!(
+        common::stderr(&o).contains("SOURCE.md"),
+        "{}",
+        common::stderr(&o)
+    );
     let cams = cameras::read(&out.join("cameras.jsonl")).unwrap();
-    assert_eq!(cams.iter().map(|c| c.file.as_str()).collect::<Vec<_>>(), ["0.jpg", "1.jpg", "2.jpg"]);
+    assert_eq!(
+        cams.iter().map(|c| c.file.as_str()).collect::<Vec<_>>(),
+        ["0.jpg", "1.jpg", "2.jpg"]
+    );
     for c in &cams {
-        assert!(c.pose_enc.iter().chain(c.extrinsic.iter().flatten()).all(|v| v.is_finite()), "{c:?}");
+        assert!(
+            c.pose_enc
+                .iter()
+                .chain(c.extrinsic.iter().flatten())
+                .all(|v| v.is_finite()),
+            "{c:?}"
+        );
         // The untrained-for-photos tiny model can predict a zero field of view (upstream's ReLU):
         // its focal length is then infinite, written as null. Otherwise finite.
         let (fy, fx) = (c.intrinsic[1][1], c.intrinsic[0][0]);
@@ -184,10 +283,18 @@ fn building_photos_with_tiny_model() {
     }
     for i in 0..3 {
         let f = format!("{i:06}.npy");
-        for (dir, shape) in [("depth", vec![196, 252]), ("depth_conf", vec![196, 252]), ("points", vec![196, 252, 3]), ("points_conf", vec![196, 252])] {
+        for (dir, shape) in [
+            ("depth", vec![196, 252]),
+            ("depth_conf", vec![196, 252]),
+            ("points", vec![196, 252, 3]),
+            ("points_conf", vec![196, 252]),
+        ] {
             let (sh, v) = npy::read_f32(&out.join(dir).join(&f)).unwrap();
             assert_eq!(sh, shape, "{dir}/{f}");
-            assert!(v.iter().all(|x| x.is_finite()), "{dir}/{f} has non-finite values");
+            assert!(
+                v.iter().all(|x| x.is_finite()),
+                "{dir}/{f} has non-finite values"
+            );
         }
     }
     assert!(!out.join("depth/000003.npy").exists());

@@ -35,7 +35,11 @@ fn check(mode: Mode, key: &str) {
         100.0 * frac,
         100.0 * exact as f64 / total as f64
     );
-    assert!(frac >= 0.999, "{key}: only {:.4}% within one 8-bit level", 100.0 * frac);
+    assert!(
+        frac >= 0.999,
+        "{key}: only {:.4}% within one 8-bit level",
+        100.0 * frac
+    );
 }
 
 #[test]

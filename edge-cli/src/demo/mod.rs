@@ -25,12 +25,20 @@ pub struct DemoSource {
 impl DemoSource {
     pub fn new(frames: u64, width: usize) -> Result<Self> {
         if width == 0 || width % preprocess::PATCH != 0 {
-            return Err(Error::new(format!("--width {width}: must be a positive multiple of {}", preprocess::PATCH)));
+            return Err(Error::new(format!(
+                "--width {width}: must be a positive multiple of {}",
+                preprocess::PATCH
+            )));
         }
         let h = (preprocess::round_half_even(width as f64 * 2.0 / 3.0 / 14.0) as usize).max(1) * 14;
         let (rw, rh) = (3 * width, 3 * h);
         let g = preprocess::geometry(rw, rh, width, Mode::Crop).map_err(Error::new)?;
-        Ok(DemoSource { n: frames, i: 0, g, render: vec![0; rw * rh * 3] })
+        Ok(DemoSource {
+            n: frames,
+            i: 0,
+            g,
+            render: vec![0; rw * rh * 3],
+        })
     }
 }
 
@@ -47,7 +55,8 @@ impl FrameSource for DemoSource {
         }
         let g = self.g;
         scene::render(self.i, self.n, g.src_w, g.src_h, &mut self.render);
-        let resized = preprocess::resize_rgb8(&self.render, g.src_w, g.src_h, g.resize_w, g.resize_h);
+        let resized =
+            preprocess::resize_rgb8(&self.render, g.src_w, g.src_h, g.resize_w, g.resize_h);
         preprocess::place(&resized, &g, g.frame_h, g.frame_w, rgb);
         let name = format!("room_{:06}", self.i);
         self.i += 1;
@@ -66,7 +75,8 @@ pub fn run(args: &DemoArgs) -> Result<Summary> {
     let mut src = DemoSource::new(args.frames, args.width)?;
     let w = weights::SynthWeights::new(&DEMO_CONFIG, args.seed);
     let sw = &w;
-    let model = StreamVggt::load(DEMO_CONFIG, &sw).map_err(|e| Error::new(format!("demo model: {e}")))?;
+    let model =
+        StreamVggt::load(DEMO_CONFIG, &sw).map_err(|e| Error::new(format!("demo model: {e}")))?;
     let progress = crate::progress::Progress::new(Some(args.frames), !args.stream.no_progress_bar);
     progress.note(&format!(
         "demo: {} frames of a synthetic room at {}x{}, tiny model with UNTRAINED weights (seed {}): the outputs show the pipeline, not a reconstruction",
@@ -75,8 +85,18 @@ pub fn run(args: &DemoArgs) -> Result<Summary> {
         src.frame_size().1,
         args.seed
     ));
-    let label = ModelLabel { name: format!("demo (untrained, seed {})", args.seed), bytes: model.weight_bytes() };
-    let r = crate::run::stream(&model, &label, &mut src, &args.stream, &args.output, &progress);
+    let label = ModelLabel {
+        name: format!("demo (untrained, seed {})", args.seed),
+        bytes: model.weight_bytes(),
+    };
+    let r = crate::run::stream(
+        &model,
+        &label,
+        &mut src,
+        &args.stream,
+        &args.output,
+        &progress,
+    );
     progress.finish();
     r
 }

@@ -30,13 +30,29 @@ const LIGHT: V3 = [0.0, -1.3, 0.5];
 
 /// The camera of frame `i` of `n`: centre and rotation (rows: right, down, forward in world).
 pub fn camera(i: u64, n: u64) -> (V3, [V3; 3]) {
-    let t = if n > 1 { i as f32 / (n - 1) as f32 } else { 0.0 };
-    let c = [-0.8 + 1.6 * t, -0.1 + 0.15 * (t * 6.0).sin(), -2.6 + 0.8 * t];
+    let t = if n > 1 {
+        i as f32 / (n - 1) as f32
+    } else {
+        0.0
+    };
+    let c = [
+        -0.8 + 1.6 * t,
+        -0.1 + 0.15 * (t * 6.0).sin(),
+        -2.6 + 0.8 * t,
+    ];
     let yaw = -0.35 + 0.7 * t;
     let pitch = 0.12f32;
-    let fwd = norm([yaw.sin() * pitch.cos(), pitch.sin(), yaw.cos() * pitch.cos()]);
+    let fwd = norm([
+        yaw.sin() * pitch.cos(),
+        pitch.sin(),
+        yaw.cos() * pitch.cos(),
+    ]);
     let right = norm([fwd[2], 0.0, -fwd[0]]);
-    let down = [fwd[1] * right[2] - fwd[2] * right[1], fwd[2] * right[0] - fwd[0] * right[2], fwd[0] * right[1] - fwd[1] * right[0]];
+    let down = [
+        fwd[1] * right[2] - fwd[2] * right[1],
+        fwd[2] * right[0] - fwd[0] * right[2],
+        fwd[0] * right[1] - fwd[1] * right[0],
+    ];
     (c, [right, down, fwd])
 }
 
@@ -56,14 +72,22 @@ fn shade_wall(axis: usize, sign: f32, p: V3) -> V3 {
         (1, true) => {
             let plank = (u / 0.4).floor();
             let grain = 0.5 + 0.5 * (v * 9.0 + plank * 1.7 + (v * 1.3 + plank).sin() * 2.0).sin();
-            let base = if plank as i64 % 2 == 0 { [0.55, 0.36, 0.2] } else { [0.47, 0.3, 0.16] };
+            let base = if plank as i64 % 2 == 0 {
+                [0.55, 0.36, 0.2]
+            } else {
+                [0.47, 0.3, 0.16]
+            };
             mul(base, 0.8 + 0.25 * grain)
         }
         // Ceiling: tiles with grout.
         (1, false) => {
             let gu = (u / 0.6).fract().abs();
             let gv = (v / 0.6).fract().abs();
-            if gu < 0.05 || gv < 0.05 { [0.45, 0.45, 0.45] } else { [0.88, 0.88, 0.85] }
+            if gu < 0.05 || gv < 0.05 {
+                [0.45, 0.45, 0.45]
+            } else {
+                [0.88, 0.88, 0.85]
+            }
         }
         // Walls: hue per wall, stripes, checker posters.
         _ => {
@@ -76,7 +100,11 @@ fn shade_wall(axis: usize, sign: f32, p: V3) -> V3 {
             let stripe = 0.85 + 0.15 * (u * 7.0).sin();
             let poster = (u - 0.7 * sign).abs() < 0.8 && (v + 0.2).abs() < 0.5;
             if poster {
-                if checker(u, v, 0.16) { [0.1, 0.1, 0.15] } else { [0.95, 0.95, 0.9] }
+                if checker(u, v, 0.16) {
+                    [0.1, 0.1, 0.15]
+                } else {
+                    [0.95, 0.95, 0.9]
+                }
             } else {
                 mul(base, stripe)
             }
@@ -115,7 +143,11 @@ fn trace(o: V3, d: V3) -> V3 {
             n = norm(sub(p, BALL_C));
             let lat = (n[1] * 6.0).floor() as i64;
             let lon = ((n[2].atan2(n[0]) + 3.2) * 3.0).floor() as i64;
-            albedo = if (lat + lon).rem_euclid(2) == 0 { [0.9, 0.2, 0.15] } else { [0.95, 0.85, 0.2] };
+            albedo = if (lat + lon).rem_euclid(2) == 0 {
+                [0.9, 0.2, 0.15]
+            } else {
+                [0.95, 0.85, 0.2]
+            };
         }
     }
     // Table (a box).
@@ -148,7 +180,11 @@ fn trace(o: V3, d: V3) -> V3 {
             1 => (p[0], p[2]),
             _ => (p[0], p[1]),
         };
-        albedo = if checker(u, v, 0.12) { [0.25, 0.5, 0.55] } else { [0.15, 0.3, 0.35] };
+        albedo = if checker(u, v, 0.12) {
+            [0.25, 0.5, 0.55]
+        } else {
+            [0.15, 0.3, 0.35]
+        };
     }
     let p = add(o, mul(d, best));
     let l = sub(LIGHT, p);

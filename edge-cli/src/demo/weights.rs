@@ -44,7 +44,11 @@ fn init(name: &str, shape: &[usize], role: TensorRole, rng: &mut Rng) -> Vec<f32
     let mut v = Vec::with_capacity(n);
     match role {
         TensorRole::Matrix | TensorRole::ConvTranspose => {
-            let fan_in = if role == TensorRole::ConvTranspose { shape[0] } else { shape[1..].iter().product::<usize>() };
+            let fan_in = if role == TensorRole::ConvTranspose {
+                shape[0]
+            } else {
+                shape[1..].iter().product::<usize>()
+            };
             let b = 1.0 / (fan_in.max(1) as f32).sqrt();
             v.extend((0..n).map(|_| b * rng.sym()));
         }
@@ -94,6 +98,10 @@ impl SynthWeights {
 impl<'a> WeightSource<'a> for &'a SynthWeights {
     fn tensor(&self, name: &str) -> Option<TensorRef<'a>> {
         let s: &'a SynthWeights = self;
-        s.tensors.get(name).map(|(shape, v)| TensorRef { dtype: DType::F32, shape, bytes: bytemuck::cast_slice(v) })
+        s.tensors.get(name).map(|(shape, v)| TensorRef {
+            dtype: DType::F32,
+            shape,
+            bytes: bytemuck::cast_slice(v),
+        })
     }
 }

@@ -41,13 +41,18 @@ impl CameraLog {
             .truncate(true)
             .open(path)
             .map_err(|e| Error::io("cannot create", path, e))?;
-        Ok(CameraLog { path: path.to_path_buf(), file, line: Vec::with_capacity(1024) })
+        Ok(CameraLog {
+            path: path.to_path_buf(),
+            file,
+            line: Vec::with_capacity(1024),
+        })
     }
 
     /// Appends one line and flushes it to disk.
     pub fn append(&mut self, c: &CameraLine) -> Result<()> {
         self.line.clear();
-        serde_json::to_writer(&mut self.line, c).map_err(|e| Error::new(format!("cannot encode camera line: {e}")))?;
+        serde_json::to_writer(&mut self.line, c)
+            .map_err(|e| Error::new(format!("cannot encode camera line: {e}")))?;
         self.line.push(b'\n');
         self.file
             .write_all(&self.line)
@@ -71,11 +76,17 @@ pub fn read(path: &Path) -> Result<Vec<CameraLine>> {
         let num = |x: &serde_json::Value| -> Result<f32> {
             match x {
                 serde_json::Value::Null => Ok(f32::NAN),
-                x => x.as_f64().map(|f| f as f32).ok_or_else(|| bad("not a number")),
+                x => x
+                    .as_f64()
+                    .map(|f| f as f32)
+                    .ok_or_else(|| bad("not a number")),
             }
         };
         let arr = |x: &serde_json::Value, n: usize| -> Result<Vec<f32>> {
-            let a = x.as_array().filter(|a| a.len() == n).ok_or_else(|| bad("wrong array length"))?;
+            let a = x
+                .as_array()
+                .filter(|a| a.len() == n)
+                .ok_or_else(|| bad("wrong array length"))?;
             a.iter().map(num).collect()
         };
         let pose = arr(&v["pose_enc"], 9)?;
@@ -87,7 +98,10 @@ pub fn read(path: &Path) -> Result<Vec<CameraLine>> {
         }
         out.push(CameraLine {
             frame: v["frame"].as_u64().ok_or_else(|| bad("no frame index"))?,
-            file: v["file"].as_str().ok_or_else(|| bad("no file name"))?.to_string(),
+            file: v["file"]
+                .as_str()
+                .ok_or_else(|| bad("no file name"))?
+                .to_string(),
             pose_enc: pose.try_into().map_err(|_| bad("pose_enc"))?,
             extrinsic,
             intrinsic,

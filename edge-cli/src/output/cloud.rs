@@ -81,7 +81,8 @@ impl VoxelCloud {
             any = true;
         }
         if any {
-            let d = ((hi[0] - lo[0]).powi(2) + (hi[1] - lo[1]).powi(2) + (hi[2] - lo[2]).powi(2)).sqrt();
+            let d = ((hi[0] - lo[0]).powi(2) + (hi[1] - lo[1]).powi(2) + (hi[2] - lo[2]).powi(2))
+                .sqrt();
             if d.is_finite() && d > 0.0 {
                 self.voxel = (d / 1000.0).max(1e-6);
             }
@@ -121,7 +122,9 @@ impl VoxelCloud {
         if self.voxel <= 0.0 {
             self.voxel = 1e-3;
         }
-        let Some(mut key) = self.key_of(p) else { return };
+        let Some(mut key) = self.key_of(p) else {
+            return;
+        };
         let mut s = self.slot(key);
         if self.index[s] == EMPTY && self.len == self.voxels.len() {
             // Full: coarsen until a quarter of the capacity is free again.
@@ -134,7 +137,10 @@ impl VoxelCloud {
         }
         let i = if self.index[s] == EMPTY {
             let i = self.len;
-            self.voxels[i] = Voxel { key, ..Voxel::default() };
+            self.voxels[i] = Voxel {
+                key,
+                ..Voxel::default()
+            };
             self.index[s] = i as u32;
             self.len += 1;
             i
@@ -160,7 +166,11 @@ impl VoxelCloud {
         for j in 0..n {
             let mut v = self.voxels[j];
             // The coarse voxel of a fine one is its key halved (floor division).
-            v.key = [v.key[0].div_euclid(2), v.key[1].div_euclid(2), v.key[2].div_euclid(2)];
+            v.key = [
+                v.key[0].div_euclid(2),
+                v.key[1].div_euclid(2),
+                v.key[2].div_euclid(2),
+            ];
             let s = self.slot(v.key);
             if self.index[s] == EMPTY {
                 // j >= len: moving down never overwrites an unread voxel.
@@ -172,7 +182,9 @@ impl VoxelCloud {
                 let t = &mut self.voxels[self.index[s] as usize];
                 let total = t.count as f64 + v.count as f64;
                 for a in 0..3 {
-                    t.mean[a] = ((t.mean[a] as f64 * t.count as f64 + v.mean[a] as f64 * v.count as f64) / total) as f32;
+                    t.mean[a] = ((t.mean[a] as f64 * t.count as f64
+                        + v.mean[a] as f64 * v.count as f64)
+                        / total) as f32;
                     t.rgb[a] = t.rgb[a].saturating_add(v.rgb[a]);
                 }
                 t.count = t.count.saturating_add(v.count);
@@ -184,7 +196,11 @@ impl VoxelCloud {
     pub fn points(&self) -> impl Iterator<Item = ([f32; 3], [u8; 3])> + '_ {
         self.voxels[..self.len].iter().map(|v| {
             let c = v.count.max(1);
-            let rgb = [(v.rgb[0] / c).min(255) as u8, (v.rgb[1] / c).min(255) as u8, (v.rgb[2] / c).min(255) as u8];
+            let rgb = [
+                (v.rgb[0] / c).min(255) as u8,
+                (v.rgb[1] / c).min(255) as u8,
+                (v.rgb[2] / c).min(255) as u8,
+            ];
             (v.mean, rgb)
         })
     }
@@ -208,9 +224,14 @@ mod tests {
         // An endless stream of distinct points never exceeds the capacity.
         let mut s = 1u64;
         for _ in 0..200_000 {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             let f = |x: u64| (x >> 40) as f32 / (1u64 << 24) as f32;
-            c.add([f(s), f(s.rotate_left(21)), f(s.rotate_left(42))], [1, 2, 3]);
+            c.add(
+                [f(s), f(s.rotate_left(21)), f(s.rotate_left(42))],
+                [1, 2, 3],
+            );
             assert!(c.len() <= c.capacity());
         }
         assert!(c.coarsenings() > 0);
@@ -218,9 +239,17 @@ mod tests {
         // Counts are conserved by coarsening.
         let total: u64 = c.voxels[..c.len].iter().map(|v| v.count as u64).sum();
         assert_eq!(total, 200_002);
-        assert!(c.points().all(|(p, _)| p.iter().all(|v| (-0.01..=1.01).contains(v))));
+        assert!(c
+            .points()
+            .all(|(p, _)| p.iter().all(|v| (-0.01..=1.01).contains(v))));
         c.add([f32::NAN, 0.0, 0.0], [0; 3]);
         c.add([1e30, 0.0, 0.0], [0; 3]);
-        assert_eq!(c.voxels[..c.len].iter().map(|v| v.count as u64).sum::<u64>(), 200_002);
+        assert_eq!(
+            c.voxels[..c.len]
+                .iter()
+                .map(|v| v.count as u64)
+                .sum::<u64>(),
+            200_002
+        );
     }
 }

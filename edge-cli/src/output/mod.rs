@@ -36,9 +36,13 @@ pub fn prepare(out: &Path, force: bool) -> Result<Vec<String>> {
     let mut notes = Vec::new();
     if out.exists() {
         if !out.is_dir() {
-            return Err(Error::new(format!("output {} exists and is not a folder", out.display())));
+            return Err(Error::new(format!(
+                "output {} exists and is not a folder",
+                out.display()
+            )));
         }
-        let mut entries = std::fs::read_dir(out).map_err(|e| Error::io("cannot read output folder", out, e))?;
+        let mut entries =
+            std::fs::read_dir(out).map_err(|e| Error::io("cannot read output folder", out, e))?;
         if entries.next().is_some() {
             if !force {
                 return Err(Error::new(format!(
@@ -48,7 +52,11 @@ pub fn prepare(out: &Path, force: bool) -> Result<Vec<String>> {
             }
             for d in MAP_DIRS {
                 let p = out.join(d);
-                if p.is_dir() && std::fs::read_dir(&p).map(|mut r| r.next().is_some()).unwrap_or(false) {
+                if p.is_dir()
+                    && std::fs::read_dir(&p)
+                        .map(|mut r| r.next().is_some())
+                        .unwrap_or(false)
+                {
                     notes.push(format!(
                         "--force: {} is not empty; frames are overwritten one by one, files beyond this run's last frame are left as they are (cameras.jsonl lists this run's frames)",
                         p.display()
@@ -61,14 +69,20 @@ pub fn prepare(out: &Path, force: bool) -> Result<Vec<String>> {
     for d in MAP_DIRS {
         let p = out.join(d);
         if p.exists() && !p.is_dir() {
-            return Err(Error::new(format!("{} exists and is not a folder", p.display())));
+            return Err(Error::new(format!(
+                "{} exists and is not a folder",
+                p.display()
+            )));
         }
         std::fs::create_dir_all(&p).map_err(|e| Error::io("cannot create", &p, e))?;
     }
     for f in TOP_FILES {
         let p = out.join(f);
         if p.is_dir() {
-            return Err(Error::new(format!("{} is a folder, ivggt needs to write a file there", p.display())));
+            return Err(Error::new(format!(
+                "{} is a folder, ivggt needs to write a file there",
+                p.display()
+            )));
         }
     }
     Ok(notes)

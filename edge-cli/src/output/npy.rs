@@ -8,7 +8,11 @@ use std::path::Path;
 /// The header of a `<f4` array of `shape`, padded so the data starts at a multiple of 64.
 pub fn header(shape: &[usize]) -> Vec<u8> {
     let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
-    let shape_s = if dims.len() == 1 { format!("({},)", dims[0]) } else { format!("({})", dims.join(", ")) };
+    let shape_s = if dims.len() == 1 {
+        format!("({},)", dims[0])
+    } else {
+        format!("({})", dims.join(", "))
+    };
     let mut dict = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {shape_s}, }}");
     let unpadded = 10 + dict.len() + 1;
     dict.push_str(&" ".repeat(unpadded.next_multiple_of(64) - unpadded));
@@ -48,7 +52,8 @@ pub fn read_f32(path: &Path) -> Result<(Vec<usize>, Vec<f32>)> {
         2 | 3 if b.len() >= 12 => (u32::from_le_bytes([b[8], b[9], b[10], b[11]]) as usize, 12),
         _ => return Err(bad("unknown version")),
     };
-    let h = std::str::from_utf8(b.get(off..off + hl).ok_or_else(|| bad("short header"))?).map_err(|_| bad("header"))?;
+    let h = std::str::from_utf8(b.get(off..off + hl).ok_or_else(|| bad("short header"))?)
+        .map_err(|_| bad("header"))?;
     if !h.contains("'descr': '<f4'") || !h.contains("'fortran_order': False") {
         return Err(bad("not little-endian float32 in C order"));
     }
@@ -65,7 +70,12 @@ pub fn read_f32(path: &Path) -> Result<(Vec<usize>, Vec<f32>)> {
     if data.len() != n * 4 {
         return Err(bad("data length does not match the shape"));
     }
-    Ok((shape, data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()))
+    Ok((
+        shape,
+        data.chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect(),
+    ))
 }
 
 #[cfg(test)]

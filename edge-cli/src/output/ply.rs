@@ -14,7 +14,11 @@ pub fn header(n: usize) -> String {
 }
 
 /// Writes the points `(xyz, rgb)` produced by `points` (exactly `n` of them), atomically.
-pub fn write(path: &Path, n: usize, points: impl Iterator<Item = ([f32; 3], [u8; 3])>) -> Result<()> {
+pub fn write(
+    path: &Path,
+    n: usize,
+    points: impl Iterator<Item = ([f32; 3], [u8; 3])>,
+) -> Result<()> {
     write_atomic(path, |w| {
         w.write_all(header(n).as_bytes())?;
         let mut k = 0;
@@ -26,7 +30,9 @@ pub fn write(path: &Path, n: usize, points: impl Iterator<Item = ([f32; 3], [u8;
             k += 1;
         }
         if k != n {
-            return Err(std::io::Error::other(format!("{k} points written, {n} announced")));
+            return Err(std::io::Error::other(format!(
+                "{k} points written, {n} announced"
+            )));
         }
         Ok(())
     })
@@ -36,7 +42,11 @@ pub fn write(path: &Path, n: usize, points: impl Iterator<Item = ([f32; 3], [u8;
 pub fn read(path: &Path) -> Result<Vec<([f32; 3], [u8; 3])>> {
     let b = std::fs::read(path).map_err(|e| Error::io("cannot read", path, e))?;
     let bad = |m: &str| Error::new(format!("{}: not an ivggt PLY: {m}", path.display()));
-    let end = b.windows(11).position(|w| w == b"end_header\n").ok_or_else(|| bad("no end_header"))? + 11;
+    let end = b
+        .windows(11)
+        .position(|w| w == b"end_header\n")
+        .ok_or_else(|| bad("no end_header"))?
+        + 11;
     let h = std::str::from_utf8(&b[..end]).map_err(|_| bad("header"))?;
     let n: usize = h
         .lines()

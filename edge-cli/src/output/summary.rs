@@ -20,13 +20,23 @@ const BINS: usize = 2400; // 1e-3 ms .. ~2e7 ms
 
 impl Default for LatencyStats {
     fn default() -> Self {
-        LatencyStats { bins: vec![0; BINS], n: 0, min: f64::INFINITY, max: 0.0, sum: 0.0 }
+        LatencyStats {
+            bins: vec![0; BINS],
+            n: 0,
+            min: f64::INFINITY,
+            max: 0.0,
+            sum: 0.0,
+        }
     }
 }
 
 impl LatencyStats {
     pub fn add(&mut self, ms: f64) {
-        let b = if ms <= BIN_LO_MS { 0 } else { ((ms / BIN_LO_MS).ln() / BIN_RATIO.ln()) as usize };
+        let b = if ms <= BIN_LO_MS {
+            0
+        } else {
+            ((ms / BIN_LO_MS).ln() / BIN_RATIO.ln()) as usize
+        };
         self.bins[b.min(BINS - 1)] += 1;
         self.n += 1;
         self.min = self.min.min(ms);
@@ -54,9 +64,19 @@ impl LatencyStats {
     }
     pub fn summary(&self) -> Latency {
         if self.n == 0 {
-            return Latency { min_ms: 0.0, median_ms: 0.0, max_ms: 0.0, mean_ms: 0.0 };
+            return Latency {
+                min_ms: 0.0,
+                median_ms: 0.0,
+                max_ms: 0.0,
+                mean_ms: 0.0,
+            };
         }
-        Latency { min_ms: self.min, median_ms: self.median(), max_ms: self.max, mean_ms: self.sum / self.n as f64 }
+        Latency {
+            min_ms: self.min,
+            median_ms: self.median(),
+            max_ms: self.max,
+            mean_ms: self.sum / self.n as f64,
+        }
     }
 }
 

@@ -25,11 +25,17 @@ pub fn scratch(test: &str) -> PathBuf {
 }
 
 pub fn ivggt(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_ivggt")).args(args).output().expect("cannot start ivggt")
+    Command::new(env!("CARGO_BIN_EXE_ivggt"))
+        .args(args)
+        .output()
+        .expect("cannot start ivggt")
 }
 
 pub fn ivggt_p(args: &[&Path]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_ivggt")).args(args).output().expect("cannot start ivggt")
+    Command::new(env!("CARGO_BIN_EXE_ivggt"))
+        .args(args)
+        .output()
+        .expect("cannot start ivggt")
 }
 
 pub fn stderr(o: &Output) -> String {
@@ -39,7 +45,10 @@ pub fn stderr(o: &Output) -> String {
 /// Asserts a failed run with `ivggt: error:` and every one of `needles` in its stderr, and no panic.
 pub fn assert_fails_with(o: &Output, needles: &[&str]) {
     let e = stderr(o);
-    assert!(!o.status.success(), "expected failure, got success; stderr:\n{e}");
+    assert!(
+        !o.status.success(),
+        "expected failure, got success; stderr:\n{e}"
+    );
     assert_ne!(o.status.code(), Some(101), "panicked:\n{e}");
     assert!(!e.contains("panicked"), "panicked:\n{e}");
     assert!(e.contains("ivggt: error:"), "no `ivggt: error:` line:\n{e}");
@@ -52,11 +61,21 @@ pub fn assert_fails_with(o: &Output, needles: &[&str]) {
 pub fn tensor_f32(file: &Path, name: &str) -> (Vec<usize>, Vec<f32>) {
     let bytes = std::fs::read(file).unwrap_or_else(|e| panic!("{}: {e}", file.display()));
     let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-    let t = st.tensor(name).unwrap_or_else(|e| panic!("{name} in {}: {e}", file.display()));
+    let t = st
+        .tensor(name)
+        .unwrap_or_else(|e| panic!("{name} in {}: {e}", file.display()));
     let v = match t.dtype() {
-        safetensors::Dtype::F32 => t.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
+        safetensors::Dtype::F32 => t
+            .data()
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect(),
         safetensors::Dtype::U8 => t.data().iter().map(|&b| b as f32).collect(),
-        safetensors::Dtype::I64 => t.data().chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().unwrap()) as f32).collect(),
+        safetensors::Dtype::I64 => t
+            .data()
+            .chunks_exact(8)
+            .map(|c| i64::from_le_bytes(c.try_into().unwrap()) as f32)
+            .collect(),
         d => panic!("{name}: dtype {d:?}"),
     };
     (t.shape().to_vec(), v)
