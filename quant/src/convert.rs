@@ -238,6 +238,8 @@ pub fn convert_with_config(
         return Err(QuantError::format(output, "is the input file; refusing to overwrite it"));
     }
     let src = ModelFile::open(input)?;
+    // Every byte is about to be read anyway: check the checksums the zero-copy open skipped.
+    src.verify()?;
     let cfg = match config {
         Some(c) => {
             if let Some(p) = c.problem() {

@@ -79,6 +79,16 @@ pub struct ModelFile {
     config_from_file: bool,
     notes: Vec<String>,
     skipped: usize,
+    /// Zip entries borrowed without reading them, whose CRC [`ModelFile::verify`] checks.
+    unchecked: Vec<Unchecked>,
+}
+
+#[derive(Debug)]
+struct Unchecked {
+    entry: String,
+    start: usize,
+    end: usize,
+    crc32: u32,
 }
 
 impl std::fmt::Debug for ModelFile {
@@ -118,6 +128,7 @@ impl ModelFile {
             config_from_file: false,
             notes: Vec::new(),
             skipped: 0,
+            unchecked: Vec::new(),
         };
         if map.starts_with(ZIP_MAGIC) {
             mf.format = Format::Pth;
@@ -310,6 +321,7 @@ impl ModelFile {
         if f.compression() == zip::CompressionMethod::Stored && f.compressed_size() == f.size() {
             let start = usize::try_from(f.data_start()).unwrap_or(usize::MAX);
             if let Some(end) = start.checked_add(expect).filter(|&e| e <= map.len()) {
+                self.unchecked.push(Unchecked { entry: name.clone(), start, end, crc32: f.crc32() });
                 return Ok(Storage::Map { start, end });
             }
             return Err(zerr(format!("storage `{key}` (zip entry `{name}`) runs past the end of the file")));
@@ -367,6 +379,23 @@ impl ModelFile {
             self.config_from_file = true;
         } else {
             self.notes.push("no configuration in the file: assuming the published StreamVGGT configuration".into());
+        }
+        Ok(())
+    }
+
+    /// Checks the CRC-32 of every `.pth` storage that was borrowed from the map without being
+    /// read (opening stays O(header); this reads every byte once). Deflated entries were
+    /// checked when decompressed, and safetensors has no checksums.
+    pub fn verify(&self) -> Result<(), QuantError> {
+        let Some(map) = self.map.as_ref() else { return Ok(()) };
+        for u in &self.unchecked {
+            let got = crc32fast::hash(&map[u.start..u.end]);
+            if got != u.crc32 {
+                return Err(self.qerr(format!(
+                    "zip entry `{}` is corrupt: CRC-32 {got:08x}, the archive says {:08x}",
+                    u.entry, u.crc32
+                )));
+            }
         }
         Ok(())
     }

@@ -468,3 +468,26 @@ fn python_written_pickles_protocol_2_and_4() {
         }
     }
 }
+
+/// What conversion does to the published model's size, from the core's tensor list alone.
+#[test]
+fn published_model_size_estimate() {
+    let (mut m, mut ct, mut v, mut rows) = (0u64, 0u64, 0u64, 0u64);
+    StreamVggt::tensor_specs(&ModelConfig::PUBLISHED, &mut |_, shape, role| {
+        let n: u64 = shape.iter().map(|&d| d as u64).product();
+        match role {
+            TensorRole::Matrix => {
+                m += n;
+                rows += shape[0] as u64;
+            }
+            TensorRole::ConvTranspose => ct += n,
+            TensorRole::Vector => v += n,
+        }
+    });
+    let f32b = 4 * (m + ct + v);
+    let f16b = 2 * (m + ct) + 4 * v;
+    let i8b = m + 4 * rows + 4 * (ct + v);
+    let (r16, r8) = (f16b as f64 / f32b as f64, i8b as f64 / f32b as f64);
+    println!("published: {m} matrix, {ct} conv-transpose, {v} other params; f32 {f32b} B, f16 {r16:.3}x, int8 {r8:.3}x");
+    assert!(r16 < 0.51 && r8 < 0.27, "{r16} {r8}");
+}

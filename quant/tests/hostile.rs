@@ -308,6 +308,17 @@ fn broken_zips() {
     let at = z.windows(14).position(|w| w == b"archive/data/0").unwrap() + 14 + 3;
     z[at] ^= 0xff;
     expect(&d, "crc.pth", &z, "crc.pth: storage `0` (zip entry `archive/data/0`)");
+    // A stored storage is borrowed unread at open; `verify` (and so `convert`) checks its CRC.
+    let mut z = torch_zip(Some(&one_tensor_pickle("w", "FloatStorage", 64, 0, &[64], &[1])), &[("0", f32_bytes(&[0.5; 64]))], false);
+    let at = z.windows(14).position(|w| w == b"archive/data/0").unwrap() + 14 + 3;
+    z[at] ^= 0xff;
+    let p = write(&d, "stored_crc.pth", &z);
+    let m = ModelFile::open(&p).unwrap();
+    let e = m.verify().unwrap_err().to_string();
+    assert!(e.contains("stored_crc.pth: zip entry `archive/data/0` is corrupt: CRC-32"), "{e}");
+    let e = convert(&p, &d.join("out"), TargetDtype::F16).unwrap_err().to_string();
+    assert!(e.contains("is corrupt: CRC-32"), "{e}");
+    ModelFile::open(&golden().join("tiny_model.pth")).unwrap().verify().unwrap();
     // Big-endian checkpoints are refused rather than misread.
     let mut buf = std::io::Cursor::new(Vec::new());
     {
