@@ -5,11 +5,11 @@ mod common;
 use ivggt_cli::output::{cameras, npy};
 use std::path::Path;
 
-fn close(what: &str, ours: &[f32], theirs: &[f32]) {
+fn close_tol(what: &str, ours: &[f32], theirs: &[f32], rel: f32) {
     assert_eq!(ours.len(), theirs.len(), "{what}: length");
     let mut worst = (0.0f32, 0usize);
     for (i, (a, b)) in ours.iter().zip(theirs).enumerate() {
-        let tol = 1e-3 * (1.0 + b.abs());
+        let tol = rel * (1.0 + b.abs());
         let d = (a - b).abs();
         assert!(
             d.is_finite() || (a == b),
@@ -40,8 +40,20 @@ fn check_stream(frames_dir: &str, reference: &str, width: usize, budget: u64) {
 }
 
 fn check_stream_with(model: &str, frames_dir: &str, reference: &str, width: usize, budget: u64) {
+    check_stream_kv(model, frames_dir, reference, width, budget, "f32", 1e-3)
+}
+
+fn check_stream_kv(
+    model: &str,
+    frames_dir: &str,
+    reference: &str,
+    width: usize,
+    budget: u64,
+    kv: &str,
+    rel: f32,
+) {
     let gold = common::golden(reference);
-    let out = common::scratch(&format!("{reference}-{budget}-{model}"));
+    let out = common::scratch(&format!("{reference}-{budget}-{model}-{kv}"));
     let o = common::ivggt_p(&[
         "run".as_ref(),
         "--model".as_ref(),
@@ -53,7 +65,7 @@ fn check_stream_with(model: &str, frames_dir: &str, reference: &str, width: usiz
         "--width".as_ref(),
         width.to_string().as_ref(),
         "--kv".as_ref(),
-        "f32".as_ref(),
+        kv.as_ref(),
         "--budget".as_ref(),
         budget.to_string().as_ref(),
         "--config".as_ref(),
@@ -84,10 +96,11 @@ fn check_stream_with(model: &str, frames_dir: &str, reference: &str, width: usiz
             let (sh, v) = npy::read_f32(&out.join(dir).join(&f)).unwrap();
             assert_eq!(sh, shape, "{dir}/{f}");
             let k: usize = shape.iter().product();
-            close(
+            close_tol(
                 &format!("{reference}-{budget} {dir}/{f}"),
                 &v,
                 &want[i * k..(i + 1) * k],
+                rel,
             );
         }
     }
@@ -96,22 +109,25 @@ fn check_stream_with(model: &str, frames_dir: &str, reference: &str, width: usiz
     for (i, c) in cams.iter().enumerate() {
         assert_eq!(c.frame, i as u64);
         assert_eq!(c.file, format!("{i:06}.png"));
-        close(
+        close_tol(
             &format!("{reference} pose_enc {i}"),
             &c.pose_enc,
             &pose[i * 9..(i + 1) * 9],
+            rel,
         );
         let e: Vec<f32> = c.extrinsic.iter().flatten().copied().collect();
-        close(
+        close_tol(
             &format!("{reference} extrinsic {i}"),
             &e,
             &extr[i * 12..(i + 1) * 12],
+            rel,
         );
         let k: Vec<f32> = c.intrinsic.iter().flatten().copied().collect();
-        close(
+        close_tol(
             &format!("{reference} intrinsic {i}"),
             &k,
             &intr[i * 9..(i + 1) * 9],
+            rel,
         );
     }
     // The memory the reference ended with: per-layer budgets and cache lengths of the last frame.
@@ -176,6 +192,21 @@ fn tiny_stream_full_from_pth() {
         "tiny_stream_full.safetensors",
         84,
         1_000_000_000,
+    );
+}
+
+/// The default f16 KV cache on the no-eviction stream, at a 1e-2 relative tolerance (f16 keeps
+/// 11 significant bits).
+#[test]
+fn tiny_stream_full_f16_kv() {
+    check_stream_kv(
+        "tiny_model.safetensors",
+        "tiny_frames_56x84",
+        "tiny_stream_full.safetensors",
+        84,
+        1_000_000_000,
+        "f16",
+        1e-2,
     );
 }
 
