@@ -522,6 +522,48 @@ mod tests {
         assert!(resize_rgb8(&wide, 2000, 2, 50, 1).iter().all(|&v| v == 200));
     }
 
+    /// Pillow 13.0 `Image.resize(size, BICUBIC)` of a 37x23 pseudo-random RGB image, as FNV-1a
+    /// hashes of the output bytes (generated once with Pillow; downscales, upscales, mixed, 1x1).
+    #[test]
+    fn resize_matches_pillow() {
+        let (w, h) = (37usize, 23usize);
+        let src: Vec<u8> = (0..w * h * 3).map(|i| ((i * 73 + (i / 7) * 29 + (i * i) % 251) % 256) as u8).collect();
+        let fnv = |b: &[u8]| b.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &x| (h ^ x as u64).wrapping_mul(0x0100_0000_01b3));
+        let small = resize_rgb8(&src, w, h, 5, 4);
+        let want = "7c8c938f858c757d867e837b787b8288748a8377847d7c747084857b7d8c8888767073737b8589767d8485748a7b78798b83807b7d8a817982848467";
+        let got: String = small.iter().map(|b| format!("{b:02x}")).collect();
+        assert_eq!(got, want);
+        for ((ow, oh), hash) in [
+            ((5, 4), 0xbe793f1c9033c4e1u64),
+            ((11, 23), 0xdc830dc47ff11122),
+            ((37, 7), 0x34f20b9b01ab44f5),
+            ((80, 50), 0xfe175bb23601473c),
+            ((3, 41), 0xeb489091a79d8354),
+            ((1, 1), 0xaddf3a1975b1159d),
+            ((18, 12), 0x201a93c9ee351009),
+            ((36, 22), 0x3331985e7b22f269),
+            ((2, 100), 0x2e6bb8af258b62bb),
+        ] {
+            assert_eq!(fnv(&resize_rgb8(&src, w, h, ow, oh)), hash, "{ow}x{oh}");
+        }
+    }
+
+    /// Pillow 13.0 `alpha_composite(white, img).convert("RGB")` over every (value, alpha) pair,
+    /// as an FNV-1a hash (generated once with Pillow).
+    #[test]
+    fn alpha_composite_matches_pillow() {
+        let mut out = Vec::with_capacity(256 * 256 * 3);
+        for a in 0..=255u8 {
+            for c in 0..=255u8 {
+                for v in [c, c.wrapping_mul(7), 255 - c] {
+                    out.push(over_white(v, a));
+                }
+            }
+        }
+        let h = out.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &x| (h ^ x as u64).wrapping_mul(0x0100_0000_01b3));
+        assert_eq!(h, 0xfb5fee27faba129f);
+    }
+
     #[test]
     fn png_alpha_as_pillow() {
         let dir = std::env::temp_dir().join(format!("ivggt-pre-{}", std::process::id()));
