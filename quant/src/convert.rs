@@ -273,7 +273,11 @@ pub fn convert_with_config(
                 Problem::Convert(format!("tensor `{}` is already int8; convert from the f32 or f16 original", t.name)),
             ));
         }
-        let role = roles.get(t.name).copied().unwrap_or_else(|| name_role(t.name, t.shape));
+        let mut role = roles.get(t.name).copied().unwrap_or_else(|| name_role(t.name, t.shape));
+        if t.shape.len() < 2 {
+            // Not a matrix whatever its name; the core will report the shape when binding.
+            role = TensorRole::Vector;
+        }
         let out = match (role, dtype) {
             (TensorRole::Vector, _) | (_, TargetDtype::F32) => Out::F32,
             (_, TargetDtype::F16) => Out::F16,

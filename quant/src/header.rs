@@ -175,7 +175,7 @@ fn entry(name: &str, v: &serde_json::Value, data_len: usize) -> Result<HeaderTen
         let d = d
             .as_u64()
             .and_then(|d| usize::try_from(d).ok())
-            .ok_or_else(|| fmt(format!("tensor `{name}`: shape {shape_v:?} is not a list of sizes")))?;
+            .ok_or_else(|| fmt(format!("tensor `{name}`: shape {} is not a list of sizes", short(shape_v))))?;
         shape.push(d);
     }
     let off = o
@@ -185,7 +185,7 @@ fn entry(name: &str, v: &serde_json::Value, data_len: usize) -> Result<HeaderTen
     let offs: Option<Vec<usize>> = off.iter().map(|x| x.as_u64().and_then(|x| usize::try_from(x).ok())).collect();
     let (start, end) = match offs.as_deref() {
         Some([s, e]) => (*s, *e),
-        _ => return Err(fmt(format!("tensor `{name}`: data_offsets {off:?} is not a pair of offsets"))),
+        _ => return Err(fmt(format!("tensor `{name}`: data_offsets {} is not a pair of offsets", short(off)))),
     };
     if end < start {
         return Err(fmt(format!("tensor `{name}` has data_offsets [{start}, {end}]: end before start")));
@@ -207,4 +207,15 @@ fn entry(name: &str, v: &serde_json::Value, data_len: usize) -> Result<HeaderTen
         )));
     }
     Ok(HeaderTensor { name: name.to_string(), dtype, shape, start, end })
+}
+
+/// A JSON array for a message, cut short: it comes from the file and may be huge.
+fn short(v: &[serde_json::Value]) -> String {
+    let mut s = serde_json::to_string(v).unwrap_or_default();
+    if s.len() > 80 {
+        let cut = (0..=80).rev().find(|&i| s.is_char_boundary(i)).unwrap_or(0);
+        s.truncate(cut);
+        s.push_str("...");
+    }
+    s
 }

@@ -305,7 +305,7 @@ impl ModelFile {
     ) -> Result<Storage, QuantError> {
         let key = &t.storage.key;
         let name = format!("{prefix}data/{key}");
-        let expect = t.storage.numel * t.storage.dtype.size(); // bounded by the pickle reader
+        let expect = t.storage.numel.saturating_mul(t.storage.dtype.size()); // < 2^64: checked by the pickle reader
         let zerr = |m: String| QuantError::format(&self.path, m);
         let mut f = zip.by_name(&name).map_err(|e| {
             zerr(format!("storage `{key}` of tensor `{}`: zip entry `{name}` is unreadable: {e}", t.name))

@@ -328,8 +328,11 @@ impl<'p> Machine<'p> {
             Node::Global(g) => g,
             ref n => return Err(format!("pickle REDUCE at byte {at} calls {}", n.kind())),
         };
+        // No allowed callable takes more than 7 arguments; checking first keeps a hostile pickle
+        // from making every REDUCE copy one huge tuple.
         let a = match &self.nodes[args] {
-            Node::Tuple(a) => a.clone(),
+            Node::Tuple(a) if a.len() <= 7 => a.clone(),
+            Node::Tuple(a) => return Err(format!("pickle REDUCE at byte {at} with {} arguments", a.len())),
             n => return Err(format!("pickle REDUCE at byte {at} has {} as arguments, not a tuple", n.kind())),
         };
         let node = match g {
@@ -386,11 +389,16 @@ impl<'p> Machine<'p> {
             Node::Global(Global::Storage(d)) => d,
             _ => return Err(bad()),
         };
+        // torch's keys are short decimal strings; a bound keeps every tensor's copy of it small.
         let key = match &self.nodes[t[2]] {
-            Node::Str(s) => s.clone(),
+            Node::Str(s) if s.len() <= 64 && s.bytes().all(|c| c.is_ascii_alphanumeric() || c == b'_') => s.clone(),
+            Node::Str(_) => return Err(format!("persistent id at byte {at} has an implausible storage key")),
             _ => return Err(bad()),
         };
         let numel = self.int(t[4], "storage size")?;
+        if numel.checked_mul(8).is_none() {
+            return Err(format!("storage size {numel} at byte {at} overflows"));
+        }
         self.push(Node::Storage(StorageRef { key, dtype, numel }));
         Ok(())
     }
@@ -662,7 +670,13 @@ pub fn read_state_dict(pkl: &[u8]) -> Result<StateDict, String> {
         });
         match wrapped {
             Some((w, d)) => {
-                let others: Vec<&str> = entries.iter().filter_map(|&(k, _)| key(k)).filter(|k| *k != w).collect();
+                let others: Vec<&str> = entries
+                    .iter()
+                    .filter_map(|&(k, _)| key(k))
+                    .filter(|k| *k != w)
+                    .take(8)
+                    .map(|k| k.get(..k.len().min(40)).unwrap_or("?"))
+                    .collect();
                 out.notes.push(format!(
                     "used the `{w}` entry of the checkpoint as the state dict; ignored {:?}",
                     others
@@ -670,7 +684,12 @@ pub fn read_state_dict(pkl: &[u8]) -> Result<StateDict, String> {
                 dict = d;
             }
             None => {
-                let keys: Vec<&str> = entries.iter().filter_map(|&(k, _)| key(k)).take(8).collect();
+                let keys: Vec<&str> = entries
+                    .iter()
+                    .filter_map(|&(k, _)| key(k))
+                    .take(8)
+                    .map(|k| k.get(..k.len().min(40)).unwrap_or("?"))
+                    .collect();
                 return Err(format!(
                     "the pickle holds a dict with no tensors (keys {keys:?}) and no `model` or `state_dict` entry, not a state dict"
                 ));

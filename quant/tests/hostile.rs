@@ -170,13 +170,13 @@ fn lying_safetensors_headers() {
         &d,
         "negshape.safetensors",
         &hdr(r#"{"a":{"dtype":"F32","shape":[-4],"data_offsets":[0,16]}}"#),
-        "tensor `a`: shape [Number(-4)] is not a list of sizes",
+        "tensor `a`: shape [-4] is not a list of sizes",
     );
     expect(
         &d,
         "offs.safetensors",
         &hdr(r#"{"a":{"dtype":"F32","shape":[4],"data_offsets":[0]}}"#),
-        "tensor `a`: data_offsets [Number(0)] is not a pair of offsets",
+        "tensor `a`: data_offsets [0] is not a pair of offsets",
     );
     expect(
         &d,
@@ -292,6 +292,23 @@ fn malicious_and_wrong_pickles() {
     p.op(b'}').op(b'(').str("w").op(0x8a).op(9).op(b'u');
     p.0.extend_from_slice(&[0; 9]);
     expect_pth(&d, "wide.pth", &p.finish(), &s16, "pickle integer at byte 10 is wider than 64 bits");
+
+    // Sizes that would overflow, and keys that are not torch's.
+    let mut p = Pickle::new();
+    p.op(b'(').str("storage").global("torch", "FloatStorage").str("0").str("cpu");
+    p.op(0x8a).op(8).0.extend_from_slice(&(1u64 << 62).to_le_bytes());
+    p.op(b't').op(b'Q');
+    expect_pth(&d, "overflow.pth", &p.finish(), &s16, "storage size 4611686018427387904 at byte 60 overflows");
+    let mut p = Pickle::new();
+    p.op(b'(').str("storage").global("torch", "FloatStorage").str("../../etc/passwd").str("cpu").int(4).op(b't').op(b'Q');
+    expect_pth(&d, "key.pth", &p.finish(), &s16, "has an implausible storage key");
+    let mut p = Pickle::new();
+    p.global("torch._utils", "_rebuild_tensor_v2").op(b'(');
+    for _ in 0..9 {
+        p.int(0);
+    }
+    p.op(b't').op(b'R');
+    expect_pth(&d, "args.pth", &p.finish(), &s16, "with 9 arguments");
 
     let ok = pth(&d, "ok.pth", &one_tensor_pickle("w", "FloatStorage", 4, 1, &[3], &[1]), &s16);
     let m = ModelFile::open(&ok).unwrap();
