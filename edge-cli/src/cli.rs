@@ -141,9 +141,12 @@ pub struct DemoArgs {
 
 #[derive(Debug, Clone, Args)]
 pub struct InfoArgs {
-    /// Model file.
-    #[arg(value_name = "M")]
-    pub model: PathBuf,
+    /// Model file (leave out with --published or --config to size a stream without weights).
+    #[arg(value_name = "M", required_unless_present_any = ["published", "config"])]
+    pub model: Option<PathBuf>,
+    /// No model file: the published StreamVGGT configuration (1024 wide, 24 layers).
+    #[arg(long, conflicts_with = "model")]
+    pub published: bool,
     /// Model configuration JSON (upstream's config fields), for a checkpoint that has none.
     #[arg(long, value_name = "JSON")]
     pub config: Option<PathBuf>,

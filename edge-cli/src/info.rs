@@ -2,53 +2,89 @@
 
 use crate::cli::InfoArgs;
 use crate::error::{Error, Result};
-use ivggt_core::model::{stream_sizes, StreamOptions};
+use ivggt_core::model::{stream_sizes, StreamOptions, TensorRole};
 use std::collections::BTreeMap;
 use std::fmt::Write;
 
 /// The report `info` prints.
 pub fn report(a: &InfoArgs) -> Result<String> {
-    let opened = crate::model::open(&a.model, a.config.as_deref())?;
-    let model = crate::model::load(&opened)?;
-    let mf = &opened.file;
-    let cfg = *model.config();
     let mut s = String::new();
-    let file_bytes = std::fs::metadata(&a.model).map(|m| m.len()).unwrap_or(0);
-    let _ = writeln!(
-        s,
-        "model: {} ({:?}, {} tensors, {} bytes on disk)",
-        a.model.display(),
-        mf.format(),
-        mf.len(),
-        file_bytes
-    );
-    let _ = writeln!(
-        s,
-        "configuration{}:",
-        if a.config.is_some() {
-            " (from --config)"
-        } else if mf.has_config() {
-            ""
-        } else {
-            " (none in the file: the published one)"
+    let (cfg, weight_bytes, notes) = match &a.model {
+        Some(path) => {
+            let opened = crate::model::open(path, a.config.as_deref())?;
+            let model = crate::model::load(&opened)?;
+            let mf = &opened.file;
+            let cfg = *model.config();
+            let file_bytes = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
+            let _ = writeln!(
+                s,
+                "model: {} ({:?}, {} tensors, {} bytes on disk)",
+                path.display(),
+                mf.format(),
+                mf.len(),
+                file_bytes
+            );
+            let origin = if a.config.is_some() {
+                " (from --config)"
+            } else if mf.has_config() {
+                ""
+            } else {
+                " (none in the file: the published one)"
+            };
+            config_lines(&mut s, &cfg, origin);
+            let _ = writeln!(s, "parameters: {}", model.parameter_count());
+            let _ = writeln!(s, "weight bytes bound: {}", model.weight_bytes());
+            let mut by: BTreeMap<&'static str, (u64, u64, u64)> = BTreeMap::new();
+            for t in mf.tensors() {
+                let e = by.entry(t.dtype.as_str()).or_default();
+                e.0 += 1;
+                e.1 += t.shape.iter().product::<usize>() as u64;
+                e.2 += t.bytes.len() as u64;
+            }
+            let _ = writeln!(s, "bytes by dtype:");
+            for (d, (n, el, b)) in &by {
+                let _ = writeln!(s, "  {d:<5} {n:>6} tensors {el:>12} values {b:>13} bytes");
+            }
+            (cfg, model.weight_bytes(), mf.notes().to_vec())
         }
-    );
-    for l in ivggt_quant::config_to_json(&cfg).lines() {
-        let _ = writeln!(s, "  {l}");
-    }
-    let _ = writeln!(s, "parameters: {}", model.parameter_count());
-    let _ = writeln!(s, "weight bytes bound: {}", model.weight_bytes());
-    let mut by: BTreeMap<&'static str, (u64, u64, u64)> = BTreeMap::new();
-    for t in mf.tensors() {
-        let e = by.entry(t.dtype.as_str()).or_default();
-        e.0 += 1;
-        e.1 += t.shape.iter().product::<usize>() as u64;
-        e.2 += t.bytes.len() as u64;
-    }
-    let _ = writeln!(s, "bytes by dtype:");
-    for (d, (n, el, b)) in &by {
-        let _ = writeln!(s, "  {d:<5} {n:>6} tensors {el:>12} values {b:>13} bytes");
-    }
+        None => {
+            let (cfg, origin) = match &a.config {
+                Some(p) => (
+                    crate::model::read_config(p)?,
+                    " (from --config, no model file)",
+                ),
+                None => (
+                    ivggt_core::ModelConfig::PUBLISHED,
+                    " (published, no model file)",
+                ),
+            };
+            config_lines(&mut s, &cfg, origin);
+            // Sizes from the tensors the model would bind: matrices narrow, the rest stays f32.
+            let (mut params, mut f32b, mut f16b, mut i8b) = (0u64, 0u64, 0u64, 0u64);
+            ivggt_core::model::StreamVggt::tensor_specs(&cfg, &mut |_, shape, role| {
+                let n: u64 = shape.iter().product::<usize>() as u64;
+                params += n;
+                f32b += 4 * n;
+                match role {
+                    TensorRole::Matrix => {
+                        f16b += 2 * n;
+                        i8b += n + 4 * shape[0] as u64;
+                    }
+                    TensorRole::ConvTranspose => {
+                        f16b += 2 * n;
+                        i8b += 4 * n;
+                    }
+                    TensorRole::Vector => {
+                        f16b += 4 * n;
+                        i8b += 4 * n;
+                    }
+                }
+            });
+            let _ = writeln!(s, "parameters: {params}");
+            let _ = writeln!(s, "weight bytes: {f32b} as f32, {f16b} as f16, about {i8b} as int8 (ConvTranspose kept f32)");
+            (cfg, f16b, Vec::new())
+        }
+    };
     if a.height == 0
         || a.width == 0
         || a.height % cfg.patch_size != 0
@@ -107,13 +143,20 @@ pub fn report(a: &InfoArgs) -> Result<String> {
     let _ = writeln!(
         s,
         "  weights + all:   {:>14} bytes",
-        model.weight_bytes() + z.kv_arena_bytes + z.camera_arena_bytes + z.workspace_f32 as u64 * 4
+        weight_bytes + z.kv_arena_bytes + z.camera_arena_bytes + z.workspace_f32 as u64 * 4
     );
     if a.budget < anchor {
         let _ = writeln!(s, "  note: the budget is below the anchor frame ({anchor} tokens): a stream would refuse it");
     }
-    for n in mf.notes() {
+    for n in &notes {
         let _ = writeln!(s, "note: {n}");
     }
     Ok(s)
+}
+
+fn config_lines(s: &mut String, cfg: &ivggt_core::ModelConfig, origin: &str) {
+    let _ = writeln!(s, "configuration{origin}:");
+    for l in ivggt_quant::config_to_json(cfg).lines() {
+        let _ = writeln!(s, "  {l}");
+    }
 }

@@ -139,6 +139,25 @@ fn info_reports_config_parameters_and_arena() {
 }
 
 #[test]
+fn info_without_a_model_file() {
+    let o = ivggt(&["info", "--published", "--height", "392", "--width", "518"]);
+    assert!(o.status.success(), "{}", common::stderr(&o));
+    let t = String::from_utf8_lossy(&o.stdout);
+    let z = ivggt_core::model::stream_sizes(
+        &ivggt_core::ModelConfig::PUBLISHED,
+        392,
+        518,
+        ivggt_cli::exec::executor(0).unwrap().threads(),
+        &ivggt_core::model::StreamOptions::DEFAULT,
+    );
+    assert!(t.contains("\"embed_dim\": 1024") && t.contains(&z.kv_arena_bytes.to_string()), "{t}");
+    let o = ivggt_p(&["info".as_ref(), "--config".as_ref(), common::golden("tiny_config.json").as_path()]);
+    assert!(o.status.success() && String::from_utf8_lossy(&o.stdout).contains("\"embed_dim\": 32"));
+    // Usage errors are clap's: exit status 2.
+    assert_eq!(ivggt(&["info"]).status.code(), Some(2));
+}
+
+#[test]
 fn convert_then_info() {
     let d = scratch("convert");
     let out = d.join("tiny_f16.safetensors");
