@@ -186,6 +186,9 @@ pub fn stream_options(
         max_frames: known_len,
     };
     let anchor = cfg.depth as u64 * cfg.frame_tokens(h, w) as u64;
+    if a.max_frames == Some(0) {
+        return Err(Error::new("--max-frames 0: nothing to do"));
+    }
     if let Some(bytes) = a.kv_memory {
         opts.total_budget = budget_for_memory(cfg, h, w, threads, &opts, bytes).ok_or_else(|| {
             let need = stream_sizes(cfg, h, w, threads, &StreamOptions { total_budget: anchor, max_frames: None, ..opts }).kv_arena_bytes;
@@ -364,6 +367,7 @@ pub fn stream(
         model: label.name.clone(),
         model_bytes: label.bytes,
         total_budget: opts.total_budget,
+        kv_memory_limit: a.kv_memory,
         camera_budget: opts.camera_budget,
         kv_dtype: a.kv.name(),
         threads,

@@ -245,6 +245,7 @@ fn kv_memory_picks_a_budget_that_fits() {
         serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
     assert!(s["arena"]["kv_bytes_for_budget"].as_u64().unwrap() <= 2_000_000);
     assert!(s["total_budget"].as_u64().unwrap() >= 696);
+    assert_eq!(s["kv_memory_limit"], 2_000_000);
 }
 
 #[test]

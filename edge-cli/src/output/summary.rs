@@ -119,6 +119,9 @@ pub struct Summary {
     pub model: String,
     pub model_bytes: u64,
     pub total_budget: u64,
+    /// `--kv-memory` when the budget was derived from it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub kv_memory_limit: Option<u64>,
     pub camera_budget: u64,
     pub kv_dtype: &'static str,
     pub threads: usize,
