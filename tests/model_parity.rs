@@ -154,8 +154,8 @@ fn stream_full_matches_upstream() {
 
 #[test]
 fn stream_full_matches_upstream_on_two_threads() {
-    let par = ivggt_cli::exec::executor(2).unwrap();
-    assert_parity("tiny_stream_full.safetensors", par.as_ref());
+    let par = ivggt_cli::exec::pool(2).unwrap();
+    assert_parity("tiny_stream_full.safetensors", &par);
 }
 
 #[test]
@@ -175,8 +175,8 @@ fn stream_evict_matches_upstream_budgets_and_cache() {
 
 #[test]
 fn stream_evict_tight_matches_upstream_budgets_and_cache() {
-    let par = ivggt_cli::exec::executor(2).unwrap();
-    assert_parity("tiny_stream_evict_tight.safetensors", par.as_ref());
+    let par = ivggt_cli::exec::pool(2).unwrap();
+    assert_parity("tiny_stream_evict_tight.safetensors", &par);
 }
 
 /// The tolerance is not loose: using the first frame's camera and register tokens for every

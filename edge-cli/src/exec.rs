@@ -1,39 +1,53 @@
 //! The thread pool the core's kernels fan out through: rayon when the `parallel` feature is on,
 //! the core's sequential executor otherwise.
+//!
+//! Allocation-free in steady state: work is split with `rayon::join`, whose jobs live on the
+//! stack, and the caller runs its whole frame loop inside [`Executor::install`], so no job is
+//! ever injected into the pool from outside (each injection may allocate a queue block).
 
-use ivggt_core::Parallel;
+use ivggt_core::{Parallel, Sequential};
 
-/// A rayon pool of a fixed size implementing the core's [`Parallel`].
-#[cfg(feature = "parallel")]
-pub struct RayonExecutor {
-    pool: rayon::ThreadPool,
+/// A fixed-size worker pool implementing the core's [`Parallel`].
+pub enum Executor {
+    Sequential(Sequential),
+    #[cfg(feature = "parallel")]
+    Rayon(rayon::ThreadPool),
 }
 
-#[cfg(feature = "parallel")]
-impl RayonExecutor {
-    /// A pool of `threads` workers (0 = one per core).
-    pub fn new(threads: usize) -> Result<Self, String> {
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .build()
-            .map_err(|e| format!("cannot start {threads} worker threads: {e}"))?;
-        Ok(RayonExecutor { pool })
+impl Executor {
+    /// Runs `f` on one of the pool's threads (on this thread when sequential); kernels called
+    /// from inside then split work without touching the heap.
+    pub fn install<R: Send>(&self, f: impl FnOnce() -> R + Send) -> R {
+        match self {
+            Executor::Sequential(_) => f(),
+            #[cfg(feature = "parallel")]
+            Executor::Rayon(pool) => pool.install(f),
+        }
     }
 }
 
-#[cfg(feature = "parallel")]
-impl Parallel for RayonExecutor {
+impl Parallel for Executor {
     fn threads(&self) -> usize {
-        self.pool.current_num_threads()
+        match self {
+            Executor::Sequential(s) => s.threads(),
+            #[cfg(feature = "parallel")]
+            Executor::Rayon(pool) => pool.current_num_threads(),
+        }
     }
     fn run(&self, tasks: usize, job: &(dyn Fn(usize) + Sync)) {
-        if tasks <= 1 {
-            (0..tasks).for_each(job);
-            return;
+        match self {
+            Executor::Sequential(s) => s.run(tasks, job),
+            #[cfg(feature = "parallel")]
+            Executor::Rayon(pool) => {
+                if tasks <= 1 {
+                    (0..tasks).for_each(job);
+                } else if pool.current_thread_index().is_some() {
+                    split(0..tasks, job);
+                } else {
+                    pool.install(|| split(0..tasks, job));
+                }
+            }
         }
-        // `join` keeps its jobs on the stack (a `scope` spawn boxes each one), so a frame
-        // allocates nothing after start-up, whatever the thread count.
-        self.pool.install(|| split(0..tasks, job));
     }
 }
 
@@ -47,13 +61,22 @@ fn split(range: std::ops::Range<usize>, job: &(dyn Fn(usize) + Sync)) {
     }
 }
 
-/// The executor for `threads` workers: a rayon pool, or the sequential one for 1 thread (or
-/// when built without the `parallel` feature).
+/// [`pool`] behind the core's trait object.
 pub fn executor(threads: usize) -> Result<Box<dyn Parallel>, String> {
+    Ok(Box::new(pool(threads)?))
+}
+
+/// The executor for `threads` workers (0 = one per core): a rayon pool, or the sequential one
+/// for 1 thread or when built without the `parallel` feature.
+pub fn pool(threads: usize) -> Result<Executor, String> {
     #[cfg(feature = "parallel")]
     if threads != 1 {
-        return Ok(Box::new(RayonExecutor::new(threads)?));
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .map_err(|e| format!("cannot start {threads} worker threads: {e}"))?;
+        return Ok(Executor::Rayon(pool));
     }
     let _ = threads;
-    Ok(Box::new(ivggt_core::Sequential))
+    Ok(Executor::Sequential(Sequential))
 }
