@@ -2,6 +2,7 @@
 //! resizes (hand-computed torch/PIL values and properties), LayerNorm, activations and 2D RoPE.
 
 use half::f16;
+use ivggt_core::kernels::attention::Isa;
 use ivggt_core::kernels::conv::{conv2d, conv_transpose, conv_transpose_scratch_len, ConvShape};
 use ivggt_core::kernels::gemm::gemm_scratch_len;
 use ivggt_core::kernels::resize::{
@@ -613,9 +614,14 @@ fn activations_match_reference() {
     x.extend([
         0.0, -0.0, 1e-8, -1e-8, 10.0, -10.0, 30.0, -30.0, 88.0, -88.0,
     ]);
-    let mut g = x.clone();
-    act::gelu(&mut g);
-    for (v, got) in x.iter().zip(&g) {
+    let mut gs = vec![x.clone()];
+    act::gelu(&mut gs[0]);
+    for isa in Isa::ALL {
+        let mut g = x.clone();
+        act::gelu_isa(isa, &mut g);
+        gs.push(g);
+    }
+    for (v, got) in gs.iter().flat_map(|g| x.iter().zip(g)) {
         let v64 = *v as f64;
         let want = 0.5 * v64 * (1.0 + erf64(v64 / 2f64.sqrt()));
         // torch's formula cancels for large negative x: allow f32 ulps of |x|.

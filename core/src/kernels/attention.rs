@@ -516,9 +516,10 @@ const ROUND_MAGIC: f32 = 12_582_912.0;
 /// keeps the result normal and maps the initial -inf running max to a zero correction.
 const EXP2_MIN: f32 = -100.0;
 
-/// Branch-free `2^x` for `x <= 0`, written so that loops over lanes vectorise.
+/// Branch-free `2^x` for `x <= 0` (inputs below -100 give 2^-100), written so that loops over
+/// lanes vectorise. Also used by the GELU.
 #[inline(always)]
-fn exp2_lane(x: f32) -> f32 {
+pub(crate) fn exp2_lane(x: f32) -> f32 {
     let x = x.max(EXP2_MIN);
     let t = x + ROUND_MAGIC;
     let f = x - (t - ROUND_MAGIC);
