@@ -9,7 +9,7 @@
 //! Page layout (`PAGE_TOKENS` tokens, all heads): `[K: heads x PAGE_TOKENS x head_dim]` then
 //! `[V: same]`, head-major so one head of one page is a contiguous block.
 
-use crate::error::{Error, Result};
+use crate::error::{to_usize, Error, Result};
 use crate::kernels::attention::{KvBlock, KvBlocks, KvData};
 use half::f16;
 
@@ -39,16 +39,21 @@ impl KvDtype {
 /// Pages in a pool that must hold `capacity_tokens` tokens spread over `layers` layers: every
 /// layer may leave its last page partly empty.
 pub const fn pool_pages(layers: usize, capacity_tokens: u64) -> u64 {
-    capacity_tokens.div_ceil(PAGE_TOKENS as u64) + layers as u64
+    capacity_tokens.div_ceil(PAGE_TOKENS as u64).saturating_add(layers as u64)
 }
 
 /// Bytes of an arena region for `layers` layers of `width`-wide keys holding `capacity_tokens`
 /// tokens in all: page data, the per-layer page tables and the free list (u32 each), and slack
-/// for alignment. Computed in u64 so that 32-bit targets see an overflow instead of a wrap.
+/// for alignment. Computed in u64 so that 32-bit targets see the true size (the published
+/// model's is ~4.9 GB); saturates at `u64::MAX` (no region is that large) rather than wrapping
+/// to a small size for absurd budgets.
 pub const fn arena_bytes(layers: usize, width: usize, capacity_tokens: u64, dtype: KvDtype) -> u64 {
     let pages = pool_pages(layers, capacity_tokens);
-    let page_bytes = 2 * (width as u64) * (PAGE_TOKENS as u64) * dtype.size();
-    pages * page_bytes + pages * 4 * (layers as u64 + 1) + ALIGN_SLACK
+    let page_bytes = (width as u64).saturating_mul(2 * PAGE_TOKENS as u64 * dtype.size());
+    pages
+        .saturating_mul(page_bytes)
+        .saturating_add(pages.saturating_mul(4 * (layers as u64 + 1)))
+        .saturating_add(ALIGN_SLACK)
 }
 
 /// Token capacity of the aggregator's arena for a total budget: the budget (never less than the
@@ -56,7 +61,7 @@ pub const fn arena_bytes(layers: usize, width: usize, capacity_tokens: u64, dtyp
 pub const fn aggregator_capacity(depth: usize, total_budget: u64, frame_tokens: usize) -> u64 {
     let anchors = depth as u64 * frame_tokens as u64;
     let base = if total_budget > anchors { total_budget } else { anchors };
-    base + frame_tokens as u64
+    base.saturating_add(frame_tokens as u64)
 }
 
 /// Bytes of the aggregator's KV arena: `kv_arena_bytes(&CFG, BUDGET, FRAME_TOKENS, dtype)`.
@@ -67,7 +72,7 @@ pub const fn kv_arena_bytes(cfg: &crate::ModelConfig, total_budget: u64, frame_t
 /// Token capacity of the camera head's arena: `camera_budget` tokens per trunk block plus one
 /// refinement token in flight.
 pub const fn camera_capacity(cfg: &crate::ModelConfig, camera_budget: u64) -> u64 {
-    cfg.camera_trunk_depth as u64 * (camera_budget + 1)
+    (cfg.camera_trunk_depth as u64).saturating_mul(camera_budget.saturating_add(1))
 }
 
 /// Bytes of the camera head's KV arena.
@@ -110,17 +115,24 @@ impl<'a> KvArena<'a> {
         if layers == 0 || layers > MAX_LAYERS || heads == 0 || head_dim == 0 {
             return Err(Error::Config { what: "KV arena: layer count (1..=48), heads and head_dim must be positive" });
         }
-        let need = arena_bytes(layers, heads * head_dim, capacity_tokens, dtype);
+        // `heads * head_dim` checked: the usize product could wrap (first on 32-bit targets).
+        let width = (heads as u64).checked_mul(head_dim as u64).ok_or(Error::TooLarge { what: "KV width" })?;
+        let need = arena_bytes(layers, to_usize(width, "KV width")?, capacity_tokens, dtype);
+        // An arena larger than any slice can be (isize::MAX bytes: the published model's ~4.9 GB
+        // on a 32-bit target) is TooLarge, not a buffer the caller could have made bigger.
+        if need > isize::MAX as u64 {
+            return Err(Error::TooLarge { what: "KV arena size" });
+        }
         if (region.len() as u64) < need {
             return Err(Error::BufferTooSmall { what: "KV arena region", needed: need, got: region.len() as u64 });
         }
-        let pages = crate::error::to_usize(pool_pages(layers, capacity_tokens), "KV page count")?;
+        let pages = to_usize(pool_pages(layers, capacity_tokens), "KV page count")?;
         if pages > u32::MAX as usize {
             return Err(Error::TooLarge { what: "KV page count" });
         }
-        let page_elems = 2 * heads * head_dim * PAGE_TOKENS;
-        let data_elems = crate::error::to_usize(pages as u64 * page_elems as u64, "KV arena size")?;
-        // Tables first (u32-aligned), then page data (aligned for its element type).
+        let data_elems = to_usize(pages as u64 * 2 * width * PAGE_TOKENS as u64, "KV arena size")?;
+        // Tables first (u32-aligned), then page data (aligned for its element type). The usize
+        // products below cannot wrap: each is at most `need`, which fits the region.
         let off = region.as_ptr().align_offset(16);
         let region = &mut region[off..];
         let (tab_bytes, rest) = region.split_at_mut(pages * 4 * (layers + 1));

@@ -151,7 +151,7 @@ impl<'a> StreamVggt<'a> {
             return Err(Error::BadInput { what: "an output map is smaller than the frame" });
         }
         let threads = par.threads().max(1);
-        let need = workspace_len(cfg, h, w, threads, stream.max_layer_tokens, stream.opts.camera_budget as usize);
+        let need = workspace_len(cfg, h, w, threads, stream.max_layer_tokens, crate::error::to_usize(stream.opts.camera_budget, "camera budget")?);
         if ws.len() < need {
             return Err(Error::BufferTooSmall { what: "workspace", needed: need as u64, got: ws.len() as u64 });
         }

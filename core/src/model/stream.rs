@@ -34,7 +34,8 @@ impl Default for StreamOptions {
 /// Everything a caller allocates to run a stream of `h x w` frames.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct StreamSizes {
-    /// f32 elements of the per-frame workspace.
+    /// f32 elements of the per-frame workspace; `usize::MAX` when the options ask for more than
+    /// this target can address (then [`Stream::new`] fails with `TooLarge`).
     pub workspace_f32: usize,
     pub kv_arena_bytes: u64,
     pub camera_arena_bytes: u64,
@@ -61,21 +62,37 @@ pub const fn stream_sizes(cfg: &ModelConfig, h: usize, w: usize, threads: usize,
     let by_budget = aggregator_capacity(cfg.depth, opts.total_budget, p);
     let (kv_cap, bounded_by_frames) = match opts.max_frames {
         Some(n) => {
-            let by_frames = cfg.depth as u64 * (if n == 0 { 1 } else { n }) * p as u64;
+            let by_frames = (cfg.depth as u64 * p as u64).saturating_mul(if n == 0 { 1 } else { n });
             (min(by_budget, by_frames), by_frames < by_budget)
         }
         None => (by_budget, false),
     };
     let cam_cap = match opts.max_frames {
-        Some(n) => min(camera_capacity(cfg, opts.camera_budget), cfg.camera_trunk_depth as u64 * (if n == 0 { 1 } else { n }) * cfg.camera_iterations as u64),
+        Some(n) => min(
+            camera_capacity(cfg, opts.camera_budget),
+            (cfg.camera_trunk_depth as u64 * cfg.camera_iterations as u64).saturating_mul(if n == 0 { 1 } else { n }),
+        ),
         None => camera_capacity(cfg, opts.camera_budget),
     };
-    let max_layer = pool_pages(cfg.depth, kv_cap) * PAGE_TOKENS as u64;
-    let max_layer = if max_layer > usize::MAX as u64 { usize::MAX } else { max_layer as usize };
+    let max_layer = pool_pages(cfg.depth, kv_cap).saturating_mul(PAGE_TOKENS as u64);
+    let kv_arena_bytes = arena_bytes(cfg.depth, cfg.embed_dim, kv_cap, opts.kv_dtype);
+    let camera_arena_bytes = arena_bytes(cfg.camera_trunk_depth, cfg.head_in_dim(), cam_cap, opts.kv_dtype);
+    // The workspace is summed in usize. Its u64-derived terms (about 2 f32 per cached token)
+    // stay far from wrapping when each count is at most isize::MAX / 8, the most any
+    // allocation can hold of them; past that (or with arenas beyond the address space, as the
+    // published model's on a 32-bit target) no stream can exist, so report the impossible
+    // size rather than truncate with `as usize`.
+    let lim = (isize::MAX / 8) as u64;
+    let addressable = kv_arena_bytes <= isize::MAX as u64 && camera_arena_bytes <= isize::MAX as u64;
+    let workspace_f32 = if addressable && max_layer <= lim && opts.camera_budget <= lim {
+        workspace_len(cfg, h, w, threads, max_layer as usize, opts.camera_budget as usize)
+    } else {
+        usize::MAX
+    };
     StreamSizes {
-        workspace_f32: workspace_len(cfg, h, w, threads, max_layer, opts.camera_budget as usize),
-        kv_arena_bytes: arena_bytes(cfg.depth, cfg.embed_dim, kv_cap, opts.kv_dtype),
-        camera_arena_bytes: arena_bytes(cfg.camera_trunk_depth, cfg.head_in_dim(), cam_cap, opts.kv_dtype),
+        workspace_f32,
+        kv_arena_bytes,
+        camera_arena_bytes,
         kv_capacity_tokens: kv_cap,
         camera_capacity_tokens: cam_cap,
         frame_tokens: p,
@@ -154,6 +171,9 @@ impl<'w> Stream<'w> {
             opts.kv_dtype,
         )?;
         let max_layer_tokens = to_usize(pool_pages(cfg.depth, sizes.kv_capacity_tokens) * PAGE_TOKENS as u64, "KV layer length")?;
+        if sizes.workspace_f32 == usize::MAX {
+            return Err(Error::TooLarge { what: "stream workspace" });
+        }
         Ok(Stream {
             cfg: *cfg,
             h,
@@ -205,7 +225,7 @@ impl<'w> Stream<'w> {
         (self.kv.used_pages(), self.kv.total_pages())
     }
     pub fn kv_capacity_tokens(&self) -> u64 {
-        (self.kv.total_pages() * PAGE_TOKENS) as u64
+        self.kv.total_pages() as u64 * PAGE_TOKENS as u64
     }
     /// Starts over: empties the caches and forgets the scores (the next frame is an anchor).
     pub fn reset(&mut self) {
