@@ -238,16 +238,25 @@ pub fn attention_isa(
         });
     }
     let groups = n.div_ceil(GROUP);
-    let items = groups * heads;
+    let items = groups.checked_mul(heads).ok_or(Error::BadInput {
+        what: "attention: shape overflows",
+    })?;
     let tasks = par.threads().max(1).min(items);
-    let per = per_task(d);
-    if scratch.len() < tasks * per {
+    // Checked: on 32-bit targets a huge head_dim could wrap the size and pass the test below.
+    let need = d
+        .checked_mul(2 * GROUP + 2 * KT)
+        .and_then(|v| v.checked_add(per_task(0)))
+        .and_then(|per| per.checked_mul(tasks));
+    if need.is_none_or(|n| scratch.len() < n) {
         return Err(Error::BufferTooSmall {
             what: "attention scratch",
-            needed: (tasks * per) as u64,
+            needed: (tasks as u64).saturating_mul(
+                (d as u64).saturating_mul((2 * GROUP + 2 * KT) as u64) + per_task(0) as u64,
+            ),
             got: scratch.len() as u64,
         });
     }
+    let per = per_task(d); // cannot overflow: checked just above
     let ctx = Ctx {
         n,
         heads,
