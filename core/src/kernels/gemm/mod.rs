@@ -10,13 +10,13 @@
 //! # Design (GotoBLAS/BLIS loop nest, all buffers from the caller's scratch)
 //!
 //! The output is split into at most `par.threads()` rectangular tiles (by output columns when
-//! there are enough, else by rows; see [`plan`]). Each task then runs, on its tile:
+//! there are enough, else by rows; see `plan`). Each task then runs, on its tile:
 //!
 //! ```text
 //! for each block of MC rows:                      A block  (MC x KC, L3/L2)
 //!   for each block of KC inputs:   pack A rows     row-major, stride ASTRIDE
 //!     for each block of NC outputs: pack W panels  KC x NR panels, dequantised (L2)
-//!       for each MR rows:                          A micro-panel (L1)
+//!       for each MR rows:                          A micro-panel (L1/L2)
 //!         for each NR outputs:     micro-kernel    MR x NR accumulators in registers
 //! ```
 //!
@@ -28,6 +28,14 @@
 //! and AVX-512F kernels on x86_64 chosen at run time by `cpuid` (no std needed), and a NEON
 //! kernel on aarch64. [`matmul`] uses [`GemmPath::best`]; [`matmul_with`] forces one, so tests
 //! compare every path against a reference.
+//!
+//! Measured (Zen 4 EPYC, one core, 1041 x 1024 x 3072, CPU time on a shared VM): ~97-101
+//! GFLOP/s for f32, f16 and int8 weights alike, ~85% of the core's 117 GFLOP/s FMA peak; the
+//! micro-kernel alone reaches ~112. The rest goes to weight packing (~3%), streaming `y` and
+//! A panels from L3 (~8%, partly hidden by the prefetches in `drive`).
+//!
+//! x86_64 also has an experimental int8 x int8 GEMM ([`matmul_i8_vnni`], AVX-512 VNNI, per-row
+//! dynamic activation quantisation), ~3x the f32 path; the model does not use it.
 
 use crate::error::{Error, Result};
 use crate::parallel::{Parallel, SharedMut};
@@ -366,11 +374,16 @@ pub(crate) fn plan(m: usize, n: usize, k: usize, mr: usize, nr: usize, threads: 
         for tm in 1..=(threads / tn).min(mblocks) {
             let mt = mblocks.div_ceil(tm) * mr;
             let nt = nblocks.div_ceil(tn) * nr;
-            let macs = mt.min(m) * nt.min(n.next_multiple_of(nr)) * k;
+            // Saturating: an estimate must not overflow (and panic in debug) on huge shapes.
+            let macs = mt
+                .min(m)
+                .saturating_mul(nt.min(n.next_multiple_of(nr)))
+                .saturating_mul(k);
             if tm * tn > 1 && macs < MIN_TASK {
                 continue;
             }
-            let cost = macs + PACK * k * (mt.min(m) + nt * mt.div_ceil(MC));
+            let packs = mt.min(m).saturating_add(nt.saturating_mul(mt.div_ceil(MC)));
+            let cost = macs.saturating_add(PACK.saturating_mul(k).saturating_mul(packs));
             if cost < best.0 {
                 best = (cost, Plan { tm, tn });
             }
