@@ -276,7 +276,9 @@ pub fn attention_isa(
         // tasks*per long (checked above); the scratch borrow outlives `run`.
         let s = unsafe { core::slice::from_raw_parts_mut(scr.ptr().add(t * per), per) };
         for item in split_range(items, tasks, t) {
-            ctx.item(item / heads, item % heads, kv, s);
+            // Head-major order: a task's consecutive items reuse one head's keys and values,
+            // which stay in L2 for a frame-sized block.
+            ctx.item(item % groups, item / groups, kv, s);
         }
     });
     if ctx.failed.load(Ordering::Relaxed) {
@@ -433,7 +435,10 @@ impl Ctx<'_> {
                 let len = KT.min(b.len - t0);
                 let first = base + t0 * b.token_stride;
                 let c = match (b.k, b.v) {
-                    (KvData::F32(k), KvData::F32(v)) => Chunk {
+                    // Contiguous rows (the arena's pages) are read in place. Strided rows (the
+                    // fused qkv buffer, 3*width apart) are copied first: at a stride that is a
+                    // multiple of 4 KiB every row of a chunk maps to the same L1 sets.
+                    (KvData::F32(k), KvData::F32(v)) if b.token_stride == d => Chunk {
                         // In bounds: block_ok checked the last element of the block.
                         k: k[first..].as_ptr(),
                         k_stride: b.token_stride,
@@ -441,6 +446,33 @@ impl Ctx<'_> {
                         v_stride: b.token_stride,
                         len,
                     },
+                    (KvData::F32(k), KvData::F32(v)) => {
+                        for j in 0..len {
+                            let o = first + j * b.token_stride;
+                            let (ks, vs) = (&k[o..o + d], &v[o..o + d]);
+                            // SAFETY: row j < KT of kbuf and vbuf (KT*d each) has room for d
+                            // values; written through the same pointers the kernel reads.
+                            unsafe {
+                                core::ptr::copy_nonoverlapping(
+                                    ks.as_ptr(),
+                                    bufs.kbuf.add(j * d),
+                                    d,
+                                );
+                                core::ptr::copy_nonoverlapping(
+                                    vs.as_ptr(),
+                                    bufs.vbuf.add(j * d),
+                                    d,
+                                );
+                            }
+                        }
+                        Chunk {
+                            k: bufs.kbuf,
+                            k_stride: d,
+                            v: bufs.vbuf,
+                            v_stride: d,
+                            len,
+                        }
+                    }
                     (KvData::F16(k), KvData::F16(v)) => {
                         for j in 0..len {
                             let o = first + j * b.token_stride;
