@@ -1,2 +1,170 @@
-//! Placeholder until this bench is written.
-fn main() {}
+//! Per-frame latency of the whole model over a stream.
+//!
+//! - `tiny_frame_at/K`: the golden tiny model, 56x84 frames, budget 1680 (the cache is full
+//!   from frame 2), timed at stream positions K = 16, 256, 2048: flat in K is the claim.
+//! - `published_frame/DTYPE/THREADS` (only with `IVGGT_BENCH_PUBLISHED=1`: needs ~7 GB and
+//!   minutes): the published configuration (1024 wide, DINOv2 ViT-L) with synthetic weights,
+//!   518x392 frames, timed on frames 2.. of a stream. Untrained weights cost the same FLOPs.
+
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
+use ivggt_cli::demo::weights::SynthWeights;
+use ivggt_cli::exec::{pool, Executor};
+use ivggt_core::kv::KvDtype;
+use ivggt_core::model::{stream_sizes, FrameOutputs, Stream, StreamOptions, StreamVggt, TensorRole};
+use ivggt_core::weights::{DType, TensorRef, WeightSource};
+use ivggt_core::ModelConfig;
+use ivggt_core::Parallel;
+use ivggt_suite::{golden, Tensors};
+use std::collections::HashMap;
+use std::time::{Duration, Instant};
+
+struct Runner<'w> {
+    model: &'w StreamVggt<'w>,
+    stream: Stream<'w>,
+    ws: Vec<f32>,
+    maps: [Vec<f32>; 4],
+    img: Vec<f32>,
+}
+
+impl Runner<'_> {
+    fn frame(&mut self, i: usize, par: &dyn Parallel) {
+        let n = self.maps[0].len();
+        for (j, v) in self.img.iter_mut().enumerate() {
+            *v = (((j * 31 + i * 17) % 255) as f32) / 255.0;
+        }
+        let _ = n;
+        let [d, dc, p, pc] = &mut self.maps;
+        let out = FrameOutputs { depth: d, depth_conf: dc, points: p, points_conf: pc };
+        self.model.forward_frame(par, &mut self.stream, &self.img, &mut self.ws, out).unwrap();
+    }
+}
+
+fn runner<'w>(model: &'w StreamVggt<'w>, h: usize, w: usize, opts: StreamOptions, threads: usize, kv: &'w mut [u8], cam: &'w mut [u8]) -> Runner<'w> {
+    let cfg = *model.config();
+    let sizes = stream_sizes(&cfg, h, w, threads, &opts);
+    let n = h * w;
+    Runner {
+        model,
+        stream: Stream::new(&cfg, h, w, &opts, kv, cam).unwrap(),
+        ws: vec![0.0; sizes.workspace_f32],
+        maps: [vec![0.0; n], vec![0.0; n], vec![0.0; 3 * n], vec![0.0; n]],
+        img: vec![0.0; 3 * n],
+    }
+}
+
+fn timed(par: &Executor, r: &mut Runner<'_>, start: usize, iters: u64) -> Duration {
+    let t = Instant::now();
+    for i in 0..iters as usize {
+        r.frame(start + i, par);
+    }
+    t.elapsed()
+}
+
+fn tiny(c: &mut Criterion) {
+    let weights = Tensors::load(&golden("tiny_model.safetensors"));
+    let model = StreamVggt::load(ModelConfig::TINY, &&weights).unwrap();
+    let par = pool(1).unwrap();
+    let opts = StreamOptions { total_budget: 1680, camera_budget: 64, kv_dtype: KvDtype::F16, max_frames: None };
+    let mut g = c.benchmark_group("tiny_frame_at");
+    g.sample_size(20).measurement_time(Duration::from_secs(3));
+    for k in [16usize, 256, 2048] {
+        let sizes = stream_sizes(&ModelConfig::TINY, 56, 84, 1, &opts);
+        let mut kv = vec![0u8; sizes.kv_arena_bytes as usize];
+        let mut cam = vec![0u8; sizes.camera_arena_bytes as usize];
+        let mut r = runner(&model, 56, 84, opts, 1, &mut kv, &mut cam);
+        for i in 0..k {
+            r.frame(i, &par);
+        }
+        let mut pos = k;
+        g.bench_function(BenchmarkId::from_parameter(k), |b| {
+            b.iter_custom(|iters| {
+                // Stay near position k: rewind by replaying is impossible, so measure the next
+                // frames; their count is small next to k for the larger positions.
+                let d = timed(&par, &mut r, pos, iters);
+                pos += iters as usize;
+                d
+            })
+        });
+    }
+    g.finish();
+}
+
+/// The synthetic published model converted in memory to f16 or int8 (per output row), as
+/// `ivggt convert` would write it.
+struct Converted {
+    tensors: HashMap<String, (DType, Vec<usize>, Vec<u8>)>,
+}
+
+impl Converted {
+    fn new(cfg: &ModelConfig, src: &SynthWeights, dtype: DType) -> Converted {
+        let mut tensors = HashMap::new();
+        StreamVggt::tensor_specs(cfg, &mut |name, _, role| {
+            let t = WeightSource::tensor(&src, name).unwrap();
+            let f: &[f32] = bytemuck::cast_slice(t.bytes);
+            let shape = t.shape.to_vec();
+            let (dt, bytes) = match (role, dtype) {
+                (TensorRole::Matrix, DType::I8) => {
+                    let scales = ivggt_quant::int8_scales(f, shape[0]);
+                    let q = ivggt_quant::int8_quantize(f, &scales);
+                    tensors.insert(format!("{name}.scale"), (DType::F32, vec![shape[0]], bytemuck::cast_slice(&scales).to_vec()));
+                    (DType::I8, bytemuck::cast_slice(&q).to_vec())
+                }
+                (TensorRole::Matrix | TensorRole::ConvTranspose, DType::F16 | DType::I8) => {
+                    let h: Vec<half::f16> = f.iter().map(|v| half::f16::from_f32(*v)).collect();
+                    (DType::F16, bytemuck::cast_slice(&h).to_vec())
+                }
+                _ => (DType::F32, t.bytes.to_vec()),
+            };
+            tensors.insert(name.to_string(), (dt, shape, bytes));
+        });
+        Converted { tensors }
+    }
+}
+
+impl<'a> WeightSource<'a> for &'a Converted {
+    fn tensor(&self, name: &str) -> Option<TensorRef<'a>> {
+        let s: &'a Converted = self;
+        s.tensors.get(name).map(|(d, shape, b)| TensorRef { dtype: *d, shape, bytes: b })
+    }
+}
+
+fn published(c: &mut Criterion) {
+    if std::env::var_os("IVGGT_BENCH_PUBLISHED").is_none() {
+        return;
+    }
+    let cfg = ModelConfig::PUBLISHED;
+    let (h, w) = (392, 518);
+    let synth = SynthWeights::new(&cfg, 1);
+    let mut g = c.benchmark_group("published_frame");
+    g.sample_size(10).warm_up_time(Duration::from_millis(1)).measurement_time(Duration::from_secs(1));
+    for dtype in [DType::F32, DType::F16, DType::I8] {
+        let conv;
+        let model = if dtype == DType::F32 {
+            StreamVggt::load(cfg, &&synth).unwrap()
+        } else {
+            conv = Converted::new(&cfg, &synth, dtype);
+            StreamVggt::load(cfg, &&conv).unwrap()
+        };
+        for threads in [2usize, 1] {
+            let par = pool(threads).unwrap();
+            let opts = StreamOptions { max_frames: Some(16), ..StreamOptions::DEFAULT };
+            let sizes = stream_sizes(&cfg, h, w, threads, &opts);
+            let mut kv = vec![0u8; sizes.kv_arena_bytes as usize];
+            let mut cam = vec![0u8; sizes.camera_arena_bytes as usize];
+            let mut r = runner(&model, h, w, opts, threads, &mut kv, &mut cam);
+            par.install(|| r.frame(0, &par));
+            let mut pos = 1;
+            g.bench_function(BenchmarkId::new(dtype.as_str(), threads), |b| {
+                b.iter_custom(|iters| {
+                    let d = par.install(|| timed(&par, &mut r, pos, iters));
+                    pos += iters as usize;
+                    d
+                })
+            });
+        }
+    }
+    g.finish();
+}
+
+criterion_group!(benches, tiny, published);
+criterion_main!(benches);
