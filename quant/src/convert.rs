@@ -484,7 +484,8 @@ fn encode(p: &Plan<'_>, input: &Path, stats: &mut BTreeMap<&'static str, Acc>) -
 
 fn temp_path(output: &Path) -> PathBuf {
     let name = output.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "model".into());
-    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.subsec_nanos()).unwrap_or(0);
+    let nanos =
+        std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.subsec_nanos()).unwrap_or(0);
     output.with_file_name(format!(".{name}.tmp-{}-{nanos}", std::process::id()))
 }
 

@@ -51,10 +51,7 @@ pub fn dtype_from_str(s: &str) -> Option<DType> {
 pub fn parse(file: &[u8]) -> Result<Header, Problem> {
     let fmt = |m: String| Problem::Format(m);
     if file.len() < 8 {
-        return Err(fmt(format!(
-            "file is {} bytes, too short for a safetensors header (truncated?)",
-            file.len()
-        )));
+        return Err(fmt(format!("file is {} bytes, too short for a safetensors header (truncated?)", file.len())));
     }
     let mut len8 = [0u8; 8];
     len8.copy_from_slice(&file[..8]);
@@ -91,8 +88,8 @@ pub fn parse(file: &[u8]) -> Result<Header, Problem> {
             .map_err(|e| fmt(format!("tensor `{name}`: entry is not a JSON object: {e}")))?;
         let mut fields = serde_json::Map::new();
         for (k, v) in o.0 {
-            let v: serde_json::Value = serde_json::from_str(v.get())
-                .map_err(|e| fmt(format!("tensor `{name}`: field `{k}`: {e}")))?;
+            let v: serde_json::Value =
+                serde_json::from_str(v.get()).map_err(|e| fmt(format!("tensor `{name}`: field `{k}`: {e}")))?;
             fields.insert(k, v);
         }
         tensors.push(entry(name, &serde_json::Value::Object(fields), data_len)?);

@@ -332,8 +332,7 @@ impl ModelFile {
             .map_err(|e| zerr(format!("storage `{key}` (zip entry `{name}`) cannot be decompressed: {e}")))?;
         // Reading to the end makes the zip reader check the CRC.
         let mut rest = Vec::new();
-        f.read_to_end(&mut rest)
-            .map_err(|e| zerr(format!("storage `{key}` (zip entry `{name}`) is corrupt: {e}")))?;
+        f.read_to_end(&mut rest).map_err(|e| zerr(format!("storage `{key}` (zip entry `{name}`) is corrupt: {e}")))?;
         if !rest.is_empty() {
             return Err(zerr(format!("storage `{key}` (zip entry `{name}`) is longer than its size")));
         }
@@ -362,9 +361,11 @@ impl ModelFile {
         for e in &self.entries {
             if e.dtype == DType::I8 {
                 let s = format!("{}.scale", e.name);
-                let ok = self.index.get(&s).map(|&i| &self.entries[i]).is_some_and(|sc| {
-                    sc.dtype == DType::F32 && e.shape.first().is_some_and(|&n| sc.shape == [n])
-                });
+                let ok = self
+                    .index
+                    .get(&s)
+                    .map(|&i| &self.entries[i])
+                    .is_some_and(|sc| sc.dtype == DType::F32 && e.shape.first().is_some_and(|&n| sc.shape == [n]));
                 if !ok {
                     return Err(self.qerr(format!(
                         "int8 tensor `{}` has no F32 `{s}` of shape [{}]",
@@ -437,7 +438,8 @@ impl ModelFile {
                 _ => {}
             }
         }
-        let depth = (0..).take_while(|i| self.index.contains_key(&format!("aggregator.frame_blocks.{i}.norm1.weight"))).count();
+        let depth =
+            (0..).take_while(|i| self.index.contains_key(&format!("aggregator.frame_blocks.{i}.norm1.weight"))).count();
         if depth != c.depth {
             return Some(format!("it has {depth} frame blocks, the published configuration has {}", c.depth));
         }

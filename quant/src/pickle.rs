@@ -677,10 +677,8 @@ pub fn read_state_dict(pkl: &[u8]) -> Result<StateDict, String> {
                     .take(8)
                     .map(|k| k.get(..k.len().min(40)).unwrap_or("?"))
                     .collect();
-                out.notes.push(format!(
-                    "used the `{w}` entry of the checkpoint as the state dict; ignored {:?}",
-                    others
-                ));
+                out.notes
+                    .push(format!("used the `{w}` entry of the checkpoint as the state dict; ignored {:?}", others));
                 dict = d;
             }
             None => {

@@ -120,7 +120,10 @@ fn convert_pth_needs_config_then_matches_safetensors() {
     let d = scratch("convert_pth");
     let out = d.join("from_pth.safetensors");
     let e = convert(&tiny_pth(), &out, TargetDtype::I8).unwrap_err().to_string();
-    assert!(e.contains("tiny_model.pth: configuration: the file has no configuration and does not match the published one"), "{e}");
+    assert!(
+        e.contains("tiny_model.pth: configuration: the file has no configuration and does not match the published one"),
+        "{e}"
+    );
     assert!(!out.exists());
     convert_with_config(&tiny_pth(), &out, TargetDtype::I8, Some(&ModelConfig::TINY)).unwrap();
     let out2 = d.join("from_st.safetensors");
@@ -240,7 +243,11 @@ fn convert_refuses_to_overwrite_its_input_and_leaves_nothing_on_failure() {
     assert!(e.ends_with("in.safetensors: is the input file; refusing to overwrite it"), "{e}");
     let e = convert(&inp, &d.join(".").join("in.safetensors"), TargetDtype::F16).unwrap_err().to_string();
     assert!(e.contains("refusing to overwrite"), "{e}");
-    assert!(ModelFile::open(&inp).unwrap().tensors().zip(ModelFile::open(&tiny_st()).unwrap().tensors()).all(|(a, b)| a.bytes == b.bytes));
+    assert!(ModelFile::open(&inp)
+        .unwrap()
+        .tensors()
+        .zip(ModelFile::open(&tiny_st()).unwrap().tensors())
+        .all(|(a, b)| a.bytes == b.bytes));
 
     // A value beyond the f16 range fails mid-write: no output, no temporary file.
     let big = safetensors(&[("x.weight", "F32", &[2, 2], f32_bytes(&[1.0, 2.0, 1e6, 3.0]))], None);
@@ -255,7 +262,8 @@ fn convert_refuses_to_overwrite_its_input_and_leaves_nothing_on_failure() {
 
     let nan = safetensors(&[("x.weight", "F32", &[1, 2], f32_bytes(&[1.0, f32::NAN]))], None);
     let src = write(&d, "nan.safetensors", &nan);
-    let e = convert_with_config(&src, &d.join("nan8"), TargetDtype::I8, Some(&ModelConfig::TINY)).unwrap_err().to_string();
+    let e =
+        convert_with_config(&src, &d.join("nan8"), TargetDtype::I8, Some(&ModelConfig::TINY)).unwrap_err().to_string();
     assert!(e.contains("tensor `x.weight` has a non-finite value at element 1; cannot narrow it"), "{e}");
     // int8 files are not re-quantised.
     let i8f = d.join("i8.safetensors");
@@ -269,7 +277,18 @@ fn zero_rows_and_f16_inputs() {
     let d = scratch("zero_rows");
     let w = [0.0f32, 0.0, 0.0, 0.5, -0.25, 0.125];
     let h: Vec<u8> = w.iter().flat_map(|&x| f16::from_f32(x).to_le_bytes()).collect();
-    let src = write(&d, "z.safetensors", &safetensors(&[("a.weight", "F32", &[2, 3], f32_bytes(&w)), ("b.weight", "F16", &[2, 3], h), ("n.bias", "F16", &[2], f16s(&[1.5, 2.0]))], None));
+    let src = write(
+        &d,
+        "z.safetensors",
+        &safetensors(
+            &[
+                ("a.weight", "F32", &[2, 3], f32_bytes(&w)),
+                ("b.weight", "F16", &[2, 3], h),
+                ("n.bias", "F16", &[2], f16s(&[1.5, 2.0])),
+            ],
+            None,
+        ),
+    );
     let out = d.join("z8");
     convert_with_config(&src, &out, TargetDtype::I8, Some(&ModelConfig::TINY)).unwrap();
     let o = ModelFile::open(&out).unwrap();
@@ -294,7 +313,14 @@ fn bf16_is_widened_and_misaligned_tensors_are_copied() {
     let vals = [1.0f32, -2.5, 0.15625, 3.0e-3];
     let bf: Vec<u8> = vals.iter().flat_map(|&x| half::bf16::from_f32(x).to_le_bytes()).collect();
     // A 2-byte BF16 tensor first puts the F32 one at an odd-for-f32 offset.
-    let file = safetensors(&[("a", "BF16", &[1], bf[..2].to_vec()), ("b", "F32", &[2], f32_bytes(&vals[..2])), ("c", "BF16", &[4], bf.clone())], None);
+    let file = safetensors(
+        &[
+            ("a", "BF16", &[1], bf[..2].to_vec()),
+            ("b", "F32", &[2], f32_bytes(&vals[..2])),
+            ("c", "BF16", &[4], bf.clone()),
+        ],
+        None,
+    );
     let p = write(&d, "bf.safetensors", &file);
     let m = ModelFile::open(&p).unwrap();
     let c = m.get("c").unwrap();
@@ -356,7 +382,8 @@ fn core_loader_binds_through_weight_source() {
     convert(&tiny_st(), &out, TargetDtype::I8).unwrap();
     let out16 = d.join("tiny_f16.safetensors");
     convert(&tiny_st(), &out16, TargetDtype::F16).unwrap();
-    let files = [ModelFile::open(&tiny_st()).unwrap(), ModelFile::open(&out16).unwrap(), ModelFile::open(&out).unwrap()];
+    let files =
+        [ModelFile::open(&tiny_st()).unwrap(), ModelFile::open(&out16).unwrap(), ModelFile::open(&out).unwrap()];
     for (f, want) in files.iter().zip([DType::F32, DType::F16, DType::I8]) {
         let src = f;
         let bound = Bound::default();
@@ -383,7 +410,9 @@ fn core_loader_binds_through_weight_source() {
         }
         // Shape and dtype errors come from the core.
         match blk.linear("attn.qkv", 32, 64, true) {
-            Err(Error::WrongShape { name, .. }) => assert_eq!(name.as_str(), "aggregator.frame_blocks.0.attn.qkv.weight"),
+            Err(Error::WrongShape { name, .. }) => {
+                assert_eq!(name.as_str(), "aggregator.frame_blocks.0.attn.qkv.weight")
+            }
             r => panic!("{r:?}"),
         }
         if want != DType::F32 {
@@ -402,7 +431,16 @@ fn report_display_lists_sizes_and_kinds() {
     let r = convert(&tiny_st(), &d.join("x"), TargetDtype::I8).unwrap();
     let s = r.to_string();
     assert!(s.contains("(int8)") && s.contains("size: ") && s.contains(&format!("{} bytes", r.input_bytes)), "{s}");
-    for k in ["attn qkv", "attn proj", "mlp", "camera head", "dpt conv", "dpt conv-transpose", "patch embed conv", "kept f32"] {
+    for k in [
+        "attn qkv",
+        "attn proj",
+        "mlp",
+        "camera head",
+        "dpt conv",
+        "dpt conv-transpose",
+        "patch embed conv",
+        "kept f32",
+    ] {
         assert!(r.kind(k).is_some() && s.contains(k), "{k} missing from\n{s}");
     }
     let _ = Path::new("");
@@ -453,10 +491,18 @@ fn python_written_pickles_protocol_2_and_4() {
         let pkl = std::fs::read(data.join(f)).unwrap();
         let sd = pickle::read_state_dict(&pkl).unwrap_or_else(|e| panic!("{f}: {e}"));
         let names: Vec<&str> = sd.tensors.iter().map(|t| t.name.as_str()).collect();
-        assert_eq!(names, ["module.blocks.0.weight", "module.blocks.0.bias", "module.blocks.1.weight", "module.half"], "{f}");
+        assert_eq!(
+            names,
+            ["module.blocks.0.weight", "module.blocks.0.bias", "module.blocks.1.weight", "module.half"],
+            "{f}"
+        );
         assert_eq!(sd.tensors[2].stride, vec![1, 2]);
-        assert_eq!(sd.tensors[3].storage, pickle::StorageRef { key: "1".into(), dtype: pickle::TorchDtype::F16, numel: 4 });
-        let p = write(&d, &format!("{f}.pth"), &torch_zip(Some(&pkl), &[("0", f32_bytes(&s0)), ("1", s1.clone())], false));
+        assert_eq!(
+            sd.tensors[3].storage,
+            pickle::StorageRef { key: "1".into(), dtype: pickle::TorchDtype::F16, numel: 4 }
+        );
+        let p =
+            write(&d, &format!("{f}.pth"), &torch_zip(Some(&pkl), &[("0", f32_bytes(&s0)), ("1", s1.clone())], false));
         let m = ModelFile::open(&p).unwrap();
         assert_eq!(m.to_f32("blocks.0.weight").unwrap(), s0[..6].to_vec());
         assert_eq!(m.to_f32("blocks.0.bias").unwrap(), s0[6..9].to_vec());
@@ -464,7 +510,11 @@ fn python_written_pickles_protocol_2_and_4() {
         assert_eq!(m.get("half").unwrap().dtype, DType::F16);
         assert_eq!(m.to_f32("half").unwrap(), vec![1.5, 2.5, 3.5]);
         if f.starts_with("wrapped") {
-            assert!(m.notes()[0].starts_with("used the `state_dict` entry of the checkpoint as the state dict"), "{:?}", m.notes());
+            assert!(
+                m.notes()[0].starts_with("used the `state_dict` entry of the checkpoint as the state dict"),
+                "{:?}",
+                m.notes()
+            );
         }
     }
 }
@@ -488,6 +538,8 @@ fn published_model_size_estimate() {
     let f16b = 2 * (m + ct) + 4 * v;
     let i8b = m + 4 * rows + 4 * (ct + v);
     let (r16, r8) = (f16b as f64 / f32b as f64, i8b as f64 / f32b as f64);
-    println!("published: {m} matrix, {ct} conv-transpose, {v} other params; f32 {f32b} B, f16 {r16:.3}x, int8 {r8:.3}x");
+    println!(
+        "published: {m} matrix, {ct} conv-transpose, {v} other params; f32 {f32b} B, f16 {r16:.3}x, int8 {r8:.3}x"
+    );
     assert!(r16 < 0.51 && r8 < 0.27, "{r16} {r8}");
 }

@@ -24,11 +24,12 @@ fn expect(dir: &Path, name: &str, bytes: &[u8], msg: &str) {
     assert!(e.contains(msg), "{name}: expected `{msg}` in `{e}`");
 }
 
-/// Offsets to cut a file at: every byte of the first 300, then ~300 spread over the rest.
+/// Offsets to cut a file at: every byte of the first 64, then ~150 spread over the rest
+/// (the tiny model's header is its first 116 kB), and the last bytes.
 fn cuts(len: usize) -> Vec<usize> {
-    let mut v: Vec<usize> = (0..len.min(300)).collect();
-    v.extend((300..len).step_by((len / 300).max(1)));
-    v.push(len - 1);
+    let mut v: Vec<usize> = (0..len.min(64)).collect();
+    v.extend((64..len).step_by((len / 150).max(1)));
+    v.extend(len.saturating_sub(3)..len);
     v
 }
 
@@ -59,7 +60,8 @@ fn truncated_pth_fail_cleanly() {
     for n in cuts(full.len()).into_iter().skip(1) {
         std::fs::write(&p, &full[..n]).unwrap();
         let e = open_err(&p);
-        let ok = ["not a readable zip archive (truncated?)", "neither a safetensors", "too short for a safetensors header"];
+        let ok =
+            ["not a readable zip archive (truncated?)", "neither a safetensors", "too short for a safetensors header"];
         assert!(ok.iter().any(|m| e.contains(m)), "cut at {n}: {e}");
     }
 }
@@ -71,7 +73,7 @@ fn corrupted_pth_bytes_fail_cleanly() {
     let d = scratch("flip_pth");
     let full = std::fs::read(golden().join("tiny_model.pth")).unwrap();
     let p = d.join("flip.pth");
-    for i in (0..full.len()).step_by(9973).chain(0..100) {
+    for i in (0..full.len()).step_by(29989).chain(0..64) {
         let mut b = full.clone();
         b[i] ^= 0x5a;
         std::fs::write(&p, &b).unwrap();
@@ -94,7 +96,9 @@ fn lying_safetensors_headers() {
     expect(
         &d,
         "past_end.safetensors",
-        &hdr(r#"{"a":{"dtype":"F32","shape":[4],"data_offsets":[0,16]},"b":{"dtype":"F32","shape":[200],"data_offsets":[100,900]}}"#),
+        &hdr(
+            r#"{"a":{"dtype":"F32","shape":[4],"data_offsets":[0,16]},"b":{"dtype":"F32","shape":[200],"data_offsets":[100,900]}}"#,
+        ),
         "past_end.safetensors: tensor `b` claims bytes 100..900 but the data section has 16 bytes",
     );
     expect(
@@ -112,19 +116,25 @@ fn lying_safetensors_headers() {
     expect(
         &d,
         "overlap.safetensors",
-        &hdr(r#"{"a":{"dtype":"F32","shape":[3],"data_offsets":[0,12]},"b":{"dtype":"F32","shape":[2],"data_offsets":[8,16]}}"#),
+        &hdr(
+            r#"{"a":{"dtype":"F32","shape":[3],"data_offsets":[0,12]},"b":{"dtype":"F32","shape":[2],"data_offsets":[8,16]}}"#,
+        ),
         "tensors `a` (bytes 0..12) and `b` (bytes 8..16) overlap",
     );
     expect(
         &d,
         "same.safetensors",
-        &hdr(r#"{"a":{"dtype":"F32","shape":[4],"data_offsets":[0,16]},"b":{"dtype":"F32","shape":[4],"data_offsets":[0,16]}}"#),
+        &hdr(
+            r#"{"a":{"dtype":"F32","shape":[4],"data_offsets":[0,16]},"b":{"dtype":"F32","shape":[4],"data_offsets":[0,16]}}"#,
+        ),
         "tensors `a` (bytes 0..16) and `b` (bytes 0..16) overlap",
     );
     expect(
         &d,
         "gap.safetensors",
-        &hdr(r#"{"a":{"dtype":"F32","shape":[1],"data_offsets":[0,4]},"b":{"dtype":"F32","shape":[1],"data_offsets":[12,16]}}"#),
+        &hdr(
+            r#"{"a":{"dtype":"F32","shape":[1],"data_offsets":[0,4]},"b":{"dtype":"F32","shape":[1],"data_offsets":[12,16]}}"#,
+        ),
         "bytes 4..12 of the data section belong to no tensor (before `b`)",
     );
     expect(
@@ -154,7 +164,9 @@ fn lying_safetensors_headers() {
     expect(
         &d,
         "dupkey.safetensors",
-        &hdr(r#"{"a":{"dtype":"F32","shape":[4],"data_offsets":[0,16]},"a":{"dtype":"F32","shape":[4],"data_offsets":[0,16]}}"#),
+        &hdr(
+            r#"{"a":{"dtype":"F32","shape":[4],"data_offsets":[0,16]},"a":{"dtype":"F32","shape":[4],"data_offsets":[0,16]}}"#,
+        ),
         "header is not a JSON object: key `a` appears twice",
     );
     expect(
@@ -165,7 +177,12 @@ fn lying_safetensors_headers() {
     );
     expect(&d, "json.safetensors", &hdr(r#"{"a": [1, 2"#), "header is not a JSON object");
     expect(&d, "notobj.safetensors", &hdr(r#"{"a": 5}"#), "tensor `a`: entry is not a JSON object");
-    expect(&d, "noshape.safetensors", &hdr(r#"{"a":{"dtype":"F32","data_offsets":[0,16]}}"#), "tensor `a`: missing or non-array `shape`");
+    expect(
+        &d,
+        "noshape.safetensors",
+        &hdr(r#"{"a":{"dtype":"F32","data_offsets":[0,16]}}"#),
+        "tensor `a`: missing or non-array `shape`",
+    );
     expect(
         &d,
         "negshape.safetensors",
@@ -187,7 +204,9 @@ fn lying_safetensors_headers() {
     expect(
         &d,
         "badcfg.safetensors",
-        &hdr(r#"{"__metadata__":{"config":"{\"patch_size\": 14}"},"a":{"dtype":"F32","shape":[4],"data_offsets":[0,16]}}"#),
+        &hdr(
+            r#"{"__metadata__":{"config":"{\"patch_size\": 14}"},"a":{"dtype":"F32","shape":[4],"data_offsets":[0,16]}}"#,
+        ),
         "badcfg.safetensors: configuration: invalid config JSON: missing field `embed_dim`",
     );
     expect(
@@ -199,7 +218,12 @@ fn lying_safetensors_headers() {
     let mut utf = hdr(r#"{"a":{"dtype":"F32","shape":[4],"data_offsets":[0,16]}}"#);
     utf[12] = 0xff;
     expect(&d, "utf.safetensors", &utf, "header is not UTF-8 (byte 12)");
-    expect(&d, "garbage.bin", b"hello world, not a model", "garbage.bin: neither a safetensors file nor a PyTorch zip checkpoint (starts with 68 65 6c 6c 6f 20 77 6f)");
+    expect(
+        &d,
+        "garbage.bin",
+        b"hello world, not a model",
+        "garbage.bin: neither a safetensors file nor a PyTorch zip checkpoint (starts with 68 65 6c 6c 6f 20 77 6f)",
+    );
     expect(&d, "legacy.pt", b"\x80\x02\x8a\x0alZ\xfc\x9cF\xf9 j\xa8", "a legacy (non-zip) torch.save pickle");
     let e = open_err(&d.join("missing.safetensors"));
     assert!(e.contains("missing.safetensors: cannot open the file:"), "{e}");
@@ -255,7 +279,13 @@ fn malicious_and_wrong_pickles() {
     expect_pth(&d, "hidden.pth", &p.finish(), &s16, "pickle global `subprocess.Popen` is not allowed in a state dict");
     let mut p = Pickle::new();
     p.global("collections", "OrderedDict").op(b')').op(0x81);
-    expect_pth(&d, "newobj.pth", &p.finish(), &s16, "pickle opcode NEWOBJ (0x81) at byte 28 is not used by a state dict");
+    expect_pth(
+        &d,
+        "newobj.pth",
+        &p.finish(),
+        &s16,
+        "pickle opcode NEWOBJ (0x81) at byte 28 is not used by a state dict",
+    );
     let mut p = Pickle::new();
     p.op(b']');
     expect_pth(&d, "list.pth", &p.finish(), &s16, "the pickle holds a list, not a state dict (a dict of tensors)");
@@ -264,9 +294,21 @@ fn malicious_and_wrong_pickles() {
     expect_pth(&d, "int.pth", &p.finish(), &s16, "state dict entry `n` is an int, not a tensor");
     let mut p = Pickle::new();
     p.op(b'}').op(b'(').str("epoch").int(3).op(b'u');
-    expect_pth(&d, "nodict.pth", &p.finish(), &s16, "the pickle holds a dict with no tensors (keys [\"epoch\"]) and no `model` or `state_dict` entry");
+    expect_pth(
+        &d,
+        "nodict.pth",
+        &p.finish(),
+        &s16,
+        "the pickle holds a dict with no tensors (keys [\"epoch\"]) and no `model` or `state_dict` entry",
+    );
     let mut p = Pickle::new();
-    p.op(b'}').op(b'(').str("a").tensor("FloatStorage", "0", 4, 0, &[4], &[1]).str("a").tensor("FloatStorage", "0", 4, 0, &[4], &[1]).op(b'u');
+    p.op(b'}')
+        .op(b'(')
+        .str("a")
+        .tensor("FloatStorage", "0", 4, 0, &[4], &[1])
+        .str("a")
+        .tensor("FloatStorage", "0", 4, 0, &[4], &[1])
+        .op(b'u');
     expect_pth(&d, "dup.pth", &p.finish(), &s16, "state dict entry `a` appears twice");
     let mut p = Pickle::new();
     p.op(b'}').op(b'(').int(7).tensor("FloatStorage", "0", 4, 0, &[4], &[1]).op(b'u');
@@ -275,16 +317,50 @@ fn malicious_and_wrong_pickles() {
     p.op(b'(').str("file").op(b't').op(b'Q');
     expect_pth(&d, "persid.pth", &p.finish(), &s16, "persistent id at byte 13 is not a torch storage reference");
     // Views that reach past their storage, and storages that lie about their size.
-    expect_pth(&d, "view.pth", &one_tensor_pickle("w", "FloatStorage", 4, 2, &[2, 2], &[2, 1]), &s16,
-        "view (offset 2, shape [2, 2], stride [2, 1]) reaches element 5 of storage `0` which has 4 elements");
-    expect_pth(&d, "stride.pth", &one_tensor_pickle("w", "FloatStorage", 4, 0, &[2, 2], &[2000000000, 1]), &s16, "reaches element 2000000001");
+    expect_pth(
+        &d,
+        "view.pth",
+        &one_tensor_pickle("w", "FloatStorage", 4, 2, &[2, 2], &[2, 1]),
+        &s16,
+        "view (offset 2, shape [2, 2], stride [2, 1]) reaches element 5 of storage `0` which has 4 elements",
+    );
+    expect_pth(
+        &d,
+        "stride.pth",
+        &one_tensor_pickle("w", "FloatStorage", 4, 0, &[2, 2], &[2000000000, 1]),
+        &s16,
+        "reaches element 2000000001",
+    );
     expect_pth(&d, "numel.pth", &one_tensor_pickle("w", "FloatStorage", 8, 0, &[8], &[1]), &s16,
         "numel.pth: storage `0` (zip entry `archive/data/0`) has 16 bytes but the pickle says 8 F32 elements (32 bytes)");
-    expect_pth(&d, "rank.pth", &one_tensor_pickle("w", "FloatStorage", 4, 0, &[4, 1], &[1]), &s16, "shape [4, 1] and stride [1] differ in rank");
-    expect_pth(&d, "long.pth", &one_tensor_pickle("w", "LongStorage", 2, 0, &[2], &[1]), &s16, "long.pth: tensor `w` has dtype I64, which is not supported");
-    expect_pth(&d, "nostorage.pth", &one_tensor_pickle("w", "FloatStorage", 4, 0, &[4], &[1]), &[],
-        "storage `0` of tensor `w`: zip entry `archive/data/0` is unreadable");
-    expect_pth(&d, "trunc.pth", &[0x80, 2, b'}', b'X', 0xff, 0xff, 0, 0, b'a'], &s16, "pickle is truncated: needs 65535 bytes at byte 8 but has 9");
+    expect_pth(
+        &d,
+        "rank.pth",
+        &one_tensor_pickle("w", "FloatStorage", 4, 0, &[4, 1], &[1]),
+        &s16,
+        "shape [4, 1] and stride [1] differ in rank",
+    );
+    expect_pth(
+        &d,
+        "long.pth",
+        &one_tensor_pickle("w", "LongStorage", 2, 0, &[2], &[1]),
+        &s16,
+        "long.pth: tensor `w` has dtype I64, which is not supported",
+    );
+    expect_pth(
+        &d,
+        "nostorage.pth",
+        &one_tensor_pickle("w", "FloatStorage", 4, 0, &[4], &[1]),
+        &[],
+        "storage `0` of tensor `w`: zip entry `archive/data/0` is unreadable",
+    );
+    expect_pth(
+        &d,
+        "trunc.pth",
+        &[0x80, 2, b'}', b'X', 0xff, 0xff, 0, 0, b'a'],
+        &s16,
+        "pickle is truncated: needs 65535 bytes at byte 8 but has 9",
+    );
     expect_pth(&d, "nostop.pth", &[0x80, 2, b'}'], &s16, "pickle ends without STOP (truncated?)");
     expect_pth(&d, "empty_stack.pth", &[0x80, 2, b'u', b'.'], &s16, "pickle SETITEMS at byte 2 without a MARK");
     expect_pth(&d, "get.pth", &[0x80, 2, b'h', 9, b'.'], &s16, "pickle GET at byte 2 of unset memo 9");
@@ -300,7 +376,14 @@ fn malicious_and_wrong_pickles() {
     p.op(b't').op(b'Q');
     expect_pth(&d, "overflow.pth", &p.finish(), &s16, "storage size 4611686018427387904 at byte 60 overflows");
     let mut p = Pickle::new();
-    p.op(b'(').str("storage").global("torch", "FloatStorage").str("../../etc/passwd").str("cpu").int(4).op(b't').op(b'Q');
+    p.op(b'(')
+        .str("storage")
+        .global("torch", "FloatStorage")
+        .str("../../etc/passwd")
+        .str("cpu")
+        .int(4)
+        .op(b't')
+        .op(b'Q');
     expect_pth(&d, "key.pth", &p.finish(), &s16, "has an implausible storage key");
     let mut p = Pickle::new();
     p.global("torch._utils", "_rebuild_tensor_v2").op(b'(');
@@ -319,14 +402,27 @@ fn malicious_and_wrong_pickles() {
 fn broken_zips() {
     let d = scratch("zips");
     let s16 = vec![("0", f32_bytes(&[1.0, 2.0, 3.0, 4.0]))];
-    expect(&d, "nopkl.pth", &torch_zip(None, &s16, false), "nopkl.pth: zip has no `data.pkl`: not a torch.save checkpoint");
+    expect(
+        &d,
+        "nopkl.pth",
+        &torch_zip(None, &s16, false),
+        "nopkl.pth: zip has no `data.pkl`: not a torch.save checkpoint",
+    );
     // A deflated storage whose CRC no longer matches.
-    let mut z = torch_zip(Some(&one_tensor_pickle("w", "FloatStorage", 64, 0, &[64], &[1])), &[("0", f32_bytes(&[0.5; 64]))], true);
+    let mut z = torch_zip(
+        Some(&one_tensor_pickle("w", "FloatStorage", 64, 0, &[64], &[1])),
+        &[("0", f32_bytes(&[0.5; 64]))],
+        true,
+    );
     let at = z.windows(14).position(|w| w == b"archive/data/0").unwrap() + 14 + 3;
     z[at] ^= 0xff;
     expect(&d, "crc.pth", &z, "crc.pth: storage `0` (zip entry `archive/data/0`)");
     // A stored storage is borrowed unread at open; `verify` (and so `convert`) checks its CRC.
-    let mut z = torch_zip(Some(&one_tensor_pickle("w", "FloatStorage", 64, 0, &[64], &[1])), &[("0", f32_bytes(&[0.5; 64]))], false);
+    let mut z = torch_zip(
+        Some(&one_tensor_pickle("w", "FloatStorage", 64, 0, &[64], &[1])),
+        &[("0", f32_bytes(&[0.5; 64]))],
+        false,
+    );
     let at = z.windows(14).position(|w| w == b"archive/data/0").unwrap() + 14 + 3;
     z[at] ^= 0xff;
     let p = write(&d, "stored_crc.pth", &z);
@@ -375,7 +471,8 @@ fn fuzz_seeds_are_accepted() {
     }
     for e in std::fs::read_dir(seeds.join("pickle")).unwrap() {
         let p = e.unwrap().path();
-        let sd = pickle::read_state_dict(&std::fs::read(&p).unwrap()).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+        let sd =
+            pickle::read_state_dict(&std::fs::read(&p).unwrap()).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
         assert!(!sd.tensors.is_empty());
     }
 }

@@ -97,7 +97,15 @@ impl Pickle {
         self.op(b't')
     }
     /// `_rebuild_tensor_v2(storage(key, numel), offset, shape, stride, False, OrderedDict())`.
-    pub fn tensor(&mut self, storage: &str, key: &str, numel: usize, offset: usize, shape: &[usize], stride: &[usize]) -> &mut Self {
+    pub fn tensor(
+        &mut self,
+        storage: &str,
+        key: &str,
+        numel: usize,
+        offset: usize,
+        shape: &[usize],
+        stride: &[usize],
+    ) -> &mut Self {
         self.global("torch._utils", "_rebuild_tensor_v2");
         self.op(b'(');
         self.op(b'(').str("storage").global("torch", storage).str(key).str("cpu").int(numel as u32).op(b't');
@@ -147,7 +155,14 @@ pub fn torch_zip(pkl: Option<&[u8]>, storages: &[(&str, Vec<u8>)], deflate: bool
 }
 
 /// A one-entry state dict `{name: tensor}` pickle.
-pub fn one_tensor_pickle(name: &str, storage: &str, numel: usize, offset: usize, shape: &[usize], stride: &[usize]) -> Vec<u8> {
+pub fn one_tensor_pickle(
+    name: &str,
+    storage: &str,
+    numel: usize,
+    offset: usize,
+    shape: &[usize],
+    stride: &[usize],
+) -> Vec<u8> {
     let mut p = Pickle::new();
     p.op(b'}').op(b'(').str(name).tensor(storage, "0", numel, offset, shape, stride).op(b'u');
     p.finish()
