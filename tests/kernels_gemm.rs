@@ -339,6 +339,15 @@ fn runtime_detection_agrees_with_std() {
     assert!(!GemmPath::Neon.is_available());
 }
 
+/// So that an aarch64 run (e.g. under qemu) provably exercises the NEON kernel above.
+#[cfg(target_arch = "aarch64")]
+#[test]
+fn neon_is_the_best_path_on_aarch64() {
+    assert!(GemmPath::Neon.is_available());
+    assert_eq!(GemmPath::best(), GemmPath::Neon);
+    assert!(!GemmPath::Avx2.is_available() && !GemmPath::Avx512.is_available());
+}
+
 #[test]
 fn bad_shapes_and_short_buffers_are_errors() {
     let a = vec![0.5f32; 40 * 64];

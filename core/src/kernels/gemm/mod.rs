@@ -42,7 +42,7 @@ use crate::parallel::{Parallel, SharedMut};
 use crate::weights::{Matrix, WeightData};
 use core::ops::Range;
 
-#[cfg(target_arch = "aarch64")]
+#[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
 mod neon;
 mod scalar;
 #[cfg(target_arch = "x86_64")]
@@ -179,8 +179,8 @@ impl GemmPath {
             GemmPath::Avx2 => x86::has_avx2(),
             #[cfg(target_arch = "x86_64")]
             GemmPath::Avx512 => x86::has_avx512(),
-            // NEON is part of the aarch64 baseline.
-            GemmPath::Neon => cfg!(target_arch = "aarch64"),
+            // NEON is part of the aarch64 baseline (absent only on soft-float targets).
+            GemmPath::Neon => cfg!(all(target_arch = "aarch64", target_feature = "neon")),
             #[allow(unreachable_patterns)]
             _ => false,
         }
@@ -425,8 +425,8 @@ impl Job<'_, '_> {
             #[cfg(target_arch = "x86_64")]
             // SAFETY: as above.
             GemmPath::Avx512 => unsafe { drive::<x86::Avx512>(self, rows, cols, s) },
-            #[cfg(target_arch = "aarch64")]
-            // SAFETY: NEON is baseline on aarch64.
+            #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
+            // SAFETY: the target enables NEON.
             GemmPath::Neon => unsafe { drive::<neon::Neon>(self, rows, cols, s) },
             // SAFETY: the scalar kernels need no CPU feature.
             _ => unsafe { drive::<scalar::Scalar>(self, rows, cols, s) },
