@@ -64,11 +64,16 @@ fn f16_and_int8_files_stay_close_to_f32() {
     // error is that rounding carried through the network. With eviction it is larger: the kept
     // tokens are a discrete choice, and a perturbed score can swap a near-tie, which changes
     // later frames more than the rounding itself does.
+    // int8 runs twice: with int8 activations (the default where the CPU has AVX-512 VNNI;
+    // measured errors grow by ~15%) and with weights dequantised to f32 panels.
     let bounds = [
-        ("f16", TargetDtype::F16, [(4e-3, 6e-4), (1e-1, 8e-3)]),
-        ("int8", TargetDtype::I8, [(1e-1, 1.5e-2), (2.5e-1, 2e-2)]),
+        ("f16", TargetDtype::F16, true, [(4e-3, 6e-4), (1e-1, 8e-3)]),
+        ("int8", TargetDtype::I8, true, [(1e-1, 1.5e-2), (2.5e-1, 2e-2)]),
+        ("int8", TargetDtype::I8, false, [(1e-1, 1.5e-2), (2.5e-1, 2e-2)]),
     ];
-    for (label, dtype, per_stream) in bounds {
+    for (label, dtype, int8_act, per_stream) in bounds {
+        ivggt_core::kernels::linear::set_int8_activations(int8_act);
+        let mode = if dtype == TargetDtype::I8 && int8_act && ivggt_core::kernels::linear::int8_compute_available() { " (int8 activations)" } else { "" };
         let out = dir.join(format!("tiny_{label}.safetensors"));
         convert(&src, &out, dtype).unwrap();
         let ratio = std::fs::metadata(&out).unwrap().len() as f64 / src_bytes;
@@ -84,10 +89,11 @@ fn f16_and_int8_files_stay_close_to_f32() {
             let b = stream(&q, &reference, total);
             for (i, name) in names.iter().enumerate() {
                 let (max, mean) = if i < 4 { rel(&b.maps[i], &a.maps[i]) } else { rel(&b.pose, &a.pose) };
-                eprintln!("{label} ({ratio:.3}x size) {stream_file} {name}: max {max:.2e} mean {mean:.2e}");
+                eprintln!("{label}{mode} ({ratio:.3}x size) {stream_file} {name}: max {max:.2e} mean {mean:.2e}");
                 assert!(max < max_bound && mean < mean_bound, "{label} on {stream_file}, {name}: max {max:.3e} (bound {max_bound:.0e}), mean {mean:.3e} (bound {mean_bound:.0e})");
             }
         }
     }
+    ivggt_core::kernels::linear::set_int8_activations(true);
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -5,6 +5,7 @@ pub mod act;
 pub mod attention;
 pub mod conv;
 pub mod gemm;
+pub mod linear;
 pub mod gemm_sdot;
 pub mod norm;
 pub mod resize;

@@ -6,7 +6,7 @@
 use super::workspace::{total, Bump};
 use crate::error::Result;
 use crate::kernels::attention::{attention, attention_scratch_len, Heads, KvBlock, KvData};
-use crate::kernels::gemm::{gemm_scratch_len, matmul, Dense};
+use crate::kernels::linear::{linear, linear_scratch_len};
 use crate::kernels::{act, norm, rope};
 use crate::kv::arena::KvArena;
 use crate::kv::evict::{update_layer, NewTokens, Update};
@@ -66,7 +66,7 @@ pub const fn block_scratch_lens(s: &BlockShape, n: usize, threads: usize, evict:
         n * 3 * s.dim,
         n * s.dim,
         n * s.hidden,
-        gemm_scratch_len(threads),
+        linear_scratch_len(n, if s.hidden > s.dim { s.hidden } else { s.dim }, threads),
         attention_scratch_len(threads, s.head_dim()),
         evict,
     ]
@@ -142,7 +142,7 @@ impl<'a> Block<'a> {
         let (h, qkv, att, mlp) = (&mut s.h[..n * c], &mut s.qkv[..n * 3 * c], &mut s.att[..n * c], &mut s.mlp[..n * hidden]);
 
         norm::layer_norm_into(x, h, &self.norm1);
-        matmul(par, &Dense::new(h, n, c), &self.qkv.w, self.qkv.b, qkv, 3 * c, s.gemm)?;
+        linear(par, h, n, &self.qkv, qkv, 3 * c, s.gemm)?;
         for t in 0..n {
             let row = &mut qkv[t * 3 * c..(t + 1) * 3 * c];
             if let Some(qn) = &self.q_norm {
@@ -176,13 +176,13 @@ impl<'a> Block<'a> {
                 Some(u)
             }
         };
-        matmul(par, &Dense::new(att, n, c), &self.proj.w, self.proj.b, h, c, s.gemm)?;
+        linear(par, att, n, &self.proj, h, c, s.gemm)?;
         add_scaled(x, h, self.ls1, c);
 
         norm::layer_norm_into(x, h, &self.norm2);
-        matmul(par, &Dense::new(h, n, c), &self.fc1.w, self.fc1.b, mlp, hidden, s.gemm)?;
+        linear(par, h, n, &self.fc1, mlp, hidden, s.gemm)?;
         act::gelu(mlp);
-        matmul(par, &Dense::new(mlp, n, hidden), &self.fc2.w, self.fc2.b, h, c, s.gemm)?;
+        linear(par, mlp, n, &self.fc2, h, c, s.gemm)?;
         add_scaled(x, h, self.ls2, c);
         Ok(update)
     }
