@@ -14,11 +14,12 @@ use ivggt_core::model::{
     stream_sizes, FrameOutputs, Stream, StreamOptions, StreamSizes, StreamVggt,
 };
 use ivggt_core::ModelConfig;
+use ivggt_core::Parallel as _;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 /// Where frames come from: a folder of images, or the demo's renderer.
-pub trait FrameSource {
+pub trait FrameSource: Send {
     /// `(height, width)` of every frame.
     fn frame_size(&self) -> (usize, usize);
     /// Number of frames, when known.
@@ -306,7 +307,7 @@ pub fn stream(
 ) -> Result<Summary> {
     let cfg = *model.config();
     let (h, w) = source.frame_size();
-    let par = crate::exec::executor(a.threads).map_err(Error::new)?;
+    let par = crate::exec::pool(a.threads).map_err(Error::new)?;
     let threads = par.threads().max(1);
     let known = match (source.len_hint(), a.max_frames) {
         (Some(n), Some(m)) => Some(n.min(m)),
@@ -400,7 +401,8 @@ pub fn stream(
     };
 
     crate::signal::install();
-    let result: Result<()> = (|| {
+    // The frame loop runs on a pool thread, so the kernels split work without allocating.
+    let result: Result<()> = par.install(|| {
         while frames < limit {
             if crate::signal::stop_requested() {
                 return Err(Error::Interrupted(format!(
@@ -424,7 +426,7 @@ pub fn stream(
             let t0 = Instant::now();
             let info = model
                 .forward_frame(
-                    &*par,
+                    &par,
                     &mut st,
                     &chw,
                     &mut ws,
@@ -494,7 +496,7 @@ pub fn stream(
             }
         }
         Ok(())
-    })();
+    });
     crate::atomic::sync_dir(out);
     match result {
         Ok(()) => {
