@@ -51,6 +51,15 @@ impl KvArg {
     }
 }
 
+/// How int8 weight matrices are computed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Int8Compute {
+    /// int8 arithmetic with activations quantised per row, where the CPU has AVX-512 VNNI.
+    Fast,
+    /// Weights dequantised to f32 while packing; f32 arithmetic.
+    Exact,
+}
+
 /// The options `run` and `demo` share: memory, threads, outputs.
 #[derive(Debug, Clone, Args)]
 pub struct StreamArgs {
@@ -74,6 +83,9 @@ pub struct StreamArgs {
     /// Worker threads (0 = one per core).
     #[arg(long, value_name = "N", default_value_t = 0)]
     pub threads: usize,
+    /// For int8 model files: int8 activations (fast, where the CPU has AVX-512 VNNI) or f32 arithmetic (exact).
+    #[arg(long, value_enum, default_value_t = Int8Compute::Fast)]
+    pub int8_compute: Int8Compute,
     /// Stop after N frames.
     #[arg(long, value_name = "N")]
     pub max_frames: Option<u64>,

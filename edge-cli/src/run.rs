@@ -308,6 +308,7 @@ pub fn stream(
     let cfg = *model.config();
     let (h, w) = source.frame_size();
     let par = crate::exec::pool(a.threads).map_err(Error::new)?;
+    ivggt_core::kernels::linear::set_int8_activations(a.int8_compute == crate::cli::Int8Compute::Fast);
     let threads = par.threads().max(1);
     let known = match (source.len_hint(), a.max_frames) {
         (Some(n), Some(m)) => Some(n.min(m)),

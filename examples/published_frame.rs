@@ -1,0 +1,93 @@
+//! Times frames of the published configuration (1024 wide, DINOv2 ViT-L, 518x392 frames) with
+//! synthetic weights, printing wall and process CPU time per frame — the figures of the
+//! README's speed table when the machine is shared (criterion's `published_frame` bench in
+//! `benches/stream.rs` is the same measurement on an idle machine).
+//!
+//! `cargo run --release --example published_frame -- [f32|f16|int8] [threads] [frames]`
+
+use ivggt_cli::demo::weights::SynthWeights;
+use ivggt_cli::exec::pool;
+use ivggt_core::kv::KvDtype;
+use ivggt_core::model::{stream_sizes, FrameOutputs, Stream, StreamOptions, StreamVggt, TensorRole};
+use ivggt_core::weights::{DType, TensorRef, WeightSource};
+use ivggt_core::{ModelConfig, Parallel};
+use std::collections::HashMap;
+use std::time::Instant;
+
+fn cpu_seconds() -> f64 {
+    let s = std::fs::read_to_string("/proc/self/stat").unwrap();
+    let f: Vec<&str> = s.rsplit(')').next().unwrap().split_whitespace().collect();
+    let ticks: f64 = f[11].parse::<f64>().unwrap() + f[12].parse::<f64>().unwrap();
+    ticks / 100.0
+}
+
+struct Converted(HashMap<String, (DType, Vec<usize>, Vec<u8>)>);
+
+impl<'a> WeightSource<'a> for &'a Converted {
+    fn tensor(&self, name: &str) -> Option<TensorRef<'a>> {
+        let s: &'a Converted = self;
+        s.0.get(name).map(|(d, shape, b)| TensorRef { dtype: *d, shape, bytes: b })
+    }
+}
+
+fn convert(cfg: &ModelConfig, synth: &SynthWeights, dtype: DType) -> Converted {
+    let mut m = HashMap::new();
+    StreamVggt::tensor_specs(cfg, &mut |name, _, role| {
+        let t = WeightSource::tensor(&synth, name).unwrap();
+        let f: &[f32] = bytemuck::cast_slice(t.bytes);
+        let shape = t.shape.to_vec();
+        let (dt, bytes) = match (role, dtype) {
+            (TensorRole::Matrix, DType::I8) => {
+                let s = ivggt_quant::int8_scales(f, shape[0]);
+                let q = ivggt_quant::int8_quantize(f, &s);
+                m.insert(format!("{name}.scale"), (DType::F32, vec![shape[0]], bytemuck::cast_slice(&s).to_vec()));
+                (DType::I8, bytemuck::cast_slice(&q).to_vec())
+            }
+            (TensorRole::Matrix | TensorRole::ConvTranspose, DType::F16 | DType::I8) => {
+                let h: Vec<half::f16> = f.iter().map(|v| half::f16::from_f32(*v)).collect();
+                (DType::F16, bytemuck::cast_slice(&h).to_vec())
+            }
+            _ => (DType::F32, t.bytes.to_vec()),
+        };
+        m.insert(name.to_string(), (dt, shape, bytes));
+    });
+    Converted(m)
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let dtype = match args.get(1).map(String::as_str).unwrap_or("f32") {
+        "f16" => DType::F16,
+        "int8" => DType::I8,
+        _ => DType::F32,
+    };
+    let threads: usize = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(2);
+    let frames: usize = args.get(3).and_then(|s| s.parse().ok()).unwrap_or(3);
+    let cfg = ModelConfig::PUBLISHED;
+    let (h, w) = (392, 518);
+    let synth = SynthWeights::new(&cfg, 1);
+    let conv;
+    let model = if dtype == DType::F32 {
+        StreamVggt::load(cfg, &&synth).unwrap()
+    } else {
+        conv = convert(&cfg, &synth, dtype);
+        StreamVggt::load(cfg, &&conv).unwrap()
+    };
+    let par = pool(threads).unwrap();
+    let opts = StreamOptions { max_frames: Some(frames as u64), kv_dtype: KvDtype::F16, ..StreamOptions::DEFAULT };
+    let sizes = stream_sizes(&cfg, h, w, par.threads(), &opts);
+    let (mut ws, mut kv, mut cam) = (vec![0f32; sizes.workspace_f32], vec![0u8; sizes.kv_arena_bytes as usize], vec![0u8; sizes.camera_arena_bytes as usize]);
+    let mut st = Stream::new(&cfg, h, w, &opts, &mut kv, &mut cam).unwrap();
+    let n = h * w;
+    let (mut d, mut dc, mut p, mut pc) = (vec![0f32; n], vec![0f32; n], vec![0f32; 3 * n], vec![0f32; n]);
+    let img: Vec<f32> = (0..3 * n).map(|j| ((j * 31 % 255) as f32) / 255.0).collect();
+    println!("published model, {} weights ({} MB), {threads} thread(s), workspace {} MB", dtype.as_str(), model.weight_bytes() >> 20, sizes.workspace_f32 >> 18);
+    par.install(|| {
+        for f in 0..frames {
+            let (t, c) = (Instant::now(), cpu_seconds());
+            let out = FrameOutputs { depth: &mut d, depth_conf: &mut dc, points: &mut p, points_conf: &mut pc };
+            model.forward_frame(&par, &mut st, &img, &mut ws, out).unwrap();
+            println!("frame {f}: wall {:.2} s, cpu {:.2} s, cached tokens per layer {}", t.elapsed().as_secs_f64(), cpu_seconds() - c, st.cache_len(0));
+        }
+    });
+}
