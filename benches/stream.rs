@@ -10,12 +10,11 @@ use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use ivggt_cli::demo::weights::SynthWeights;
 use ivggt_cli::exec::{pool, Executor};
 use ivggt_core::kv::KvDtype;
-use ivggt_core::model::{stream_sizes, FrameOutputs, Stream, StreamOptions, StreamVggt, TensorRole};
-use ivggt_core::weights::{DType, TensorRef, WeightSource};
+use ivggt_core::model::{stream_sizes, FrameOutputs, Stream, StreamOptions, StreamVggt};
+use ivggt_core::weights::DType;
 use ivggt_core::ModelConfig;
 use ivggt_core::Parallel;
-use ivggt_suite::{golden, Tensors};
-use std::collections::HashMap;
+use ivggt_suite::{golden, Converted, Tensors};
 use std::time::{Duration, Instant};
 
 struct Runner<'w> {
@@ -89,45 +88,6 @@ fn tiny(c: &mut Criterion) {
     g.finish();
 }
 
-/// The synthetic published model converted in memory to f16 or int8 (per output row), as
-/// `ivggt convert` would write it.
-struct Converted {
-    tensors: HashMap<String, (DType, Vec<usize>, Vec<u8>)>,
-}
-
-impl Converted {
-    fn new(cfg: &ModelConfig, src: &SynthWeights, dtype: DType) -> Converted {
-        let mut tensors = HashMap::new();
-        StreamVggt::tensor_specs(cfg, &mut |name, _, role| {
-            let t = WeightSource::tensor(&src, name).unwrap();
-            let f: &[f32] = bytemuck::cast_slice(t.bytes);
-            let shape = t.shape.to_vec();
-            let (dt, bytes) = match (role, dtype) {
-                (TensorRole::Matrix, DType::I8) => {
-                    let scales = ivggt_quant::int8_scales(f, shape[0]);
-                    let q = ivggt_quant::int8_quantize(f, &scales);
-                    tensors.insert(format!("{name}.scale"), (DType::F32, vec![shape[0]], bytemuck::cast_slice(&scales).to_vec()));
-                    (DType::I8, bytemuck::cast_slice(&q).to_vec())
-                }
-                (TensorRole::Matrix | TensorRole::ConvTranspose, DType::F16 | DType::I8) => {
-                    let h: Vec<half::f16> = f.iter().map(|v| half::f16::from_f32(*v)).collect();
-                    (DType::F16, bytemuck::cast_slice(&h).to_vec())
-                }
-                _ => (DType::F32, t.bytes.to_vec()),
-            };
-            tensors.insert(name.to_string(), (dt, shape, bytes));
-        });
-        Converted { tensors }
-    }
-}
-
-impl<'a> WeightSource<'a> for &'a Converted {
-    fn tensor(&self, name: &str) -> Option<TensorRef<'a>> {
-        let s: &'a Converted = self;
-        s.tensors.get(name).map(|(d, shape, b)| TensorRef { dtype: *d, shape, bytes: b })
-    }
-}
-
 fn published(c: &mut Criterion) {
     if std::env::var_os("IVGGT_BENCH_PUBLISHED").is_none() {
         return;
@@ -142,7 +102,7 @@ fn published(c: &mut Criterion) {
         let model = if dtype == DType::F32 {
             StreamVggt::load(cfg, &&synth).unwrap()
         } else {
-            conv = Converted::new(&cfg, &synth, dtype);
+            conv = Converted::new(&cfg, &&synth, dtype);
             StreamVggt::load(cfg, &&conv).unwrap()
         };
         for threads in [2usize, 1] {

@@ -8,10 +8,10 @@
 use ivggt_cli::demo::weights::SynthWeights;
 use ivggt_cli::exec::pool;
 use ivggt_core::kv::KvDtype;
-use ivggt_core::model::{stream_sizes, FrameOutputs, Stream, StreamOptions, StreamVggt, TensorRole};
-use ivggt_core::weights::{DType, TensorRef, WeightSource};
+use ivggt_core::model::{stream_sizes, FrameOutputs, Stream, StreamOptions, StreamVggt};
+use ivggt_core::weights::DType;
+use ivggt_suite::Converted;
 use ivggt_core::{ModelConfig, Parallel};
-use std::collections::HashMap;
 use std::time::Instant;
 
 fn cpu_seconds() -> f64 {
@@ -19,39 +19,6 @@ fn cpu_seconds() -> f64 {
     let f: Vec<&str> = s.rsplit(')').next().unwrap().split_whitespace().collect();
     let ticks: f64 = f[11].parse::<f64>().unwrap() + f[12].parse::<f64>().unwrap();
     ticks / 100.0
-}
-
-struct Converted(HashMap<String, (DType, Vec<usize>, Vec<u8>)>);
-
-impl<'a> WeightSource<'a> for &'a Converted {
-    fn tensor(&self, name: &str) -> Option<TensorRef<'a>> {
-        let s: &'a Converted = self;
-        s.0.get(name).map(|(d, shape, b)| TensorRef { dtype: *d, shape, bytes: b })
-    }
-}
-
-fn convert(cfg: &ModelConfig, synth: &SynthWeights, dtype: DType) -> Converted {
-    let mut m = HashMap::new();
-    StreamVggt::tensor_specs(cfg, &mut |name, _, role| {
-        let t = WeightSource::tensor(&synth, name).unwrap();
-        let f: &[f32] = bytemuck::cast_slice(t.bytes);
-        let shape = t.shape.to_vec();
-        let (dt, bytes) = match (role, dtype) {
-            (TensorRole::Matrix, DType::I8) => {
-                let s = ivggt_quant::int8_scales(f, shape[0]);
-                let q = ivggt_quant::int8_quantize(f, &s);
-                m.insert(format!("{name}.scale"), (DType::F32, vec![shape[0]], bytemuck::cast_slice(&s).to_vec()));
-                (DType::I8, bytemuck::cast_slice(&q).to_vec())
-            }
-            (TensorRole::Matrix | TensorRole::ConvTranspose, DType::F16 | DType::I8) => {
-                let h: Vec<half::f16> = f.iter().map(|v| half::f16::from_f32(*v)).collect();
-                (DType::F16, bytemuck::cast_slice(&h).to_vec())
-            }
-            _ => (DType::F32, t.bytes.to_vec()),
-        };
-        m.insert(name.to_string(), (dt, shape, bytes));
-    });
-    Converted(m)
 }
 
 fn main() {
@@ -70,7 +37,7 @@ fn main() {
     let model = if dtype == DType::F32 {
         StreamVggt::load(cfg, &&synth).unwrap()
     } else {
-        conv = convert(&cfg, &synth, dtype);
+        conv = Converted::new(&cfg, &&synth, dtype);
         StreamVggt::load(cfg, &&conv).unwrap()
     };
     let par = pool(threads).unwrap();

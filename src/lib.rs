@@ -1,7 +1,9 @@
 //! Test and benchmark support for the workspace's top-level `tests/` and `benches/`: where the
 //! golden vectors live, an owned tensor store to read them, and the parity comparison.
 
+use ivggt_core::model::{StreamVggt, TensorRole};
 use ivggt_core::weights::{DType, TensorRef, WeightSource};
+use ivggt_core::ModelConfig;
 use std::collections::HashMap;
 use std::path::PathBuf;
 
@@ -117,3 +119,43 @@ pub fn parity(ours: &[f32], reference: &[f32]) -> Parity {
 
 /// The parity tolerance of the golden vectors (their README): float64 reruns agree to 1e-5.
 pub const TOL: f64 = 1e-3;
+
+/// A model's weights converted in memory as `ivggt convert` writes them: weight matrices to
+/// f16, or to int8 per output row with `NAME.scale`; transposed-convolution weights to f16 for
+/// both; everything else f32. For benchmarks of synthetic published-size models.
+pub struct Converted {
+    tensors: HashMap<String, (DType, Vec<usize>, Vec<u8>)>,
+}
+
+impl Converted {
+    pub fn new<'a>(cfg: &ModelConfig, src: &dyn WeightSource<'a>, dtype: DType) -> Converted {
+        let mut tensors = HashMap::new();
+        StreamVggt::tensor_specs(cfg, &mut |name, _, role| {
+            let t = src.tensor(name).expect("the source has every tensor the model expects");
+            let f: &[f32] = bytemuck::cast_slice(t.bytes);
+            let shape = t.shape.to_vec();
+            let (dt, bytes) = match (role, dtype) {
+                (TensorRole::Matrix, DType::I8) => {
+                    let scales = ivggt_quant::int8_scales(f, shape[0]);
+                    let q = ivggt_quant::int8_quantize(f, &scales);
+                    tensors.insert(format!("{name}.scale"), (DType::F32, vec![shape[0]], bytemuck::cast_slice(&scales).to_vec()));
+                    (DType::I8, bytemuck::cast_slice(&q).to_vec())
+                }
+                (TensorRole::Matrix | TensorRole::ConvTranspose, DType::F16 | DType::I8) => {
+                    let h: Vec<half::f16> = f.iter().map(|v| half::f16::from_f32(*v)).collect();
+                    (DType::F16, bytemuck::cast_slice(&h).to_vec())
+                }
+                _ => (DType::F32, t.bytes.to_vec()),
+            };
+            tensors.insert(name.to_string(), (dt, shape, bytes));
+        });
+        Converted { tensors }
+    }
+}
+
+impl<'a> WeightSource<'a> for &'a Converted {
+    fn tensor(&self, name: &str) -> Option<TensorRef<'a>> {
+        let s: &'a Converted = self;
+        s.tensors.get(name).map(|(d, shape, b)| TensorRef { dtype: *d, shape, bytes: b })
+    }
+}

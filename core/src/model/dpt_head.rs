@@ -285,31 +285,39 @@ fn rcu(par: &dyn Parallel, u: &Rcu<'_>, x: &mut [f32], h: usize, w: usize, f: us
 
 /// Adds upstream's UV positional embedding (x 0.1) to an `h x w x c` map: pixel coordinates
 /// spread over `[-span, span]` normalised by the image diagonal, each axis embedded as
-/// `[sin, cos]` of `c/4` frequencies `100^(-j/(c/4))` (x first, then y).
+/// `[sin, cos]` of `c/4` frequencies `100^(-j/(c/4))` (x first, then y). The x half depends on
+/// the column only and the y half on the row only, so each sin/cos is computed once per column
+/// or row, not per pixel.
 fn add_uv_pos_embed(map: &mut [f32], h: usize, w: usize, c: usize, aspect: f64) {
     let diag = libm::sqrt(aspect * aspect + 1.0);
     let (span_x, span_y) = (aspect / diag, 1.0 / diag);
+    // torch.linspace(-span*(n-1)/n, span*(n-1)/n, n), in f32 as the grid's dtype.
     let lin = |i: usize, n: usize, span: f64| -> f64 {
         let lo = -span * (n as f64 - 1.0) / n as f64;
-        if n == 1 {
-            lo
-        } else {
-            lo + (2.0 * -lo) * i as f64 / (n as f64 - 1.0)
-        }
+        let v = if n == 1 { lo } else { lo + (2.0 * -lo) * i as f64 / (n as f64 - 1.0) };
+        v as f32 as f64
     };
     let q = c / 4;
-    for y in 0..h {
-        let v = lin(y, h, span_y) as f32 as f64;
-        for x in 0..w {
-            let u = lin(x, w, span_x) as f32 as f64;
-            let px = &mut map[(y * w + x) * c..(y * w + x + 1) * c];
-            for (axis, coord) in [(0usize, u), (1, v)] {
-                for j in 0..q {
-                    let omega = 1.0 / libm::pow(100.0, j as f64 / q as f64);
-                    let a = coord * omega;
-                    px[axis * 2 * q + j] += (0.1 * libm::sin(a)) as f32;
-                    px[axis * 2 * q + q + j] += (0.1 * libm::cos(a)) as f32;
+    // omega_j = 100^(-j/q), as a running product.
+    let ratio = if q > 0 { libm::pow(100.0, -1.0 / q as f64) } else { 1.0 };
+    for (axis, n) in [(0usize, w), (1, h)] {
+        for i in 0..n {
+            let coord = if axis == 0 { lin(i, w, span_x) } else { lin(i, h, span_y) };
+            let mut omega = 1.0f64;
+            for j in 0..q {
+                let a = coord * omega;
+                let (sin, cos) = ((0.1 * libm::sin(a)) as f32, (0.1 * libm::cos(a)) as f32);
+                let ch = axis * 2 * q + j;
+                let mut add = |p: usize| {
+                    map[p * c + ch] += sin;
+                    map[p * c + ch + q] += cos;
+                };
+                if axis == 0 {
+                    (0..h).for_each(|y| add(y * w + i));
+                } else {
+                    (0..w).for_each(|x| add(i * w + x));
                 }
+                omega *= ratio;
             }
         }
     }
