@@ -5,7 +5,7 @@
 
 use ivggt_core::kernels::gemm_sdot::{i8_scratch_len, matmul_i8, I8Path, MAX_K};
 use ivggt_core::weights::{Matrix, WeightData};
-use ivggt_core::Error;
+use ivggt_core::{Error, Parallel, Sequential};
 
 struct Rng(u64);
 impl Rng {
@@ -33,6 +33,19 @@ fn reference(a: &[f32], m: usize, k: usize, q: &[i8], sw: &[f32], n: usize, b: O
     y
 }
 
+/// Runs the tasks on this thread in reverse order: no result may depend on task order.
+struct Reverse(usize);
+impl Parallel for Reverse {
+    fn threads(&self) -> usize {
+        self.0
+    }
+    fn run(&self, tasks: usize, job: &(dyn Fn(usize) + Sync)) {
+        for t in (0..tasks).rev() {
+            job(t);
+        }
+    }
+}
+
 fn paths() -> Vec<I8Path> {
     I8Path::ALL.into_iter().filter(|p| p.is_available()).collect()
 }
@@ -58,11 +71,11 @@ fn every_path_matches_the_reference_bit_for_bit() {
         let w = Matrix { data: WeightData::I8 { q: &q, scale: &sw }, rows: n, cols: k, k_major: false };
         let want = reference(&a, m, k, &q, &sw, n, Some(&b));
         let mut outs = Vec::new();
-        for p in paths() {
+        for (p, threads) in paths().into_iter().flat_map(|p| [(p, 1), (p, 3)]) {
             let ldy = n + 3;
             let mut y = vec![f32::NAN; (m - 1) * ldy + n];
             let mut s = vec![0.0f32; i8_scratch_len(m, k)];
-            matmul_i8(p, &a, m, k, &w, Some(&b), &mut y, ldy, &mut s).unwrap();
+            matmul_i8(p, &Reverse(threads), &a, m, k, &w, Some(&b), &mut y, ldy, &mut s).unwrap();
             for r in 0..m {
                 for c in 0..n {
                     let (g, e) = (y[r * ldy + c], want[r * n + c]);
@@ -93,7 +106,7 @@ fn quantisation_error_is_small_against_f32() {
     for p in paths() {
         let mut y = vec![0.0f32; m * n];
         let mut s = vec![0.0f32; i8_scratch_len(m, k)];
-        matmul_i8(p, &a, m, k, &w, None, &mut y, n, &mut s).unwrap();
+        matmul_i8(p, &Sequential, &a, m, k, &w, None, &mut y, n, &mut s).unwrap();
         let mut err = 0.0f64;
         let mut mag = 0.0f64;
         for r in 0..m {
@@ -119,7 +132,7 @@ fn zero_and_non_finite_rows_do_not_panic() {
     for p in paths() {
         let mut y = vec![1.0f32; m * n];
         let mut s = vec![0.0f32; i8_scratch_len(m, k)];
-        matmul_i8(p, &a, m, k, &w, None, &mut y, n, &mut s).unwrap();
+        matmul_i8(p, &Sequential, &a, m, k, &w, None, &mut y, n, &mut s).unwrap();
         // An all-zero row gives exact zeros.
         assert!(y[..n].iter().all(|v| *v == 0.0));
     }
@@ -135,21 +148,21 @@ fn bad_operands_are_errors() {
     let mut y = vec![0.0f32; m * n];
     let mut s = vec![0.0f32; i8_scratch_len(m, k)];
     let p = I8Path::Portable;
-    assert!(matches!(matmul_i8(p, &a, m, k + 1, &w, None, &mut y, n, &mut s), Err(Error::BadInput { .. })));
-    assert!(matches!(matmul_i8(p, &a, m, k, &w, Some(&[0.0; 2]), &mut y, n, &mut s), Err(Error::BadInput { .. })));
-    assert!(matches!(matmul_i8(p, &a, m, k, &w, None, &mut y[..5], n, &mut s), Err(Error::BufferTooSmall { .. })));
-    assert!(matches!(matmul_i8(p, &a, m, k, &w, None, &mut y, n, &mut s[..1]), Err(Error::BufferTooSmall { .. })));
+    assert!(matches!(matmul_i8(p, &Sequential, &a, m, k + 1, &w, None, &mut y, n, &mut s), Err(Error::BadInput { .. })));
+    assert!(matches!(matmul_i8(p, &Sequential, &a, m, k, &w, Some(&[0.0; 2]), &mut y, n, &mut s), Err(Error::BadInput { .. })));
+    assert!(matches!(matmul_i8(p, &Sequential, &a, m, k, &w, None, &mut y[..5], n, &mut s), Err(Error::BufferTooSmall { .. })));
+    assert!(matches!(matmul_i8(p, &Sequential, &a, m, k, &w, None, &mut y, n, &mut s[..1]), Err(Error::BufferTooSmall { .. })));
     let wf = vec![0.0f32; n * k];
     let dense = Matrix { data: WeightData::F32(&wf), rows: n, cols: k, k_major: false };
-    assert!(matches!(matmul_i8(p, &a, m, k, &dense, None, &mut y, n, &mut s), Err(Error::BadInput { .. })));
+    assert!(matches!(matmul_i8(p, &Sequential, &a, m, k, &dense, None, &mut y, n, &mut s), Err(Error::BadInput { .. })));
     // Sums that could overflow i32.
     let big = MAX_K + 1;
     let (ab, qb, one) = (vec![1.0f32; big], vec![1i8; big], [1.0f32]);
     let wb = Matrix { data: WeightData::I8 { q: &qb, scale: &one }, rows: 1, cols: big, k_major: false };
     let mut sb = vec![0.0f32; i8_scratch_len(1, big)];
-    assert!(matches!(matmul_i8(p, &ab, 1, big, &wb, None, &mut [0.0], 1, &mut sb), Err(Error::BadInput { .. })));
+    assert!(matches!(matmul_i8(p, &Sequential, &ab, 1, big, &wb, None, &mut [0.0], 1, &mut sb), Err(Error::BadInput { .. })));
     // A path this build lacks is refused, not run.
     if !I8Path::Sdot.is_available() {
-        assert!(matches!(matmul_i8(I8Path::Sdot, &a, m, k, &w, None, &mut y, n, &mut s), Err(Error::Config { .. })));
+        assert!(matches!(matmul_i8(I8Path::Sdot, &Sequential, &a, m, k, &w, None, &mut y, n, &mut s), Err(Error::Config { .. })));
     }
 }

@@ -13,6 +13,7 @@
 //! A binary built with `+dotprod` needs a CPU that has it, as with any compile-time feature.
 
 use crate::error::{Error, Result};
+use crate::parallel::{split_range, Parallel, SharedMut};
 use crate::weights::{Matrix, WeightData};
 
 /// Activation rows are padded to whole 16-byte SDOT operands.
@@ -73,10 +74,12 @@ fn quantise_row(src: &[f32], dst: &mut [i8]) -> f32 {
 }
 
 /// `y = quant(a) · Wᵀ + b` with int8 arithmetic (see the module docs) on `path`; `a` is `m`
-/// dense f32 rows of `k`, `w` row-major int8 `n x k`, `y` rows at stride `ldy`.
+/// dense f32 rows of `k`, `w` row-major int8 `n x k`, `y` rows at stride `ldy`. The rows are
+/// split over `par`'s threads (each task quantises and computes its own rows).
 #[allow(clippy::too_many_arguments)]
 pub fn matmul_i8(
     path: I8Path,
+    par: &dyn Parallel,
     a: &[f32],
     m: usize,
     k: usize,
@@ -123,10 +126,44 @@ pub fn matmul_i8(
     let kp = kpad(k);
     let (qa, sa) = scratch[..need].split_at_mut(need - m);
     let qa: &mut [i8] = &mut bytemuck::cast_slice_mut(qa)[..m * kp];
-    for r in 0..m {
-        sa[r] = quantise_row(&a[r * k..(r + 1) * k], &mut qa[r * kp..(r + 1) * kp]);
-    }
-    let (qa, sa): (&[i8], &[f32]) = (qa, sa);
+    let tasks = par.threads().clamp(1, m);
+    let (qa, sa, ys) = (SharedMut::new(qa), SharedMut::new(sa), SharedMut::new(y));
+    par.run(tasks, &|t| {
+        let rows = split_range(m, tasks, t);
+        if rows.is_empty() {
+            return;
+        }
+        let (r0, mr) = (rows.start, rows.len());
+        // SAFETY: task t alone owns rows `rows` of the quantised rows, their scales and `y`
+        // (output rows are ldy >= n apart, so the ranges of two tasks never overlap; the
+        // output length was checked above).
+        let (qa, sa, y) =
+            unsafe { (qa.slice(r0 * kp..rows.end * kp), sa.slice(rows.clone()), ys.slice(r0 * ldy..(rows.end - 1) * ldy + n)) };
+        let a = &a[r0 * k..rows.end * k];
+        for r in 0..mr {
+            sa[r] = quantise_row(&a[r * k..(r + 1) * k], &mut qa[r * kp..(r + 1) * kp]);
+        }
+        rows_i8(path, qa, sa, mr, k, q, sw, n, bias, y, ldy);
+    });
+    Ok(())
+}
+
+/// `mr` quantised rows (`qa`, stride `kpad(k)`, scales `sa`) times the weights into `y`.
+#[allow(clippy::too_many_arguments)]
+fn rows_i8(
+    path: I8Path,
+    qa: &[i8],
+    sa: &[f32],
+    m: usize,
+    k: usize,
+    q: &[i8],
+    sw: &[f32],
+    n: usize,
+    bias: Option<&[f32]>,
+    y: &mut [f32],
+    ldy: usize,
+) {
+    let kp = kpad(k);
     let store = |y: &mut [f32], r: usize, c: usize, acc: i32| {
         y[r * ldy + c] = acc as f32 * (sa[r] * sw[c]) + bias.map_or(0.0, |b| b[c]);
     };
@@ -145,7 +182,6 @@ pub fn matmul_i8(
             sdot::run(qa, kp, m, k, q, n, &mut |r, c, acc| store(y, r, c, acc));
         }
     }
-    Ok(())
 }
 
 #[cfg(all(target_arch = "aarch64", target_feature = "dotprod"))]
