@@ -7,7 +7,8 @@
 # Speed under emulation means nothing; nothing here measures it.
 #
 # Knobs: ARM_TESTS=parity (default: the core's tests and the golden parity suites) or all (every
-# test of the workspace, ~2x longer); CARGO_TARGET_DIR as usual (default: ./target).
+# test of the workspace; not yet timed, and tests/memory_bound.rs streams 10,000 frames, slow
+# under emulation); CARGO_TARGET_DIR as usual (default: ./target).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
