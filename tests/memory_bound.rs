@@ -33,12 +33,12 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static GLOBAL: Counting = Counting;
 
-/// Peak resident set size (VmHWM) in kB. Reading it allocates, so those allocations are
-/// taken back out of the count.
-fn peak_rss_kb() -> u64 {
+/// A `/proc/self/status` field in kB. Reading it allocates, so those allocations are taken
+/// back out of the count.
+fn status_kb(field: &str) -> u64 {
     let before = ALLOCS.load(Ordering::SeqCst);
     let s = std::fs::read_to_string("/proc/self/status").unwrap();
-    let line = s.lines().find(|l| l.starts_with("VmHWM:")).unwrap();
+    let line = s.lines().find(|l| l.starts_with(field)).unwrap();
     let kb = line.split_whitespace().nth(1).unwrap().parse().unwrap();
     drop(s);
     ALLOCS.store(before, Ordering::SeqCst);
@@ -84,13 +84,16 @@ fn leak<T>(v: Vec<T>) -> &'static mut [T] {
 fn harness(weights: &'static Tensors, h: usize, w: usize, opts: StreamOptions, threads: usize) -> Harness<'static> {
     let cfg = ModelConfig::TINY;
     let sizes = stream_sizes(&cfg, h, w, threads, &opts);
-    let kv = leak(vec![0u8; sizes.kv_arena_bytes as usize]);
-    let cam = leak(vec![0u8; sizes.camera_arena_bytes as usize]);
+    // Filled with non-zero bytes so every page is resident from the start (zeroed allocations
+    // are mapped lazily and would join the RSS only when first written), as `ivggt run`'s
+    // allocation does; NaN in the workspace would also expose any read before a write.
+    let kv = leak(vec![0xA5u8; sizes.kv_arena_bytes as usize]);
+    let cam = leak(vec![0xA5u8; sizes.camera_arena_bytes as usize]);
     let n = h * w;
     Harness {
         model: StreamVggt::load(cfg, &weights).unwrap(),
         stream: Stream::new(&cfg, h, w, &opts, kv, cam).unwrap(),
-        ws: leak(vec![0f32; sizes.workspace_f32]),
+        ws: leak(vec![f32::NAN; sizes.workspace_f32]),
         maps: [vec![0.0; n], vec![0.0; n], vec![0.0; 3 * n], vec![0.0; n]],
         img: vec![0.0; 3 * n],
         h,
@@ -125,7 +128,7 @@ fn stream_10000_frames(weights: &'static Tensors, h: usize, w: usize, par: &ivgg
     let cfg = ModelConfig::TINY;
     hs.frame(0, par);
     let before = ALLOCS.load(Ordering::SeqCst);
-    let (mut peak_at_100, mut max_pages) = (0, 0);
+    let (mut at_100, mut max_pages) = ((0, 0, 0), 0);
     for i in 1..10_000 {
         hs.frame(i, par);
         let (used, total) = hs.stream.kv_pages();
@@ -145,12 +148,23 @@ fn stream_10000_frames(weights: &'static Tensors, h: usize, w: usize, par: &ivgg
             assert_eq!(ALLOCS.load(Ordering::SeqCst), before, "the second frame allocated");
         }
         if i == 100 {
-            peak_at_100 = peak_rss_kb();
+            at_100 = (status_kb("VmHWM:"), status_kb("RssAnon:"), status_kb("RssFile:"));
         }
     }
     let allocs = ALLOCS.load(Ordering::SeqCst) - before;
     assert_eq!(allocs, 0, "{allocs} allocations in 9,999 frames");
-    assert_eq!(peak_rss_kb(), peak_at_100, "peak memory grew between frame 100 and frame 10,000");
+    let at_end = (status_kb("VmHWM:"), status_kb("RssAnon:"), status_kb("RssFile:"));
+    println!("memory_bound: at frame 100 peak/anon/file {at_100:?} kB, at frame 10,000 {at_end:?} kB");
+    // The process's own memory (anonymous pages: arenas, workspace, stacks, heap) is exactly
+    // flat. The peak may still rise by the few pages of the binary's code that only rare
+    // branches (e.g. the selection's fallback) first touch late; those are file-backed, and
+    // the peak may grow by no more than they do, give or take the kernel's batching of RSS
+    // counters (a few pages; measured 4 kB).
+    assert_eq!(at_end.1, at_100.1, "anonymous memory grew between frame 100 and frame 10,000");
+    assert!(
+        at_end.0 - at_100.0 <= at_end.2.saturating_sub(at_100.2) + 16,
+        "peak memory grew by more than the code pages mapped since frame 100: {at_100:?} -> {at_end:?}"
+    );
     assert!(max_pages > 0);
     assert_eq!(hs.stream.tightened(), 0, "the default arena had to tighten a budget");
 }
