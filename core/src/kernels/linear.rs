@@ -1,7 +1,8 @@
 //! Dense layers `y = x·Wᵀ + b` on rows of activations: the f32 GEMM, or, for int8 weights on a
-//! CPU with AVX-512 VNNI, int8 arithmetic with each activation row quantised (symmetric, per
-//! row) as it is packed — about 3x the f32 GEMM's throughput, for the transformer blocks that
-//! carry most of the FLOPs. Process-wide switch: [`set_int8_activations`] (on by default);
+//! CPU with AVX-512 VNNI (x86-64, detected at run time) or a build with the aarch64 dot-product
+//! instructions (`+dotprod`), int8 arithmetic with each activation row quantised (symmetric,
+//! per row) — about 3x the f32 GEMM's throughput on x86, for the transformer blocks that carry
+//! most of the FLOPs. Process-wide switch: [`set_int8_activations`] (on by default);
 //! off, int8 weights are dequantised into f32 panels and the result is the f32 model's up to
 //! weight rounding.
 
@@ -30,7 +31,7 @@ pub fn int8_compute_available() -> bool {
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
-        false
+        super::gemm_sdot::I8Path::Sdot.is_available()
     }
 }
 
@@ -48,8 +49,12 @@ pub const fn linear_scratch_len(rows: usize, k: usize, threads: usize) -> usize 
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
-        let _ = (rows, k);
-        g
+        let v = super::gemm_sdot::i8_scratch_len(rows, k);
+        if v > g {
+            v
+        } else {
+            g
+        }
     }
 }
 
@@ -58,6 +63,10 @@ pub fn linear(par: &dyn Parallel, x: &[f32], rows: usize, lin: &Linear<'_>, y: &
     #[cfg(target_arch = "x86_64")]
     if matches!(lin.w.data, crate::weights::WeightData::I8 { .. }) && !lin.w.k_major && int8_activations() && super::gemm::vnni_available() {
         return super::gemm::matmul_i8_vnni(par, x, rows, lin.in_dim(), &lin.w, lin.b, y, ldy, scratch);
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    if matches!(lin.w.data, crate::weights::WeightData::I8 { .. }) && !lin.w.k_major && int8_activations() && int8_compute_available() {
+        return super::gemm_sdot::matmul_i8(super::gemm_sdot::I8Path::Sdot, par, x, rows, lin.in_dim(), &lin.w, lin.b, y, ldy, scratch);
     }
     matmul(par, &Dense::new(x, rows, lin.in_dim()), &lin.w, lin.b, y, ldy, scratch)
 }
