@@ -138,12 +138,12 @@ pub fn report(a: &InfoArgs) -> Result<String> {
     let _ = writeln!(
         s,
         "  workspace:       {:>14} bytes",
-        z.workspace_f32 as u64 * 4
+        (z.workspace_f32 as u64).saturating_mul(4)
     );
     let _ = writeln!(
         s,
         "  weights + all:   {:>14} bytes",
-        weight_bytes + z.kv_arena_bytes + z.camera_arena_bytes + z.workspace_f32 as u64 * 4
+        weight_bytes.saturating_add(z.kv_arena_bytes).saturating_add(z.camera_arena_bytes).saturating_add((z.workspace_f32 as u64).saturating_mul(4))
     );
     if a.budget < anchor {
         let _ = writeln!(s, "  note: the budget is below the anchor frame ({anchor} tokens): a stream would refuse it");

@@ -384,7 +384,7 @@ pub fn stream(
                 "budget"
             },
             kv_bytes_for_budget: unbounded.kv_arena_bytes,
-            workspace_bytes: sizes.workspace_f32 as u64 * 4,
+            workspace_bytes: (sizes.workspace_f32 as u64).saturating_mul(4),
             kv_tokens: st.kv_tokens() as u64,
         },
         peak_rss_bytes: peak_rss_bytes(),
