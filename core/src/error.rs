@@ -7,17 +7,6 @@ pub type Name = heapless::String<128>;
 /// A tensor shape of up to 6 dimensions.
 pub type Shape = heapless::Vec<usize, 6>;
 
-/// Builds a [`Name`] from a `&str`, truncating on a character boundary if it is too long.
-pub fn name(s: &str) -> Name {
-    let mut n = Name::new();
-    for c in s.chars() {
-        if n.push(c).is_err() {
-            break;
-        }
-    }
-    n
-}
-
 /// Builds a [`Shape`] from a slice (dimensions past the sixth are dropped).
 pub fn shape(s: &[usize]) -> Shape {
     s.iter().copied().take(6).collect()

@@ -80,8 +80,9 @@ impl<'a> Dino<'a> {
         let (c, p) = (self.dim, self.patch_size);
         let (gh, gw) = (h / p, w / p);
         let n = 1 + self.regs + gh * gw;
-        let cfg_lens = [3 * h * w, gh * gw * c];
-        let hwc = ws.take(cfg_lens[0])?;
+        // Carved in the order of `scratch_lens`.
+        let hwc = ws.take(3 * h * w)?;
+        let pos = ws.take(gh * gw * c)?;
         for ch in 0..3 {
             for i in 0..h * w {
                 hwc[i * 3 + ch] = (image[ch * h * w + i] - MEAN[ch]) / STD[ch];
@@ -94,7 +95,6 @@ impl<'a> Dino<'a> {
         conv2d(par, hwc, shape, &self.patch, &mut x[start..n * c], &mut tmp[..gemm_len])?;
 
         // Positional embedding: the stored grid as is for the stored square size, else resized.
-        let pos = ws.take(cfg_lens[1])?;
         let stored = &self.pos[c..];
         if gh * gw == self.grid * self.grid && h == w {
             pos.copy_from_slice(stored);
