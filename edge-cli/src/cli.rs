@@ -187,16 +187,17 @@ pub struct InfoArgs {
 pub enum DtypeArg {
     F32,
     F16,
+    #[value(name = "int8", alias = "i8")]
     I8,
 }
 
 #[derive(Debug, Clone, Args)]
 pub struct ConvertArgs {
     /// Upstream checkpoint (.pth or .safetensors).
-    #[arg(value_name = "INPUT")]
+    #[arg(long, short = 'i', value_name = "X")]
     pub input: PathBuf,
     /// Model file to write (.safetensors).
-    #[arg(value_name = "OUTPUT")]
+    #[arg(long, short = 'o', value_name = "Y")]
     pub output: PathBuf,
     /// Weight type of the matrices.
     #[arg(long, value_enum, default_value_t = DtypeArg::F16)]

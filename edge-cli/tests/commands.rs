@@ -160,10 +160,25 @@ fn info_without_a_model_file() {
 #[test]
 fn convert_then_info() {
     let d = scratch("convert");
+    // The int8 file, through the exact interface, then the f16 one used below.
+    let int8 = d.join("tiny_int8.safetensors");
+    let o = ivggt_p(&[
+        "convert".as_ref(),
+        "--input".as_ref(),
+        common::golden("tiny_model.safetensors").as_path(),
+        "--output".as_ref(),
+        int8.as_path(),
+        "--dtype".as_ref(),
+        "int8".as_ref(),
+    ]);
+    assert!(o.status.success(), "{}", common::stderr(&o));
+    assert!(int8.is_file());
     let out = d.join("tiny_f16.safetensors");
     let o = ivggt_p(&[
         "convert".as_ref(),
+        "--input".as_ref(),
         common::golden("tiny_model.pth").as_path(),
+        "--output".as_ref(),
         out.as_path(),
         "--dtype".as_ref(),
         "f16".as_ref(),
