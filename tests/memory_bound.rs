@@ -33,11 +33,11 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static GLOBAL: Counting = Counting;
 
-/// A `/proc/self/status` field in kB. Reading it allocates, so those allocations are taken
+/// A field of a `/proc/self` file in kB. Reading it allocates, so those allocations are taken
 /// back out of the count.
-fn status_kb(field: &str) -> u64 {
+fn proc_kb(file: &str, field: &str) -> u64 {
     let before = ALLOCS.load(Ordering::SeqCst);
-    let s = std::fs::read_to_string("/proc/self/status").unwrap();
+    let s = std::fs::read_to_string(format!("/proc/self/{file}")).unwrap();
     let line = s.lines().find(|l| l.starts_with(field)).unwrap();
     let kb = line.split_whitespace().nth(1).unwrap().parse().unwrap();
     drop(s);
@@ -56,6 +56,13 @@ fn synthetic_frame(i: usize, h: usize, w: usize, img: &mut [f32]) {
             }
         }
     }
+}
+
+/// (peak RSS, anonymous, file-backed) in kB. The anonymous and file figures come from
+/// `smaps_rollup`, which walks the page tables (exact); the peak only exists as `VmHWM`,
+/// which the kernel derives from batched counters.
+fn memory() -> (u64, u64, u64) {
+    (proc_kb("status", "VmHWM:"), proc_kb("smaps_rollup", "Anonymous:"), proc_kb("smaps_rollup", "Rss:") - proc_kb("smaps_rollup", "Anonymous:"))
 }
 
 struct Harness<'w> {
@@ -147,22 +154,31 @@ fn stream_10000_frames(weights: &'static Tensors, h: usize, w: usize, par: &ivgg
         if i == 1 {
             assert_eq!(ALLOCS.load(Ordering::SeqCst), before, "the second frame allocated");
         }
+        if i == 99 {
+            // Once before the measurement that counts, so the reads' own heap use is settled.
+            let _ = memory();
+        }
         if i == 100 {
-            at_100 = (status_kb("VmHWM:"), status_kb("RssAnon:"), status_kb("RssFile:"));
+            at_100 = memory();
         }
     }
     let allocs = ALLOCS.load(Ordering::SeqCst) - before;
     assert_eq!(allocs, 0, "{allocs} allocations in 9,999 frames");
-    let at_end = (status_kb("VmHWM:"), status_kb("RssAnon:"), status_kb("RssFile:"));
+    let at_end = memory();
     println!("memory_bound: at frame 100 peak/anon/file {at_100:?} kB, at frame 10,000 {at_end:?} kB");
-    // The process's own memory (anonymous pages: arenas, workspace, stacks, heap) is exactly
-    // flat. The peak may still rise by the few pages of the binary's code that only rare
-    // branches (e.g. the selection's fallback) first touch late; those are file-backed, and
-    // the peak may grow by no more than they do, give or take the kernel's batching of RSS
-    // counters (a few pages; measured 4 kB).
-    assert_eq!(at_end.1, at_100.1, "anonymous memory grew between frame 100 and frame 10,000");
+    // The process's own memory (anonymous pages: arenas, workspace, heap, stacks) is flat but
+    // for at most one stack page per worker thread that a rarely deeper call (e.g. the
+    // selection's fallback) first touches late (measured: one 4 kB page). A leak of even one
+    // byte a frame would exceed that over these 9,900 frames (and no allocation is made at
+    // all, asserted above). The peak may also rise by the binary's code pages that rare
+    // branches first touch late; those are file-backed, and the peak may grow by no more
+    // than they and the stack page do, give or take the kernel's batched RSS counters behind
+    // VmHWM (per-CPU batches of 64 pages at most: 256 kB a CPU).
+    let threads = par.threads() as u64;
+    assert!(at_end.1 <= at_100.1 + 4 * threads, "anonymous memory grew between frame 100 and frame 10,000: {at_100:?} -> {at_end:?}");
+    let slack = 256 * std::thread::available_parallelism().map_or(2, |n| n.get()) as u64;
     assert!(
-        at_end.0 - at_100.0 <= at_end.2.saturating_sub(at_100.2) + 16,
+        at_end.0.saturating_sub(at_100.0) <= at_end.2.saturating_sub(at_100.2) + 4 * threads + slack,
         "peak memory grew by more than the code pages mapped since frame 100: {at_100:?} -> {at_end:?}"
     );
     assert!(max_pages > 0);
