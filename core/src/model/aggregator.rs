@@ -11,7 +11,7 @@ use super::block::{Block, BlockScratch, BlockShape, KvTarget, Rope};
 use super::workspace::Bump;
 use crate::config::{ModelConfig, MAX_DEPTH};
 use crate::error::{Error, Result};
-use crate::kernels::rope::{rope_table, rope_table_len};
+use crate::kernels::rope::{rope_table_len, try_rope_table};
 use crate::kv::arena::KvArena;
 use crate::kv::evict::{evict_scratch_len, Update};
 use crate::parallel::Parallel;
@@ -111,7 +111,7 @@ impl<'a> Aggregator<'a> {
         let saved = ws.take(p * c)?;
         let mp = max_pos(cfg, h, w);
         let table = ws.take(rope_table_len(cfg.head_dim(), mp))?;
-        rope_table(cfg.rope_freq, cfg.head_dim(), mp, table);
+        try_rope_table(cfg.rope_freq, cfg.head_dim(), mp, table)?;
         let pos = move |t: usize| if t < special { (0, 0) } else { ((t - special) / gw + 1, (t - special) % gw + 1) };
         let rope = Rope { table, pos: &pos };
         let evict = evict_scratch_len(max_layer_tokens, p, cfg.head_dim());

@@ -141,20 +141,20 @@ impl<'a> Block<'a> {
         let x = &mut x[..n * c];
         let (h, qkv, att, mlp) = (&mut s.h[..n * c], &mut s.qkv[..n * 3 * c], &mut s.att[..n * c], &mut s.mlp[..n * hidden]);
 
-        norm::layer_norm_into(x, h, &self.norm1);
+        norm::try_layer_norm_into(x, h, &self.norm1)?;
         linear(par, h, n, &self.qkv, qkv, 3 * c, s.gemm)?;
         for t in 0..n {
             let row = &mut qkv[t * 3 * c..(t + 1) * 3 * c];
             if let Some(qn) = &self.q_norm {
-                norm::layer_norm(&mut row[..c], qn);
+                norm::try_layer_norm(&mut row[..c], qn)?;
             }
             if let Some(kn) = &self.k_norm {
-                norm::layer_norm(&mut row[c..2 * c], kn);
+                norm::try_layer_norm(&mut row[c..2 * c], kn)?;
             }
         }
         if let Some(r) = rope {
-            rope::apply_rope_2d(qkv, n, 3 * c, heads, d, r.table, r.pos);
-            rope::apply_rope_2d(&mut qkv[c..], n, 3 * c, heads, d, r.table, r.pos);
+            rope::try_apply_rope_2d(qkv, n, 3 * c, heads, d, r.table, r.pos)?;
+            rope::try_apply_rope_2d(&mut qkv[c..], n, 3 * c, heads, d, r.table, r.pos)?;
         }
         let shape = Heads { n, heads, head_dim: d };
         let update = match kv {
@@ -179,7 +179,7 @@ impl<'a> Block<'a> {
         linear(par, att, n, &self.proj, h, c, s.gemm)?;
         add_scaled(x, h, self.ls1, c);
 
-        norm::layer_norm_into(x, h, &self.norm2);
+        norm::try_layer_norm_into(x, h, &self.norm2)?;
         linear(par, h, n, &self.fc1, mlp, hidden, s.gemm)?;
         act::gelu(mlp);
         linear(par, mlp, n, &self.fc2, h, c, s.gemm)?;

@@ -105,7 +105,7 @@ impl<'a> CameraHead<'a> {
         let evict = evict_scratch_len(camera_budget + 1, 1, d / self.trunk.first().map_or(1, |b| b.shape.heads));
         let mut s = BlockScratch::carve(ws, &block_shape_of(self), 1, threads, evict)?;
 
-        norm::layer_norm_into(&token[..d], tok, &self.token_norm);
+        norm::try_layer_norm_into(&token[..d], tok, &self.token_norm)?;
         let mut pred = [0.0f32; POSE_DIM];
         let mut activated = [0.0f32; POSE_DIM];
         for it in 0..self.iterations {
@@ -115,7 +115,7 @@ impl<'a> CameraHead<'a> {
             matmul(par, &Dense::new(emb, 1, d), &self.modulation.w, self.modulation.b, modv, 3 * d, gemm)?;
             let (shift, rest) = modv.split_at(d);
             let (scale, gate) = rest.split_at(d);
-            norm::layer_norm_into(tok, x, &self.adaln);
+            norm::try_layer_norm_into(tok, x, &self.adaln)?;
             for i in 0..d {
                 x[i] = gate[i] * (x[i] * (1.0 + scale[i]) + shift[i]) + tok[i];
             }
@@ -123,7 +123,7 @@ impl<'a> CameraHead<'a> {
                 let kv = KvTarget::Cache { arena: &mut *arena, layer: b, anchor: self.iterations, target: camera_budget };
                 block.forward(par, x, 1, None, kv, &mut s)?;
             }
-            norm::layer_norm(x, &self.trunk_norm);
+            norm::try_layer_norm(x, &self.trunk_norm)?;
             matmul(par, &Dense::new(x, 1, d), &self.fc1.w, self.fc1.b, hid, d / 2, gemm)?;
             act::gelu(hid);
             matmul(par, &Dense::new(hid, 1, d / 2), &self.fc2.w, self.fc2.b, delta, POSE_DIM, gemm)?;

@@ -100,7 +100,7 @@ impl<'a> Dino<'a> {
             pos.copy_from_slice(stored);
         } else {
             let m = self.grid;
-            resize::resize_bicubic_aa(stored, m, m, c, pos, gh, gw, &mut tmp[..m * gw * c]);
+            resize::try_resize_bicubic_aa(stored, m, m, c, pos, gh, gw, &mut tmp[..m * gw * c])?;
         }
         for (t, pv) in x[start..n * c].iter_mut().zip(pos.iter()) {
             *t += *pv;
@@ -114,7 +114,7 @@ impl<'a> Dino<'a> {
         for b in &self.blocks {
             b.forward(par, x, n, None, KvTarget::Own, &mut s)?;
         }
-        norm::layer_norm(&mut x[..n * c], &self.norm);
+        norm::try_layer_norm(&mut x[..n * c], &self.norm)?;
         Ok(())
     }
 }

@@ -183,7 +183,7 @@ impl<'a> DptHead<'a> {
 
         for i in 0..4 {
             let oc = self.out_ch[i];
-            norm::layer_norm_into(&layers[i][start..start + g * c2], toks, &self.norm);
+            norm::try_layer_norm_into(&layers[i][start..start + g * c2], toks, &self.norm)?;
             let proj = &mut proj[..g * oc];
             matmul(par, &Dense::new(toks, g, c2), &self.projects[i].w, self.projects[i].b, proj, oc, gemm)?;
             add_uv_pos_embed(proj, gh, gw, oc, w as f64 / h as f64);
@@ -232,7 +232,7 @@ impl<'a> DptHead<'a> {
             rcu(par, &fu.rcu2, &mut t_sum[..n], hh, ww, f, &mut t_a[..n], &mut t_b[..n], gemm)?;
             let next = if step < 3 { lv[level_idx - 1] } else { (2 * hh, 2 * ww) };
             let m = next.0 * next.1 * f;
-            resize::bilinear_align_corners(&t_b[..n], hh, ww, f, &mut big_a[..m], next.0, next.1);
+            resize::try_bilinear_align_corners(&t_b[..n], hh, ww, f, &mut big_a[..m], next.0, next.1)?;
             let dst: &mut [f32] = if step < 3 { &mut t_sum[..m] } else { &mut big_b[..m] };
             matmul(par, &Dense::new(&big_a[..m], next.0 * next.1, f), &fu.out_conv.w, fu.out_conv.b, dst, f, gemm)?;
             cur_hw = next;
@@ -243,7 +243,7 @@ impl<'a> DptHead<'a> {
         let half = f / 2;
         let s = ConvShape { h: fh, w: fw, cin: f, k: 3, stride: 1, pad: 1 };
         conv2d(par, &big_b[..fh * fw * f], s, &self.out_conv1, &mut big_a[..fh * fw * half], gemm)?;
-        resize::bilinear_align_corners(&big_a[..fh * fw * half], fh, fw, half, &mut big_b[..h * w * half], h, w);
+        resize::try_bilinear_align_corners(&big_a[..fh * fw * half], fh, fw, half, &mut big_b[..h * w * half], h, w)?;
         add_uv_pos_embed(&mut big_b[..h * w * half], h, w, half, w as f64 / h as f64);
         let s = ConvShape { h, w, cin: half, k: 3, stride: 1, pad: 1 };
         conv2d(par, &big_b[..h * w * half], s, &self.out_conv2a, &mut big_a[..h * w * HEAD_FEATURES_2], gemm)?;
