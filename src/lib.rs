@@ -7,16 +7,20 @@ use ivggt_core::ModelConfig;
 use std::collections::HashMap;
 use std::path::PathBuf;
 
-/// `../shared` beside the checkout (CI lays it there), or `$IVGGT_SHARED`.
+/// The test data: `tests/data` in the repository (see its README), or `$IVGGT_SHARED`, a folder
+/// of the same layout (`golden/`, `images/`).
 pub fn shared_dir() -> PathBuf {
     match std::env::var_os("IVGGT_SHARED") {
         Some(p) => PathBuf::from(p),
-        None => PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../shared")),
+        None => PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data")),
     }
 }
 
+/// A golden file; a missing one fails the test that asked for it, by name (never a silent skip).
 pub fn golden(name: &str) -> PathBuf {
-    shared_dir().join("golden").join(name)
+    let p = shared_dir().join("golden").join(name);
+    assert!(p.exists(), "test data missing: {} (tests/data/README.md lists every file)", p.display());
+    p
 }
 
 /// One tensor, copied into storage aligned for its dtype.

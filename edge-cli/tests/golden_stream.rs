@@ -276,7 +276,7 @@ fn building_photos_with_tiny_model() {
         "--model".as_ref(),
         common::golden("tiny_model.safetensors").as_path(),
         "--input".as_ref(),
-        common::shared().join("images/building").as_path(),
+        common::data("images/building").as_path(),
         "--output".as_ref(),
         out.as_path(),
         // 252 rather than the default 518 to keep the test short on a shared 2-core machine;

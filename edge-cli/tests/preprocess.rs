@@ -7,7 +7,7 @@ fn check(mode: Mode, key: &str) {
     let gold = common::golden("building_preprocessed.safetensors");
     let (shape, want) = common::tensor_f32(&gold, key);
     let (s, h, w) = (shape[0], shape[2], shape[3]);
-    let dir = common::shared().join("images/building");
+    let dir = common::data("images/building");
     let mut total = 0usize;
     let mut within = 0usize;
     let mut exact = 0usize;

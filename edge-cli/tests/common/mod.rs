@@ -4,16 +4,23 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-/// `../shared` of the workspace (override with IVGGT_SHARED).
+/// The test data: `tests/data` of the workspace (override with IVGGT_SHARED, same layout).
 pub fn shared() -> PathBuf {
     match std::env::var_os("IVGGT_SHARED") {
         Some(p) => PathBuf::from(p),
-        None => PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared")),
+        None => PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../tests/data")),
     }
 }
 
+/// A test-data file or folder; a missing one fails the test by name (never a silent skip).
+pub fn data(rel: &str) -> PathBuf {
+    let p = shared().join(rel);
+    assert!(p.exists(), "test data missing: {} (tests/data/README.md lists every file)", p.display());
+    p
+}
+
 pub fn golden(name: &str) -> PathBuf {
-    shared().join("golden").join(name)
+    data(&format!("golden/{name}"))
 }
 
 /// A fresh scratch folder for one test.

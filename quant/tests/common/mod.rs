@@ -5,12 +5,15 @@
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-/// `../shared/golden` beside the workspace, or `$IVGGT_SHARED/golden`.
+/// The golden vectors: `tests/data/golden` of the workspace, or `$IVGGT_SHARED/golden`. A missing
+/// folder fails the test by name (never a silent skip).
 pub fn golden() -> PathBuf {
-    match std::env::var_os("IVGGT_SHARED") {
+    let d = match std::env::var_os("IVGGT_SHARED") {
         Some(s) => PathBuf::from(s).join("golden"),
-        None => Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/golden"),
-    }
+        None => Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/data/golden"),
+    };
+    assert!(d.is_dir(), "test data missing: {} (tests/data/README.md lists every file)", d.display());
+    d
 }
 
 /// A fresh empty directory for one test.

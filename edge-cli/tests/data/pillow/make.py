@@ -1,6 +1,6 @@
 """Regenerates the fixtures of `pillow_fixtures_bit_exact` (tests/preprocess.rs) with Pillow.
 
-Run from this folder: python make.py ../../../../../shared/images/building/3.jpg
+Run from this folder: python make.py ../../../../tests/data/images/building/3.jpg
 It writes the images and prints the test's table: upstream's `load_and_preprocess_images`
 sizing (crop / pad, multiples of 14, Python rounding), Pillow's BICUBIC resize, white padding,
 and an FNV-1a hash of each resulting 8-bit HWC frame.
