@@ -1,0 +1,88 @@
+//! The whole memory map, known at compile time: the embedded model and golden data, the
+//! per-frame workspace and both KV arenas as statics sized by the core's `const fn`s, and the
+//! stack; their sum is asserted against [`LIMIT`] when the image is compiled.
+
+use crate::boot::STACK_BYTES;
+use crate::embedded;
+use core::cell::UnsafeCell;
+use core::sync::atomic::{AtomicBool, Ordering};
+use ivggt_core::kv::KvDtype;
+use ivggt_core::model::{stream_sizes, StreamOptions, StreamSizes};
+use ivggt_core::ModelConfig;
+
+pub const CONFIG: ModelConfig = ModelConfig::TINY;
+
+/// An endless stream at the golden budget, f16 KV (the default), the camera head's default
+/// 512-token memory: the arenas are sized for a stream that never ends, not for the frames
+/// the image happens to carry.
+pub const OPTIONS: StreamOptions =
+    StreamOptions { total_budget: embedded::BUDGET, camera_budget: 512, kv_dtype: KvDtype::F16, max_frames: None };
+
+/// What the core needs for this model, resolution and one thread.
+pub const SIZES: StreamSizes = stream_sizes(&CONFIG, embedded::H, embedded::W, 1, &OPTIONS);
+const _: () = assert!(SIZES.workspace_f32 != usize::MAX, "the stream does not fit this target's address space");
+
+pub const WORKSPACE_F32: usize = SIZES.workspace_f32;
+pub const KV_BYTES: usize = SIZES.kv_arena_bytes as usize;
+pub const CAMERA_BYTES: usize = SIZES.camera_arena_bytes as usize;
+const _: () = assert!(KV_BYTES as u64 == SIZES.kv_arena_bytes && CAMERA_BYTES as u64 == SIZES.camera_arena_bytes);
+
+/// One frame's outputs: depth, depth confidence, world points (x3), point confidence.
+pub const PIXELS: usize = embedded::H * embedded::W;
+pub const OUTPUT_F32: usize = 6 * PIXELS;
+
+/// Read-only data the image embeds (model file, frames, golden outputs).
+pub const EMBEDDED_BYTES: usize = embedded::MODEL_BYTES
+    + embedded::IMAGES.0.len()
+    + embedded::DEPTH.0.len()
+    + embedded::DEPTH_CONF.0.len()
+    + embedded::WORLD_POINTS.0.len()
+    + embedded::WORLD_POINTS_CONF.0.len()
+    + embedded::POSE_ENC.0.len()
+    + embedded::EXTRINSIC.0.len()
+    + embedded::INTRINSIC.0.len()
+    + embedded::BUDGETS.0.len()
+    + embedded::CACHE_LEN.0.len()
+    + embedded::CAM_CACHE_LEN.0.len();
+
+/// Writable memory the program uses.
+pub const RAM_BYTES: usize = 4 * WORKSPACE_F32 + KV_BYTES + CAMERA_BYTES + 4 * OUTPUT_F32 + STACK_BYTES;
+
+pub const TOTAL: usize = EMBEDDED_BYTES + RAM_BYTES;
+
+/// The budget for data and stack: 8 MiB. link.x gives the linker 16 MiB for code and data
+/// together, so code has the other 8 MiB (it is about 1 MiB).
+pub const LIMIT: usize = 16 << 20;
+const _: () = assert!(TOTAL <= LIMIT, "the memory map exceeds LIMIT");
+
+/// A static buffer handed out once, as `&'static mut`: the one place the image turns a static
+/// into a mutable borrow, guarded so that a second borrow cannot exist.
+#[repr(C, align(64))]
+pub struct Region<T, const N: usize> {
+    taken: AtomicBool,
+    cell: UnsafeCell<[T; N]>,
+}
+
+// SAFETY: the contents are reachable only through `take`, which hands them out at most once.
+unsafe impl<T, const N: usize> Sync for Region<T, N> {}
+
+impl<T: Copy, const N: usize> Region<T, N> {
+    pub const fn new(zero: T) -> Self {
+        Region { taken: AtomicBool::new(false), cell: UnsafeCell::new([zero; N]) }
+    }
+    /// The buffer, the first time; `None` after.
+    pub fn take(&'static self) -> Option<&'static mut [T; N]> {
+        if self.taken.swap(true, Ordering::AcqRel) {
+            return None;
+        }
+        // SAFETY: `taken` was false, so no other reference to the contents exists, and none
+        // will be created (it is now true for good).
+        Some(unsafe { &mut *self.cell.get() })
+    }
+}
+
+/// Zero-initialised, so all of these are `.bss`: they cost no image bytes.
+pub static WORKSPACE: Region<f32, WORKSPACE_F32> = Region::new(0.0);
+pub static KV_ARENA: Region<u8, KV_BYTES> = Region::new(0);
+pub static CAMERA_ARENA: Region<u8, CAMERA_BYTES> = Region::new(0);
+pub static OUTPUTS: Region<f32, OUTPUT_F32> = Region::new(0.0);
