@@ -57,6 +57,9 @@ extern "C" fn main() -> ! {
         "ivggt bare metal: tiny model ({WEIGHTS} weights), {FRAMES} frames of {H}x{W}, budget {}, f16 KV",
         embedded::BUDGET
     );
+    if embedded::MISMATCH {
+        println!("self-test image: each frame is compared with the NEXT frame's reference, so parity must fail");
+    }
     println!(
         "memory map (KiB): model file {:.0}, golden frames and outputs {:.0}, workspace {:.0}, KV arena {:.0}, \
          camera arena {:.0}, outputs {:.0}, stack {:.0}; total {:.0} of {:.0}",
@@ -71,13 +74,9 @@ extern "C" fn main() -> ! {
         kib(mm::LIMIT),
     );
 
-    // Each region is taken once, here; a second `take` is impossible by construction.
-    let (Some(ws), Some(kv), Some(cam), Some(out)) =
-        (mm::WORKSPACE.take(), mm::KV_ARENA.take(), mm::CAMERA_ARENA.take(), mm::OUTPUTS.take())
-    else {
-        eprintln!("bare metal: error: a static region was taken twice");
-        semihosting::process::exit(EXIT_ERROR)
-    };
+    // Each region is taken once, here.
+    let (ws, kv, cam, out) =
+        (&mut mm::WORKSPACE.take().0, &mut mm::KV_ARENA.take().0, &mut mm::CAMERA_ARENA.take().0, &mut mm::OUTPUTS.take().0);
 
     let t0 = boot::micros();
     let model = StreamVggt::load(cfg, &EmbeddedModel).unwrap_or_else(|e| fail("loading the embedded model", e));

@@ -3,12 +3,11 @@
 //! stack; their sum is asserted against [`LIMIT`] when the image is compiled.
 
 use crate::boot::STACK_BYTES;
-use crate::embedded;
-use core::cell::UnsafeCell;
-use core::sync::atomic::{AtomicBool, Ordering};
+use crate::embedded::{self, Aligned};
 use ivggt_core::kv::KvDtype;
 use ivggt_core::model::{stream_sizes, StreamOptions, StreamSizes};
 use ivggt_core::ModelConfig;
+use static_cell::ConstStaticCell;
 
 pub const CONFIG: ModelConfig = ModelConfig::TINY;
 
@@ -55,34 +54,9 @@ pub const TOTAL: usize = EMBEDDED_BYTES + RAM_BYTES;
 pub const LIMIT: usize = 16 << 20;
 const _: () = assert!(TOTAL <= LIMIT, "the memory map exceeds LIMIT");
 
-/// A static buffer handed out once, as `&'static mut`: the one place the image turns a static
-/// into a mutable borrow, guarded so that a second borrow cannot exist.
-#[repr(C, align(64))]
-pub struct Region<T, const N: usize> {
-    taken: AtomicBool,
-    cell: UnsafeCell<[T; N]>,
-}
-
-// SAFETY: the contents are reachable only through `take`, which hands them out at most once.
-unsafe impl<T, const N: usize> Sync for Region<T, N> {}
-
-impl<T: Copy, const N: usize> Region<T, N> {
-    pub const fn new(zero: T) -> Self {
-        Region { taken: AtomicBool::new(false), cell: UnsafeCell::new([zero; N]) }
-    }
-    /// The buffer, the first time; `None` after.
-    pub fn take(&'static self) -> Option<&'static mut [T; N]> {
-        if self.taken.swap(true, Ordering::AcqRel) {
-            return None;
-        }
-        // SAFETY: `taken` was false, so no other reference to the contents exists, and none
-        // will be created (it is now true for good).
-        Some(unsafe { &mut *self.cell.get() })
-    }
-}
-
-/// Zero-initialised, so all of these are `.bss`: they cost no image bytes.
-pub static WORKSPACE: Region<f32, WORKSPACE_F32> = Region::new(0.0);
-pub static KV_ARENA: Region<u8, KV_BYTES> = Region::new(0);
-pub static CAMERA_ARENA: Region<u8, CAMERA_BYTES> = Region::new(0);
-pub static OUTPUTS: Region<f32, OUTPUT_F32> = Region::new(0.0);
+/// Zero-initialised, so all of these are `.bss` (no image bytes); each is handed out once, as
+/// `&'static mut`, by `take` (a second `take` panics, so no two borrows can exist).
+pub static WORKSPACE: ConstStaticCell<Aligned<[f32; WORKSPACE_F32]>> = ConstStaticCell::new(Aligned([0.0; WORKSPACE_F32]));
+pub static KV_ARENA: ConstStaticCell<Aligned<[u8; KV_BYTES]>> = ConstStaticCell::new(Aligned([0; KV_BYTES]));
+pub static CAMERA_ARENA: ConstStaticCell<Aligned<[u8; CAMERA_BYTES]>> = ConstStaticCell::new(Aligned([0; CAMERA_BYTES]));
+pub static OUTPUTS: ConstStaticCell<Aligned<[f32; OUTPUT_F32]>> = ConstStaticCell::new(Aligned([0.0; OUTPUT_F32]));

@@ -1,0 +1,85 @@
+#!/usr/bin/env bash
+# Bare-metal CI: the tiny golden model streaming on aarch64-unknown-none under qemu-system
+# (QEMU `virt`, no OS, no allocator; bare-metal/README.md). Builds the image, boots it, and
+# requires exit status 0 (parity with the golden vectors) and the summary line; then builds the
+# self-test image (each frame checked against the next frame's reference) and requires it to
+# fail with status 1, so a check that cannot fail would be caught. Idempotent: installs only
+# what is missing.
+#
+# Speed under emulation means nothing; the guest times it prints are not checked.
+#
+# Knobs: CARGO_TARGET_DIR as usual (default: ./target); IVGGT_BARE_METAL_FRAMES (default 3) and
+# IVGGT_BARE_METAL_WEIGHTS (f16 default, or int8) for the image that must pass.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+T0=$(date +%s)
+TGT=${CARGO_TARGET_DIR:-$PWD/target}
+export CARGO_TARGET_DIR=$TGT
+export CARGO_TERM_COLOR=${CARGO_TERM_COLOR:-never}
+IMAGE="$TGT/aarch64-unknown-none/release/ivggt-bare-metal"
+# Emulation is ~50x slower than native; 3 frames take about 10 s of CPU. The timeout only
+# guards against a hang (a guest that neither exits nor faults).
+QEMU=(timeout 600 qemu-system-aarch64 -M virt -cpu max -m 256M -semihosting -nographic -nic none -kernel)
+
+step() {
+    local name=$1
+    shift
+    echo "==> [bare-metal] $name: $*"
+    local s rc=0
+    s=$(date +%s)
+    "$@" || rc=$?
+    echo "<== [bare-metal] $name: $(($(date +%s) - s))s (status $rc)"
+    return "$rc"
+}
+
+# 1. qemu-system-aarch64 (Debian's qemu-system-arm) and the Rust target, installed once.
+if ! dpkg-query -W -f='${Status}' qemu-system-arm 2>/dev/null | grep -q "install ok installed"; then
+    export DEBIAN_FRONTEND=noninteractive
+    step apt-update apt-get update -qq
+    step apt-install apt-get install -y -qq --no-install-recommends qemu-system-arm
+else
+    echo "==> [bare-metal] apt: qemu-system-arm already installed"
+fi
+command -v qemu-system-aarch64 >/dev/null
+if ! rustup target list --installed | grep -qx aarch64-unknown-none; then
+    step rustup-target rustup target add aarch64-unknown-none
+fi
+
+build() {
+    (cd bare-metal && cargo build --release --locked)
+}
+
+# 2. The image that must pass.
+step build build
+out=$(mktemp)
+trap 'rm -f "$out"' EXIT
+set +e
+step boot "${QEMU[@]}" "$IMAGE" 2>&1 | tee "$out"
+status=${PIPESTATUS[0]}
+set -e
+if [ "$status" -ne 0 ]; then
+    echo "==> [bare-metal] FAILED: the image exited with status $status" >&2
+    exit 1
+fi
+grep -Eq "^bare metal: [0-9]+ frames, worst rel error " "$out"
+# No allocator at all: neither the alloc crate's entry points nor a global allocator's shims.
+if nm "$IMAGE" | grep -E "__rust_alloc|__rg_alloc|__rust_alloc_error_handler|__rdl_alloc"; then
+    echo "==> [bare-metal] FAILED: the image links an allocator" >&2
+    exit 1
+fi
+
+# 3. The self-test image must fail parity, with status 1.
+step build-mismatch env IVGGT_BARE_METAL_MISMATCH=1 bash -c 'cd bare-metal && cargo build --release --locked'
+status=0
+step boot-mismatch "${QEMU[@]}" "$IMAGE" >"$out" 2>&1 || status=$?
+tail -3 "$out"
+if [ "$status" -ne 1 ] || ! grep -q "parity FAILED" "$out"; then
+    echo "==> [bare-metal] FAILED: the mismatched image exited with status $status, expected 1 (parity FAILED)" >&2
+    exit 1
+fi
+echo "==> [bare-metal] the mismatched image failed parity, as it must"
+
+# Leave the passing image in place for whoever runs it next.
+step rebuild build
+echo "==> [bare-metal] all bare-metal checks passed in $(($(date +%s) - T0))s"
