@@ -183,6 +183,23 @@ pub fn stack_high_water() -> usize {
     STACK_BYTES - untouched * 8
 }
 
+/// Paints the unused part of the stack again (below the caller's frame), so that
+/// [`stack_high_water`] then measures what runs after this call.
+#[inline(never)]
+pub fn repaint_stack() {
+    let sp: usize;
+    // SAFETY: reads the stack pointer.
+    unsafe { core::arch::asm!("mov {}, sp", out(reg) sp, options(nomem, nostack)) };
+    let base = core::ptr::addr_of_mut!(BOOT_STACK) as *mut u64;
+    // Leave a margin below sp: this function's own callees (none) and interrupts (none) aside,
+    // nothing lives there.
+    let words = (sp.saturating_sub(base as usize + 256)) / 8;
+    for i in 0..words.min(STACK_BYTES / 8) {
+        // SAFETY: the words lie in the boot stack below the live frames.
+        unsafe { core::ptr::write_volatile(base.add(i), STACK_PAINT) };
+    }
+}
+
 /// Guest time in microseconds, from the generic timer's virtual counter.
 pub fn micros() -> u64 {
     let (count, freq): (u64, u64);

@@ -73,6 +73,14 @@ extern "C" fn main() -> ! {
         kib(mm::TOTAL),
         kib(mm::LIMIT),
     );
+    let [(n0, p0), (n1, p1), (n2, p2), (n3, p3)] = mm::PHASES;
+    println!(
+        "workspace phases, sharing one region (KiB): {n0} {:.0}, {n1} {:.0}, {n2} {:.0}, {n3} {:.0}",
+        kib(4 * p0),
+        kib(4 * p1),
+        kib(4 * p2),
+        kib(4 * p3)
+    );
 
     // Each region is taken once, here.
     let (ws, kv, cam, out) =
@@ -82,12 +90,16 @@ extern "C" fn main() -> ! {
     let model = StreamVggt::load(cfg, &EmbeddedModel).unwrap_or_else(|e| fail("loading the embedded model", e));
     let mut stream = Stream::new(&cfg, H, W, &mm::OPTIONS, kv, cam).unwrap_or_else(|e| fail("creating the stream", e));
     println!(
-        "model bound: {} parameters, {:.0} KiB of weights (the model struct: {:.0} KiB), in {} ms",
+        "model bound: {} parameters, {:.0} KiB of weights (the model struct: {:.0} KiB), in {} ms; stack used by loading {:.1} KiB",
         model.parameter_count(),
         kib(model.weight_bytes() as usize),
         kib(core::mem::size_of::<StreamVggt>()),
-        (boot::micros() - t0) / 1000
+        (boot::micros() - t0) / 1000,
+        kib(boot::stack_high_water()),
     );
+
+    let load_stack = boot::stack_high_water();
+    boot::repaint_stack();
 
     let (images, depth, depth_conf, points, points_conf) = (
         values::<f32>(&embedded::IMAGES.0),
@@ -162,7 +174,9 @@ extern "C" fn main() -> ! {
         println!("{name}: max {:.2e}, mean {:.2e} over {FRAMES} frames{}", r.max, r.mean(), if within { "" } else { ": FAILED" });
     }
     println!(
-        "stack used: {:.1} KiB of {:.0} KiB; KV tightened {} times; tolerance max {tol_max:.1e}, mean {tol_mean:.1e} ({WEIGHTS} file)",
+        "stack used: {:.1} KiB by loading, {:.1} KiB by the frames, of {:.0} KiB; KV tightened {} times; \
+         tolerance max {tol_max:.1e}, mean {tol_mean:.1e} ({WEIGHTS} file)",
+        kib(load_stack),
         kib(boot::stack_high_water()),
         kib(boot::STACK_BYTES),
         stream.tightened()

@@ -26,6 +26,21 @@ pub const KV_BYTES: usize = SIZES.kv_arena_bytes as usize;
 pub const CAMERA_BYTES: usize = SIZES.camera_arena_bytes as usize;
 const _: () = assert!(KV_BYTES as u64 == SIZES.kv_arena_bytes && CAMERA_BYTES as u64 == SIZES.camera_arena_bytes);
 
+/// The workspace's phases, f32 elements: they take turns in one region after the tokens the
+/// heads read, so the largest sets its size (`ivggt_core::model::workspace_len`).
+pub const PHASES: [(&str, usize); 4] = {
+    use ivggt_core::kv::arena::{pool_pages, PAGE_TOKENS};
+    use ivggt_core::model::{aggregator, camera_head, dino, dpt_head};
+    let (h, w) = (embedded::H, embedded::W);
+    let layer_tokens = pool_pages(CONFIG.depth, SIZES.kv_capacity_tokens) as usize * PAGE_TOKENS;
+    [
+        ("dino", dino::scratch_len(&CONFIG, h, w, 1)),
+        ("aggregator", aggregator::scratch_len(&CONFIG, h, w, 1, layer_tokens)),
+        ("camera head", camera_head::scratch_len(&CONFIG, 1, OPTIONS.camera_budget as usize)),
+        ("DPT heads", dpt_head::scratch_len(&CONFIG, h, w, 1)),
+    ]
+};
+
 /// One frame's outputs: depth, depth confidence, world points (x3), point confidence.
 pub const PIXELS: usize = embedded::H * embedded::W;
 pub const OUTPUT_F32: usize = 6 * PIXELS;
