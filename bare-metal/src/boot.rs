@@ -25,9 +25,10 @@ static mut BOOT_STACK: Stack = Stack([0; STACK_BYTES]);
 
 /// A small stack of its own for the exception handler, so that a stack overflow is reported
 /// rather than faulting again.
+pub const EXCEPTION_STACK_BYTES: usize = 16 * 1024;
 #[repr(C, align(16))]
-struct ExceptionStack([u8; 16 * 1024]);
-static mut EXCEPTION_STACK: ExceptionStack = ExceptionStack([0; 16 * 1024]);
+struct ExceptionStack([u8; EXCEPTION_STACK_BYTES]);
+static mut EXCEPTION_STACK: ExceptionStack = ExceptionStack([0; EXCEPTION_STACK_BYTES]);
 
 // Translation tables, identity mapping, 4 KiB granule, 39-bit addresses (TCR_EL1.T0SZ = 25,
 // so the walk starts at level 1 with 1 GiB entries):
@@ -152,7 +153,7 @@ ivggt_exception:
     stack_bytes = const STACK_BYTES,
     paint = const STACK_PAINT,
     exception_stack = sym EXCEPTION_STACK,
-    exception_stack_bytes = const core::mem::size_of::<ExceptionStack>(),
+    exception_stack_bytes = const EXCEPTION_STACK_BYTES,
     main = sym crate::main,
     exception = sym exception,
 );

@@ -62,14 +62,14 @@ extern "C" fn main() -> ! {
     }
     println!(
         "memory map (KiB): model file {:.0}, golden frames and outputs {:.0}, workspace {:.0}, KV arena {:.0}, \
-         camera arena {:.0}, outputs {:.0}, stack {:.0}; total {:.0} of {:.0}",
+         camera arena {:.0}, outputs {:.0}, stacks {:.0}; total {:.0} of {:.0}",
         kib(embedded::MODEL_BYTES),
         kib(mm::EMBEDDED_BYTES - embedded::MODEL_BYTES),
         kib(4 * mm::WORKSPACE_F32),
         kib(mm::KV_BYTES),
         kib(mm::CAMERA_BYTES),
         kib(4 * mm::OUTPUT_F32),
-        kib(boot::STACK_BYTES),
+        kib(boot::STACK_BYTES + boot::EXCEPTION_STACK_BYTES),
         kib(mm::TOTAL),
         kib(mm::LIMIT),
     );

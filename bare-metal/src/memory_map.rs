@@ -2,7 +2,7 @@
 //! per-frame workspace and both KV arenas as statics sized by the core's `const fn`s, and the
 //! stack; their sum is asserted against [`LIMIT`] when the image is compiled.
 
-use crate::boot::STACK_BYTES;
+use crate::boot::{EXCEPTION_STACK_BYTES, STACK_BYTES};
 use crate::embedded::{self, Aligned};
 use ivggt_core::kv::KvDtype;
 use ivggt_core::model::{stream_sizes, StreamOptions, StreamSizes};
@@ -60,7 +60,8 @@ pub const EMBEDDED_BYTES: usize = embedded::MODEL_BYTES
     + embedded::CAM_CACHE_LEN.0.len();
 
 /// Writable memory the program uses.
-pub const RAM_BYTES: usize = 4 * WORKSPACE_F32 + KV_BYTES + CAMERA_BYTES + 4 * OUTPUT_F32 + STACK_BYTES;
+pub const RAM_BYTES: usize =
+    4 * WORKSPACE_F32 + KV_BYTES + CAMERA_BYTES + 4 * OUTPUT_F32 + STACK_BYTES + EXCEPTION_STACK_BYTES;
 
 pub const TOTAL: usize = EMBEDDED_BYTES + RAM_BYTES;
 
