@@ -54,8 +54,9 @@ fn kib(bytes: usize) -> f64 {
 extern "C" fn main() -> ! {
     let cfg = mm::CONFIG;
     println!(
-        "ivggt bare metal: tiny model ({WEIGHTS} weights), {FRAMES} frames of {H}x{W}, budget {}, f16 KV",
-        embedded::BUDGET
+        "ivggt bare metal: tiny model ({WEIGHTS} weights), {FRAMES} frames of {H}x{W}, budget {}, f16 KV, {} GEMM",
+        embedded::BUDGET,
+        ivggt_core::kernels::gemm::GemmPath::best().name()
     );
     if embedded::MISMATCH {
         println!("self-test image: each frame is compared with the NEXT frame's reference, so parity must fail");
