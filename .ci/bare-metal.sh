@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # Bare-metal CI: the tiny golden model streaming on aarch64-unknown-none under qemu-system
 # (QEMU `virt`, no OS, no allocator; bare-metal/README.md). Builds the image, boots it, and
-# requires exit status 0 (parity with the golden vectors) and the summary line; then builds the
-# self-test image (each frame checked against the next frame's reference) and requires it to
-# fail with status 1, so a check that cannot fail would be caught. Idempotent: installs only
-# what is missing.
+# requires exit status 0 (parity with the golden vectors), the summary line and no allocator in
+# its symbols; then builds the self-test image (each frame checked against the next frame's
+# reference) and requires it to fail with status 1, so a check that cannot fail would be
+# caught; then an image with too small a stack, which must report the overflow (status 3).
+# Idempotent: installs only what is missing.
 #
 # Speed under emulation means nothing; the guest times it prints are not checked.
 #
@@ -79,6 +80,18 @@ if [ "$status" -ne 1 ] || ! grep -q "parity FAILED" "$out"; then
     exit 1
 fi
 echo "==> [bare-metal] the mismatched image failed parity, as it must"
+
+# 4. An image whose stack is too small (loading needs 573 KiB) must fault into the unmapped
+# guard below the stack and report it, with status 3, rather than corrupt memory or hang.
+step build-small-stack env IVGGT_BARE_METAL_STACK_KIB=256 bash -c 'cd bare-metal && cargo build --release --locked'
+status=0
+step boot-small-stack "${QEMU[@]}" "$IMAGE" >"$out" 2>&1 || status=$?
+tail -1 "$out"
+if [ "$status" -ne 3 ] || ! grep -q "stack overflow into the guard region" "$out"; then
+    echo "==> [bare-metal] FAILED: the small-stack image exited with status $status, expected 3 (stack overflow)" >&2
+    exit 1
+fi
+echo "==> [bare-metal] the small-stack image reported its stack overflow, as it must"
 
 # Leave the passing image in place for whoever runs it next.
 step rebuild build

@@ -9,9 +9,9 @@
 
 use core::arch::global_asm;
 
-/// Bytes of the boot stack (the core's deepest call chain, measured by `stack_high_water`,
-/// with room to spare; README's memory map).
-pub const STACK_BYTES: usize = 1024 * 1024;
+/// Bytes of the boot stack: 1 MiB by default (loading needs 573 KiB, measured by
+/// `stack_high_water`; README), `IVGGT_BARE_METAL_STACK_KIB` at build time.
+pub const STACK_BYTES: usize = crate::embedded::STACK_KIB * 1024;
 
 /// What the stack is painted with before Rust runs, to measure how deep it was used.
 const STACK_PAINT: u64 = 0x5AA5_5AA5_5AA5_5AA5;
