@@ -74,7 +74,7 @@ fi
 step build-mismatch env IVGGT_BARE_METAL_MISMATCH=1 bash -c 'cd bare-metal && cargo build --release --locked'
 status=0
 step boot-mismatch "${QEMU[@]}" "$IMAGE" >"$out" 2>&1 || status=$?
-tail -3 "$out"
+grep "^bare metal" "$out" || true
 if [ "$status" -ne 1 ] || ! grep -q "parity FAILED" "$out"; then
     echo "==> [bare-metal] FAILED: the mismatched image exited with status $status, expected 1 (parity FAILED)" >&2
     exit 1
@@ -86,7 +86,7 @@ echo "==> [bare-metal] the mismatched image failed parity, as it must"
 step build-small-stack env IVGGT_BARE_METAL_STACK_KIB=256 bash -c 'cd bare-metal && cargo build --release --locked'
 status=0
 step boot-small-stack "${QEMU[@]}" "$IMAGE" >"$out" 2>&1 || status=$?
-tail -1 "$out"
+grep "^bare metal" "$out" || true
 if [ "$status" -ne 3 ] || ! grep -q "stack overflow into the guard region" "$out"; then
     echo "==> [bare-metal] FAILED: the small-stack image exited with status $status, expected 3 (stack overflow)" >&2
     exit 1
