@@ -4,8 +4,8 @@
 //! or int8 model file, the first frames of the golden eviction stream and upstream's outputs
 //! for them); `memory_map` sizes every buffer at compile time; `parity` is the check. Output
 //! and the exit status go through semihosting: the exit status is 0 only if every frame's
-//! outputs are within the model file's tolerance of upstream's and the budgets and cache
-//! lengths are upstream's exactly.
+//! outputs are within the model file's tolerance of upstream's, and the budgets and cache
+//! lengths are upstream's exactly on the frames where no eviction score can move them.
 #![no_std]
 #![no_main]
 
@@ -144,7 +144,7 @@ extern "C" fn main() -> ! {
         // eviction score (the first eviction is in frame 2; its scores set frame 3's
         // budgets), so there they must be upstream's exactly; later, weight rounding may move
         // a floored budget by a token, and they are reported.
-        let counts_same = same((0..depth_len).map(|l| stream.budgets()[l]), frame_u32(budgets, f, depth_len))
+        let counts_same = same(stream.budgets().iter().copied(), frame_u32(budgets, f, depth_len))
             && same((0..depth_len).map(|l| stream.cache_len(l) as u64), frame_u32(cache_len, f, depth_len))
             && same((0..cam_len).map(|b| stream.camera_cache_len(b) as u64), frame_u32(cam_cache_len, f, cam_len));
         let counts_required = f < SCORE_FREE_FRAMES;
