@@ -11,11 +11,11 @@ use static_cell::ConstStaticCell;
 
 pub const CONFIG: ModelConfig = ModelConfig::TINY;
 
-/// An endless stream at the golden budget, f16 KV (the default), the camera head's default
-/// 512-token memory: the arenas are sized for a stream that never ends, not for the frames
-/// the image happens to carry.
-pub const OPTIONS: StreamOptions =
-    StreamOptions { total_budget: embedded::BUDGET, camera_budget: 512, kv_dtype: KvDtype::F16, max_frames: None };
+/// The golden budget, otherwise the defaults: f16 KV, the camera head's 512-token memory, and
+/// an endless stream, so the arenas are sized for a stream that never ends, not for the
+/// frames the image happens to carry.
+pub const OPTIONS: StreamOptions = StreamOptions { total_budget: embedded::BUDGET, ..StreamOptions::DEFAULT };
+const _: () = assert!(matches!(OPTIONS.kv_dtype, KvDtype::F16) && OPTIONS.max_frames.is_none());
 
 /// What the core needs for this model, resolution and one thread.
 pub const SIZES: StreamSizes = stream_sizes(&CONFIG, embedded::H, embedded::W, 1, &OPTIONS);
