@@ -65,8 +65,8 @@ pub const RAM_BYTES: usize =
 
 pub const TOTAL: usize = EMBEDDED_BYTES + RAM_BYTES;
 
-/// The budget for data and stack: 8 MiB. link.x gives the linker 16 MiB for code and data
-/// together, so code has the other 8 MiB (it is about 1 MiB).
+/// The budget for data and stacks: 16 MiB (the f16 image uses 10.8). link.x gives the linker
+/// 24 MiB for code and data together, so code (about 0.3 MiB) has 8 MiB besides.
 pub const LIMIT: usize = 16 << 20;
 const _: () = assert!(TOTAL <= LIMIT, "the memory map exceeds LIMIT");
 
