@@ -2,7 +2,7 @@
 # Bare-metal CI: the tiny golden model streaming on aarch64-unknown-none under qemu-system
 # (QEMU `virt`, no OS, no allocator; bare-metal/README.md). Builds the image, boots it, and
 # requires exit status 0 (parity with the golden vectors), the summary line and no allocator in
-# its symbols; then builds the self-test image (each frame checked against the next frame's
+# its symbols, and the same of the int8 image; then builds the self-test image (each frame checked against the next frame's
 # reference) and requires it to fail with status 1, so a check that cannot fail would be
 # caught; then an image with too small a stack, which must report the overflow (status 3).
 # Idempotent: installs only what is missing.
@@ -67,6 +67,17 @@ grep -Eq "^bare metal: [0-9]+ frames, worst rel error " "$out"
 # No allocator at all: neither the alloc crate's entry points nor a global allocator's shims.
 if nm "$IMAGE" | grep -E "__rust_alloc|__rg_alloc|__rust_alloc_error_handler|__rdl_alloc"; then
     echo "==> [bare-metal] FAILED: the image links an allocator" >&2
+    exit 1
+fi
+
+# 2b. The same with the int8 model file (its own, wider bounds).
+step build-int8 env IVGGT_BARE_METAL_WEIGHTS=int8 bash -c 'cd bare-metal && cargo build --release --locked'
+status=0
+step boot-int8 "${QEMU[@]}" "$IMAGE" >"$out" 2>&1 || status=$?
+grep "^bare metal" "$out" || true
+if [ "$status" -ne 0 ]; then
+    cat "$out"
+    echo "==> [bare-metal] FAILED: the int8 image exited with status $status" >&2
     exit 1
 fi
 
