@@ -27,6 +27,8 @@ pub enum Command {
     Convert(ConvertArgs),
     /// Score a run's outputs against ground truth (point cloud, depth, poses).
     Eval(ivggt_eval::cli::EvalArgs),
+    /// Write one self-contained HTML page showing a run's cloud, cameras and previews (works offline).
+    View(crate::view::ViewArgs),
 }
 
 /// Storage type of the KV caches.
@@ -107,6 +109,8 @@ pub struct StreamArgs {
     /// Plain progress lines even on a terminal.
     #[arg(long)]
     pub no_progress_bar: bool,
+    #[command(flatten)]
+    pub preview: crate::output::preview::PreviewArgs,
 }
 
 #[derive(Debug, Clone, Args)]

@@ -15,6 +15,7 @@ pub mod preprocess;
 pub mod progress;
 pub mod run;
 pub mod signal;
+pub mod view;
 
 use cli::{Cli, Command, DtypeArg};
 use error::{Error, Result};
@@ -65,6 +66,7 @@ pub fn dispatch(cli: Cli) -> Result<()> {
         Command::Eval(a) => {
             ivggt_eval::cli::run(&a).map_err(|e| Error::new(e.to_string()))?;
         }
+        Command::View(a) => view::print_report(&view::run(&a)?),
     }
     Ok(())
 }

@@ -347,6 +347,7 @@ pub fn stream(
         progress.note(&n);
     }
     let mut cams = CameraLog::create(&out.join("cameras.jsonl"))?;
+    let mut preview = crate::output::preview::Previewer::new(&a.preview, out, h, w)?;
 
     let mut lat = LatencyStats::default();
     let mut frames = 0u64;
@@ -448,6 +449,9 @@ pub fn stream(
             npy::write_f32(&pdc, &[h, w], &depth_conf)?;
             npy::write_f32(&pp, &[h, w, 3], &points)?;
             npy::write_f32(&ppc, &[h, w], &points_conf)?;
+            if let Some(p) = preview.as_mut() {
+                p.write(frames, &rgb, &depth, &depth_conf)?;
+            }
             for d in output::MAP_DIRS {
                 crate::atomic::sync_dir(&out.join(d));
             }

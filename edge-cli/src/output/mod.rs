@@ -14,6 +14,7 @@ pub mod cameras;
 pub mod cloud;
 pub mod npy;
 pub mod ply;
+pub mod preview;
 pub mod summary;
 
 use crate::error::{Error, Result};
