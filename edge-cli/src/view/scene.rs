@@ -220,28 +220,26 @@ pub fn confidence_ranks(conf: &[f32]) -> Vec<u8> {
         .collect()
 }
 
-/// A robust centre and radius, of the points or, without points, of the camera centres.
+/// A robust centre (per-axis median) and radius (90th-percentile distance) of the points, or of
+/// the camera centres when there are no points: the first view frames the cloud.
 fn bounds(s: &mut Scene) {
-    let pts: Vec<[f32; 3]> = if s.positions.is_empty() {
-        s.cameras.iter().map(|c| c.center).collect()
-    } else {
-        s.positions.clone()
-    };
-    if pts.is_empty() {
+    let centers: Vec<[f32; 3]> = s.cameras.iter().map(|c| c.center).collect();
+    let basis: &[[f32; 3]] = if s.positions.is_empty() { &centers } else { &s.positions };
+    if basis.is_empty() {
         return;
     }
-    let mut axis: Vec<f32> = Vec::with_capacity(pts.len());
-    for a in 0..3 {
-        axis.clear();
-        axis.extend(pts.iter().map(|p| p[a]));
-        s.center[a] = quantile(&mut axis, 0.5);
-    }
-    axis.clear();
-    axis.extend(pts.iter().map(|p| {
-        let d: f32 = (0..3).map(|a| (p[a] - s.center[a]).powi(2)).sum();
-        d.sqrt()
+    let mut scratch: Vec<f32> = Vec::with_capacity(basis.len());
+    let center: [f32; 3] = std::array::from_fn(|a| {
+        scratch.clear();
+        scratch.extend(basis.iter().map(|p| p[a]));
+        quantile(&mut scratch, 0.5)
+    });
+    scratch.clear();
+    scratch.extend(basis.iter().map(|p| {
+        (0..3).map(|a| (p[a] - center[a]).powi(2)).sum::<f32>().sqrt()
     }));
-    let r = quantile(&mut axis, 0.9);
+    let r = quantile(&mut scratch, 0.9);
+    s.center = center;
     s.radius = if r.is_finite() && r > 0.0 { r } else { 1.0 };
 }
 

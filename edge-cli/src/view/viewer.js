@@ -153,7 +153,9 @@
   // flipping y and z gives GL's (y up, looking down -z), so the first camera looks "in".
   const flip = new Float32Array([1, 0, 0, 0, 0, -1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1]);
   const c0 = data.center;
-  const home = { target: [c0[0], -c0[1], -c0[2]], yaw: 0, pitch: 0.35, dist: 2.5 * data.radius };
+  // #zoom=K starts K times farther out (e.g. to frame cameras far from the cloud).
+  const zoom = Math.max(1e-3, +(hash.get("zoom") || 1)) || 1;
+  const home = { target: [c0[0], -c0[1], -c0[2]], yaw: 0, pitch: 0.35, dist: 2.5 * data.radius * zoom };
   const view = { ...home, target: home.target.slice() };
 
   // ---- controls ----
