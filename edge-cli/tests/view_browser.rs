@@ -67,7 +67,9 @@ fn console_messages(stderr: &str) -> Vec<String> {
         .filter(|l| l.contains(":CONSOLE"))
         .map(|l| {
             let m = l.split_once("] \"").map_or(l, |(_, m)| m);
-            m.rsplit_once("\", source:").map_or(m, |(m, _)| m).to_string()
+            m.rsplit_once("\", source:")
+                .map_or(m, |(m, _)| m)
+                .to_string()
         })
         .collect()
 }
@@ -78,7 +80,10 @@ fn open(page: &Path, fragment: &str, tag: &str) -> Shot {
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let png = dir.join("shot.png");
-    let url = format!("file://{}{fragment}", page.canonicalize().unwrap().display());
+    let url = format!(
+        "file://{}{fragment}",
+        page.canonicalize().unwrap().display()
+    );
     let mut child = Command::new(chromium())
         .args([
             "--headless",
@@ -119,7 +124,10 @@ fn open(page: &Path, fragment: &str, tag: &str) -> Shot {
         std::thread::sleep(Duration::from_millis(50));
     };
     let log = reader.join().unwrap();
-    assert!(status.success(), "chromium failed on {url}: {status}\n{log}");
+    assert!(
+        status.success(),
+        "chromium failed on {url}: {status}\n{log}"
+    );
     let image = image::open(&png)
         .unwrap_or_else(|e| panic!("no screenshot {} of {url}: {e}\n{log}", png.display()))
         .to_rgb8();
@@ -140,7 +148,10 @@ fn view(out: &Path, extra: &[&str]) -> PathBuf {
     let page = out.join("view.html");
     let mut args: Vec<&std::ffi::OsStr> = vec!["view".as_ref(), out.as_os_str()];
     args.extend(extra.iter().map(|s| std::ffi::OsStr::new(*s)));
-    let o = Command::new(env!("CARGO_BIN_EXE_ivggt")).args(&args).output().unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_ivggt"))
+        .args(&args)
+        .output()
+        .unwrap();
     assert!(o.status.success(), "{}", common::stderr(&o));
     page
 }
@@ -149,7 +160,12 @@ fn view(out: &Path, extra: &[&str]) -> PathBuf {
 fn demo_page_draws_its_points_and_logs_no_error() {
     let d = scratch("browser-demo");
     let out = d.join("out");
-    let o = ivggt_p(&["demo".as_ref(), "--preview".as_ref(), "--output".as_ref(), out.as_path()]);
+    let o = ivggt_p(&[
+        "demo".as_ref(),
+        "--preview".as_ref(),
+        "--output".as_ref(),
+        out.as_path(),
+    ]);
     assert!(o.status.success(), "{}", common::stderr(&o));
     let page = view(&out, &[]);
     let with = open(&page, "", "points");
@@ -158,9 +174,17 @@ fn demo_page_draws_its_points_and_logs_no_error() {
     assert_clean_console(&without, 0, 8, 8);
     // The points cover a good part of the canvas, and it is the points that do.
     let (a, b) = (with.share(), without.share());
-    eprintln!("demo: {:.1}% of the canvas drawn with the points, {:.1}% without", a * 100.0, b * 100.0);
+    eprintln!(
+        "demo: {:.1}% of the canvas drawn with the points, {:.1}% without",
+        a * 100.0,
+        b * 100.0
+    );
     assert!(a >= 0.15, "only {:.1}% of the canvas drawn", a * 100.0);
-    assert!(a - b >= 0.12, "points add only {:.1}% (with {a:.3}, without {b:.3})", (a - b) * 100.0);
+    assert!(
+        a - b >= 0.12,
+        "points add only {:.1}% (with {a:.3}, without {b:.3})",
+        (a - b) * 100.0
+    );
 }
 
 #[test]
@@ -188,7 +212,11 @@ fn one_point_run(out: &Path) {
         frame: 0,
         file: "one.png".into(),
         pose_enc: [0.0; 9],
-        extrinsic: [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]],
+        extrinsic: [
+            [1.0, 0.0, 0.0, 0.0],
+            [0.0, 1.0, 0.0, 0.0],
+            [0.0, 0.0, 1.0, 0.0],
+        ],
         intrinsic: [[1.0, 0.0, 0.5], [0.0, 1.0, 0.5], [0.0, 0.0, 1.0]],
     })
     .unwrap();
@@ -206,7 +234,11 @@ fn one_point_page_draws_the_point() {
     assert_clean_console(&without, 0, 1, 1);
     // One round point of 3 px (SwiftShader rasterises it as 4 pixels): at least 3 pixels more
     // than the camera alone.
-    eprintln!("one point: {} pixels drawn, {} without the point", with.drawn(), without.drawn());
+    eprintln!(
+        "one point: {} pixels drawn, {} without the point",
+        with.drawn(),
+        without.drawn()
+    );
     assert!(
         with.drawn() >= without.drawn() + 3,
         "with the point {} pixels, without {}",
@@ -228,6 +260,10 @@ fn console_check_catches_a_broken_page() {
     let s = open(&page, "", "broken");
     assert_eq!(s.console.len(), 2, "{:?}", s.console);
     assert_eq!(s.console[0], "deliberate");
-    assert!(s.console[1].starts_with("Uncaught TypeError"), "{:?}", s.console);
+    assert!(
+        s.console[1].starts_with("Uncaught TypeError"),
+        "{:?}",
+        s.console
+    );
     assert_eq!(s.drawn(), 0, "an empty page has nothing drawn");
 }

@@ -50,7 +50,9 @@ impl Range {
 
 /// `MIN,MAX` → a range.
 pub fn parse_range(s: &str) -> std::result::Result<Range, String> {
-    let bad = || format!("`{s}` is not a range MIN,MAX of two finite numbers with MIN < MAX (e.g. 0.5,10)");
+    let bad = || {
+        format!("`{s}` is not a range MIN,MAX of two finite numbers with MIN < MAX (e.g. 0.5,10)")
+    };
     let (a, b) = s.split_once(',').ok_or_else(bad)?;
     let lo: f32 = a.trim().parse().map_err(|_| bad())?;
     let hi: f32 = b.trim().parse().map_err(|_| bad())?;
@@ -132,7 +134,10 @@ impl Previewer {
         }
         let dir = out.join(PREVIEW_DIR);
         if dir.exists() && !dir.is_dir() {
-            return Err(Error::new(format!("{} exists and is not a folder", dir.display())));
+            return Err(Error::new(format!(
+                "{} exists and is not a folder",
+                dir.display()
+            )));
         }
         std::fs::create_dir_all(&dir).map_err(|e| Error::io("cannot create", &dir, e))?;
         Ok(Some(Previewer {
@@ -186,7 +191,13 @@ impl Previewer {
         }
         place(&mut self.image, &self.panel, 1);
         let c = self.conf_range;
-        colorize(conf, c.unwrap_or(none), &self.viridis, false, &mut self.panel);
+        colorize(
+            conf,
+            c.unwrap_or(none),
+            &self.viridis,
+            false,
+            &mut self.panel,
+        );
         if c.is_none() {
             self.panel.fill(0);
         }
@@ -197,7 +208,12 @@ impl Previewer {
         write_atomic(&path, |f| {
             // Fast deflate and the Sub filter: previews are for looking at, not archiving.
             PngEncoder::new_with_quality(f, CompressionType::Fast, FilterType::Sub)
-                .write_image(image, (PANELS * w) as u32, h as u32, ExtendedColorType::Rgb8)
+                .write_image(
+                    image,
+                    (PANELS * w) as u32,
+                    h as u32,
+                    ExtendedColorType::Rgb8,
+                )
                 .map_err(std::io::Error::other)
         })?;
         crate::atomic::sync_dir(&self.dir);

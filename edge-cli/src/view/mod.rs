@@ -57,9 +57,8 @@ pub fn run(a: &ViewArgs) -> Result<ViewReport> {
             "{} has no previews (run with --preview): points are coloured by height",
             a.out.display()
         )),
-        Some(scene::Coloring::Mixed) => notes.push(
-            "some frames have no preview: their points are coloured by height".to_string(),
-        ),
+        Some(scene::Coloring::Mixed) => notes
+            .push("some frames have no preview: their points are coloured by height".to_string()),
         _ => {}
     }
     Ok(ViewReport {

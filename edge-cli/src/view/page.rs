@@ -38,7 +38,12 @@ pub fn scene_json(s: &Scene, summary: Option<&Value>) -> Value {
         .flat_map(|v| v.to_le_bytes())
         .collect();
     let colors: Vec<u8> = s.colors.iter().flatten().copied().collect();
-    let field = |k: &str| summary.and_then(|v| v.get(k)).cloned().unwrap_or(Value::Null);
+    let field = |k: &str| {
+        summary
+            .and_then(|v| v.get(k))
+            .cloned()
+            .unwrap_or(Value::Null)
+    };
     json!({
         "height": s.height,
         "width": s.width,
@@ -88,7 +93,10 @@ mod tests {
         let html = render(&s, None);
         assert!(!html.contains(DATA_SLOT) && !html.contains(SCRIPT_SLOT));
         assert!(!html.contains("</script><b>"));
-        assert_eq!(html.matches("</script>").count(), TEMPLATE.matches("</script>").count());
+        assert_eq!(
+            html.matches("</script>").count(),
+            TEMPLATE.matches("</script>").count()
+        );
         // Offline: nothing fetched from a network or another file.
         for remote in ["http://", "https://", "src=\"//", "import "] {
             assert!(!html.contains(remote), "{remote}");

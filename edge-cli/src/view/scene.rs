@@ -63,9 +63,8 @@ pub fn frustum(c: &CameraLine, h: usize, w: usize) -> Option<Frustum> {
     let e = &c.extrinsic;
     let k = &c.intrinsic;
     // World from camera: x_w = Rᵀ (x_c - t).
-    let rt = |v: [f32; 3]| -> [f32; 3] {
-        std::array::from_fn(|j| (0..3).map(|i| e[i][j] * v[i]).sum())
-    };
+    let rt =
+        |v: [f32; 3]| -> [f32; 3] { std::array::from_fn(|j| (0..3).map(|i| e[i][j] * v[i]).sum()) };
     let t = [e[0][3], e[1][3], e[2][3]];
     let c0 = rt(t);
     let center = [-c0[0], -c0[1], -c0[2]];
@@ -73,7 +72,10 @@ pub fn frustum(c: &CameraLine, h: usize, w: usize) -> Option<Frustum> {
     let (wf, hf) = (w as f32, h as f32);
     let corners = [(0.0, 0.0), (wf, 0.0), (wf, hf), (0.0, hf)]
         .map(|(u, v)| rt([(u - cx) / fx, (v - cy) / fy, 1.0]));
-    let finite = center.iter().chain(corners.iter().flatten()).all(|v| v.is_finite());
+    let finite = center
+        .iter()
+        .chain(corners.iter().flatten())
+        .all(|v| v.is_finite());
     finite.then_some(Frustum {
         frame: c.frame,
         center,
@@ -181,7 +183,8 @@ pub fn gather(out: &Path, max_points: u64, max_previews: usize) -> Result<Scene>
             }
             s.positions.push(p);
             let (x, y) = ((i % w) as u32, (i / w) as u32);
-            s.colors.push(preview.as_ref().map_or([0; 3], |img| img.get_pixel(x, y).0));
+            s.colors
+                .push(preview.as_ref().map_or([0; 3], |img| img.get_pixel(x, y).0));
             has_color.push(preview.is_some());
             conf_raw.push(conf[i]);
         }
@@ -224,7 +227,11 @@ pub fn confidence_ranks(conf: &[f32]) -> Vec<u8> {
 /// the camera centres when there are no points: the first view frames the cloud.
 fn bounds(s: &mut Scene) {
     let centers: Vec<[f32; 3]> = s.cameras.iter().map(|c| c.center).collect();
-    let basis: &[[f32; 3]] = if s.positions.is_empty() { &centers } else { &s.positions };
+    let basis: &[[f32; 3]] = if s.positions.is_empty() {
+        &centers
+    } else {
+        &s.positions
+    };
     if basis.is_empty() {
         return;
     }
@@ -236,7 +243,10 @@ fn bounds(s: &mut Scene) {
     });
     scratch.clear();
     scratch.extend(basis.iter().map(|p| {
-        (0..3).map(|a| (p[a] - center[a]).powi(2)).sum::<f32>().sqrt()
+        (0..3)
+            .map(|a| (p[a] - center[a]).powi(2))
+            .sum::<f32>()
+            .sqrt()
     }));
     let r = quantile(&mut scratch, 0.9);
     s.center = center;
@@ -245,13 +255,9 @@ fn bounds(s: &mut Scene) {
 
 /// Points without a preview get turbo over their height (OpenCV y points down).
 fn color_by_height(s: &mut Scene, has_color: &[bool]) {
-    let (with, without) = has_color.iter().fold((0, 0), |(a, b), &c| {
-        if c {
-            (a + 1, b)
-        } else {
-            (a, b + 1)
-        }
-    });
+    let (with, without) = has_color
+        .iter()
+        .fold((0, 0), |(a, b), &c| if c { (a + 1, b) } else { (a, b + 1) });
     s.coloring = match (with, without) {
         (0, 0) => None,
         (_, 0) => Some(Coloring::Preview),
@@ -266,7 +272,11 @@ fn color_by_height(s: &mut Scene, has_color: &[bool]) {
     let hi = quantile(&mut ys, 0.98);
     for (i, p) in s.positions.iter().enumerate() {
         if !has_color[i] {
-            let t = if hi > lo { ((-p[1] - lo) / (hi - lo)).clamp(0.0, 1.0) } else { 0.5 };
+            let t = if hi > lo {
+                ((-p[1] - lo) / (hi - lo)).clamp(0.0, 1.0)
+            } else {
+                0.5
+            };
             let c = colorous::TURBO.eval_continuous(t as f64);
             s.colors[i] = [c.r, c.g, c.b];
         }
@@ -279,7 +289,10 @@ mod tests {
 
     #[test]
     fn confidence_ranks_are_shares_at_or_below() {
-        assert_eq!(confidence_ranks(&[3.0, 1.0, 2.0, 2.0]), vec![255, 64, 191, 191]);
+        assert_eq!(
+            confidence_ranks(&[3.0, 1.0, 2.0, 2.0]),
+            vec![255, 64, 191, 191]
+        );
         assert_eq!(confidence_ranks(&[7.0]), vec![255]);
         assert_eq!(confidence_ranks(&[f32::NAN, 1.0]), vec![0, 128]);
         assert!(confidence_ranks(&[]).is_empty());
@@ -300,7 +313,11 @@ mod tests {
             frame: 3,
             file: "a".into(),
             pose_enc: [0.0; 9],
-            extrinsic: [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, -2.0]],
+            extrinsic: [
+                [1.0, 0.0, 0.0, 0.0],
+                [0.0, 1.0, 0.0, 0.0],
+                [0.0, 0.0, 1.0, -2.0],
+            ],
             intrinsic: [[10.0, 0.0, 5.0], [0.0, 10.0, 4.0], [0.0, 0.0, 1.0]],
         };
         let f = frustum(&c, 8, 10).unwrap();
