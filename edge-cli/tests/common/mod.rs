@@ -15,11 +15,7 @@ pub fn shared() -> PathBuf {
 /// A test-data file or folder; a missing one fails the test by name (never a silent skip).
 pub fn data(rel: &str) -> PathBuf {
     let p = shared().join(rel);
-    assert!(
-        p.exists(),
-        "test data missing: {} (tests/data/README.md lists every file)",
-        p.display()
-    );
+    assert!(p.exists(), "test data missing: {} (tests/data/README.md lists every file)", p.display());
     p
 }
 
