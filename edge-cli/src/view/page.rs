@@ -55,6 +55,8 @@ pub fn scene_json(s: &Scene, summary: Option<&Value>) -> Value {
         "coloring": s.coloring,
         "center": s.center,
         "radius": s.radius,
+        "extent": s.extent,
+        "camera_scale": s.camera_scale,
         "positions": b64(&f32s),
         "colors": b64(&colors),
         "conf_rank": b64(&s.conf_rank),
@@ -87,6 +89,8 @@ mod tests {
             frames: vec![(0, "</script><b>x.png".into())],
             frame_start: vec![0, 0],
             radius: 1.0,
+            extent: 1.0,
+            camera_scale: 1.0,
             stride: 1,
             ..Scene::default()
         };

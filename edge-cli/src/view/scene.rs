@@ -56,6 +56,11 @@ pub struct Scene {
     /// A robust centre (per-axis median) and radius (90th percentile distance) of the scene.
     pub center: [f32; 3],
     pub radius: f32,
+    /// The farthest camera centre's distance from `center`, or `radius` if larger (the far plane).
+    pub extent: f32,
+    /// The frustums' unit: `radius`, or the cameras' own spread (90th-percentile distance from
+    /// their median) if larger, so cameras far from the cloud still get visible frustums.
+    pub camera_scale: f32,
 }
 
 /// `center - Rᵀ t` and the corner rays of a camera line; `None` if anything is non-finite.
@@ -119,6 +124,8 @@ pub fn gather(out: &Path, max_points: u64, max_previews: usize) -> Result<Scene>
         stride: 1,
         frame_start: vec![0],
         radius: 1.0,
+        extent: 1.0,
+        camera_scale: 1.0,
         ..Scene::default()
     };
     let mut has_color: Vec<bool> = Vec::new();
@@ -251,6 +258,27 @@ fn bounds(s: &mut Scene) {
     let r = quantile(&mut scratch, 0.9);
     s.center = center;
     s.radius = if r.is_finite() && r > 0.0 { r } else { 1.0 };
+    let dist =
+        |p: &[f32; 3], c: &[f32; 3]| (0..3).map(|a| (p[a] - c[a]).powi(2)).sum::<f32>().sqrt();
+    let far = centers
+        .iter()
+        .map(|p| dist(p, &center))
+        .fold(0.0f32, f32::max);
+    s.extent = s.radius.max(far);
+    s.camera_scale = s.radius;
+    if !centers.is_empty() {
+        let cam_center: [f32; 3] = std::array::from_fn(|a| {
+            scratch.clear();
+            scratch.extend(centers.iter().map(|p| p[a]));
+            quantile(&mut scratch, 0.5)
+        });
+        scratch.clear();
+        scratch.extend(centers.iter().map(|p| dist(p, &cam_center)));
+        let spread = quantile(&mut scratch, 0.9);
+        if spread.is_finite() {
+            s.camera_scale = s.camera_scale.max(spread);
+        }
+    }
 }
 
 /// Points without a preview get turbo over their height (OpenCV y points down).

@@ -109,7 +109,7 @@
   const camIndex = new Map(cams.map((c, i) => [c.frame, i]));
   let lineVerts = 0;
   const buildLines = (size) => {
-    const s = size * data.radius;
+    const s = size * data.camera_scale;
     const v = [];
     const add = (p) => v.push(p[0], p[1], p[2]);
     for (const c of cams) {
@@ -262,7 +262,7 @@
     gl.clearColor(24 / 255, 24 / 255, 32 / 255, 1);
     gl.clear(gl.COLOR_BUFFER_BIT | gl.DEPTH_BUFFER_BIT);
     gl.enable(gl.DEPTH_TEST);
-    const near = Math.max(view.dist * 1e-3, 1e-6), far = view.dist + 20 * data.radius;
+    const near = Math.max(view.dist * 1e-3, 1e-6), far = 2 * (view.dist + 2 * data.extent);
     const mvp = mul(mul(perspective(0.9, w / h, near, far), lookAt(eyePos(), view.target, [0, 1, 0])), flip);
     const k = +ui.frame.value;
     const count = ui.upto.checked && frames.length ? data.frame_start[k + 1] : n;
