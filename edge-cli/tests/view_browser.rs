@@ -188,6 +188,30 @@ fn demo_page_draws_its_points_and_logs_no_error() {
 }
 
 #[test]
+fn demo_page_controls_change_what_is_drawn() {
+    // The controls' starting values come from the fragment (viewer.js), so each is one page load.
+    let d = scratch("browser-controls");
+    let out = d.join("out");
+    let o = ivggt_p(&["demo".as_ref(), "--preview".as_ref(), "--output".as_ref(), out.as_path()]);
+    assert!(o.status.success(), "{}", common::stderr(&o));
+    let page = view(&out, &[]);
+    let n = 8 * 56 * 84;
+    let all = open(&page, "#cameras=0", "all").drawn();
+    let drawn = |fragment: &str, tag: &str| {
+        let s = open(&page, fragment, tag);
+        assert_clean_console(&s, n, 8, 8);
+        s.drawn()
+    };
+    let confident = drawn("#cameras=0&conf=90", "conf90");
+    let first_frame = drawn("#cameras=0&upto=1&frame=0", "upto0");
+    let small = drawn("#cameras=0&size=1", "size1");
+    eprintln!("pixels drawn: all {all}, 10% most confident {confident}, frame 0 only {first_frame}, 1 px points {small}");
+    for (what, v) in [("conf=90", confident), ("upto frame 0", first_frame), ("size=1", small)] {
+        assert!(v > 0 && v < all * 3 / 4, "{what}: {v} pixels of {all}");
+    }
+}
+
+#[test]
 fn zero_frame_page_loads_and_draws_nothing() {
     // A run that has not finished a frame yet: an empty cameras.jsonl.
     let d = scratch("browser-zero");

@@ -163,6 +163,12 @@
                upto: $("upto"), frame: $("frame") };
   ui.frame.max = Math.max(0, frames.length - 1);
   ui.frame.value = ui.frame.max;
+  // The controls' starting values from the fragment, e.g. #conf=50&frame=3&upto=1 (a range
+  // input clamps what it is given).
+  for (const [key, el] of [["size", ui.size], ["conf", ui.conf], ["camsize", ui.cam], ["frame", ui.frame]])
+    if (hash.has(key)) el.value = hash.get(key);
+  if (hash.get("upto") === "1") ui.upto.checked = true;
+  if (hash.get("cameras") === "0") ui.showcams.checked = false;
   const previews = data.previews;
   const previewFor = (t) => { // the last embedded preview at or before frame t
     let best = null;
