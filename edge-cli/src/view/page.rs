@@ -71,9 +71,9 @@ pub fn scene_json(s: &Scene, summary: Option<&Value>) -> Value {
 
 /// The whole page.
 pub fn render(s: &Scene, summary: Option<&Value>) -> String {
-    // Inside <script>, "</" could close the element (a file name may hold anything); "<\/" is
-    // the same JSON string.
-    let data = scene_json(s, summary).to_string().replace("</", "<\\/");
+    // Inside <script>, "</script" or "<!--" in a string (a file name may hold anything) would
+    // change how HTML parses the element; "\u003c" is the same JSON string without a "<".
+    let data = scene_json(s, summary).to_string().replace('<', "\\u003c");
     TEMPLATE
         .replacen(SCRIPT_SLOT, SCRIPT, 1)
         .replacen(DATA_SLOT, &data, 1)
@@ -86,7 +86,7 @@ mod tests {
     #[test]
     fn page_is_self_contained_and_escapes_the_data() {
         let s = Scene {
-            frames: vec![(0, "</script><b>x.png".into())],
+            frames: vec![(0, "</script><!--<b>x.png".into())],
             frame_start: vec![0, 0],
             radius: 1.0,
             extent: 1.0,
@@ -96,7 +96,7 @@ mod tests {
         };
         let html = render(&s, None);
         assert!(!html.contains(DATA_SLOT) && !html.contains(SCRIPT_SLOT));
-        assert!(!html.contains("</script><b>"));
+        assert!(!html.contains("</script><!--") && html.contains("\\u003c/script>\\u003c!--"));
         assert_eq!(
             html.matches("</script>").count(),
             TEMPLATE.matches("</script>").count()
