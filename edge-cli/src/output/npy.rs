@@ -43,6 +43,23 @@ pub fn write_f32(path: &Path, shape: &[usize], data: &[f32]) -> Result<()> {
 /// Reads a float32 `.npy` written by [`write_f32`] (or by NumPy): shape and values.
 pub fn read_f32(path: &Path) -> Result<(Vec<usize>, Vec<f32>)> {
     let b = std::fs::read(path).map_err(|e| Error::io("cannot read", path, e))?;
+    let (shape, data) = parse_f32(&b, path)?;
+    Ok((
+        shape,
+        data.chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect(),
+    ))
+}
+
+/// Value `i` of the little-endian float32 data [`parse_f32`] returns.
+pub fn f32_at(data: &[u8], i: usize) -> f32 {
+    f32::from_le_bytes(data[4 * i..4 * i + 4].try_into().unwrap_or([0; 4]))
+}
+
+/// The shape and the data bytes (checked to match the shape) of a float32 `.npy` file's bytes
+/// `b`, read from `path` (named in errors).
+pub fn parse_f32<'a>(b: &'a [u8], path: &Path) -> Result<(Vec<usize>, &'a [u8])> {
     let bad = |m: &str| Error::new(format!("{}: not a float32 .npy file: {m}", path.display()));
     if b.len() < 10 || &b[..6] != b"\x93NUMPY" {
         return Err(bad("no magic"));
@@ -70,12 +87,7 @@ pub fn read_f32(path: &Path) -> Result<(Vec<usize>, Vec<f32>)> {
     if data.len() != n * 4 {
         return Err(bad("data length does not match the shape"));
     }
-    Ok((
-        shape,
-        data.chunks_exact(4)
-            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-            .collect(),
-    ))
+    Ok((shape, data))
 }
 
 #[cfg(test)]

@@ -63,6 +63,15 @@ pub struct Scene {
     pub camera_scale: f32,
 }
 
+/// Maps a frame's map file: on a long stream only the pages of the taken pixels are read.
+/// The run replaces files by renaming new ones into place, never by writing into them, so the
+/// mapped bytes stay as they were while we read them.
+fn map(path: &Path) -> Result<memmap2::Mmap> {
+    let f = std::fs::File::open(path).map_err(|e| Error::io("cannot read", path, e))?;
+    // SAFETY: the file is not modified in place while mapped (see above).
+    unsafe { memmap2::Mmap::map(&f) }.map_err(|e| Error::io("cannot map", path, e))
+}
+
 /// `center - Rᵀ t` and the corner rays of a camera line; `None` if anything is non-finite.
 pub fn frustum(c: &CameraLine, h: usize, w: usize) -> Option<Frustum> {
     let e = &c.extrinsic;
@@ -104,7 +113,8 @@ fn quantile(v: &mut [f32], q: f64) -> f32 {
     *v.select_nth_unstable_by(i, f32::total_cmp).1
 }
 
-/// Reads the run in `out`: at most `max_points` points and `max_previews` previews.
+/// Reads the run in `out`: at most `max_points` points, and the previews of at most
+/// `max_previews` frames evenly spaced over the stream (the last one included).
 pub fn gather(out: &Path, max_points: u64, max_previews: usize) -> Result<Scene> {
     if !out.is_dir() {
         return Err(Error::new(format!(
@@ -130,10 +140,12 @@ pub fn gather(out: &Path, max_points: u64, max_previews: usize) -> Result<Scene>
     };
     let mut has_color: Vec<bool> = Vec::new();
     let mut conf_raw: Vec<f32> = Vec::new();
-    let mut with_preview = Vec::new();
+    // The frames whose previews the page embeds (only those are kept in memory).
+    let embed = evenly(lines.len(), max_previews);
     for (k, line) in lines.iter().enumerate() {
         let [_, _, pp, ppc] = map_paths(out, line.frame);
-        let (shape, pts) = npy::read_f32(&pp)?;
+        let pts_file = map(&pp)?;
+        let (shape, pts) = npy::parse_f32(&pts_file, &pp)?;
         if k == 0 {
             if shape.len() != 3 || shape[2] != 3 || shape[0] == 0 || shape[1] == 0 {
                 return Err(Error::new(format!(
@@ -152,39 +164,54 @@ pub fn gather(out: &Path, max_points: u64, max_previews: usize) -> Result<Scene>
                 pp.display()
             )));
         }
-        let (cshape, conf) = npy::read_f32(&ppc)?;
+        let conf_file = map(&ppc)?;
+        let (cshape, conf) = npy::parse_f32(&conf_file, &ppc)?;
         if cshape != [h, w] {
             return Err(Error::new(format!(
                 "{}: shape {cshape:?}, expected [{h}, {w}]",
                 ppc.display()
             )));
         }
+        // Pixel g of the stream (frame-major) is taken when g is a multiple of the stride.
+        let base = (k * h * w) as u64;
+        let first = (base.div_ceil(s.stride) * s.stride - base) as usize;
         let png_path = Previewer::path(out, line.frame);
         let preview = if png_path.is_file() {
             let bytes =
                 std::fs::read(&png_path).map_err(|e| Error::io("cannot read", &png_path, e))?;
-            let img = image::load_from_memory_with_format(&bytes, image::ImageFormat::Png)
-                .map_err(|e| Error::new(format!("{}: {e}", png_path.display())))?
-                .to_rgb8();
-            if img.dimensions() != ((PANELS * w) as u32, h as u32) {
+            let bad = |e: image::ImageError| Error::new(format!("{}: {e}", png_path.display()));
+            let mut dec = image::ImageReader::with_format(
+                std::io::Cursor::new(&bytes[..]),
+                image::ImageFormat::Png,
+            );
+            dec.no_limits();
+            let dims = dec.into_dimensions().map_err(bad)?;
+            if dims != ((PANELS * w) as u32, h as u32) {
                 return Err(Error::new(format!(
                     "{}: {}x{} pixels, expected {}x{h} (input | depth | confidence of a {h}x{w} frame)",
                     png_path.display(),
-                    img.width(),
-                    img.height(),
+                    dims.0,
+                    dims.1,
                     PANELS * w
                 )));
             }
-            with_preview.push((line.frame, bytes));
-            Some(img)
+            let img = if first < h * w {
+                image::load_from_memory_with_format(&bytes, image::ImageFormat::Png)
+                    .map_err(bad)?
+                    .to_rgb8()
+            } else {
+                image::RgbImage::new(0, 0)
+            };
+            if embed.binary_search(&k).is_ok() {
+                s.previews.push((line.frame, bytes));
+            }
+            // Decoded for the colours only when a pixel of this frame is taken.
+            (first < h * w).then_some(img)
         } else {
             None
         };
-        // Pixel g of the stream (frame-major) is taken when g is a multiple of the stride.
-        let base = (k * h * w) as u64;
-        let first = (base.div_ceil(s.stride) * s.stride - base) as usize;
         for i in (first..h * w).step_by(s.stride as usize) {
-            let p = [pts[3 * i], pts[3 * i + 1], pts[3 * i + 2]];
+            let p = [0, 1, 2].map(|c| npy::f32_at(pts, 3 * i + c));
             if !p.iter().all(|v| v.is_finite()) {
                 continue;
             }
@@ -193,7 +220,7 @@ pub fn gather(out: &Path, max_points: u64, max_previews: usize) -> Result<Scene>
             s.colors
                 .push(preview.as_ref().map_or([0; 3], |img| img.get_pixel(x, y).0));
             has_color.push(preview.is_some());
-            conf_raw.push(conf[i]);
+            conf_raw.push(npy::f32_at(conf, i));
         }
         s.frame_start.push(s.positions.len() as u32);
         s.frames.push((line.frame, line.file.clone()));
@@ -202,10 +229,6 @@ pub fn gather(out: &Path, max_points: u64, max_previews: usize) -> Result<Scene>
         }
     }
     s.conf_rank = confidence_ranks(&conf_raw);
-    s.previews = evenly(with_preview.len(), max_previews)
-        .into_iter()
-        .map(|i| std::mem::take(&mut with_preview[i]))
-        .collect();
     bounds(&mut s);
     color_by_height(&mut s, &has_color);
     Ok(s)
