@@ -147,25 +147,32 @@ fn view_holds_every_stride_th_point_with_its_input_colour() {
     let d = scratch("view-stride");
     let out = d.join("out");
     demo(&out, &["--frames", "4"]);
-    let page = d.join("page.html");
+    // 1000: several points per frame; 3: a stride longer than a frame (frames without a point,
+    // as on a long stream).
+    for max in [1000u64, 3] {
+        check_stride(&out, &d.join(format!("page{max}.html")), max);
+    }
+}
+
+fn check_stride(out: &Path, page: &Path, max: u64) {
     let o = ivggt(&[
         "view".as_ref(),
         out.as_os_str(),
         "--output".as_ref(),
         page.as_os_str(),
         "--points".as_ref(),
-        "1000".as_ref(),
+        max.to_string().as_ref(),
     ]);
     assert!(o.status.success(), "{}", common::stderr(&o));
-    let v = page_data(&page);
+    let v = page_data(page);
     let n_px = 56 * 84;
-    let stride = (4 * n_px as u64).div_ceil(1000);
+    let stride = (4 * n_px as u64).div_ceil(max);
     assert_eq!(v["stride"], stride);
     let pos = b64(&v["positions"]);
     let col = b64(&v["colors"]);
     let n = v["points"].as_u64().unwrap() as usize;
     assert!(
-        n <= 1000 && n == pos.len() / 12 && n * 3 == col.len(),
+        n as u64 <= max && n == pos.len() / 12 && n * 3 == col.len(),
         "{n}"
     );
     let mut k = 0;
