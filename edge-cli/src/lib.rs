@@ -2,7 +2,8 @@
 //!
 //! `cli` (arguments) → `run` (the pipeline: `preprocess`, the core model, `output`) and `demo`
 //! (synthetic model and frames through the same pipeline), `info`, `model` (opening files);
-//! `atomic` (crash-safe file writes), `progress`, `exec` (the thread pool), `error`.
+//! `atomic` (crash-safe file writes), `progress`, `exec` (the thread pool), `error`; `view` (the
+//! offline HTML viewer page of a run's output).
 pub mod atomic;
 pub mod cli;
 pub mod demo;
