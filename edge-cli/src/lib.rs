@@ -2,7 +2,8 @@
 //!
 //! `cli` (arguments) → `run` (the pipeline: `preprocess`, the core model, `output`) and `demo`
 //! (synthetic model and frames through the same pipeline), `info`, `model` (opening files);
-//! `atomic` (crash-safe file writes), `progress`, `exec` (the thread pool), `error`.
+//! `atomic` (crash-safe file writes), `progress`, `exec` (the thread pool), `error`; `view` (the
+//! offline HTML viewer page of a run's output).
 pub mod atomic;
 pub mod cli;
 pub mod demo;
@@ -15,6 +16,7 @@ pub mod preprocess;
 pub mod progress;
 pub mod run;
 pub mod signal;
+pub mod view;
 
 use cli::{Cli, Command, DtypeArg};
 use error::{Error, Result};
@@ -65,6 +67,7 @@ pub fn dispatch(cli: Cli) -> Result<()> {
         Command::Eval(a) => {
             ivggt_eval::cli::run(&a).map_err(|e| Error::new(e.to_string()))?;
         }
+        Command::View(a) => view::print_report(&view::run(&a)?),
     }
     Ok(())
 }
