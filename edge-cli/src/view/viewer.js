@@ -42,7 +42,7 @@
   stats.push(frames.length + " frame" + (frames.length === 1 ? "" : "s") +
              (data.height ? " of " + data.width + "×" + data.height : ""));
   stats.push(n.toLocaleString("en") + " point" + (n === 1 ? "" : "s") +
-             (data.stride > 1 ? " (every " + data.stride + "th pixel)" : ""));
+             (data.stride > 1 ? " (one pixel in " + data.stride + ")" : ""));
   stats.push(data.cameras.length + " camera" + (data.cameras.length === 1 ? "" : "s"));
   if (data.status) stats.push("run: " + data.status);
   if (data.model) stats.push("model: " + data.model);
