@@ -17,7 +17,7 @@ pub struct Cli {
 
 #[derive(Debug, Subcommand)]
 pub enum Command {
-    /// Stream a folder of images (png, jpg) through a model into per-frame depth, points and cameras.
+    /// Stream frames (a folder of png/jpg, a video, a camera, a URL, stdin) through a model into per-frame depth, points and cameras.
     Run(RunArgs),
     /// Build a small untrained model, render a synthetic room and stream it (no files needed).
     Demo(DemoArgs),
@@ -117,8 +117,8 @@ pub struct RunArgs {
     /// Model configuration JSON (upstream's config fields), for a checkpoint that has none.
     #[arg(long, value_name = "JSON")]
     pub config: Option<PathBuf>,
-    /// Folder of frames, taken in lexicographic order of file name.
-    #[arg(long, short = 'i', value_name = "DIR")]
+    /// Folder of frames (taken in name order), a video file, `-` (a YUV4MPEG2 or JPEG/PNG stream on stdin), a camera (/dev/videoN) or a URL (rtsp://, http(s)://).
+    #[arg(long, short = 'i', value_name = "INPUT")]
     pub input: PathBuf,
     /// Output folder.
     #[arg(long, short = 'o', value_name = "OUT")]
@@ -131,6 +131,8 @@ pub struct RunArgs {
     pub mode: Mode,
     #[command(flatten)]
     pub stream: StreamArgs,
+    #[command(flatten)]
+    pub live: crate::source::LiveArgs,
 }
 
 #[derive(Debug, Clone, Args)]

@@ -2,7 +2,8 @@
 //!
 //! `cli` (arguments) → `run` (the pipeline: `preprocess`, the core model, `output`) and `demo`
 //! (synthetic model and frames through the same pipeline), `info`, `model` (opening files);
-//! `atomic` (crash-safe file writes), `progress`, `exec` (the thread pool), `error`.
+//! `atomic` (crash-safe file writes), `progress`, `exec` (the thread pool), `error`; `source`
+//! (where frames come from: folders, video through ffmpeg, stdin streams).
 pub mod atomic;
 pub mod cli;
 pub mod demo;
@@ -15,6 +16,7 @@ pub mod preprocess;
 pub mod progress;
 pub mod run;
 pub mod signal;
+pub mod source;
 
 use cli::{Cli, Command, DtypeArg};
 use error::{Error, Result};

@@ -309,12 +309,18 @@ pub fn image_size(path: &Path) -> Result<(usize, usize)> {
 pub fn decode_rgb8(path: &Path) -> Result<(Vec<u8>, usize, usize)> {
     let bytes =
         std::fs::read(path).map_err(|e| Error::bad_frame(path, format!("cannot read: {e}")))?;
+    decode_rgb8_bytes(path, &bytes)
+}
+
+/// [`decode_rgb8`] of an image already in memory (a frame of a JPEG/PNG stream); `path` names
+/// it in errors.
+pub fn decode_rgb8_bytes(path: &Path, bytes: &[u8]) -> Result<(Vec<u8>, usize, usize)> {
     if bytes.starts_with(&[0xFF, 0xD8, 0xFF]) {
-        if let Some(r) = decode_jpeg(path, &bytes)? {
+        if let Some(r) = decode_jpeg(path, bytes)? {
             return Ok(r);
         }
     }
-    decode_other(path, &bytes)
+    decode_other(path, bytes)
 }
 
 /// libjpeg-turbo decoding; `None` for colour spaces it cannot convert to RGB.
@@ -433,17 +439,35 @@ pub fn load_frame(
     canvas: &mut [u8],
 ) -> Result<Geometry> {
     let (rgb, w, h) = decode_rgb8(path)?;
+    fit_rgb8(path, &rgb, w, h, target, mode, canvas_h, canvas_w, canvas)
+}
+
+/// The preprocessing after decoding, for every source: resizes a decoded `w x h` RGB image
+/// (HWC) as upstream and places it into the `canvas_h x canvas_w` canvas (white around it).
+/// `path` names the frame in errors.
+#[allow(clippy::too_many_arguments)]
+pub fn fit_rgb8(
+    path: &Path,
+    rgb: &[u8],
+    w: usize,
+    h: usize,
+    target: usize,
+    mode: Mode,
+    canvas_h: usize,
+    canvas_w: usize,
+    canvas: &mut [u8],
+) -> Result<Geometry> {
     let g = geometry(w, h, target, mode).map_err(|m| Error::bad_frame(path, m))?;
     if g.frame_h > canvas_h || g.frame_w > canvas_w {
         return Err(Error::bad_frame(
             path,
             format!(
-                "preprocesses to {}x{}, larger than the stream's {}x{} frames (it changed since the scan)",
+                "preprocesses to {}x{}, larger than the stream's {}x{} frames (fixed when the stream started)",
                 g.frame_h, g.frame_w, canvas_h, canvas_w
             ),
         ));
     }
-    let resized = resize_rgb8(&rgb, w, h, g.resize_w, g.resize_h);
+    let resized = resize_rgb8(rgb, w, h, g.resize_w, g.resize_h);
     place(&resized, &g, canvas_h, canvas_w, canvas);
     Ok(g)
 }

@@ -8,161 +8,20 @@ use crate::output::cameras::{CameraLine, CameraLog};
 use crate::output::cloud::VoxelCloud;
 use crate::output::summary::{peak_rss_bytes, Arena, LatencyStats, Summary};
 use crate::output::{self, npy, ply};
-use crate::preprocess::{self, Mode};
+use crate::preprocess;
 use crate::progress::{FrameReport, Progress};
 use ivggt_core::model::{
     stream_sizes, FrameOutputs, Stream, StreamOptions, StreamSizes, StreamVggt,
 };
 use ivggt_core::ModelConfig;
 use ivggt_core::Parallel as _;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Instant;
 
-/// Where frames come from: a folder of images, or the demo's renderer.
-pub trait FrameSource: Send {
-    /// `(height, width)` of every frame.
-    fn frame_size(&self) -> (usize, usize);
-    /// Number of frames, when known.
-    fn len_hint(&self) -> Option<u64>;
-    /// Fills `rgb` (HWC, `frame_size`) with the next frame; `None` at the end. An `Err` of kind
-    /// [`Error::BadFrame`] concerns that frame only.
-    fn next_frame(&mut self, rgb: &mut [u8]) -> Option<(String, Result<()>)>;
-}
+pub use crate::source::FrameSource;
 
-/// The frames of a folder: png/jpg files in lexicographic order of name.
-pub struct FolderSource {
-    files: std::vec::IntoIter<(PathBuf, String)>,
-    n: u64,
-    h: usize,
-    w: usize,
-    target: usize,
-    mode: Mode,
-}
-
-impl FolderSource {
-    /// Lists `dir`, reads every frame's header to find the stream's frame size (upstream pads
-    /// frames of different sizes to the largest), and returns the source with notes to print.
-    /// Frames whose header does not read are an error, or skipped with `skip_bad`.
-    pub fn scan(
-        dir: &Path,
-        target: usize,
-        mode: Mode,
-        skip_bad: bool,
-        max_frames: Option<u64>,
-    ) -> Result<(Self, Vec<String>)> {
-        let mut notes = Vec::new();
-        if !dir.is_dir() {
-            return Err(Error::new(format!(
-                "input folder {} does not exist or is not a folder",
-                dir.display()
-            )));
-        }
-        let rd =
-            std::fs::read_dir(dir).map_err(|e| Error::io("cannot read input folder", dir, e))?;
-        let mut files = Vec::new();
-        let mut ignored = Vec::new();
-        for e in rd {
-            let e = e.map_err(|e| Error::io("cannot read input folder", dir, e))?;
-            let p = e.path();
-            if !p.is_file() {
-                continue;
-            }
-            let name = e.file_name().to_string_lossy().into_owned();
-            if preprocess::is_frame_file(&p) {
-                files.push((p, name));
-            } else {
-                ignored.push(name);
-            }
-        }
-        if !ignored.is_empty() {
-            ignored.sort();
-            let shown: Vec<&str> = ignored.iter().take(3).map(String::as_str).collect();
-            notes.push(format!(
-                "ignoring {} file(s) in {} that are not png or jpg ({}{})",
-                ignored.len(),
-                dir.display(),
-                shown.join(", "),
-                if ignored.len() > 3 { ", ..." } else { "" }
-            ));
-        }
-        files.sort_by(|a, b| a.0.file_name().cmp(&b.0.file_name()));
-        if files.is_empty() {
-            return Err(Error::new(format!(
-                "input folder {} has no png or jpg files",
-                dir.display()
-            )));
-        }
-        let limit = max_frames.unwrap_or(u64::MAX);
-        let mut kept = Vec::new();
-        let mut shapes: Vec<(usize, usize)> = Vec::new();
-        for (p, name) in files {
-            if kept.len() as u64 >= limit {
-                break;
-            }
-            let g = preprocess::image_size(&p).and_then(|(w, h)| {
-                preprocess::geometry(w, h, target, mode).map_err(|m| Error::bad_frame(&p, m))
-            });
-            match g {
-                Ok(g) => {
-                    if !shapes.contains(&(g.frame_h, g.frame_w)) {
-                        shapes.push((g.frame_h, g.frame_w));
-                    }
-                    kept.push((p, name));
-                }
-                Err(e @ Error::BadFrame { .. }) if skip_bad => notes.push(format!("skipping {e}")),
-                Err(e) => return Err(with_skip_hint(e)),
-            }
-        }
-        if kept.is_empty() {
-            return Err(Error::new(format!(
-                "input folder {}: no frame could be read",
-                dir.display()
-            )));
-        }
-        let h = shapes.iter().map(|s| s.0).max().unwrap_or(0);
-        let w = shapes.iter().map(|s| s.1).max().unwrap_or(0);
-        if shapes.len() > 1 {
-            let list: Vec<String> = shapes
-                .iter()
-                .take(4)
-                .map(|(a, b)| format!("{a}x{b}"))
-                .collect();
-            notes.push(format!(
-                "frames have different sizes after preprocessing ({}{}): padding them with white to {h}x{w}, as upstream",
-                list.join(", "),
-                if shapes.len() > 4 { ", ..." } else { "" }
-            ));
-        }
-        let n = kept.len() as u64;
-        Ok((
-            FolderSource {
-                files: kept.into_iter(),
-                n,
-                h,
-                w,
-                target,
-                mode,
-            },
-            notes,
-        ))
-    }
-}
-
-impl FrameSource for FolderSource {
-    fn frame_size(&self) -> (usize, usize) {
-        (self.h, self.w)
-    }
-    fn len_hint(&self) -> Option<u64> {
-        Some(self.n)
-    }
-    fn next_frame(&mut self, rgb: &mut [u8]) -> Option<(String, Result<()>)> {
-        let (p, name) = self.files.next()?;
-        let r = preprocess::load_frame(&p, self.target, self.mode, self.h, self.w, rgb).map(|_| ());
-        Some((name, r))
-    }
-}
-
-fn with_skip_hint(e: Error) -> Error {
+/// Turns a frame's error into a fatal one that says how to skip such frames.
+pub(crate) fn with_skip_hint(e: Error) -> Error {
     match e {
         Error::BadFrame { .. } => {
             Error::new(format!("{e} (use --skip-bad-frames to skip such frames)"))
@@ -351,6 +210,7 @@ pub fn stream(
     let mut lat = LatencyStats::default();
     let mut frames = 0u64;
     let mut skipped = 0u64;
+    let dropped = std::sync::atomic::AtomicU64::new(0);
     let limit = a.max_frames.unwrap_or(u64::MAX);
 
     let make_summary = |status: &'static str,
@@ -364,6 +224,7 @@ pub fn stream(
         error,
         frames,
         skipped_frames: skipped,
+        dropped_frames: dropped.load(std::sync::atomic::Ordering::Relaxed),
         height: h,
         width: w,
         model: label.name.clone(),
@@ -411,7 +272,13 @@ pub fn stream(
                     out.display()
                 )));
             }
-            let Some((name, r)) = source.next_frame(&mut rgb) else {
+            let next = source.next_frame(&mut rgb);
+            dropped.store(source.dropped_frames(), std::sync::atomic::Ordering::Relaxed);
+            let Some((name, r)) = next else {
+                // A live source ends early on a stop request: report it as an interruption.
+                if crate::signal::stop_requested() {
+                    continue;
+                }
                 break;
             };
             match r {
@@ -453,6 +320,7 @@ pub fn stream(
             }
             cams.append(&CameraLine {
                 frame: frames,
+                timestamp: crate::output::cameras::Timestamp::of(source.timestamp(), &name),
                 file: name.clone(),
                 pose_enc: info.pose_enc,
                 extrinsic: info.extrinsic,
@@ -553,13 +421,7 @@ pub fn run(args: &crate::cli::RunArgs) -> Result<Summary> {
     }
     let mf = crate::model::open(&args.model, args.config.as_deref())?;
     let model = crate::model::load(&mf)?;
-    let (mut src, notes) = FolderSource::scan(
-        &args.input,
-        args.width,
-        args.mode,
-        args.stream.skip_bad_frames,
-        args.stream.max_frames,
-    )?;
+    let (mut src, notes) = crate::source::open(args)?;
     let progress = Progress::new(src.len_hint(), !args.stream.no_progress_bar);
     for n in mf.file.notes() {
         progress.note(&format!("{}: {n}", args.model.display()));
@@ -574,7 +436,7 @@ pub fn run(args: &crate::cli::RunArgs) -> Result<Summary> {
     let r = stream(
         &model,
         &label,
-        &mut src,
+        &mut *src,
         &args.stream,
         &args.output,
         &progress,

@@ -18,12 +18,33 @@ use std::path::{Path, PathBuf};
 pub struct CameraLine {
     pub frame: u64,
     pub file: String,
+    /// The frame's source timestamp: seconds (a video's presentation time), or for sources
+    /// without a clock (folders) the file's name.
+    pub timestamp: Timestamp,
     /// Translation xyz, quaternion xyzw, fov_h, fov_w (upstream's `pose_enc`).
     pub pose_enc: [f32; 9],
     /// Camera from world, OpenCV axes, 3x4.
     pub extrinsic: [[f32; 4]; 3],
     /// Pixels, 3x3.
     pub intrinsic: [[f32; 3]; 3],
+}
+
+/// A frame's source timestamp in `cameras.jsonl`: a number (seconds) or a string (a name).
+#[derive(Debug, Clone, Serialize, PartialEq)]
+#[serde(untagged)]
+pub enum Timestamp {
+    Seconds(f64),
+    Name(String),
+}
+
+impl Timestamp {
+    /// The source's clock when it has one, else the frame's name.
+    pub fn of(seconds: Option<f64>, name: &str) -> Self {
+        match seconds {
+            Some(s) => Timestamp::Seconds(s),
+            None => Timestamp::Name(name.to_string()),
+        }
+    }
 }
 
 pub struct CameraLog {
@@ -96,12 +117,21 @@ pub fn read(path: &Path) -> Result<Vec<CameraLine>> {
             extrinsic[r].copy_from_slice(&arr(&v["extrinsic"][r], 4)?);
             intrinsic[r].copy_from_slice(&arr(&v["intrinsic"][r], 3)?);
         }
+        let file = v["file"]
+            .as_str()
+            .ok_or_else(|| bad("no file name"))?
+            .to_string();
+        let timestamp = match &v["timestamp"] {
+            serde_json::Value::Number(n) => Timestamp::Seconds(n.as_f64().unwrap_or(f64::NAN)),
+            serde_json::Value::String(s) => Timestamp::Name(s.clone()),
+            // Files written before timestamps existed: the name, as for a folder.
+            serde_json::Value::Null => Timestamp::Name(file.clone()),
+            _ => return Err(bad("timestamp is neither a number nor a string")),
+        };
         out.push(CameraLine {
             frame: v["frame"].as_u64().ok_or_else(|| bad("no frame index"))?,
-            file: v["file"]
-                .as_str()
-                .ok_or_else(|| bad("no file name"))?
-                .to_string(),
+            file,
+            timestamp,
             pose_enc: pose.try_into().map_err(|_| bad("pose_enc"))?,
             extrinsic,
             intrinsic,

@@ -114,6 +114,8 @@ pub struct Summary {
     pub error: Option<String>,
     pub frames: u64,
     pub skipped_frames: u64,
+    /// Frames a live source left out because the pipeline fell behind (`--realtime`).
+    pub dropped_frames: u64,
     pub height: usize,
     pub width: usize,
     pub model: String,
