@@ -153,8 +153,8 @@ pub struct Y4mFrames<R: Read> {
     what: String,
     chroma: Chroma,
     conv: YuvToRgb,
-    /// Seconds per frame, from the header's frame rate.
-    frame_time: Option<f64>,
+    /// The header's frame rate, frames per second as num / den.
+    frame_rate: Option<(u64, u64)>,
     frames: u64,
     bytes: Arc<AtomicU64>,
     /// Bytes read when the last frame (or the header) was complete.
@@ -194,7 +194,7 @@ impl<R: Read> Y4mFrames<R> {
         };
         let (matrix, range) = header_tags(dec.get_raw_params()).map_err(bad)?;
         let fr = dec.get_framerate();
-        let frame_time = (fr.num > 0 && fr.den > 0).then(|| fr.den as f64 / fr.num as f64);
+        let frame_rate = (fr.num > 0 && fr.den > 0).then_some((fr.num as u64, fr.den as u64));
         let info = Y4mInfo {
             width: dec.get_width(),
             height: dec.get_height(),
@@ -209,7 +209,7 @@ impl<R: Read> Y4mFrames<R> {
                 what: what.to_string(),
                 chroma,
                 conv: YuvToRgb::new(matrix, range),
-                frame_time,
+                frame_rate,
                 frames: 0,
                 bytes,
                 at_frame_end,
@@ -250,7 +250,7 @@ impl<R: Read + Send + 'static> DecodedFrames for Y4mFrames<R> {
         }
         f.width = w;
         f.height = h;
-        f.timestamp = self.frame_time.map(|t| n as f64 * t);
+        f.timestamp = self.frame_rate.map(|(num, den)| (n * den) as f64 / num as f64);
         self.frames += 1;
         self.at_frame_end = self.bytes.load(Ordering::Relaxed);
         Ok(true)
