@@ -64,7 +64,7 @@ impl Pump {
     pub fn start(frames: Box<dyn DecodedFrames>, opts: PumpOptions) -> Pump {
         let shared = Arc::new(Shared {
             state: Mutex::new(State {
-                spare: (1..BUFFERS).map(|_| Box::default()).collect(),
+                spare: (0..BUFFERS).map(|_| Box::default()).collect(),
                 ..State::default()
             }),
             cv: Condvar::new(),

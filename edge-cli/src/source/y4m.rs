@@ -267,10 +267,15 @@ mod tests {
         let c = YuvToRgb::new(Matrix::Bt601, Range::Limited);
         assert_eq!(c.pixel(235, 128, 128), [255, 255, 255]);
         assert_eq!(c.pixel(16, 128, 128), [0, 0, 0]);
-        assert_eq!(c.pixel(81, 90, 240), [255, 0, 0]);
-        // BT.709 limited red: Y 63, Cb 102, Cr 240.
+        let [r, g, b] = c.pixel(81, 90, 240); // 8-bit rounded samples: to within a level
+        assert!(r >= 254 && g <= 1 && b <= 1, "{r} {g} {b}");
+        // BT.709 limited red: Y 63, Cb 102, Cr 240 (8-bit rounded, so to within a level).
         let c = YuvToRgb::new(Matrix::Bt709, Range::Limited);
-        assert_eq!(c.pixel(63, 102, 240), [255, 0, 0]);
+        let [r, g, b] = c.pixel(63, 102, 240);
+        assert!(r >= 254 && g <= 1 && b <= 1, "{r} {g} {b}");
+        // The BT.601 matrix on the same samples is visibly different.
+        let c601 = YuvToRgb::new(Matrix::Bt601, Range::Limited);
+        assert!(c601.pixel(63, 102, 240)[0] < 240);
         let c = YuvToRgb::new(Matrix::Bt601, Range::Full);
         assert_eq!(c.pixel(77, 128, 128), [77, 77, 77]);
         // Full-range BT.601 red: Y 76, Cb 85, Cr 255 (to within rounding).
