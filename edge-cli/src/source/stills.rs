@@ -207,3 +207,70 @@ impl<R: BufRead + Send + 'static> DecodedFrames for StillFrames<R> {
         Ok(true)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn jpeg(w: u32, h: u32, seed: u8) -> Vec<u8> {
+        let px: Vec<u8> = (0..w * h * 3).map(|i| (i as u8).wrapping_mul(37).wrapping_add(seed)).collect();
+        let mut out = Vec::new();
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 90)
+            .encode(&px, w, h, image::ExtendedColorType::Rgb8)
+            .unwrap();
+        out
+    }
+
+    fn png(w: u32, h: u32) -> Vec<u8> {
+        let px: Vec<u8> = (0..w * h * 3).map(|i| (i * 7) as u8).collect();
+        let mut out = Vec::new();
+        image::codecs::png::PngEncoder::new(&mut out)
+            .write_image(&px, w, h, image::ExtendedColorType::Rgb8)
+            .unwrap();
+        out
+    }
+    use image::ImageEncoder as _;
+
+    /// A JPEG with an APP segment holding `FF D9` (as an EXIF thumbnail does): the marker
+    /// walk skips it where a byte search would cut the image short.
+    fn jpeg_with_thumbnail(w: u32, h: u32) -> Vec<u8> {
+        let j = jpeg(w, h, 9);
+        let thumb = [0xFF, 0xD8, 0xFF, 0xD9, 0x00, 0xFF];
+        let mut app = vec![0xFF, 0xE1, 0, (thumb.len() + 2) as u8];
+        app.extend_from_slice(&thumb);
+        [&j[..2], &app[..], &j[2..]].concat()
+    }
+
+    #[test]
+    fn back_to_back_images_split_where_each_ends() {
+        let images = [jpeg(17, 9, 1), png(5, 4), jpeg_with_thumbnail(8, 8), jpeg(33, 20, 200)];
+        let stream: Vec<u8> = images.concat();
+        // A small buffer, so that markers and stuffed bytes straddle refills.
+        let r = std::io::BufReader::with_capacity(7, std::io::Cursor::new(stream));
+        let mut s = StillFrames::new(r, "test");
+        let mut f = DecodedFrame::default();
+        for (i, img) in images.iter().enumerate() {
+            assert!(s.read_frame(&mut f).unwrap(), "image {i}");
+            let (want, w, h) = preprocess::decode_rgb8_bytes(Path::new("x"), img).unwrap();
+            assert_eq!((f.width, f.height), (w, h), "image {i}");
+            assert!(f.rgb == want, "image {i}");
+        }
+        assert!(!s.read_frame(&mut f).unwrap(), "a clean end");
+    }
+
+    #[test]
+    fn cut_and_foreign_streams() {
+        let j = jpeg(16, 16, 3);
+        let cut = [&j[..], &j[..j.len() - 3]].concat();
+        let mut s = StillFrames::new(std::io::Cursor::new(cut), "pipe");
+        let mut f = DecodedFrame::default();
+        assert!(s.read_frame(&mut f).unwrap());
+        let e = s.read_frame(&mut f).unwrap_err().to_string();
+        assert!(e.starts_with("pipe: the stream ended mid-image (image 1"), "{e}");
+        let junk = [&j[..], b"GIF89a"].concat();
+        let mut s = StillFrames::new(std::io::Cursor::new(junk), "pipe");
+        assert!(s.read_frame(&mut f).unwrap());
+        let e = s.read_frame(&mut f).unwrap_err().to_string();
+        assert!(e.contains("where the next JPEG or PNG image should start"), "{e}");
+    }
+}
