@@ -41,7 +41,7 @@ pub struct DecodedSource {
     mode: Mode,
     h: usize,
     w: usize,
-    first: Option<Box<DecodedFrame>>,
+    first: Option<DecodedFrame>,
     timestamp: Option<f64>,
     /// Kept alive as long as the source (e.g. kills the ffmpeg child when dropped).
     _guard: Option<Box<dyn Send>>,
@@ -59,25 +59,23 @@ impl DecodedSource {
         guard: Option<Box<dyn Send>>,
     ) -> Result<Self> {
         let mut pump = Pump::start(frames, opts);
-        let first = loop {
-            match pump.next() {
-                None if crate::signal::stop_requested() => {
-                    return Err(Error::Interrupted(format!(
-                        "interrupted while waiting for the first frame of {name}; nothing was written"
-                    )))
-                }
-                None => {
-                    return Err(Error::new(format!(
-                        "{name}: the stream ended before its first frame"
-                    )))
-                }
-                Some(Ok(f)) => break f,
-                // The first frame fixes the stream's frame size: it must decode.
-                Some(Err(e @ Error::BadFrame { .. })) => {
-                    return Err(Error::new(format!("{e} (the first frame of {name})")))
-                }
-                Some(Err(e)) => return Err(e),
+        let first = match pump.receive() {
+            None if crate::signal::stop_requested() => {
+                return Err(Error::Interrupted(format!(
+                    "interrupted while waiting for the first frame of {name}; nothing was written"
+                )))
             }
+            None => {
+                return Err(Error::new(format!(
+                    "{name}: the stream ended before its first frame"
+                )))
+            }
+            Some(Ok(f)) => f,
+            // The first frame fixes the stream's frame size: it must decode.
+            Some(Err(e @ Error::BadFrame { .. })) => {
+                return Err(Error::new(format!("{e} (the first frame of {name})")))
+            }
+            Some(Err(e)) => return Err(e),
         };
         let g = preprocess::geometry(first.width, first.height, target, mode)
             .map_err(|m| Error::new(format!("{name}: {m}")))?;
@@ -105,7 +103,7 @@ impl FrameSource for DecodedSource {
     fn next_frame(&mut self, rgb: &mut [u8]) -> Option<(String, Result<()>)> {
         let f = match self.first.take() {
             Some(f) => f,
-            None => match self.pump.next()? {
+            None => match self.pump.receive()? {
                 Ok(f) => f,
                 Err(e) => {
                     self.timestamp = None;

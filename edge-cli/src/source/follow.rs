@@ -71,33 +71,27 @@ impl FollowSource {
             last_new: Instant::now(),
             first: None,
         };
-        loop {
-            match s.next_file()? {
-                None if crate::signal::stop_requested() => {
-                    return Err(Error::Interrupted(format!(
-                        "interrupted while waiting for the first frame in {}; nothing was written",
-                        dir.display()
-                    )))
-                }
-                None => {
-                    return Err(Error::new(format!(
-                        "input folder {}: no png or jpg file appeared within --idle-timeout",
-                        dir.display()
-                    )))
-                }
-                Some(name) => {
-                    let p = s.dir.join(&name);
-                    let (rgb, w, h) = preprocess::decode_rgb8(&p).map_err(|e| {
-                        Error::new(format!("{e} (the first frame fixes the stream's frame size)"))
-                    })?;
-                    let g = preprocess::geometry(w, h, o.target, o.mode)
-                        .map_err(|m| Error::new(format!("frame {}: {m}", p.display())))?;
-                    (s.h, s.w) = (g.frame_h, g.frame_w);
-                    s.first = Some((name, rgb, w, h));
-                    return Ok(s);
-                }
+        let Some(name) = s.next_file()? else {
+            if crate::signal::stop_requested() {
+                return Err(Error::Interrupted(format!(
+                    "interrupted while waiting for the first frame in {}; nothing was written",
+                    dir.display()
+                )));
             }
-        }
+            return Err(Error::new(format!(
+                "input folder {}: no png or jpg file appeared within --idle-timeout",
+                dir.display()
+            )));
+        };
+        let p = s.dir.join(&name);
+        let (rgb, w, h) = preprocess::decode_rgb8(&p).map_err(|e| {
+            Error::new(format!("{e} (the first frame fixes the stream's frame size)"))
+        })?;
+        let g = preprocess::geometry(w, h, o.target, o.mode)
+            .map_err(|m| Error::new(format!("frame {}: {m}", p.display())))?;
+        (s.h, s.w) = (g.frame_h, g.frame_w);
+        s.first = Some((name, rgb, w, h));
+        Ok(s)
     }
 
     /// Frame files named after `last`, sorted, each marked ready when settled.
@@ -147,7 +141,7 @@ impl FollowSource {
                 let mut chosen = None;
                 let mut passed = 0u64;
                 for f in &c[..ready] {
-                    let take = self.seen % self.o.stride.max(1) == 0;
+                    let take = self.seen.is_multiple_of(self.o.stride.max(1));
                     self.seen += 1;
                     self.last = Some(f.name.clone());
                     if take {

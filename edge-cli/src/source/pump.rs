@@ -27,12 +27,12 @@ pub struct PumpOptions {
 }
 
 /// What the producer hands over: a frame, or one frame's error.
-type Item = Result<Box<DecodedFrame>>;
+type Item = Result<DecodedFrame>;
 
 #[derive(Default)]
 struct State {
     ready: Option<Item>,
-    spare: Vec<Box<DecodedFrame>>,
+    spare: Vec<DecodedFrame>,
     /// Set once the producer stops: `Ok` at a clean end.
     end: Option<Result<()>>,
     dropped: u64,
@@ -64,7 +64,7 @@ impl Pump {
     pub fn start(frames: Box<dyn DecodedFrames>, opts: PumpOptions) -> Pump {
         let shared = Arc::new(Shared {
             state: Mutex::new(State {
-                spare: (0..BUFFERS).map(|_| Box::default()).collect(),
+                spare: (0..BUFFERS).map(|_| DecodedFrame::default()).collect(),
                 ..State::default()
             }),
             cv: Condvar::new(),
@@ -87,7 +87,7 @@ impl Pump {
 
     /// The next frame (or one frame's error); `None` at the end of the stream, after the idle
     /// timeout, or once a stop is requested. A fatal error of the stream comes once, then `None`.
-    pub fn next(&mut self) -> Option<Item> {
+    pub fn receive(&mut self) -> Option<Item> {
         let mut st = self.shared.lock();
         loop {
             if crate::signal::stop_requested() {
@@ -124,7 +124,7 @@ impl Pump {
     }
 
     /// Gives a frame's buffer back once its pixels are used.
-    pub fn recycle(&mut self, f: Box<DecodedFrame>) {
+    pub fn recycle(&mut self, f: DecodedFrame) {
         self.shared.lock().spare.push(f);
         self.shared.cv.notify_all();
     }
@@ -155,7 +155,7 @@ fn produce(mut frames: Box<dyn DecodedFrames>, s: &Shared, opts: PumpOptions) {
             return;
         }
         let read = frames.read_frame(&mut work);
-        let taken = index % stride == 0;
+        let taken = index.is_multiple_of(stride);
         match read {
             Ok(false) => return finish(s, Ok(())),
             Ok(true) | Err(Error::BadFrame { .. }) if !taken => {
@@ -239,7 +239,7 @@ mod tests {
 
     fn drain(p: &mut Pump, per_frame: Duration) -> Vec<u8> {
         let mut got = Vec::new();
-        while let Some(item) = p.next() {
+        while let Some(item) = p.receive() {
             let f = item.unwrap();
             got.push(f.rgb[0]);
             std::thread::sleep(per_frame);
@@ -279,7 +279,7 @@ mod tests {
             Box::new(c),
             PumpOptions { stride: 1, idle_timeout: Some(Duration::from_millis(300)), ..Default::default() },
         );
-        assert!(p.next().is_none());
+        assert!(p.receive().is_none());
         assert!(t.elapsed() < Duration::from_millis(1000));
     }
 }
