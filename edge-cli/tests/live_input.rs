@@ -483,3 +483,42 @@ fn stride_on_a_video_and_on_a_folder() {
     assert_eq!(timestamps(&a), [0.0, 0.4, 0.8].map(Timestamp::Seconds));
     std::fs::remove_dir_all(&d).unwrap();
 }
+
+/// `--realtime` on a video file: ffmpeg reads it at its frame rate (400 frames/s here, far
+/// faster than inference), so frames are dropped; the latest is always taken.
+#[test]
+fn realtime_video_is_read_at_its_frame_rate() {
+    let d = scratch("live_realtime_video");
+    let v = d.join("fast.mkv");
+    ffmpeg(&["-f", "lavfi", "-i", "testsrc2=size=84x56:rate=400", "-frames:v", "200", "-c:v", "ffv1", v.to_str().unwrap()]);
+    let out = d.join("out");
+    assert_ok(&run(&v, &out, &["--realtime"]));
+    let s = summary(&out);
+    let (frames, dropped) = (s["frames"].as_u64().unwrap(), s["dropped_frames"].as_u64().unwrap());
+    assert!(dropped > 0 && frames + dropped == 200, "{s}");
+    let cams = cameras::read(&out.join("cameras.jsonl")).unwrap();
+    assert_eq!(cams.last().unwrap().file, "fast.mkv#000199");
+    // Matroska keeps milliseconds: frame 199 at 497.5 ms is stored as 498.
+    assert_eq!(cams.last().unwrap().timestamp, Timestamp::Seconds(0.498));
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+/// `--follow --realtime` on a folder that already holds settled files: only the newest is
+/// taken, the others count as dropped.
+#[test]
+fn follow_realtime_takes_the_newest_file() {
+    let d = scratch("live_follow_realtime");
+    let inbox = d.join("inbox");
+    std::fs::create_dir_all(&inbox).unwrap();
+    for i in 0..5 {
+        let f = format!("{i:06}.png");
+        std::fs::copy(golden_frames().join(&f), inbox.join(&f)).unwrap();
+    }
+    std::thread::sleep(Duration::from_millis(400)); // past the settle time
+    let out = d.join("out");
+    assert_ok(&run(&inbox, &out, &["--follow", "--realtime", "--idle-timeout", "1"]));
+    let s = summary(&out);
+    assert_eq!((s["frames"].as_u64(), s["dropped_frames"].as_u64()), (Some(1), Some(4)), "{s}");
+    assert_eq!(cameras::read(&out.join("cameras.jsonl")).unwrap()[0].file, "000004.png");
+    std::fs::remove_dir_all(&d).unwrap();
+}
