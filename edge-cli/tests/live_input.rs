@@ -522,3 +522,21 @@ fn follow_realtime_takes_the_newest_file() {
     assert_eq!(cameras::read(&out.join("cameras.jsonl")).unwrap()[0].file, "000004.png");
     std::fs::remove_dir_all(&d).unwrap();
 }
+
+/// SIGINT while `--follow` still waits for its first file: exit 130, nothing written.
+#[test]
+fn interrupt_before_the_first_frame() {
+    let d = scratch("live_sigint_first");
+    let inbox = d.join("inbox");
+    std::fs::create_dir_all(&inbox).unwrap();
+    let out = d.join("out");
+    let child = ivggt_cmd(&inbox, &out, &["--follow"]).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap();
+    std::thread::sleep(Duration::from_millis(1500));
+    // SAFETY: kill(2) on our own child's pid.
+    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    let o = child.wait_with_output().unwrap();
+    assert_eq!(o.status.code(), Some(130), "{}", stderr(&o));
+    assert!(stderr(&o).contains("interrupted while waiting for the first frame in"), "{}", stderr(&o));
+    assert!(!out.exists(), "nothing is written before the first frame");
+    std::fs::remove_dir_all(&d).unwrap();
+}

@@ -93,6 +93,8 @@ impl Input {
                 a.input.display()
             )));
         }
+        // A live source may wait for its first frame: Ctrl-C must stop that wait cleanly.
+        crate::signal::install();
         let mut notes = Vec::new();
         let pump = PumpOptions { stride: l.stride, realtime: l.realtime, idle_timeout: idle };
         let src: Box<dyn FrameSource> = match self {
