@@ -540,3 +540,24 @@ fn interrupt_before_the_first_frame() {
     assert!(!out.exists(), "nothing is written before the first frame");
     std::fs::remove_dir_all(&d).unwrap();
 }
+
+/// An endless-style live stream keeps memory flat: a Y4M stream of 100 frames on stdin ends with
+/// the same KV arena and, within allocator noise, the same peak resident set as one of 10.
+#[test]
+fn live_stream_memory_is_flat() {
+    let d = scratch("live_flat");
+    let mut seen = Vec::new();
+    for n in [10, 100] {
+        let y = d.join(format!("{n}.y4m"));
+        ffmpeg(&["-f", "lavfi", "-i", "testsrc2=size=84x56:rate=25", "-frames:v", &n.to_string(), "-pix_fmt", "yuv420p", "-f", "yuv4mpegpipe", y.to_str().unwrap()]);
+        let out = d.join(format!("out{n}"));
+        assert_ok(&run_stdin(std::fs::read(&y).unwrap(), &out, &["--cloud-points", "3000", "--no-progress-bar"]));
+        let s = summary(&out);
+        assert_eq!(s["frames"], n);
+        assert_eq!(s["arena"]["bound"], "budget");
+        seen.push((s["arena"]["kv_bytes"].as_u64().unwrap(), s["peak_rss_bytes"].as_u64().unwrap()));
+    }
+    assert_eq!(seen[0].0, seen[1].0, "the KV arena depends on the stream length");
+    assert!(seen[1].1 < seen[0].1 + (8 << 20), "peak RSS grew from {} to {} bytes", seen[0].1, seen[1].1);
+    std::fs::remove_dir_all(&d).unwrap();
+}
