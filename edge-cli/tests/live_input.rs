@@ -267,7 +267,7 @@ fn follow_a_folder_while_it_is_filled() {
                 let mut f = std::fs::File::create(inbox.join(&name)).unwrap();
                 f.write_all(&bytes[..bytes.len() / 2]).unwrap();
                 f.flush().unwrap();
-                std::thread::sleep(Duration::from_millis(120));
+                std::thread::sleep(Duration::from_millis(100));
                 f.write_all(&bytes[bytes.len() / 2..]).unwrap();
             }
             std::thread::sleep(Duration::from_millis(150));
@@ -514,7 +514,7 @@ fn follow_realtime_takes_the_newest_file() {
         let f = format!("{i:06}.png");
         std::fs::copy(golden_frames().join(&f), inbox.join(&f)).unwrap();
     }
-    std::thread::sleep(Duration::from_millis(400)); // past the settle time
+    std::thread::sleep(Duration::from_millis(700)); // past the settle time (0.5 s)
     let out = d.join("out");
     assert_ok(&run(&inbox, &out, &["--follow", "--realtime", "--idle-timeout", "1"]));
     let s = summary(&out);

@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant, SystemTime};
 
 /// How long a file must be left alone before it counts as complete.
-pub const SETTLE: Duration = Duration::from_millis(300);
+pub const SETTLE: Duration = Duration::from_millis(500);
 /// How often the folder is listed while waiting.
 const POLL: Duration = Duration::from_millis(50);
 
