@@ -561,3 +561,35 @@ fn live_stream_memory_is_flat() {
     assert!(seen[1].1 < seen[0].1 + (8 << 20), "peak RSS grew from {} to {} bytes", seen[0].1, seen[1].1);
     std::fs::remove_dir_all(&d).unwrap();
 }
+
+/// A stream URL: the golden frames' lossless video served over HTTP by a small server here
+/// (every request gets the whole file, not seekable, like a live stream) reproduces the
+/// reference.
+#[test]
+fn http_stream_url_matches_the_reference() {
+    use std::io::Read;
+    let d = scratch("live_http");
+    let v = d.join("v.mkv");
+    let pattern = golden_frames().join("%06d.png");
+    ffmpeg(&["-framerate", "10", "-i", pattern.to_str().unwrap(), "-c:v", "ffv1", "-pix_fmt", "bgr0", v.to_str().unwrap()]);
+    let body = std::fs::read(&v).unwrap();
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let port = listener.local_addr().unwrap().port();
+    std::thread::spawn(move || {
+        for conn in listener.incoming() {
+            let Ok(mut c) = conn else { return };
+            let mut req = [0u8; 4096];
+            let _ = c.read(&mut req);
+            let head = format!("HTTP/1.0 200 OK\r\nContent-Type: video/x-matroska\r\nContent-Length: {}\r\n\r\n", body.len());
+            let _ = c.write_all(head.as_bytes()).and_then(|_| c.write_all(&body));
+        }
+    });
+    let url = format!("http://127.0.0.1:{port}/v.mkv");
+    let out = d.join("out");
+    assert_ok(&run(Path::new(&url), &out, &[]));
+    check_against_reference(&out);
+    let cams = cameras::read(&out.join("cameras.jsonl")).unwrap();
+    assert_eq!(cams[4].file, format!("{url}#000004"));
+    assert_eq!(cams[4].timestamp, Timestamp::Seconds(0.4));
+    std::fs::remove_dir_all(&d).unwrap();
+}
