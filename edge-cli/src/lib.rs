@@ -3,7 +3,8 @@
 //! `cli` (arguments) → `run` (the pipeline: `preprocess`, the core model, `output`) and `demo`
 //! (synthetic model and frames through the same pipeline), `info`, `model` (opening files);
 //! `atomic` (crash-safe file writes), `progress`, `exec` (the thread pool), `error`; `view` (the
-//! offline HTML viewer page of a run's output).
+//! offline HTML viewer page of a run's output); `source` (where frames come from: folders, video
+//! through ffmpeg, stdin streams).
 pub mod atomic;
 pub mod cli;
 pub mod demo;
@@ -16,6 +17,7 @@ pub mod preprocess;
 pub mod progress;
 pub mod run;
 pub mod signal;
+pub mod source;
 pub mod view;
 
 use cli::{Cli, Command, DtypeArg};

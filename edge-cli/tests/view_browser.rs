@@ -9,7 +9,7 @@
 
 mod common;
 use common::{ivggt_p, scratch};
-use ivggt_cli::output::cameras::{CameraLine, CameraLog};
+use ivggt_cli::output::cameras::{CameraLine, CameraLog, Timestamp};
 use ivggt_cli::output::npy;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -242,6 +242,7 @@ fn one_point_run(out: &Path) {
             [0.0, 0.0, 1.0, 0.0],
         ],
         intrinsic: [[1.0, 0.0, 0.5], [0.0, 1.0, 0.5], [0.0, 0.0, 1.0]],
+        timestamp: Timestamp::Name("one.png".into()),
     })
     .unwrap();
 }

@@ -370,6 +370,7 @@ mod tests {
                 [0.0, 0.0, 1.0, -2.0],
             ],
             intrinsic: [[10.0, 0.0, 5.0], [0.0, 10.0, 4.0], [0.0, 0.0, 1.0]],
+            timestamp: crate::output::cameras::Timestamp::Name("a".into()),
         };
         let f = frustum(&c, 8, 10).unwrap();
         assert_eq!(f.center, [0.0, 0.0, 2.0]);
