@@ -47,9 +47,9 @@ impl Lcg {
 fn eviction_matches_a_naive_implementation_across_pages() {
     let (heads, d, frame) = (3, 8, 37);
     let anchor = frame;
-    for dtype in [KvDtype::F32, KvDtype::F16] {
+    for dtype in [KvDtype::F32, KvDtype::F16, KvDtype::I8] {
         let cap = 400u64;
-        let mut region = vec![0u8; arena_bytes(2, heads * d, cap, dtype) as usize];
+        let mut region = vec![0u8; arena_bytes(2, heads, d, cap, dtype) as usize];
         let mut arena = KvArena::new(&mut region, 2, heads, d, cap, dtype).unwrap();
         let mut reference: Vec<Vec<Vec<f32>>> = vec![Vec::new(); heads];
         let mut rng = Lcg(7);
@@ -62,6 +62,15 @@ fn eviction_matches_a_naive_implementation_across_pages() {
             let rounded: Vec<f32> = match dtype {
                 KvDtype::F32 => data.clone(),
                 KvDtype::F16 => data.iter().map(|v| half::f16::from_f32(*v).to_f32()).collect(),
+                // int8: each (token, head) row of d values quantised with its own scale.
+                KvDtype::I8 => data
+                    .chunks(d)
+                    .flat_map(|row| {
+                        let mut q = vec![0i8; d];
+                        let s = ivggt_core::kernels::kv_int8::quantise_row(row, &mut q);
+                        q.into_iter().map(move |v| v as f32 * s)
+                    })
+                    .collect(),
             };
             for h in 0..heads {
                 for t in 0..frame {
@@ -86,6 +95,7 @@ fn eviction_matches_a_naive_implementation_across_pages() {
                         let k: Vec<f32> = match b.k {
                             KvData::F32(s) => s[o..o + d].to_vec(),
                             KvData::F16(s) => s[o..o + d].iter().map(|v| v.to_f32()).collect(),
+                            KvData::I8 { q, scale } => q[o..o + d].iter().map(|&v| v as f32 * scale[o / d]).collect(),
                         };
                         got[h].push(k);
                     }
@@ -239,7 +249,7 @@ fn arena_bound_is_the_documented_formula() {
     // The tiny model: a region of exactly the bound works, one byte less is refused.
     let tiny = ModelConfig::TINY;
     let cap = 1000 + 11;
-    let need = arena_bytes(tiny.depth, tiny.embed_dim, cap, KvDtype::F32) as usize;
+    let need = arena_bytes(tiny.depth, tiny.num_heads, tiny.head_dim(), cap, KvDtype::F32) as usize;
     let mut region = vec![0u8; need + 1];
     // Start one byte in, so the region is as misaligned as a `[u8]` static can be.
     let ok = ivggt_core::kv::KvArena::new(&mut region[1..need + 1], tiny.depth, tiny.num_heads, tiny.head_dim(), cap, KvDtype::F32);

@@ -24,6 +24,9 @@ use half::f16;
 pub enum KvData<'a> {
     F32(&'a [f32]),
     F16(&'a [f16]),
+    /// Symmetric int8 rows ([`super::kv_int8`]): the row of `head_dim` values starting at
+    /// element `o` (a multiple of `head_dim`) is `q[o..o + head_dim] · scale[o / head_dim]`.
+    I8 { q: &'a [i8], scale: &'a [f32] },
 }
 
 impl KvData<'_> {
@@ -31,6 +34,7 @@ impl KvData<'_> {
         match self {
             KvData::F32(d) => d.len(),
             KvData::F16(d) => d.len(),
+            KvData::I8 { q, .. } => q.len(),
         }
     }
 }
@@ -300,9 +304,20 @@ fn block_ok(b: &KvBlock<'_>, heads: usize, d: usize) -> bool {
         .and_then(|v| v.checked_add(d));
     let same = matches!(
         (b.k, b.v),
-        (KvData::F32(_), KvData::F32(_)) | (KvData::F16(_), KvData::F16(_))
+        (KvData::F32(_), KvData::F32(_)) | (KvData::F16(_), KvData::F16(_)) | (KvData::I8 { .. }, KvData::I8 { .. })
     );
-    same && need.is_some_and(|v| v <= b.k.len() && v <= b.v.len())
+    same && need.is_some_and(|v| v <= b.k.len() && v <= b.v.len()) && int8_rows_ok(b, d)
+}
+
+/// For int8 blocks: every row starts on a multiple of `d` (so it has one scale) and every row
+/// has its scale.
+fn int8_rows_ok(b: &KvBlock<'_>, d: usize) -> bool {
+    let rows_ok = |x: &KvData<'_>| match x {
+        KvData::I8 { q, scale } => scale.len().checked_mul(d).is_some_and(|n| q.len() <= n),
+        _ => true,
+    };
+    let aligned = !matches!(b.k, KvData::I8 { .. }) || (b.token_stride % d == 0 && b.head_stride % d == 0);
+    aligned && rows_ok(&b.k) && rows_ok(&b.v)
 }
 
 /// A raw pointer tasks write through at disjoint elements.
@@ -483,6 +498,24 @@ impl Ctx<'_> {
                                 (self.kern.widen)(v[o..o + d].as_ptr(), bufs.vbuf.add(j * d), d);
                             }
                         }
+                        Chunk {
+                            k: bufs.kbuf,
+                            k_stride: d,
+                            v: bufs.vbuf,
+                            v_stride: d,
+                            len,
+                        }
+                    }
+                    (KvData::I8 { q: kq, scale: ks }, KvData::I8 { q: vq, scale: vs }) => {
+                        // SAFETY: kbuf and vbuf are KT*d long each (split off above), len <= KT,
+                        // and nothing else refers to them while the chunk is widened.
+                        let (kd, vd) = unsafe {
+                            (
+                                core::slice::from_raw_parts_mut(bufs.kbuf, len * d),
+                                core::slice::from_raw_parts_mut(bufs.vbuf, len * d),
+                            )
+                        };
+                        super::kv_int8::dequantise_rows(kq, ks, vq, vs, first, b.token_stride, d, kd, vd);
                         Chunk {
                             k: bufs.kbuf,
                             k_stride: d,

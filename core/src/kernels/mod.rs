@@ -7,6 +7,7 @@ pub mod conv;
 pub mod gemm;
 pub mod linear;
 pub mod gemm_sdot;
+pub mod kv_int8;
 pub mod norm;
 pub mod resize;
 pub mod rope;

@@ -7,16 +7,22 @@
 //! layers hold at once. The blockwise attention iterates a layer's pages in order.
 //!
 //! Page layout (`PAGE_TOKENS` tokens, all heads): `[K: heads x PAGE_TOKENS x head_dim]` then
-//! `[V: same]`, head-major so one head of one page is a contiguous block.
+//! `[V: same]`, head-major so one head of one page is a contiguous block. int8 pages keep one
+//! f32 scale per row (one head of one token) in a parallel array, `2 x heads x PAGE_TOKENS` per
+//! page in the same order, so the row at element `o` of the page data has scale `o / head_dim`.
 
 use crate::error::{to_usize, Error, Result};
 use crate::kernels::attention::{KvBlock, KvBlocks, KvData};
+use crate::kernels::kv_int8::{dequantise_row, quantise_row};
 use half::f16;
 
 /// Tokens per page.
 pub const PAGE_TOKENS: usize = 64;
 /// Most layers one arena can hold.
 pub const MAX_LAYERS: usize = 48;
+/// Longest int8 row [`KvArena::as_stored`] quantises on the stack (heads are 64 wide in every
+/// configuration; [`KvArena::new`] refuses int8 arenas with longer heads).
+const MAX_ROW: usize = 256;
 /// Alignment slack added to every region size, so a `[u8; N]` static of any alignment works.
 const ALIGN_SLACK: u64 = 64;
 
@@ -25,14 +31,29 @@ const ALIGN_SLACK: u64 = 64;
 pub enum KvDtype {
     F32,
     F16,
+    /// Symmetric int8 with an f32 scale per (token, head) row.
+    I8,
 }
 
 impl KvDtype {
+    /// Bytes of one stored K or V element (int8's scales are counted by [`page_bytes`]).
     pub const fn size(self) -> u64 {
         match self {
             KvDtype::F32 => 4,
             KvDtype::F16 => 2,
+            KvDtype::I8 => 1,
         }
+    }
+}
+
+/// Bytes of one page of `heads x head_dim` keys and values: the elements, and for int8 one f32
+/// scale per (token, head) row of K and of V.
+pub const fn page_bytes(heads: usize, head_dim: usize, dtype: KvDtype) -> u64 {
+    let rows = 2 * PAGE_TOKENS as u64 * heads as u64;
+    let data = rows.saturating_mul(head_dim as u64).saturating_mul(dtype.size());
+    match dtype {
+        KvDtype::I8 => data.saturating_add(rows * 4),
+        _ => data,
     }
 }
 
@@ -42,16 +63,15 @@ pub const fn pool_pages(layers: usize, capacity_tokens: u64) -> u64 {
     capacity_tokens.div_ceil(PAGE_TOKENS as u64).saturating_add(layers as u64)
 }
 
-/// Bytes of an arena region for `layers` layers of `width`-wide keys holding `capacity_tokens`
-/// tokens in all: page data, the per-layer page tables and the free list (u32 each), and slack
-/// for alignment. Computed in u64 so that 32-bit targets see the true size (the published
+/// Bytes of an arena region for `layers` layers of `heads x head_dim` keys holding
+/// `capacity_tokens` tokens in all: page data (with int8's scales), the per-layer page tables
+/// and the free list (u32 each), and slack for alignment. Computed in u64 so that 32-bit targets see the true size (the published
 /// model's is ~4.9 GB); saturates at `u64::MAX` (no region is that large) rather than wrapping
 /// to a small size for absurd budgets.
-pub const fn arena_bytes(layers: usize, width: usize, capacity_tokens: u64, dtype: KvDtype) -> u64 {
+pub const fn arena_bytes(layers: usize, heads: usize, head_dim: usize, capacity_tokens: u64, dtype: KvDtype) -> u64 {
     let pages = pool_pages(layers, capacity_tokens);
-    let page_bytes = (width as u64).saturating_mul(2 * PAGE_TOKENS as u64 * dtype.size());
     pages
-        .saturating_mul(page_bytes)
+        .saturating_mul(page_bytes(heads, head_dim, dtype))
         .saturating_add(pages.saturating_mul(4 * (layers as u64 + 1)))
         .saturating_add(ALIGN_SLACK)
 }
@@ -66,7 +86,7 @@ pub const fn aggregator_capacity(depth: usize, total_budget: u64, frame_tokens: 
 
 /// Bytes of the aggregator's KV arena: `kv_arena_bytes(&CFG, BUDGET, FRAME_TOKENS, dtype)`.
 pub const fn kv_arena_bytes(cfg: &crate::ModelConfig, total_budget: u64, frame_tokens: usize, dtype: KvDtype) -> u64 {
-    arena_bytes(cfg.depth, cfg.embed_dim, aggregator_capacity(cfg.depth, total_budget, frame_tokens), dtype)
+    arena_bytes(cfg.depth, cfg.num_heads, cfg.head_dim(), aggregator_capacity(cfg.depth, total_budget, frame_tokens), dtype)
 }
 
 /// Token capacity of the camera head's arena: `camera_budget` tokens per trunk block plus one
@@ -77,12 +97,14 @@ pub const fn camera_capacity(cfg: &crate::ModelConfig, camera_budget: u64) -> u6
 
 /// Bytes of the camera head's KV arena.
 pub const fn camera_arena_bytes(cfg: &crate::ModelConfig, camera_budget: u64, dtype: KvDtype) -> u64 {
-    arena_bytes(cfg.camera_trunk_depth, cfg.head_in_dim(), camera_capacity(cfg, camera_budget), dtype)
+    arena_bytes(cfg.camera_trunk_depth, cfg.camera_num_heads, cfg.camera_head_dim(), camera_capacity(cfg, camera_budget), dtype)
 }
 
 enum Store<'a> {
     F32(&'a mut [f32]),
     F16(&'a mut [f16]),
+    /// `scale[o / head_dim]` belongs to the row at element `o` of `q`.
+    I8 { q: &'a mut [i8], scale: &'a mut [f32] },
 }
 
 /// The page pool and the page tables of every layer.
@@ -115,9 +137,12 @@ impl<'a> KvArena<'a> {
         if layers == 0 || layers > MAX_LAYERS || heads == 0 || head_dim == 0 {
             return Err(Error::Config { what: "KV arena: layer count (1..=48), heads and head_dim must be positive" });
         }
+        if dtype == KvDtype::I8 && head_dim > MAX_ROW {
+            return Err(Error::Config { what: "KV arena: int8 storage needs head_dim <= 256" });
+        }
         // `heads * head_dim` checked: the usize product could wrap (first on 32-bit targets).
         let width = (heads as u64).checked_mul(head_dim as u64).ok_or(Error::TooLarge { what: "KV width" })?;
-        let need = arena_bytes(layers, to_usize(width, "KV width")?, capacity_tokens, dtype);
+        let need = arena_bytes(layers, heads, head_dim, capacity_tokens, dtype);
         // An arena larger than any slice can be (isize::MAX bytes: the published model's ~4.9 GB
         // on a 32-bit target) is TooLarge, not a buffer the caller could have made bigger.
         if need > isize::MAX as u64 {
@@ -152,6 +177,20 @@ impl<'a> KvArena<'a> {
                     return Err(Error::BufferTooSmall { what: "KV arena region", needed: need, got: 0 });
                 }
                 Store::F16(&mut d[..data_elems])
+            }
+            KvDtype::I8 => {
+                // Scales first (f32-aligned after the u32 tables), then the int8 rows.
+                let rows = data_elems / head_dim;
+                let (_, sc, _) = bytemuck::pod_align_to_mut::<u8, f32>(rest);
+                if sc.len() < rows {
+                    return Err(Error::BufferTooSmall { what: "KV arena region", needed: need, got: 0 });
+                }
+                let (scale, after) = sc.split_at_mut(rows);
+                let q: &mut [i8] = bytemuck::cast_slice_mut(bytemuck::cast_slice_mut::<f32, u8>(after));
+                if q.len() < data_elems {
+                    return Err(Error::BufferTooSmall { what: "KV arena region", needed: need, got: 0 });
+                }
+                Store::I8 { q: &mut q[..data_elems], scale }
             }
         };
         let mut a = KvArena {
@@ -270,6 +309,23 @@ impl<'a> KvArena<'a> {
                     *x = s.to_f32();
                 }
             }
+            Store::I8 { q, scale } => dequantise_row(&q[o..o + self.head_dim], scale[o / self.head_dim], dst),
+        }
+    }
+
+    /// `src` (one head of a key, `head_dim` long) as this arena would store and read it back:
+    /// int8 rows are quantised and widened again, so eviction scores new keys on the values
+    /// the cache will hold. f32 and f16 arenas copy it unchanged (the scores of f16 arenas stay
+    /// those of the exact new keys, as before int8 existed).
+    pub(crate) fn as_stored(&self, src: &[f32], dst: &mut [f32]) {
+        match &self.store {
+            Store::I8 { .. } => {
+                let mut q = [0i8; MAX_ROW];
+                let n = src.len().min(MAX_ROW);
+                let s = quantise_row(&src[..n], &mut q[..n]);
+                dequantise_row(&q[..n], s, &mut dst[..n]);
+            }
+            _ => dst.copy_from_slice(src),
         }
     }
 
@@ -291,6 +347,10 @@ impl<'a> KvArena<'a> {
                     *x = f16::from_f32(*y);
                 }
             }
+            Store::I8 { q, scale } => {
+                scale[o / d] = quantise_row(&k[..d], &mut q[o..o + d]);
+                scale[vo / d] = quantise_row(&v[..d], &mut q[vo..vo + d]);
+            }
         }
     }
 
@@ -309,6 +369,12 @@ impl<'a> KvArena<'a> {
             Store::F16(s) => {
                 s.copy_within(fo..fo + d, to_);
                 s.copy_within(fo + vd..fo + vd + d, to_ + vd);
+            }
+            Store::I8 { q, scale } => {
+                q.copy_within(fo..fo + d, to_);
+                q.copy_within(fo + vd..fo + vd + d, to_ + vd);
+                scale[to_ / d] = scale[fo / d];
+                scale[(to_ + vd) / d] = scale[(fo + vd) / d];
             }
         }
     }
@@ -340,6 +406,13 @@ impl KvBlocks for LayerBlocks<'_, '_> {
             let (k, v) = match &a.store {
                 Store::F32(s) => (KvData::F32(&s[base..base + vd]), KvData::F32(&s[base + vd..base + pe])),
                 Store::F16(s) => (KvData::F16(&s[base..base + vd]), KvData::F16(&s[base + vd..base + pe])),
+                Store::I8 { q, scale } => {
+                    let (r, rv, re) = (base / a.head_dim, (base + vd) / a.head_dim, (base + pe) / a.head_dim);
+                    (
+                        KvData::I8 { q: &q[base..base + vd], scale: &scale[r..rv] },
+                        KvData::I8 { q: &q[base + vd..base + pe], scale: &scale[rv..re] },
+                    )
+                }
             };
             f(&KvBlock { k, v, len: n, token_stride: a.head_dim, head_stride: PAGE_TOKENS * a.head_dim });
             pos += n;

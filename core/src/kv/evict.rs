@@ -164,7 +164,7 @@ fn candidate_key(arena: &KvArena<'_>, layer: usize, anchor: usize, old_c: usize,
     if j < old_c {
         arena.read_key(layer, anchor + j, h, dst);
     } else {
-        dst.copy_from_slice(new.key(j - old_c, h, dst.len()));
+        arena.as_stored(new.key(j - old_c, h, dst.len()), dst);
     }
 }
 

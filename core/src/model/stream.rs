@@ -75,8 +75,8 @@ pub const fn stream_sizes(cfg: &ModelConfig, h: usize, w: usize, threads: usize,
         None => camera_capacity(cfg, opts.camera_budget),
     };
     let max_layer = pool_pages(cfg.depth, kv_cap).saturating_mul(PAGE_TOKENS as u64);
-    let kv_arena_bytes = arena_bytes(cfg.depth, cfg.embed_dim, kv_cap, opts.kv_dtype);
-    let camera_arena_bytes = arena_bytes(cfg.camera_trunk_depth, cfg.head_in_dim(), cam_cap, opts.kv_dtype);
+    let kv_arena_bytes = arena_bytes(cfg.depth, cfg.num_heads, cfg.head_dim(), kv_cap, opts.kv_dtype);
+    let camera_arena_bytes = arena_bytes(cfg.camera_trunk_depth, cfg.camera_num_heads, cfg.camera_head_dim(), cam_cap, opts.kv_dtype);
     // The workspace is summed in usize. Its u64-derived terms (about 2 f32 per cached token)
     // stay far from wrapping when each count is at most isize::MAX / 8, the most any
     // allocation can hold of them; past that (or with arenas beyond the address space, as the
