@@ -34,6 +34,9 @@ pub enum Command {
 pub enum KvArg {
     F32,
     F16,
+    /// int8 with an f32 scale per (token, head): 0.53x the f16 arena.
+    #[value(name = "int8", alias = "i8")]
+    I8,
 }
 
 impl KvArg {
@@ -41,14 +44,34 @@ impl KvArg {
         match self {
             KvArg::F32 => ivggt_core::kv::KvDtype::F32,
             KvArg::F16 => ivggt_core::kv::KvDtype::F16,
+            KvArg::I8 => ivggt_core::kv::KvDtype::I8,
         }
     }
     pub fn name(self) -> &'static str {
         match self {
             KvArg::F32 => "f32",
             KvArg::F16 => "f16",
+            KvArg::I8 => "int8",
         }
     }
+}
+
+/// How the KV arenas are sized.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ArenaArg {
+    /// No larger than a stream of known length (a folder, --max-frames) can fill.
+    Fit,
+    /// For the whole budget, as an endless (live) stream needs.
+    Full,
+}
+
+/// Weight type assumed by `info` without a model file.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum WeightsArg {
+    F32,
+    F16,
+    #[value(name = "int8", alias = "i8")]
+    I8,
 }
 
 /// How int8 weight matrices are computed.
@@ -80,6 +103,16 @@ pub struct StreamArgs {
     /// Storage type of the KV caches.
     #[arg(long, value_enum, default_value_t = KvArg::F16)]
     pub kv: KvArg,
+    /// Size the KV arenas for a stream of known length (fit) or for the whole budget (full).
+    #[arg(long, value_enum, default_value_t = ArenaArg::Fit)]
+    pub arena: ArenaArg,
+    /// Before frame 1: check the memory forecast against what the box has free, and touch every
+    /// page of the arenas and the workspace, so a box without the memory fails at start.
+    #[arg(long)]
+    pub prefault: bool,
+    /// With --prefault: also lock the arenas and the workspace in RAM (mlock).
+    #[arg(long, requires = "prefault")]
+    pub lock_memory: bool,
     /// Worker threads (0 = one per core).
     #[arg(long, value_name = "N", default_value_t = 0)]
     pub threads: usize,
@@ -175,6 +208,12 @@ pub struct InfoArgs {
     pub width: usize,
     #[arg(long, value_enum, default_value_t = KvArg::F16)]
     pub kv: KvArg,
+    /// Without a model file: the weight type to forecast (as `ivggt convert --dtype` writes it).
+    #[arg(long, value_enum, default_value_t = WeightsArg::F16, conflicts_with = "model")]
+    pub weights: WeightsArg,
+    /// Most voxels in cloud.ply (as `run --cloud-points`), for the output-buffer forecast.
+    #[arg(long, value_name = "N", default_value_t = 500_000)]
+    pub cloud_points: usize,
     /// Stream length, when known (caps the arena).
     #[arg(long, value_name = "N")]
     pub frames: Option<u64>,

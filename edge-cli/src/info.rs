@@ -8,6 +8,7 @@ use std::fmt::Write;
 
 /// The report `info` prints.
 pub fn report(a: &InfoArgs) -> Result<String> {
+    let program = crate::memory::program_bytes();
     let mut s = String::new();
     let (cfg, weight_bytes, notes) = match &a.model {
         Some(path) => {
@@ -82,7 +83,12 @@ pub fn report(a: &InfoArgs) -> Result<String> {
             });
             let _ = writeln!(s, "parameters: {params}");
             let _ = writeln!(s, "weight bytes: {f32b} as f32, {f16b} as f16, about {i8b} as int8 (ConvTranspose kept f32)");
-            (cfg, f16b, Vec::new())
+            let chosen = match a.weights {
+                crate::cli::WeightsArg::F32 => f32b,
+                crate::cli::WeightsArg::F16 => f16b,
+                crate::cli::WeightsArg::I8 => i8b,
+            };
+            (cfg, chosen, Vec::new())
         }
     };
     if a.height == 0
@@ -145,6 +151,15 @@ pub fn report(a: &InfoArgs) -> Result<String> {
         "  weights + all:   {:>14} bytes",
         weight_bytes.saturating_add(z.kv_arena_bytes).saturating_add(z.camera_arena_bytes).saturating_add((z.workspace_f32 as u64).saturating_mul(4))
     );
+    let forecast = crate::memory::Forecast::new(
+        weight_bytes,
+        z.kv_arena_bytes,
+        z.camera_arena_bytes,
+        (z.workspace_f32 as u64).saturating_mul(4),
+        crate::memory::output_bytes(a.height, a.width, a.cloud_points),
+        program,
+    );
+    s.push_str(&forecast.lines());
     if a.budget < anchor {
         let _ = writeln!(s, "  note: the budget is below the anchor frame ({anchor} tokens): a stream would refuse it");
     }

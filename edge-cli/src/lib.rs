@@ -9,6 +9,7 @@ pub mod demo;
 pub mod error;
 pub mod exec;
 pub mod info;
+pub mod memory;
 pub mod model;
 pub mod output;
 pub mod preprocess;

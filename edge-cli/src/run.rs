@@ -271,15 +271,7 @@ pub struct ModelLabel {
 }
 
 fn alloc_f32(n: usize, what: &str) -> Result<Vec<f32>> {
-    let mut v = Vec::new();
-    v.try_reserve_exact(n).map_err(|_| {
-        Error::new(format!(
-            "cannot allocate {} bytes for the {what}",
-            n as u64 * 4
-        ))
-    })?;
-    v.resize(n, 0.0);
-    Ok(v)
+    crate::memory::zeroed(n, what)
 }
 
 fn alloc_u8(n: u64, what: &str) -> Result<Vec<u8>> {
@@ -288,11 +280,7 @@ fn alloc_u8(n: u64, what: &str) -> Result<Vec<u8>> {
             "the {what} ({n} bytes) does not fit this machine's address space"
         ))
     })?;
-    let mut v = Vec::new();
-    v.try_reserve_exact(n)
-        .map_err(|_| Error::new(format!("cannot allocate {n} bytes for the {what}")))?;
-    v.resize(n, 0);
-    Ok(v)
+    crate::memory::zeroed(n, what)
 }
 
 /// Streams `source` through `model` into `out`, which is created (or, with `--force`, reused)
@@ -314,6 +302,7 @@ pub fn stream(
         (Some(n), Some(m)) => Some(n.min(m)),
         (n, m) => n.or(m),
     };
+    let known = if a.arena == crate::cli::ArenaArg::Full { None } else { known };
     let opts = stream_options(&cfg, h, w, threads, a, known)?;
     let sizes: StreamSizes = stream_sizes(&cfg, h, w, threads, &opts);
     let unbounded = stream_sizes(
@@ -327,10 +316,30 @@ pub fn stream(
         },
     );
 
+    let forecast = crate::memory::Forecast::new(
+        label.bytes,
+        sizes.kv_arena_bytes,
+        sizes.camera_arena_bytes,
+        (sizes.workspace_f32 as u64).saturating_mul(4),
+        crate::memory::output_bytes(h, w, a.cloud_points),
+        crate::memory::program_bytes(),
+    );
+    if a.prefault {
+        crate::memory::check_fits(&forecast)?;
+    }
+
     // Everything is allocated here, once.
     let mut ws = alloc_f32(sizes.workspace_f32, "workspace")?;
     let mut kv = alloc_u8(sizes.kv_arena_bytes, "KV arena")?;
     let mut cam = alloc_u8(sizes.camera_arena_bytes, "camera KV arena")?;
+    if a.prefault {
+        for (buf, what) in [(bytemuck::cast_slice_mut(&mut ws[..]), "workspace"), (&mut kv[..], "KV arena"), (&mut cam[..], "camera KV arena")] {
+            crate::memory::prefault(buf);
+            if a.lock_memory {
+                crate::memory::lock(buf, what)?;
+            }
+        }
+    }
     let mut st = Stream::new(&cfg, h, w, &opts, &mut kv, &mut cam)
         .map_err(|e| Error::new(format!("cannot start the stream: {e}")))?;
     let n = h * w;
@@ -388,6 +397,8 @@ pub fn stream(
             kv_tokens: st.kv_tokens() as u64,
         },
         peak_rss_bytes: peak_rss_bytes(),
+        memory_forecast: forecast,
+        prefaulted: a.prefault,
         final_layer_budgets: st.budgets().to_vec(),
         final_cache_len: (0..cfg.depth).map(|l| st.cache_len(l)).collect(),
         budget_tightened: st.tightened(),
@@ -544,6 +555,7 @@ pub fn stream(
 
 /// `ivggt run`.
 pub fn run(args: &crate::cli::RunArgs) -> Result<Summary> {
+    crate::memory::program_bytes();
     if args.width == 0 || args.width % preprocess::PATCH != 0 {
         return Err(Error::new(format!(
             "--width {}: must be a positive multiple of {}",

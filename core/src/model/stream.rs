@@ -208,6 +208,10 @@ impl<'w> Stream<'w> {
     pub fn cache_len(&self, layer: usize) -> usize {
         self.kv.len(layer)
     }
+    /// The aggregator's KV arena, read-only: what each layer keeps (tests compare kept sets).
+    pub fn kv_arena(&self) -> &KvArena<'w> {
+        &self.kv
+    }
     /// Tokens in camera-trunk block `block`'s cache.
     pub fn camera_cache_len(&self, block: usize) -> usize {
         self.camera.len(block)

@@ -69,6 +69,7 @@ pub const DEMO_CONFIG: ModelConfig = ModelConfig::TINY;
 
 /// `ivggt demo`.
 pub fn run(args: &DemoArgs) -> Result<Summary> {
+    crate::memory::program_bytes();
     if args.frames == 0 {
         return Err(Error::new("--frames 0: nothing to render"));
     }

@@ -49,6 +49,11 @@ impl VoxelCloud {
     pub fn bytes(&self) -> usize {
         self.voxels.len() * std::mem::size_of::<Voxel>() + self.index.len() * 4
     }
+    /// Bytes a cloud of `capacity` voxels holds (as [`Self::bytes`], without making one).
+    pub fn bytes_for(capacity: usize) -> usize {
+        let capacity = capacity.max(16);
+        capacity * std::mem::size_of::<Voxel>() + (2 * capacity).next_power_of_two() * 4
+    }
     pub fn len(&self) -> usize {
         self.len
     }

@@ -128,6 +128,10 @@ pub struct Summary {
     pub latency: Latency,
     pub arena: Arena,
     pub peak_rss_bytes: Option<u64>,
+    /// What the stream was planned to hold resident (`ivggt info` prints the same parts).
+    pub memory_forecast: crate::memory::Forecast,
+    /// Whether `--prefault` touched the arenas and workspace before frame 1.
+    pub prefaulted: bool,
     /// Per-layer token budgets of the last frame.
     pub final_layer_budgets: Vec<u64>,
     /// Per-layer KV cache lengths after the last frame.
