@@ -1,6 +1,6 @@
 //! The memory bound, asserted: no allocation per frame, arena occupancy within its computed
 //! bound on every frame of a 10,000-frame stream, and the process's peak memory after 10,000
-//! frames the same as after 100.
+//! frames the same as after 100 — with f16 and with int8 KV storage.
 //!
 //! A plain `main` (no libtest harness): the allocation counter is process-wide, and libtest's
 //! own threads (progress notes, output capture) would allocate behind the model's back.
@@ -115,23 +115,24 @@ fn weights() -> &'static Tensors {
 const OPTS: StreamOptions = StreamOptions { total_budget: 1000, camera_budget: 64, kv_dtype: KvDtype::F16, max_frames: None };
 
 fn main() {
-    frames_after_the_first_allocate_nothing_and_memory_stays_flat_for_10000_frames();
-    println!("memory_bound: 1 passed, 0 failed");
+    frames_after_the_first_allocate_nothing_and_memory_stays_flat_for_10000_frames(KvDtype::F16);
+    frames_after_the_first_allocate_nothing_and_memory_stays_flat_for_10000_frames(KvDtype::I8);
+    println!("memory_bound: 2 passed, 0 failed");
 }
 
-fn frames_after_the_first_allocate_nothing_and_memory_stays_flat_for_10000_frames() {
+fn frames_after_the_first_allocate_nothing_and_memory_stays_flat_for_10000_frames(kv_dtype: KvDtype) {
     let weights = weights();
     // 28x42 frames: 2x3 patches, 11 tokens a frame, so 10,000 frames run in seconds.
     let (h, w) = (28, 42);
     let par = ivggt_cli::exec::pool(2).unwrap();
     // The frame loop runs on a pool thread, as `ivggt run` does, so kernels split work
     // without injecting jobs from outside the pool.
-    par.install(|| stream_10000_frames(weights, h, w, &par));
+    par.install(|| stream_10000_frames(weights, h, w, &par, StreamOptions { kv_dtype, ..OPTS }));
 }
 
-fn stream_10000_frames(weights: &'static Tensors, h: usize, w: usize, par: &ivggt_cli::exec::Executor) {
-    let mut hs = harness(weights, h, w, OPTS, par.threads());
-    let sizes = stream_sizes(&ModelConfig::TINY, h, w, par.threads(), &OPTS);
+fn stream_10000_frames(weights: &'static Tensors, h: usize, w: usize, par: &ivggt_cli::exec::Executor, opts: StreamOptions) {
+    let mut hs = harness(weights, h, w, opts, par.threads());
+    let sizes = stream_sizes(&ModelConfig::TINY, h, w, par.threads(), &opts);
     let cfg = ModelConfig::TINY;
     hs.frame(0, par);
     let before = ALLOCS.load(Ordering::SeqCst);
@@ -149,7 +150,7 @@ fn stream_10000_frames(weights: &'static Tensors, h: usize, w: usize, par: &ivgg
             assert!(len <= (*b).max(sizes.frame_tokens as u64), "frame {i} layer {l}: {len} tokens, budget {b}");
         }
         for b in 0..cfg.camera_trunk_depth {
-            assert!(hs.stream.camera_cache_len(b) as u64 <= OPTS.camera_budget, "frame {i}: camera cache over budget");
+            assert!(hs.stream.camera_cache_len(b) as u64 <= opts.camera_budget, "frame {i}: camera cache over budget");
         }
         if i == 1 {
             assert_eq!(ALLOCS.load(Ordering::SeqCst), before, "the second frame allocated");
@@ -165,7 +166,7 @@ fn stream_10000_frames(weights: &'static Tensors, h: usize, w: usize, par: &ivgg
     let allocs = ALLOCS.load(Ordering::SeqCst) - before;
     assert_eq!(allocs, 0, "{allocs} allocations in 9,999 frames");
     let at_end = memory();
-    println!("memory_bound: at frame 100 peak/anon/file {at_100:?} kB, at frame 10,000 {at_end:?} kB");
+    println!("memory_bound ({:?} KV): at frame 100 peak/anon/file {at_100:?} kB, at frame 10,000 {at_end:?} kB", opts.kv_dtype);
     // The process's own memory (anonymous pages: arenas, workspace, heap, stacks) is flat but
     // for at most one stack page per worker thread that a rarely deeper call (e.g. the
     // selection's fallback) first touches late (measured: one 4 kB page). A leak of even one
