@@ -245,6 +245,14 @@ fn arena_bound_is_the_documented_formula() {
     const BYTES: u64 = kv_arena_bytes(&ModelConfig::PUBLISHED, 1_200_000, 1041, KvDtype::F16);
     const _: () = assert!(BYTES < 5 * 1024 * 1024 * 1024);
     assert_eq!(BYTES, formula);
+    // int8: one byte per element plus an f32 scale per (token, head) row of K and of V.
+    let heads = cfg.num_heads as u64;
+    let formula_i8 = pages * (2 * 1024 * PAGE_TOKENS as u64 + 2 * heads * PAGE_TOKENS as u64 * 4) + pages * 4 * (cfg.depth as u64 + 1) + 64;
+    assert_eq!(kv_arena_bytes(&cfg, budget, p, KvDtype::I8), formula_i8);
+    assert_eq!(formula_i8, 2_618_788_988);
+    // The bound, at compile time: the int8 arena is at most 0.55x the f16 one.
+    const BYTES_I8: u64 = kv_arena_bytes(&ModelConfig::PUBLISHED, 1_200_000, 1041, KvDtype::I8);
+    const _: () = assert!(BYTES_I8 * 100 <= BYTES * 55);
 
     // The tiny model: a region of exactly the bound works, one byte less is refused.
     let tiny = ModelConfig::TINY;

@@ -316,7 +316,7 @@ fn int8_rows_ok(b: &KvBlock<'_>, d: usize) -> bool {
         KvData::I8 { q, scale } => scale.len().checked_mul(d).is_some_and(|n| q.len() <= n),
         _ => true,
     };
-    let aligned = !matches!(b.k, KvData::I8 { .. }) || (b.token_stride % d == 0 && b.head_stride % d == 0);
+    let aligned = !matches!(b.k, KvData::I8 { .. }) || (b.token_stride.is_multiple_of(d) && b.head_stride.is_multiple_of(d));
     aligned && rows_ok(&b.k) && rows_ok(&b.v)
 }
 
