@@ -167,3 +167,13 @@ fn malformed_int8_blocks_are_refused() {
     let mixed = KvBlock { v: KvData::F32(&f32s), ..good };
     assert_eq!(err(&mixed), want, "int8 keys with f32 values");
 }
+
+#[test]
+fn int8_arena_refuses_heads_longer_than_its_row_buffer() {
+    use ivggt_core::kv::arena::{arena_bytes, KvArena};
+    use ivggt_core::kv::KvDtype;
+    let mut region = vec![0u8; arena_bytes(1, 1, 512, 64, KvDtype::I8) as usize];
+    let e = KvArena::new(&mut region, 1, 1, 512, 64, KvDtype::I8).err().map(|e| e.to_string());
+    assert_eq!(e.as_deref(), Some("invalid configuration: KV arena: int8 storage needs head_dim <= 256"));
+    assert!(KvArena::new(&mut region, 1, 2, 256, 64, KvDtype::I8).is_ok());
+}

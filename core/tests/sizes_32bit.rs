@@ -66,8 +66,10 @@ fn to_usize_refuses_what_the_target_cannot_address() {
 fn absurd_budgets_saturate_instead_of_wrapping() {
     let cfg = ModelConfig::PUBLISHED;
     // A wrapped product would be some small number of bytes; saturation says "no region".
-    assert_eq!(arena_bytes(24, 1024, u64::MAX, KvDtype::F16), u64::MAX);
-    assert_eq!(arena_bytes(24, 1024, u64::MAX / 64, KvDtype::F32), u64::MAX);
+    assert_eq!(arena_bytes(24, 16, 64, u64::MAX, KvDtype::F16), u64::MAX);
+    assert_eq!(arena_bytes(24, 16, 64, u64::MAX / 64, KvDtype::F32), u64::MAX);
+    assert_eq!(arena_bytes(24, 16, 64, u64::MAX / 64, KvDtype::I8), u64::MAX);
+    assert_eq!(arena_bytes(24, usize::MAX, 64, 1000, KvDtype::I8), u64::MAX);
     assert_eq!(aggregator_capacity(24, u64::MAX, 1041), u64::MAX);
     assert_eq!(camera_arena_bytes(&cfg, u64::MAX, KvDtype::F16), u64::MAX);
 

@@ -602,7 +602,8 @@ mod tests {
     #[test]
     fn kv_memory_budget_is_the_largest_that_fits() {
         let cfg = ModelConfig::TINY;
-        let opts = StreamOptions::DEFAULT;
+        for kv_dtype in [ivggt_core::kv::KvDtype::F16, ivggt_core::kv::KvDtype::I8] {
+        let opts = StreamOptions { kv_dtype, ..StreamOptions::DEFAULT };
         for bytes in [2_000_000u64, 10_000_000, 123_456_789] {
             let b = budget_for_memory(&cfg, 56, 84, 2, &opts, bytes).unwrap();
             let size = |b: u64| {
@@ -621,5 +622,10 @@ mod tests {
             assert!(size(b) <= bytes && size(b + 1) > bytes, "{bytes}: {b}");
         }
         assert_eq!(budget_for_memory(&cfg, 56, 84, 2, &opts, 1000), None);
+        }
+        // int8 KV fits more tokens in the same bytes: 96 bytes a token here against f16's 128.
+        let f16 = budget_for_memory(&cfg, 56, 84, 2, &StreamOptions::DEFAULT, 123_456_789).unwrap();
+        let i8 = budget_for_memory(&cfg, 56, 84, 2, &StreamOptions { kv_dtype: ivggt_core::kv::KvDtype::I8, ..StreamOptions::DEFAULT }, 123_456_789).unwrap();
+        assert!(i8 > f16 * 13 / 10, "int8 {i8} vs f16 {f16}");
     }
 }

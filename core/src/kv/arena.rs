@@ -49,10 +49,10 @@ impl KvDtype {
 /// Bytes of one page of `heads x head_dim` keys and values: the elements, and for int8 one f32
 /// scale per (token, head) row of K and of V.
 pub const fn page_bytes(heads: usize, head_dim: usize, dtype: KvDtype) -> u64 {
-    let rows = 2 * PAGE_TOKENS as u64 * heads as u64;
+    let rows = (2 * PAGE_TOKENS as u64).saturating_mul(heads as u64);
     let data = rows.saturating_mul(head_dim as u64).saturating_mul(dtype.size());
     match dtype {
-        KvDtype::I8 => data.saturating_add(rows * 4),
+        KvDtype::I8 => data.saturating_add(rows.saturating_mul(4)),
         _ => data,
     }
 }

@@ -1,0 +1,74 @@
+//! Global attention of one 518x392 frame (1041 queries, 16 heads of 64) against 10k cached
+//! keys in 64-token pages stored as f16 and as int8 (the `--kv int8` arena), one thread: what
+//! widening int8 chunks costs next to widening f16 ones. FLOPs are 4·Nq·Nk·heads·d per call.
+
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, SamplingMode, Throughput};
+use half::f16;
+use ivggt_core::kernels::attention::{attention, attention_scratch_len, Heads, KvBlock, KvData};
+use ivggt_core::kernels::kv_int8::quantise_row;
+use ivggt_core::Sequential;
+use std::time::Duration;
+
+const NQ: usize = 1041;
+const HEADS: usize = 16;
+const D: usize = 64;
+const PAGE: usize = 64;
+const KEYS: usize = 10_000;
+
+fn values(n: usize, seed: u64) -> Vec<f32> {
+    let mut s = seed;
+    (0..n)
+        .map(|_| {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((s >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 2.0
+        })
+        .collect()
+}
+
+fn int8(x: &[f32]) -> (Vec<i8>, Vec<f32>) {
+    let mut q = vec![0i8; x.len()];
+    let s = x.chunks(D).zip(q.chunks_mut(D)).map(|(r, o)| quantise_row(r, o)).collect();
+    (q, s)
+}
+
+fn bench(c: &mut Criterion) {
+    let pe = HEADS * PAGE * D;
+    let pages = KEYS.div_ceil(PAGE);
+    let (k, v) = (values(pages * pe, 1), values(pages * pe, 2));
+    let (kh, vh): (Vec<f16>, Vec<f16>) = (k.iter().map(|x| f16::from_f32(*x)).collect(), v.iter().map(|x| f16::from_f32(*x)).collect());
+    let ((kq, ks), (vq, vs)) = (int8(&k), int8(&v));
+    let rows = pe / D;
+    let blocks = |int8: bool| -> Vec<KvBlock<'_>> {
+        (0..pages)
+            .map(|p| {
+                let r = p * pe..(p + 1) * pe;
+                let sr = p * rows..(p + 1) * rows;
+                let (k, v) = if int8 {
+                    (KvData::I8 { q: &kq[r.clone()], scale: &ks[sr.clone()] }, KvData::I8 { q: &vq[r], scale: &vs[sr] })
+                } else {
+                    (KvData::F16(&kh[r.clone()]), KvData::F16(&vh[r]))
+                };
+                KvBlock { k, v, len: PAGE.min(KEYS - p * PAGE), token_stride: D, head_stride: PAGE * D }
+            })
+            .collect()
+    };
+    let q = values(NQ * HEADS * D, 3);
+    let mut out = vec![0.0f32; NQ * HEADS * D];
+    let mut scratch = vec![0.0f32; attention_scratch_len(1, D)];
+    let mut g = c.benchmark_group("kv_pages_1041q_16h_64d_10k");
+    g.sample_size(10).sampling_mode(SamplingMode::Flat).warm_up_time(Duration::from_millis(500)).measurement_time(Duration::from_secs(3));
+    g.throughput(Throughput::Elements((4 * NQ * KEYS * HEADS * D) as u64));
+    for int8 in [false, true] {
+        let b = blocks(int8);
+        g.bench_function(BenchmarkId::new(if int8 { "int8" } else { "f16" }, KEYS), |bch| {
+            bch.iter(|| {
+                let shape = Heads { n: NQ, heads: HEADS, head_dim: D };
+                attention(&Sequential, shape, &q, HEADS * D, &&b[..], &mut out, HEADS * D, &mut scratch).unwrap();
+            })
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);
