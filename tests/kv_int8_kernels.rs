@@ -175,5 +175,6 @@ fn int8_arena_refuses_heads_longer_than_its_row_buffer() {
     let mut region = vec![0u8; arena_bytes(1, 1, 512, 64, KvDtype::I8) as usize];
     let e = KvArena::new(&mut region, 1, 1, 512, 64, KvDtype::I8).err().map(|e| e.to_string());
     assert_eq!(e.as_deref(), Some("invalid configuration: KV arena: int8 storage needs head_dim <= 256"));
+    let mut region = vec![0u8; arena_bytes(1, 2, 256, 64, KvDtype::I8) as usize];
     assert!(KvArena::new(&mut region, 1, 2, 256, 64, KvDtype::I8).is_ok());
 }
