@@ -101,3 +101,23 @@ fn lock_memory_needs_prefault_and_locks_or_says_why() {
         assert_fails_with(&o, &["--lock-memory: cannot lock the", "ulimit -l"]);
     }
 }
+
+/// The headline plan: the published model with int8 weights and int8 KV at upstream's default
+/// budget, 518x392, forecasts under 4 GiB (measured 3.95 GiB peak, README), and its KV arena
+/// is at most 0.55x the f16 one.
+#[test]
+fn published_int8_weights_and_int8_kv_plan_under_4_gib() {
+    let forecast = |kv: &str| {
+        let o = ivggt(&["info", "--published", "--weights", "int8", "--kv", kv, "--budget", "1200000", "--height", "392", "--width", "518", "--threads", "2"]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let t = String::from_utf8_lossy(&o.stdout).into_owned();
+        let f = t[t.find("memory forecast").expect("a forecast")..].to_string();
+        (info_figure(&f, "KV arena "), info_figure(&f, "total"), info_figure(&f, "program (now)"))
+    };
+    let (arena8, total8, program) = forecast("int8");
+    let (arena16, total16, _) = forecast("f16");
+    assert_eq!(arena8, 2_618_788_988);
+    assert!(arena8 * 100 <= arena16 * 55, "int8 arena {arena8} vs f16 {arena16}");
+    assert!(total8 < 4 << 30, "forecast {total8} bytes (program {program})");
+    assert!(total16 > 6 << 30, "f16 KV at this budget should not fit: {total16}");
+}
