@@ -131,6 +131,9 @@ fn conv2d_matches_direct_convolution() {
         (28, 42, 3, 16, 14, 14, 0),
         (9, 11, 3, 5, 4, 3, 2),
         (3, 3, 5, 4, 3, 1, 1),
+        // Tap-major im2col with K = 864 > KC = 512: a packed block starts inside a tap's run.
+        (6, 5, 96, 40, 3, 1, 1),
+        (7, 6, 96, 33, 3, 2, 1),
     ];
     for &(h, w, cin, cout, k, stride, pad) in &cases {
         let s = ConvShape {

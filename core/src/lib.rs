@@ -15,6 +15,7 @@ pub mod kernels;
 pub mod kv;
 pub mod model;
 pub mod parallel;
+pub mod profile;
 pub mod weights;
 
 pub use config::ModelConfig;

@@ -64,3 +64,34 @@ impl<'a, T> SharedMut<'a, T> {
         unsafe { core::slice::from_raw_parts_mut(self.ptr.add(range.start), range.end - range.start) }
     }
 }
+
+/// Elements below which [`for_row_chunks`] runs on the calling thread: waking a worker costs
+/// a few microseconds, about what a core spends on this many elementwise operations.
+const MIN_PARALLEL_ELEMENTS: usize = 1 << 15;
+
+/// Calls `f(rows, chunk)` on near-equal contiguous ranges of the rows of `data` (`row_len`
+/// elements each; a partial last row is not visited), one range per task, so that the
+/// elementwise passes between GEMMs (norms, GELU, residual adds) keep every core busy.
+pub fn for_row_chunks<T: Send>(
+    par: &dyn Parallel,
+    data: &mut [T],
+    row_len: usize,
+    f: &(dyn Fn(core::ops::Range<usize>, &mut [T]) + Sync),
+) {
+    if row_len == 0 {
+        return;
+    }
+    let rows = data.len() / row_len;
+    let tasks = if rows * row_len < MIN_PARALLEL_ELEMENTS { 1 } else { par.threads().clamp(1, rows.max(1)) };
+    if tasks == 1 {
+        f(0..rows, &mut data[..rows * row_len]);
+        return;
+    }
+    let shared = SharedMut::new(data);
+    par.run(tasks, &|t| {
+        let r = split_range(rows, tasks, t);
+        // SAFETY: the tasks' row ranges are disjoint, so their element ranges are too.
+        let chunk = unsafe { shared.slice(r.start * row_len..r.end * row_len) };
+        f(r, chunk);
+    });
+}

@@ -107,6 +107,9 @@ pub struct StreamArgs {
     /// Plain progress lines even on a terminal.
     #[arg(long)]
     pub no_progress_bar: bool,
+    /// Time each stage (preprocessing, DINOv2, frame and global blocks, heads, outputs): a table at the end and "stages" in summary.json.
+    #[arg(long)]
+    pub profile: bool,
 }
 
 #[derive(Debug, Clone, Args)]

@@ -12,6 +12,7 @@ pub mod info;
 pub mod model;
 pub mod output;
 pub mod preprocess;
+pub mod profile;
 pub mod progress;
 pub mod run;
 pub mod signal;
@@ -35,6 +36,9 @@ fn print_summary(s: &output::summary::Summary, out: &std::path::Path) {
         s.arena.bound,
         s.cloud_points
     );
+    if let Some(t) = &s.stages {
+        let _ = write!(std::io::stdout(), "{}", t.table());
+    }
 }
 
 /// Runs one command.

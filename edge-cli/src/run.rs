@@ -349,6 +349,8 @@ pub fn stream(
     let mut cams = CameraLog::create(&out.join("cameras.jsonl"))?;
 
     let mut lat = LatencyStats::default();
+    let clock = crate::profile::StdClock::new();
+    let mut prof = crate::profile::StageTimes::new(a.profile.then_some(&clock as &dyn ivggt_core::profile::Clock));
     let mut frames = 0u64;
     let mut skipped = 0u64;
     let limit = a.max_frames.unwrap_or(u64::MAX);
@@ -359,7 +361,8 @@ pub fn stream(
                         skipped: u64,
                         lat: &LatencyStats,
                         st: &Stream<'_>,
-                        cloud: &VoxelCloud| Summary {
+                        cloud: &VoxelCloud,
+                        stages: Option<crate::profile::StageReport>| Summary {
         status,
         error,
         frames,
@@ -393,6 +396,7 @@ pub fn stream(
         budget_tightened: st.tightened(),
         cloud_points: cloud.len(),
         cloud_voxel_size: cloud.voxel_size(),
+        stages,
     };
     let write_snapshot = |s: &Summary, cloud: &VoxelCloud| -> Result<()> {
         ply::write(&out.join("cloud.ply"), cloud.len(), cloud.points())?;
@@ -411,6 +415,7 @@ pub fn stream(
                     out.display()
                 )));
             }
+            let mark = prof.start();
             let Some((name, r)) = source.next_frame(&mut rgb) else {
                 break;
             };
@@ -424,9 +429,11 @@ pub fn stream(
                 Err(e) => return Err(with_skip_hint(e)),
             }
             preprocess::to_chw(&rgb, h, w, &mut chw);
+            prof.stop(crate::profile::CliStage::Preprocess, mark);
+            let (mark, inside) = (prof.start(), prof.model_ticks());
             let t0 = Instant::now();
             let info = model
-                .forward_frame(
+                .forward_frame_profiled(
                     &par,
                     &mut st,
                     &chw,
@@ -437,10 +444,13 @@ pub fn stream(
                         points: &mut points,
                         points_conf: &mut points_conf,
                     },
+                    prof.core(),
                 )
                 .map_err(|e| Error::new(format!("frame {name}: {e}")))?;
             let ms = t0.elapsed().as_secs_f64() * 1e3;
             lat.add(ms);
+            prof.stop_model(mark, inside);
+            let mark = prof.start();
 
             // The maps first, then the camera line that marks the frame complete.
             let [pd, pdc, pp, ppc] = output::map_paths(out, frames);
@@ -491,10 +501,11 @@ pub fn stream(
             frames += 1;
             if a.cloud_every > 0 && frames % a.cloud_every == 0 {
                 write_snapshot(
-                    &make_summary("running", None, frames, skipped, &lat, &st, &cloud),
+                    &make_summary("running", None, frames, skipped, &lat, &st, &cloud, prof.report()),
                     &cloud,
                 )?;
             }
+            prof.stop(crate::profile::CliStage::WriteOutputs, mark);
         }
         Ok(())
     });
@@ -510,13 +521,14 @@ pub fn stream(
                     &lat,
                     &st,
                     &cloud,
+                    prof.report(),
                 );
                 write_snapshot(&s, &cloud)?;
                 return Err(Error::new(
                     "no frame could be processed (every frame was skipped)",
                 ));
             }
-            let s = make_summary("complete", None, frames, skipped, &lat, &st, &cloud);
+            let s = make_summary("complete", None, frames, skipped, &lat, &st, &cloud, prof.report());
             write_snapshot(&s, &cloud)?;
             Ok(s)
         }
@@ -535,6 +547,7 @@ pub fn stream(
                 &lat,
                 &st,
                 &cloud,
+                prof.report(),
             );
             let _ = write_snapshot(&s, &cloud);
             Err(e)

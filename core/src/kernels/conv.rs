@@ -2,8 +2,14 @@
 //! a `k x k` convolution reads its input through an im2col [`RowSource`] (gathered while the
 //! GEMM packs, never materialised); a stride-`k` transposed convolution is one GEMM followed by
 //! a scatter of each input pixel's `k x k` output patch.
+//!
+//! The im2col columns run tap-major, `(ky, kx, ci)`, whenever a pixel's channels are at least
+//! as many as a kernel row's taps (every DPT convolution): each run is then one contiguous
+//! slice of the HWC map, and the GEMM permutes the weights' K while it packs them. With fewer
+//! channels (the RGB patch embedding) the columns keep torch's `(ci, ky, kx)` order, whose runs
+//! are a kernel row of one channel.
 
-use super::gemm::{gemm_scratch_len, matmul, RowSource};
+use super::gemm::{gemm_scratch_len, matmul, matmul_tap_major, RowSource};
 use crate::error::{Error, Result};
 use crate::parallel::Parallel;
 use crate::weights::Linear;
@@ -28,12 +34,51 @@ impl ConvShape {
     }
 }
 
-/// The im2col view: row = output pixel, column = `(ci, ky, kx)` as torch lays out the weights.
+/// The im2col view with columns `(ci, ky, kx)`, as torch lays out the weights.
 struct Im2col<'a> {
     x: &'a [f32],
     s: ConvShape,
     ow: usize,
     rows: usize,
+}
+
+/// The im2col view with columns `(ky, kx, ci)`: runs are contiguous channel slices.
+struct Im2colTapMajor<'a>(Im2col<'a>);
+
+impl RowSource for Im2colTapMajor<'_> {
+    fn rows(&self) -> usize {
+        self.0.rows
+    }
+    fn cols(&self) -> usize {
+        self.0.cols()
+    }
+    /// One run per kernel tap: the tap's input pixel is found once, and the run is either a
+    /// plain copy of its channels or zeros (padding).
+    fn row_segment(&self, r: usize, k0: usize, dst: &mut [f32]) {
+        let Im2col { x, s, ow, .. } = self.0;
+        let (k, cin) = (s.k, s.cin);
+        let (oy, ox) = (r / ow, r % ow);
+        let (mut tap, mut ci) = (k0 / cin, k0 % cin);
+        let mut i = 0;
+        while i < dst.len() {
+            let run = (cin - ci).min(dst.len() - i);
+            let out = &mut dst[i..i + run];
+            // Padded coordinates: the image pixel is (iy - pad, ix - pad).
+            let (iy, ix) = (oy * s.stride + tap / k, ox * s.stride + tap % k);
+            if iy < s.pad || iy - s.pad >= s.h || ix < s.pad || ix - s.pad >= s.w {
+                out.fill(0.0);
+            } else {
+                let at = ((iy - s.pad) * s.w + ix - s.pad) * cin + ci;
+                out.copy_from_slice(&x[at..at + run]);
+            }
+            i += run;
+            ci = 0;
+            tap += 1;
+        }
+    }
+    fn validate(&self) -> Result<()> {
+        self.0.validate()
+    }
 }
 
 impl RowSource for Im2col<'_> {
@@ -125,7 +170,12 @@ pub fn conv2d(
         ow,
         rows: oh * ow,
     };
-    matmul(par, &src, &conv.w, conv.b, out, conv.out_dim(), scratch)
+    if s.cin >= s.k && s.k > 1 && !conv.w.k_major {
+        let taps = s.k * s.k;
+        matmul_tap_major(par, &Im2colTapMajor(src), &conv.w, taps, conv.b, out, conv.out_dim(), scratch)
+    } else {
+        matmul(par, &src, &conv.w, conv.b, out, conv.out_dim(), scratch)
+    }
 }
 
 /// Scratch for [`conv_transpose`]: the GEMM's plus the unscattered product.

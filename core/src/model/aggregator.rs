@@ -15,6 +15,7 @@ use crate::kernels::rope::{rope_table_len, try_rope_table};
 use crate::kv::arena::KvArena;
 use crate::kv::evict::{evict_scratch_len, Update};
 use crate::parallel::Parallel;
+use crate::profile::{Profile, Stage};
 use crate::weights::Loader;
 
 pub struct Aggregator<'a> {
@@ -97,6 +98,7 @@ impl<'a> Aggregator<'a> {
         ws: &mut Bump<'_>,
         threads: usize,
         max_layer_tokens: usize,
+        prof: &mut Profile<'_>,
     ) -> Result<()> {
         let cfg = &self.cfg;
         let c = cfg.embed_dim;
@@ -119,11 +121,15 @@ impl<'a> Aggregator<'a> {
 
         let LayerCaches { arena, budgets, last_scores, tightened, .. } = caches;
         for layer in 0..cfg.depth {
+            let m = prof.start();
             self.frame_blocks[layer].forward(par, x, p, Some(&rope), KvTarget::Own, &mut s)?;
             saved.copy_from_slice(&x[..p * c]);
+            prof.stop(Stage::FrameBlocks, m);
             let target = usize::try_from(budgets[layer]).unwrap_or(usize::MAX);
             let kv = KvTarget::Cache { arena: &mut *arena, layer, anchor: p, target };
-            let up = self.global_blocks[layer].forward(par, x, p, Some(&rope), kv, &mut s)?;
+            const NESTED: [Stage; 2] = [Stage::GlobalAttention, Stage::GlobalEviction];
+            let (m, nested) = (prof.start(), prof.ticks_of(&NESTED));
+            let up = self.global_blocks[layer].forward_profiled(par, x, p, Some(&rope), kv, &mut s, prof)?;
             if let Some(Update { score, tightened: t }) = up {
                 if let Some(sc) = score {
                     last_scores[layer] = sc;
@@ -137,6 +143,7 @@ impl<'a> Aggregator<'a> {
                     out[t * 2 * c + c..(t + 1) * 2 * c].copy_from_slice(&x[t * c..(t + 1) * c]);
                 }
             }
+            prof.stop_excluding(Stage::GlobalBlocks, m, &NESTED, nested);
             tap(layer, saved, &x[..p * c]);
         }
         Ok(())

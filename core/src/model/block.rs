@@ -10,7 +10,8 @@ use crate::kernels::linear::{linear, linear_scratch_len};
 use crate::kernels::{act, norm, rope};
 use crate::kv::arena::KvArena;
 use crate::kv::evict::{update_layer, NewTokens, Update};
-use crate::parallel::Parallel;
+use crate::parallel::{for_row_chunks, Parallel};
+use crate::profile::{Profile, Stage};
 use crate::weights::{Linear, Loader, Norm};
 
 /// The shape of a block.
@@ -136,21 +137,47 @@ impl<'a> Block<'a> {
         kv: KvTarget<'_, '_>,
         s: &mut BlockScratch<'_>,
     ) -> Result<Option<Update>> {
+        self.forward_profiled(par, x, n, rope, kv, s, &mut Profile::off())
+    }
+
+    /// [`forward`](Self::forward), timing a cache target's KV update and attention into `prof`
+    /// ([`Stage::GlobalEviction`], [`Stage::GlobalAttention`]).
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_profiled(
+        &self,
+        par: &dyn Parallel,
+        x: &mut [f32],
+        n: usize,
+        rope: Option<&Rope<'_>>,
+        kv: KvTarget<'_, '_>,
+        s: &mut BlockScratch<'_>,
+        prof: &mut Profile<'_>,
+    ) -> Result<Option<Update>> {
         let BlockShape { dim: c, heads, hidden, .. } = self.shape;
         let d = self.shape.head_dim();
         let x = &mut x[..n * c];
         let (h, qkv, att, mlp) = (&mut s.h[..n * c], &mut s.qkv[..n * 3 * c], &mut s.att[..n * c], &mut s.mlp[..n * hidden]);
 
-        norm::try_layer_norm_into(x, h, &self.norm1)?;
+        layer_norm_rows(par, x, h, &self.norm1)?;
         linear(par, h, n, &self.qkv, qkv, 3 * c, s.gemm)?;
-        for t in 0..n {
-            let row = &mut qkv[t * 3 * c..(t + 1) * 3 * c];
-            if let Some(qn) = &self.q_norm {
-                norm::try_layer_norm(&mut row[..c], qn)?;
+        for qk in [&self.q_norm, &self.k_norm].into_iter().flatten() {
+            // Checked once here, so the per-row calls below cannot fail.
+            norm::try_layer_norm(&mut [], qk)?;
+            if c % qk.dim != 0 {
+                norm::try_layer_norm(&mut qkv[..c], qk)?;
             }
-            if let Some(kn) = &self.k_norm {
-                norm::try_layer_norm(&mut row[c..2 * c], kn)?;
-            }
+        }
+        if self.q_norm.is_some() || self.k_norm.is_some() {
+            for_row_chunks(par, qkv, 3 * c, &|_, rows| {
+                for row in rows.chunks_exact_mut(3 * c) {
+                    if let Some(qn) = &self.q_norm {
+                        norm::layer_norm(&mut row[..c], qn);
+                    }
+                    if let Some(kn) = &self.k_norm {
+                        norm::layer_norm(&mut row[c..2 * c], kn);
+                    }
+                }
+            });
         }
         if let Some(r) = rope {
             rope::try_apply_rope_2d(qkv, n, 3 * c, heads, d, r.table, r.pos)?;
@@ -171,28 +198,46 @@ impl<'a> Block<'a> {
             }
             KvTarget::Cache { arena, layer, anchor, target } => {
                 let new = NewTokens { data: qkv, n, stride: 3 * c, k_off: c, v_off: 2 * c };
+                let m = prof.start();
                 let u = update_layer(arena, layer, anchor, &new, target, s.evict)?;
+                prof.stop(Stage::GlobalEviction, m);
+                let m = prof.start();
                 attention(par, shape, qkv, 3 * c, &arena.blocks(layer), att, c, s.attn)?;
+                prof.stop(Stage::GlobalAttention, m);
                 Some(u)
             }
         };
         linear(par, att, n, &self.proj, h, c, s.gemm)?;
-        add_scaled(x, h, self.ls1, c);
+        add_scaled(par, x, h, self.ls1, c);
 
-        norm::try_layer_norm_into(x, h, &self.norm2)?;
+        layer_norm_rows(par, x, h, &self.norm2)?;
         linear(par, h, n, &self.fc1, mlp, hidden, s.gemm)?;
-        act::gelu(mlp);
+        for_row_chunks(par, mlp, hidden, &|_, rows| act::gelu(rows));
         linear(par, mlp, n, &self.fc2, h, c, s.gemm)?;
-        add_scaled(x, h, self.ls2, c);
+        add_scaled(par, x, h, self.ls2, c);
         Ok(update)
     }
 }
 
-/// `x += gamma ⊙ y`, row by row.
-fn add_scaled(x: &mut [f32], y: &[f32], gamma: &[f32], c: usize) {
-    for (xr, yr) in x.chunks_exact_mut(c).zip(y.chunks_exact(c)) {
-        for ((xv, yv), g) in xr.iter_mut().zip(yr).zip(gamma) {
-            *xv += g * yv;
-        }
+/// `dst = LayerNorm(src)` row by row, the rows split over the executor.
+fn layer_norm_rows(par: &dyn Parallel, src: &[f32], dst: &mut [f32], nm: &Norm<'_>) -> Result<()> {
+    // The full-size call validates; the chunks then only repeat checks that pass.
+    norm::try_layer_norm_into(&src[..0], &mut dst[..0], nm)?;
+    if src.len() % nm.dim != 0 || dst.len() < src.len() {
+        return norm::try_layer_norm_into(src, dst, nm);
     }
+    let dst = &mut dst[..src.len()];
+    for_row_chunks(par, dst, nm.dim, &|rows, d| norm::layer_norm_into(&src[rows.start * nm.dim..rows.end * nm.dim], d, nm));
+    Ok(())
+}
+
+/// `x += gamma ⊙ y`, row by row, the rows split over the executor.
+fn add_scaled(par: &dyn Parallel, x: &mut [f32], y: &[f32], gamma: &[f32], c: usize) {
+    for_row_chunks(par, x, c, &|rows, xs| {
+        for (xr, yr) in xs.chunks_exact_mut(c).zip(y[rows.start * c..].chunks_exact(c)) {
+            for ((xv, yv), g) in xr.iter_mut().zip(yr).zip(gamma) {
+                *xv += g * yv;
+            }
+        }
+    });
 }

@@ -28,6 +28,7 @@ use crate::config::ModelConfig;
 use crate::error::{Error, Result};
 use crate::kv::budget::layer_budgets;
 use crate::parallel::Parallel;
+use crate::profile::{Profile, Stage};
 use crate::weights::{Bound, Loader, WeightSource};
 use aggregator::{Aggregator, LayerCaches};
 use camera_head::CameraHead;
@@ -138,6 +139,34 @@ impl<'a> StreamVggt<'a> {
         out: FrameOutputs<'_>,
         tap: &mut dyn FnMut(usize, &[f32], &[f32]),
     ) -> Result<FrameInfo> {
+        self.run_frame(par, stream, image, ws, out, tap, &mut Profile::off())
+    }
+
+    /// [`forward_frame`](Self::forward_frame), adding each stage's time to `prof` (see
+    /// [`crate::profile`]); the results are the same as without it.
+    pub fn forward_frame_profiled(
+        &self,
+        par: &dyn Parallel,
+        stream: &mut Stream<'_>,
+        image: &[f32],
+        ws: &mut [f32],
+        out: FrameOutputs<'_>,
+        prof: &mut Profile<'_>,
+    ) -> Result<FrameInfo> {
+        self.run_frame(par, stream, image, ws, out, &mut |_, _, _| {}, prof)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn run_frame(
+        &self,
+        par: &dyn Parallel,
+        stream: &mut Stream<'_>,
+        image: &[f32],
+        ws: &mut [f32],
+        out: FrameOutputs<'_>,
+        tap: &mut dyn FnMut(usize, &[f32], &[f32]),
+        prof: &mut Profile<'_>,
+    ) -> Result<FrameInfo> {
         let cfg = &self.cfg;
         let (h, w) = (stream.h, stream.w);
         if stream.cfg != *cfg {
@@ -165,7 +194,9 @@ impl<'a> StreamVggt<'a> {
         let phase = bump.rest();
 
         // 1. Patch tokens.
+        let m = prof.start();
         self.dino.forward(par, image, h, w, x, &mut Bump::new(&mut *phase), threads)?;
+        prof.stop(Stage::Dino, m);
 
         // 2. The aggregator, against the stream's memory, with this frame's layer budgets.
         let depth = cfg.depth;
@@ -178,7 +209,7 @@ impl<'a> StreamVggt<'a> {
             tightened: &mut stream.tightened,
         };
         let slot = |layer: usize| -> Option<usize> { slots.get(layer).copied().filter(|s| *s != u8::MAX).map(usize::from) };
-        self.aggregator.forward(par, x, h, w, caches, kept, &slot, tap, &mut Bump::new(&mut *phase), threads, stream.max_layer_tokens)?;
+        self.aggregator.forward(par, x, h, w, caches, kept, &slot, tap, &mut Bump::new(&mut *phase), threads, stream.max_layer_tokens, prof)?;
         let layer_out = |layer: usize| -> Result<&[f32]> {
             let s = slot(layer).ok_or(Error::Config { what: "a head reads a layer that was not kept" })?;
             Ok(&kept[s * p * c2..(s + 1) * p * c2])
@@ -187,13 +218,19 @@ impl<'a> StreamVggt<'a> {
         // 3. The camera, from the last layer's camera token.
         let cam_budget = crate::error::to_usize(stream.opts.camera_budget, "camera budget")?;
         let last = layer_out(depth - 1)?;
+        let m = prof.start();
         let pose_enc = self.camera.forward(par, &last[..c2], &mut stream.camera, cam_budget, &mut Bump::new(&mut *phase), threads)?;
+        prof.stop(Stage::CameraHead, m);
 
         // 4. Depth and world points.
         let il = cfg.dpt_intermediate_layers;
         let layers = [layer_out(il[0])?, layer_out(il[1])?, layer_out(il[2])?, layer_out(il[3])?];
+        let m = prof.start();
         self.depth.forward(par, cfg, layers, h, w, out.depth, out.depth_conf, &mut Bump::new(&mut *phase), threads)?;
+        prof.stop(Stage::DepthHead, m);
+        let m = prof.start();
         self.points.forward(par, cfg, layers, h, w, out.points, out.points_conf, &mut Bump::new(&mut *phase), threads)?;
+        prof.stop(Stage::PointHead, m);
 
         stream.frames += 1;
         // 5. Camera matrices.

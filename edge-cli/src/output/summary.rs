@@ -136,6 +136,9 @@ pub struct Summary {
     pub budget_tightened: u64,
     pub cloud_points: usize,
     pub cloud_voxel_size: f32,
+    /// Per-stage times, with `--profile`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub stages: Option<crate::profile::StageReport>,
 }
 
 /// Peak resident set size (`VmHWM` of /proc/self/status), where the system reports it.

@@ -245,6 +245,43 @@ pub fn matmul_with(
     ldy: usize,
     scratch: &mut [f32],
 ) -> Result<()> {
+    matmul_impl(path, par, a, w, 1, bias, y, ldy, scratch)
+}
+
+/// [`matmul`] for a convolution whose left operand's columns are in `(tap, ci)` order while
+/// the weights stay as torch stores them, `(ci, tap)` with `taps` kernel taps: the weight
+/// packing permutes K instead (see [`pack_w_taps`]).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn matmul_tap_major(
+    par: &dyn Parallel,
+    a: &dyn RowSource,
+    w: &Matrix<'_>,
+    taps: usize,
+    bias: Option<&[f32]>,
+    y: &mut [f32],
+    ldy: usize,
+    scratch: &mut [f32],
+) -> Result<()> {
+    if taps == 0 || w.k_major || w.cols % taps != 0 {
+        return Err(Error::BadInput {
+            what: "matmul: tap-major weights must be row-major with K a multiple of the taps",
+        });
+    }
+    matmul_impl(GemmPath::best(), par, a, w, taps, bias, y, ldy, scratch)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn matmul_impl(
+    path: GemmPath,
+    par: &dyn Parallel,
+    a: &dyn RowSource,
+    w: &Matrix<'_>,
+    taps: usize,
+    bias: Option<&[f32]>,
+    y: &mut [f32],
+    ldy: usize,
+    scratch: &mut [f32],
+) -> Result<()> {
     if !path.is_available() {
         return Err(Error::Config {
             what: "matmul: this GEMM path is not available on this CPU",
@@ -284,6 +321,7 @@ pub fn matmul_with(
         out,
         ldy,
         path,
+        taps,
     };
     let scr = SharedMut::new(&mut scratch[..need]);
     par.run(tasks, &|t| {
@@ -414,6 +452,8 @@ struct Job<'j, 'w> {
     out: OutPtr,
     ldy: usize,
     path: GemmPath,
+    /// 1 for a plain product; else the kernel taps of a tap-major convolution.
+    taps: usize,
 }
 
 impl Job<'_, '_> {
@@ -518,17 +558,13 @@ unsafe fn drive<K: Kernels>(
                 let panels = nb.div_ceil(nr);
                 for p in 0..panels {
                     let pn = nr.min(nb - p * nr);
-                    // SAFETY: n0 + p*nr + pn <= n and k0 + kc <= k, checked in `matmul`.
-                    unsafe {
-                        K::pack_w(
-                            job.w,
-                            n0 + p * nr,
-                            pn,
-                            k0,
-                            kc,
-                            &mut wp[p * kc * nr..(p + 1) * kc * nr],
-                        )
-                    };
+                    let panel = &mut wp[p * kc * nr..(p + 1) * kc * nr];
+                    if job.taps > 1 {
+                        pack_w_taps(job.w, job.taps, nr, n0 + p * nr, pn, k0, kc, panel);
+                    } else {
+                        // SAFETY: n0 + p*nr + pn <= n and k0 + kc <= k, checked in `matmul`.
+                        unsafe { K::pack_w(job.w, n0 + p * nr, pn, k0, kc, panel) };
+                    }
                 }
                 let mut i0 = 0;
                 while i0 < mb {
@@ -649,6 +685,56 @@ pub(crate) fn pack_w_generic<const NR: usize>(
                 let conv = $conv(n0 + j);
                 for (kk, d) in dst.chunks_exact_mut(NR).enumerate() {
                     d[j] = conv($v[base + kk * ks]);
+                }
+            }
+        };
+    }
+    match w.data {
+        WeightData::F32(v) => pack!(v, |_| |x: f32| x),
+        WeightData::F16(v) => pack!(v, |_| |x: half::f16| x.to_f32()),
+        WeightData::I8 { q, scale } => pack!(q, |n: usize| {
+            let s = scale[n];
+            move |x: i8| x as f32 * s
+        }),
+    }
+}
+
+/// Packs a convolution's weight panel with K permuted from torch's `(ci, tap)` to `(tap, ci)`,
+/// the order in which a tap-major im2col reads contiguous channel runs of an HWC map.
+///
+/// Why permute here and not in a reordered copy of the weights: the core never allocates and
+/// borrows weights where they lie; a panel is packed once per block of up to `MC` rows, so the
+/// strided read costs ~1/MC of the block's multiply-adds, where the channel-major im2col paid a
+/// strided gather per element of every A row.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn pack_w_taps(
+    w: &Matrix<'_>,
+    taps: usize,
+    full: usize,
+    n0: usize,
+    nr: usize,
+    k0: usize,
+    kc: usize,
+    dst: &mut [f32],
+) {
+    let dst = &mut dst[..kc * full];
+    if nr < full {
+        dst.fill(0.0);
+    }
+    let cin = w.cols / taps;
+    macro_rules! pack {
+        ($v:expr, $conv:expr) => {
+            for j in 0..nr {
+                let row = &$v[(n0 + j) * w.cols..(n0 + j + 1) * w.cols];
+                let conv = $conv(n0 + j);
+                let (mut tap, mut ci) = (k0 / cin, k0 % cin);
+                for d in dst.chunks_exact_mut(full) {
+                    d[j] = conv(row[ci * taps + tap]);
+                    ci += 1;
+                    if ci == cin {
+                        ci = 0;
+                        tap += 1;
+                    }
                 }
             }
         };
