@@ -3,7 +3,9 @@
 //! README's speed table when the machine is shared (criterion's `published_frame` bench in
 //! `benches/stream.rs` is the same measurement on an idle machine).
 //!
-//! `cargo run --release --example published_frame -- [f32|f16|int8] [threads] [frames]`
+//! With `profile` as a fourth argument, each frame's per-stage wall times follow its line.
+//!
+//! `cargo run --release --example published_frame -- [f32|f16|int8] [threads] [frames] [profile]`
 
 use ivggt_cli::demo::weights::SynthWeights;
 use ivggt_cli::exec::pool;
@@ -11,6 +13,7 @@ use ivggt_core::kv::KvDtype;
 use ivggt_core::model::{stream_sizes, FrameOutputs, Stream, StreamOptions, StreamVggt};
 use ivggt_core::weights::DType;
 use ivggt_suite::Converted;
+use ivggt_core::profile::{Profile, Stage};
 use ivggt_core::{ModelConfig, Parallel};
 use std::time::Instant;
 
@@ -30,6 +33,8 @@ fn main() {
     };
     let threads: usize = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(2);
     let frames: usize = args.get(3).and_then(|s| s.parse().ok()).unwrap_or(3);
+    let profile = args.get(4).is_some_and(|s| s == "profile");
+    let clock = ivggt_cli::profile::StdClock::new();
     let cfg = ModelConfig::PUBLISHED;
     let (h, w) = (392, 518);
     let synth = SynthWeights::new(&cfg, 1);
@@ -53,8 +58,14 @@ fn main() {
         for f in 0..frames {
             let (t, c) = (Instant::now(), cpu_seconds());
             let out = FrameOutputs { depth: &mut d, depth_conf: &mut dc, points: &mut p, points_conf: &mut pc };
-            model.forward_frame(&par, &mut st, &img, &mut ws, out).unwrap();
+            let mut prof = if profile { Profile::new(&clock) } else { Profile::off() };
+            model.forward_frame_profiled(&par, &mut st, &img, &mut ws, out, &mut prof).unwrap();
             println!("frame {f}: wall {:.2} s, cpu {:.2} s, cached tokens per layer {}", t.elapsed().as_secs_f64(), cpu_seconds() - c, st.cache_len(0));
+            if profile {
+                let ms = |s: Stage| prof.ticks(s) as f64 / 1e6;
+                let line: Vec<String> = Stage::ALL.iter().map(|s| format!("{} {:.0}", s.name(), ms(*s))).collect();
+                println!("  stages (wall ms): {}", line.join(", "));
+            }
         }
     });
 }

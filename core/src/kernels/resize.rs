@@ -49,19 +49,46 @@ pub fn try_bilinear_align_corners(
     ow: usize,
 ) -> Result<()> {
     check(x, h, w, c, out, oh, ow)?;
-    // The ratios torch uses: (in - 1) / (out - 1) in f32, 0 for a single output.
-    let ratio = |i: usize, o: usize| {
-        if o > 1 {
-            (i - 1) as f32 / (o - 1) as f32
-        } else {
-            0.0
-        }
-    };
-    let (ry, rx) = (ratio(h, oh), ratio(w, ow));
-    for oy in 0..oh {
+    let (ry, rx) = align_corner_ratios(h, w, oh, ow);
+    bilinear_rows(x, h, w, c, out, 0..oh, oh, ow, ry, rx);
+    Ok(())
+}
+
+/// [`try_bilinear_align_corners`] with the output rows split over the executor (the same
+/// arithmetic per element, so the same result).
+#[allow(clippy::too_many_arguments)]
+pub fn try_bilinear_align_corners_par(
+    par: &dyn crate::parallel::Parallel,
+    x: &[f32],
+    h: usize,
+    w: usize,
+    c: usize,
+    out: &mut [f32],
+    oh: usize,
+    ow: usize,
+) -> Result<()> {
+    check(x, h, w, c, out, oh, ow)?;
+    let (ry, rx) = align_corner_ratios(h, w, oh, ow);
+    crate::parallel::for_row_chunks(par, &mut out[..oh * ow * c], ow * c, &|rows, chunk| {
+        bilinear_rows(x, h, w, c, chunk, rows, oh, ow, ry, rx)
+    });
+    Ok(())
+}
+
+/// The ratios torch uses: (in - 1) / (out - 1) in f32, 0 for a single output.
+fn align_corner_ratios(h: usize, w: usize, oh: usize, ow: usize) -> (f32, f32) {
+    let ratio = |i: usize, o: usize| if o > 1 { (i - 1) as f32 / (o - 1) as f32 } else { 0.0 };
+    (ratio(h, oh), ratio(w, ow))
+}
+
+/// Output rows `rows` of the bilinear resize into `out` (which starts at the first of them).
+#[allow(clippy::too_many_arguments)]
+fn bilinear_rows(x: &[f32], h: usize, w: usize, c: usize, out: &mut [f32], rows: core::ops::Range<usize>, oh: usize, ow: usize, ry: f32, rx: f32) {
+    let first = rows.start;
+    for oy in rows {
         let (y0, y1, ly1) = linear_tap(h, oh, ry, oy);
         let ly0 = 1.0 - ly1;
-        let orow = &mut out[oy * ow * c..(oy + 1) * ow * c];
+        let orow = &mut out[(oy - first) * ow * c..(oy - first + 1) * ow * c];
         for ox in 0..ow {
             let (x0, x1, lx1) = linear_tap(w, ow, rx, ox);
             let lx0 = 1.0 - lx1;
@@ -76,7 +103,6 @@ pub fn try_bilinear_align_corners(
             }
         }
     }
-    Ok(())
 }
 
 fn check(x: &[f32], h: usize, w: usize, c: usize, out: &[f32], oh: usize, ow: usize) -> Result<()> {

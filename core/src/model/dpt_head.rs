@@ -16,7 +16,7 @@ use crate::error::Result;
 use crate::kernels::conv::{conv2d, conv_transpose, conv_transpose_scratch_len, ConvShape};
 use crate::kernels::gemm::{gemm_scratch_len, matmul, Dense};
 use crate::kernels::{act, norm, resize};
-use crate::parallel::Parallel;
+use crate::parallel::{for_row_chunks, Parallel};
 use crate::weights::{Linear, Loader, Norm};
 
 /// Channels between the two output convolutions (upstream's `head_features_2`).
@@ -186,7 +186,7 @@ impl<'a> DptHead<'a> {
             norm::try_layer_norm_into(&layers[i][start..start + g * c2], toks, &self.norm)?;
             let proj = &mut proj[..g * oc];
             matmul(par, &Dense::new(toks, g, c2), &self.projects[i].w, self.projects[i].b, proj, oc, gemm)?;
-            add_uv_pos_embed(proj, gh, gw, oc, w as f64 / h as f64);
+            add_uv_pos_embed(par, proj, gh, gw, oc, w as f64 / h as f64);
             let (lh, lw) = lv[i];
             let src: &[f32] = match i {
                 0 => {
@@ -225,14 +225,12 @@ impl<'a> DptHead<'a> {
                 // `cur` (the coarser result, already at this size) + rcu1(rn level)
                 let lvl = &mut *rn[level_idx];
                 rcu(par, r1, lvl, hh, ww, f, &mut t_a[..n], &mut t_b[..n], gemm)?;
-                for (s, r) in t_sum[..n].iter_mut().zip(&t_b[..n]) {
-                    *s += *r;
-                }
+                add_into(par, &mut t_sum[..n], &t_b[..n], f);
             }
             rcu(par, &fu.rcu2, &mut t_sum[..n], hh, ww, f, &mut t_a[..n], &mut t_b[..n], gemm)?;
             let next = if step < 3 { lv[level_idx - 1] } else { (2 * hh, 2 * ww) };
             let m = next.0 * next.1 * f;
-            resize::try_bilinear_align_corners(&t_b[..n], hh, ww, f, &mut big_a[..m], next.0, next.1)?;
+            resize::try_bilinear_align_corners_par(par, &t_b[..n], hh, ww, f, &mut big_a[..m], next.0, next.1)?;
             let dst: &mut [f32] = if step < 3 { &mut t_sum[..m] } else { &mut big_b[..m] };
             matmul(par, &Dense::new(&big_a[..m], next.0 * next.1, f), &fu.out_conv.w, fu.out_conv.b, dst, f, gemm)?;
             cur_hw = next;
@@ -243,27 +241,33 @@ impl<'a> DptHead<'a> {
         let half = f / 2;
         let s = ConvShape { h: fh, w: fw, cin: f, k: 3, stride: 1, pad: 1 };
         conv2d(par, &big_b[..fh * fw * f], s, &self.out_conv1, &mut big_a[..fh * fw * half], gemm)?;
-        resize::try_bilinear_align_corners(&big_a[..fh * fw * half], fh, fw, half, &mut big_b[..h * w * half], h, w)?;
-        add_uv_pos_embed(&mut big_b[..h * w * half], h, w, half, w as f64 / h as f64);
+        resize::try_bilinear_align_corners_par(par, &big_a[..fh * fw * half], fh, fw, half, &mut big_b[..h * w * half], h, w)?;
+        add_uv_pos_embed(par, &mut big_b[..h * w * half], h, w, half, w as f64 / h as f64);
         let s = ConvShape { h, w, cin: half, k: 3, stride: 1, pad: 1 };
         conv2d(par, &big_b[..h * w * half], s, &self.out_conv2a, &mut big_a[..h * w * HEAD_FEATURES_2], gemm)?;
-        act::relu(&mut big_a[..h * w * HEAD_FEATURES_2]);
+        relu(par, &mut big_a[..h * w * HEAD_FEATURES_2], HEAD_FEATURES_2);
         let oc = self.main + 1;
         let res = &mut big_b[..h * w * oc];
         matmul(par, &Dense::new(&big_a[..h * w * HEAD_FEATURES_2], h * w, HEAD_FEATURES_2), &self.out_conv2b.w, self.out_conv2b.b, res, oc, gemm)?;
-        for p in 0..h * w {
-            let px = &res[p * oc..(p + 1) * oc];
-            for ch in 0..self.main {
-                out[p * self.main + ch] = match self.activation {
-                    Activation::Exp => libm::expf(px[ch]),
-                    Activation::InvLog => {
-                        let y = px[ch];
-                        libm::copysignf(libm::expm1f(y.abs()), y)
-                    }
-                };
+        let (main, activation) = (self.main, self.activation);
+        let res: &[f32] = res;
+        let conf = &mut conf[..h * w];
+        // The confidence is split alongside the map: task rows of `out` are the same pixels.
+        let conf_rows = crate::parallel::SharedMut::new(conf);
+        for_row_chunks(par, &mut out[..h * w * main], main, &|pixels, out| {
+            // SAFETY: the tasks' pixel ranges are disjoint.
+            let conf = unsafe { conf_rows.slice(pixels.clone()) };
+            for ((p, o), cf) in pixels.zip(out.chunks_exact_mut(main)).zip(conf.iter_mut()) {
+                let px = &res[p * oc..(p + 1) * oc];
+                for (o, v) in o.iter_mut().zip(px) {
+                    *o = match activation {
+                        Activation::Exp => libm::expf(*v),
+                        Activation::InvLog => libm::copysignf(libm::expm1f(v.abs()), *v),
+                    };
+                }
+                *cf = 1.0 + libm::expf(px[main]);
             }
-            conf[p] = 1.0 + libm::expf(px[self.main]);
-        }
+        });
         Ok(())
     }
 }
@@ -272,15 +276,27 @@ impl<'a> DptHead<'a> {
 /// leaving `relu(x)` in `x` as upstream's in-place ReLU does. The result goes to `out`.
 #[allow(clippy::too_many_arguments)]
 fn rcu(par: &dyn Parallel, u: &Rcu<'_>, x: &mut [f32], h: usize, w: usize, f: usize, mid: &mut [f32], out: &mut [f32], gemm: &mut [f32]) -> Result<()> {
-    act::relu(x);
+    relu(par, x, f);
     let s = ConvShape { h, w, cin: f, k: 3, stride: 1, pad: 1 };
     conv2d(par, x, s, &u.conv1, mid, gemm)?;
-    act::relu(mid);
+    relu(par, mid, f);
     conv2d(par, mid, s, &u.conv2, out, gemm)?;
-    for (o, r) in out.iter_mut().zip(x.iter()) {
-        *o += *r;
-    }
+    add_into(par, out, x, f);
     Ok(())
+}
+
+/// In-place ReLU of a map with `c` channels, pixels split over the executor.
+fn relu(par: &dyn Parallel, x: &mut [f32], c: usize) {
+    for_row_chunks(par, x, c, &|_, px| act::relu(px));
+}
+
+/// `dst += src` on maps with `c` channels, pixels split over the executor.
+fn add_into(par: &dyn Parallel, dst: &mut [f32], src: &[f32], c: usize) {
+    for_row_chunks(par, dst, c, &|px, d| {
+        for (d, s) in d.iter_mut().zip(&src[px.start * c..]) {
+            *d += *s;
+        }
+    });
 }
 
 /// Adds upstream's UV positional embedding (x 0.1) to an `h x w x c` map: pixel coordinates
@@ -288,7 +304,7 @@ fn rcu(par: &dyn Parallel, u: &Rcu<'_>, x: &mut [f32], h: usize, w: usize, f: us
 /// `[sin, cos]` of `c/4` frequencies `100^(-j/(c/4))` (x first, then y). The x half depends on
 /// the column only and the y half on the row only, so each sin/cos is computed once per column
 /// or row, not per pixel.
-fn add_uv_pos_embed(map: &mut [f32], h: usize, w: usize, c: usize, aspect: f64) {
+fn add_uv_pos_embed(par: &dyn Parallel, map: &mut [f32], h: usize, w: usize, c: usize, aspect: f64) {
     let diag = libm::sqrt(aspect * aspect + 1.0);
     let (span_x, span_y) = (aspect / diag, 1.0 / diag);
     // torch.linspace(-span*(n-1)/n, span*(n-1)/n, n), in f32 as the grid's dtype.
@@ -300,25 +316,59 @@ fn add_uv_pos_embed(map: &mut [f32], h: usize, w: usize, c: usize, aspect: f64) 
     let q = c / 4;
     // omega_j = 100^(-j/q), as a running product.
     let ratio = if q > 0 { libm::pow(100.0, -1.0 / q as f64) } else { 1.0 };
-    for (axis, n) in [(0usize, w), (1, h)] {
-        for i in 0..n {
-            let coord = if axis == 0 { lin(i, w, span_x) } else { lin(i, h, span_y) };
-            let mut omega = 1.0f64;
-            for j in 0..q {
+    // Frequencies j0..j1 of one axis at `coord`: dst = [0.1 sin(coord omega_j) | 0.1 cos(..)].
+    // omega_j is the same running product for every block, so every value is as upstream's.
+    let embed = |coord: f64, j0: usize, j1: usize, dst: &mut [f32]| {
+        let nj = j1 - j0;
+        let mut omega = 1.0f64;
+        for j in 0..j1 {
+            if j >= j0 {
                 let a = coord * omega;
-                let (sin, cos) = ((0.1 * libm::sin(a)) as f32, (0.1 * libm::cos(a)) as f32);
-                let ch = axis * 2 * q + j;
-                let mut add = |p: usize| {
-                    map[p * c + ch] += sin;
-                    map[p * c + ch + q] += cos;
-                };
-                if axis == 0 {
-                    (0..h).for_each(|y| add(y * w + i));
-                } else {
-                    (0..w).for_each(|x| add(i * w + x));
+                dst[j - j0] = (0.1 * libm::sin(a)) as f32;
+                dst[nj + j - j0] = (0.1 * libm::cos(a)) as f32;
+            }
+            omega *= ratio;
+        }
+    };
+    // `px[off + j0..off + j1] += sin`, `px[off + q + j0..] += cos` from a table entry.
+    let add = |px: &mut [f32], off: usize, j0: usize, t: &[f32]| {
+        let nj = t.len() / 2;
+        for (m, v) in px[off + j0..off + j0 + nj].iter_mut().zip(&t[..nj]) {
+            *m += *v;
+        }
+        for (m, v) in px[off + q + j0..off + q + j0 + nj].iter_mut().zip(&t[nj..]) {
+            *m += *v;
+        }
+    };
+    // Each task takes whole image rows: the y half is one table per row, the x half a table
+    // per block of columns, both on the stack (recomputing the columns' table per task costs
+    // w x q sines, nothing beside the map's h x w x q additions). Very wide maps go in blocks
+    // of frequencies.
+    const TABLE: usize = 4096;
+    let jb = q.clamp(1, TABLE / 2);
+    let cols_per_block = TABLE / (2 * jb);
+    for_row_chunks(par, &mut map[..h * w * c], w * c, &|rows, chunk| {
+        let mut table = [0f32; TABLE];
+        for j0 in (0..q).step_by(jb) {
+            let j1 = (j0 + jb).min(q);
+            let e = 2 * (j1 - j0);
+            for x0 in (0..w).step_by(cols_per_block) {
+                let nb = cols_per_block.min(w - x0);
+                for b in 0..nb {
+                    embed(lin(x0 + b, w, span_x), j0, j1, &mut table[b * e..(b + 1) * e]);
                 }
-                omega *= ratio;
+                for y in 0..rows.len() {
+                    for b in 0..nb {
+                        add(&mut chunk[(y * w + x0 + b) * c..][..c], 0, j0, &table[b * e..(b + 1) * e]);
+                    }
+                }
+            }
+            for (y, row) in rows.clone().zip(chunk.chunks_exact_mut(w * c)) {
+                embed(lin(y, h, span_y), j0, j1, &mut table[..e]);
+                for px in row.chunks_exact_mut(c) {
+                    add(px, 2 * q, j0, &table[..e]);
+                }
             }
         }
-    }
+    });
 }
