@@ -309,6 +309,22 @@ fn bilinear_hand_computed() {
 }
 
 #[test]
+fn bilinear_split_over_threads_is_bit_identical() {
+    let mut rng = Rng(7);
+    // 40 x 60 x 16 outputs: over the threshold where rows are split between tasks.
+    let (h, w, c, oh, ow) = (9, 13, 16, 40, 60);
+    let x = rng.vec(h * w * c, 1.0);
+    let mut want = vec![0.0; oh * ow * c];
+    try_bilinear_align_corners(&x, h, w, c, &mut want, oh, ow).unwrap();
+    for par in pars() {
+        let mut got = vec![f32::NAN; oh * ow * c];
+        ivggt_core::kernels::resize::try_bilinear_align_corners_par(par.as_ref(), &x, h, w, c, &mut got, oh, ow).unwrap();
+        assert!(got.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits()), "threads {}", par.threads());
+        assert!(ivggt_core::kernels::resize::try_bilinear_align_corners_par(par.as_ref(), &x[..10], h, w, c, &mut got, oh, ow).is_err());
+    }
+}
+
+#[test]
 fn bilinear_properties_and_errors() {
     // A linear ramp stays linear and a constant stays constant, for up- and downscaling.
     for &(h, w, oh, ow) in &[

@@ -372,3 +372,71 @@ fn add_uv_pos_embed(par: &dyn Parallel, map: &mut [f32], h: usize, w: usize, c: 
         }
     });
 }
+
+#[cfg(test)]
+mod tests {
+    extern crate std;
+    use super::add_uv_pos_embed;
+    use std::vec::Vec;
+    use crate::parallel::{Parallel, Sequential};
+
+    /// Two tasks on the calling thread, in reverse order: any overlap or order dependence of
+    /// the split shows.
+    struct Reversed;
+    impl Parallel for Reversed {
+        fn threads(&self) -> usize {
+            2
+        }
+        fn run(&self, tasks: usize, job: &(dyn Fn(usize) + Sync)) {
+            (0..tasks).rev().for_each(job);
+        }
+    }
+
+    /// The embedding as written first: per frequency, a strided pass over the map.
+    fn reference(map: &mut [f32], h: usize, w: usize, c: usize, aspect: f64) {
+        let diag = libm::sqrt(aspect * aspect + 1.0);
+        let (span_x, span_y) = (aspect / diag, 1.0 / diag);
+        let lin = |i: usize, n: usize, span: f64| -> f64 {
+            let lo = -span * (n as f64 - 1.0) / n as f64;
+            let v = if n == 1 { lo } else { lo + (2.0 * -lo) * i as f64 / (n as f64 - 1.0) };
+            v as f32 as f64
+        };
+        let q = c / 4;
+        let ratio = if q > 0 { libm::pow(100.0, -1.0 / q as f64) } else { 1.0 };
+        for (axis, n) in [(0usize, w), (1, h)] {
+            for i in 0..n {
+                let coord = if axis == 0 { lin(i, w, span_x) } else { lin(i, h, span_y) };
+                let mut omega = 1.0f64;
+                for j in 0..q {
+                    let a = coord * omega;
+                    let (sin, cos) = ((0.1 * libm::sin(a)) as f32, (0.1 * libm::cos(a)) as f32);
+                    let ch = axis * 2 * q + j;
+                    for p in 0..h * w {
+                        let (y, x) = (p / w, p % w);
+                        if (axis == 0 && x == i) || (axis == 1 && y == i) {
+                            map[p * c + ch] += sin;
+                            map[p * c + ch + q] += cos;
+                        }
+                    }
+                    omega *= ratio;
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn uv_pos_embed_matches_the_strided_form_bit_for_bit() {
+        // c = 8200: q = 2050 frequencies, more than one stack table holds (two blocks);
+        // 18 x 130 x 16 is over the parallel threshold, so it is split.
+        for (h, w, c) in [(3, 5, 16), (18, 130, 16), (7, 6, 30), (2, 3, 8200), (1, 1, 8)] {
+            let base: Vec<f32> = (0..h * w * c).map(|i| (i % 97) as f32 * 0.01 - 0.3).collect();
+            let mut want = base.clone();
+            reference(&mut want, h, w, c, w as f64 / h as f64);
+            for par in [&Sequential as &dyn Parallel, &Reversed] {
+                let mut got = base.clone();
+                add_uv_pos_embed(par, &mut got, h, w, c, w as f64 / h as f64);
+                assert!(got.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits()), "{h}x{w}x{c}");
+            }
+        }
+    }
+}
