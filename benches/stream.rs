@@ -2,9 +2,11 @@
 //!
 //! - `tiny_frame_at/K`: the golden tiny model, 56x84 frames, budget 1680 (the cache is full
 //!   from frame 2), timed at stream positions K = 16, 256, 2048: flat in K is the claim.
-//! - `published_frame/DTYPE/THREADS` (only with `IVGGT_BENCH_PUBLISHED=1`: needs ~7 GB and
-//!   minutes): the published configuration (1024 wide, DINOv2 ViT-L) with synthetic weights,
-//!   518x392 frames, timed on frames 2.. of a stream. Untrained weights cost the same FLOPs.
+//! - `published_frame/DTYPE-kvKV/THREADS` (only with `IVGGT_BENCH_PUBLISHED=1`: needs ~7 GB
+//!   and minutes): one frame of the published configuration (1024 wide, DINOv2 ViT-L) with
+//!   synthetic weights, 518x392, timed on frames 1.. of a 16-frame stream (the first is the
+//!   anchor). Untrained weights cost the same FLOPs. `F32-kvF32/2` is the configuration of the
+//!   side-by-side comparison with upstream (f32 weights, f32 KV, 2 threads).
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use ivggt_cli::demo::weights::SynthWeights;
@@ -97,7 +99,7 @@ fn published(c: &mut Criterion) {
     let synth = SynthWeights::new(&cfg, 1);
     let mut g = c.benchmark_group("published_frame");
     g.sample_size(10).warm_up_time(Duration::from_millis(1)).measurement_time(Duration::from_secs(1));
-    for dtype in [DType::F32, DType::F16, DType::I8] {
+    for (dtype, kv_dtype) in [(DType::F32, KvDtype::F32), (DType::F32, KvDtype::F16), (DType::F16, KvDtype::F16), (DType::I8, KvDtype::F16)] {
         let conv;
         let model = if dtype == DType::F32 {
             StreamVggt::load(cfg, &&synth).unwrap()
@@ -107,14 +109,15 @@ fn published(c: &mut Criterion) {
         };
         for threads in [2usize, 1] {
             let par = pool(threads).unwrap();
-            let opts = StreamOptions { max_frames: Some(16), ..StreamOptions::DEFAULT };
+            let opts = StreamOptions { max_frames: Some(16), kv_dtype, ..StreamOptions::DEFAULT };
             let sizes = stream_sizes(&cfg, h, w, threads, &opts);
             let mut kv = vec![0u8; sizes.kv_arena_bytes as usize];
             let mut cam = vec![0u8; sizes.camera_arena_bytes as usize];
             let mut r = runner(&model, h, w, opts, threads, &mut kv, &mut cam);
             par.install(|| r.frame(0, &par));
             let mut pos = 1;
-            g.bench_function(BenchmarkId::new(dtype.as_str(), threads), |b| {
+            let kv_name = if kv_dtype == KvDtype::F32 { "F32" } else { "F16" };
+            g.bench_function(BenchmarkId::new(format!("{}-kv{kv_name}", dtype.as_str()), threads), |b| {
                 b.iter_custom(|iters| {
                     let d = par.install(|| timed(&par, &mut r, pos, iters));
                     pos += iters as usize;
