@@ -223,7 +223,7 @@ impl<'a> Block<'a> {
 fn layer_norm_rows(par: &dyn Parallel, src: &[f32], dst: &mut [f32], nm: &Norm<'_>) -> Result<()> {
     // The full-size call validates; the chunks then only repeat checks that pass.
     norm::try_layer_norm_into(&src[..0], &mut dst[..0], nm)?;
-    if src.len() % nm.dim != 0 || dst.len() < src.len() {
+    if !src.len().is_multiple_of(nm.dim) || dst.len() < src.len() {
         return norm::try_layer_norm_into(src, dst, nm);
     }
     let dst = &mut dst[..src.len()];

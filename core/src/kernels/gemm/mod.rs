@@ -262,7 +262,7 @@ pub(crate) fn matmul_tap_major(
     ldy: usize,
     scratch: &mut [f32],
 ) -> Result<()> {
-    if taps == 0 || w.k_major || w.cols % taps != 0 {
+    if taps == 0 || w.k_major || !w.cols.is_multiple_of(taps) {
         return Err(Error::BadInput {
             what: "matmul: tap-major weights must be row-major with K a multiple of the taps",
         });
