@@ -221,7 +221,8 @@ impl<'a> Block<'a> {
 
 /// `dst = LayerNorm(src)` row by row, the rows split over the executor.
 fn layer_norm_rows(par: &dyn Parallel, src: &[f32], dst: &mut [f32], nm: &Norm<'_>) -> Result<()> {
-    // The full-size call validates; the chunks then only repeat checks that pass.
+    // An empty call checks the parameters; a bad length gets the full call for its exact
+    // error. The chunks then only repeat checks that pass.
     norm::try_layer_norm_into(&src[..0], &mut dst[..0], nm)?;
     if !src.len().is_multiple_of(nm.dim) || dst.len() < src.len() {
         return norm::try_layer_norm_into(src, dst, nm);
