@@ -21,6 +21,8 @@
 //! ```
 //!
 //! The first K block stores `acc + bias`, later ones add into `y`, so `y` needs no init pass.
+//! A tap-major convolution (`matmul_tap_major`, used by `conv`) packs its weight panels with K
+//! permuted from torch's `(ci, tap)` to `(tap, ci)`, the order its im2col rows are gathered in.
 //! f16/int8 weights cost the same as f32 in the micro-kernel: they are converted once per
 //! packed panel and that panel is reused by all MC rows of the block.
 //!
