@@ -131,6 +131,9 @@ fn conv2d_matches_direct_convolution() {
         (28, 42, 3, 16, 14, 14, 0),
         (9, 11, 3, 5, 4, 3, 2),
         (3, 3, 5, 4, 3, 1, 1),
+        // Tap-major im2col with K = 864 > KC = 512: a packed block starts inside a tap's run.
+        (6, 5, 96, 40, 3, 1, 1),
+        (7, 6, 96, 33, 3, 2, 1),
     ];
     for &(h, w, cin, cout, k, stride, pad) in &cases {
         let s = ConvShape {
@@ -303,6 +306,22 @@ fn bilinear_hand_computed() {
     let mut out = vec![0.0; x.len()];
     bilinear_align_corners(&x, 5, 7, 3, &mut out, 5, 7);
     assert_eq!(out, x);
+}
+
+#[test]
+fn bilinear_split_over_threads_is_bit_identical() {
+    let mut rng = Rng(7);
+    // 40 x 60 x 16 outputs: over the threshold where rows are split between tasks.
+    let (h, w, c, oh, ow) = (9, 13, 16, 40, 60);
+    let x = rng.vec(h * w * c, 1.0);
+    let mut want = vec![0.0; oh * ow * c];
+    try_bilinear_align_corners(&x, h, w, c, &mut want, oh, ow).unwrap();
+    for par in pars() {
+        let mut got = vec![f32::NAN; oh * ow * c];
+        ivggt_core::kernels::resize::try_bilinear_align_corners_par(par.as_ref(), &x, h, w, c, &mut got, oh, ow).unwrap();
+        assert!(got.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits()), "threads {}", par.threads());
+        assert!(ivggt_core::kernels::resize::try_bilinear_align_corners_par(par.as_ref(), &x[..10], h, w, c, &mut got, oh, ow).is_err());
+    }
 }
 
 #[test]

@@ -144,6 +144,9 @@ pub struct StreamArgs {
     pub no_progress_bar: bool,
     #[command(flatten)]
     pub preview: crate::output::preview::PreviewArgs,
+    /// Time each stage (preprocessing, DINOv2, frame and global blocks, heads, outputs): a table at the end and "stages" in summary.json.
+    #[arg(long)]
+    pub profile: bool,
 }
 
 #[derive(Debug, Clone, Args)]
