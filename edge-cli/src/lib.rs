@@ -5,6 +5,7 @@
 //! `atomic` (crash-safe file writes), `progress`, `exec` (the thread pool), `error`.
 pub mod atomic;
 pub mod cli;
+pub mod cpu;
 pub mod demo;
 pub mod error;
 pub mod exec;

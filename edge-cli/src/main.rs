@@ -2,6 +2,8 @@ use clap::Parser;
 use std::process::ExitCode;
 
 fn main() -> ExitCode {
+    // Once per process, before any thread starts: lets the core's AMX kernels run where present.
+    ivggt_cli::cpu::request_amx_tiles();
     let cli = ivggt_cli::cli::Cli::parse();
     match ivggt_cli::dispatch(cli) {
         Ok(()) => ExitCode::SUCCESS,

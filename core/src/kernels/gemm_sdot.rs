@@ -61,7 +61,7 @@ pub const fn i8_scratch_len(m: usize, k: usize) -> usize {
 }
 
 /// Quantises one row into `dst` (`kpad(src.len())` bytes, zero-padded); returns its scale.
-fn quantise_row(src: &[f32], dst: &mut [i8]) -> f32 {
+pub(crate) fn quantise_row(src: &[f32], dst: &mut [i8]) -> f32 {
     let amax = src.iter().fold(0.0f32, |m, x| m.max(x.abs()));
     // A zero (or non-finite) row quantises to zeros rather than dividing by zero.
     let (scale, inv) = if amax > 0.0 && amax.is_finite() { (amax / 127.0, 127.0 / amax) } else { (0.0, 0.0) };

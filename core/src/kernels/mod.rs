@@ -4,8 +4,11 @@
 pub mod act;
 pub mod attention;
 pub mod conv;
+pub mod cpu;
+pub mod dispatch;
 pub mod gemm;
 pub mod linear;
+pub mod lowp;
 pub mod gemm_sdot;
 pub mod norm;
 pub mod resize;

@@ -1,0 +1,93 @@
+//! Low-precision GEMM throughput (`kernels::lowp`) on the transformer's shapes (1041 tokens =
+//! one 518x392 frame plus special tokens): K=1024 -> N=3072 / 4096 and K=4096 -> N=1024, every
+//! bf16 and int8 micro-kernel this CPU runs except the scalar reference, on 1 and 2 threads.
+//! Criterion's "elem/s" is FLOP/s (2·M·N·K per call); weights are packed once, outside the
+//! timing, as a loaded model would; activation conversion / quantisation is inside.
+//!
+//! `cargo bench --bench gemm_lowp`; `-- amx-bf16/t1` filters. With `IVGGT_BENCH_CPU=1` (Linux)
+//! each call is timed by CPU time (see `support/cpu_time.rs`), for shared machines.
+
+#[path = "support/cpu_time.rs"]
+mod support;
+
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use ivggt_core::kernels::cpu::Cpu;
+use ivggt_core::kernels::lowp::{
+    bf16_scratch_len, i8_scratch_len, matmul_bf16, matmul_i8, pack_bf16, pack_i8, packed_bf16_len,
+    packed_i8_len, Bf16Isa, I8Isa,
+};
+use ivggt_core::weights::{Matrix, WeightData};
+use std::time::Duration;
+use support::cpu_time;
+
+fn rand_vec(n: usize, seed: u64) -> Vec<f32> {
+    let mut s = seed | 1;
+    (0..n)
+        .map(|_| {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 40) as f32 / (1u64 << 24) as f32 - 0.5
+        })
+        .collect()
+}
+
+fn timed(b: &mut criterion::Bencher<'_>, use_cpu: bool, threads: usize, call: &mut dyn FnMut()) {
+    if use_cpu {
+        b.iter_custom(|iters| {
+            let t0 = cpu_time(threads);
+            for _ in 0..iters {
+                call();
+            }
+            cpu_time(threads) - t0
+        })
+    } else {
+        b.iter(&mut *call)
+    }
+}
+
+fn bench(c: &mut Criterion) {
+    let use_cpu = std::env::var_os("IVGGT_BENCH_CPU").is_some_and(|v| v != "0");
+    let cpu = Cpu::detect(ivggt_cli::cpu::request_amx_tiles());
+    println!("gemm_lowp: {cpu:?}");
+    const M: usize = 1041;
+    let mut g = c.benchmark_group("gemm_lowp");
+    g.sample_size(10).warm_up_time(Duration::from_millis(500)).measurement_time(Duration::from_secs(2));
+    for (k, n) in [(1024, 3072), (1024, 4096), (4096, 1024)] {
+        let a = rand_vec(M * k, 1);
+        let wf = rand_vec(n * k, 2);
+        let wq: Vec<i8> = wf.iter().map(|&x| (x * 254.0) as i8).collect();
+        let sc = vec![1.0 / 254.0; n];
+        let bias = rand_vec(n, 3);
+        let mut y = vec![0.0f32; M * n];
+        let mut wb = vec![0u16; packed_bf16_len(n, k)];
+        let fmat = Matrix { data: WeightData::F32(&wf), rows: n, cols: k, k_major: false };
+        let pb = pack_bf16(&fmat, &mut wb).unwrap();
+        let (ql, sl) = packed_i8_len(n, k);
+        let (mut q, mut sums) = (vec![0i8; ql], vec![0i32; sl]);
+        let qmat = Matrix { data: WeightData::I8 { q: &wq, scale: &sc }, rows: n, cols: k, k_major: false };
+        let pq = pack_i8(&qmat, &mut q, &mut sums).unwrap();
+        let mut scratch = vec![0.0f32; bf16_scratch_len(M, k).max(i8_scratch_len(M, k))];
+        g.throughput(Throughput::Elements((2 * M * n * k) as u64));
+        for threads in [1, 2] {
+            let par = ivggt_cli::exec::executor(threads).unwrap();
+            let id = |name: &str| BenchmarkId::new(format!("{name}/t{threads}"), format!("{M}x{k}x{n}"));
+            for isa in &Bf16Isa::ALL[1..] {
+                let Some(kern) = isa.kernel(&cpu) else { continue };
+                let mut call =
+                    || matmul_bf16(par.as_ref(), &kern, &a, M, &pb, Some(&bias), &mut y, n, &mut scratch).unwrap();
+                g.bench_function(id(kern.name()), |b| timed(b, use_cpu, threads, &mut call));
+            }
+            for isa in &I8Isa::ALL[1..] {
+                let Some(kern) = isa.kernel(&cpu) else { continue };
+                let mut call =
+                    || matmul_i8(par.as_ref(), &kern, &a, M, &pq, Some(&bias), &mut y, n, &mut scratch).unwrap();
+                g.bench_function(id(kern.name()), |b| timed(b, use_cpu, threads, &mut call));
+            }
+        }
+    }
+    g.finish();
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);

@@ -1,0 +1,27 @@
+//! CPU time for benches on a shared machine: the calling thread's for 1 thread, the process's
+//! divided by the thread count otherwise (an estimate of uncontended wall time).
+
+use std::time::Duration;
+
+#[cfg(target_os = "linux")]
+pub fn cpu_time(threads: usize) -> Duration {
+    #[repr(C)]
+    struct Timespec {
+        sec: i64,
+        nsec: i64,
+    }
+    extern "C" {
+        fn clock_gettime(clock: i32, t: *mut Timespec) -> i32;
+    }
+    // CLOCK_PROCESS_CPUTIME_ID = 2, CLOCK_THREAD_CPUTIME_ID = 3.
+    let clock = if threads == 1 { 3 } else { 2 };
+    let mut t = Timespec { sec: 0, nsec: 0 };
+    // SAFETY: clock_gettime writes one timespec through a valid pointer.
+    unsafe { clock_gettime(clock, &mut t) };
+    Duration::new(t.sec as u64, t.nsec as u32) / threads as u32
+}
+
+#[cfg(not(target_os = "linux"))]
+pub fn cpu_time(_threads: usize) -> Duration {
+    unimplemented!("IVGGT_BENCH_CPU needs Linux")
+}

@@ -1,0 +1,115 @@
+//! What this CPU can run for the low-precision kernels, detected once at run time on x86-64
+//! (`cpuid` + `xgetbv`, no std needed) and fixed at compile time elsewhere.
+//!
+//! AMX is special: the OS enables the tile state (XCR0 bits 17/18), but on Linux a process may
+//! only use it after asking the kernel once (`arch_prctl(ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA)`);
+//! without that, the first tile instruction traps. The core cannot make that system call, so the
+//! std side asks and tells [`Cpu::detect`] whether it was granted.
+
+/// The instruction sets the low-precision kernels can use on this CPU.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Cpu {
+    /// AVX-512F with the OS saving zmm and mask state (the base of every AVX-512 path).
+    pub avx512f: bool,
+    /// AVX512-BF16 (`vdpbf16ps`): Zen 4, Sapphire Rapids and later.
+    pub avx512_bf16: bool,
+    /// AVX512-VNNI (`vpdpbusd`) with AVX512-BW.
+    pub avx512_vnni: bool,
+    /// AVX-VNNI (the VEX encoding of `vpdpbusd`, ymm only): Alder Lake, Sapphire Rapids.
+    pub avx_vnni: bool,
+    /// AMX-TILE and AMX-BF16, the OS saving the tile state and this process allowed to use it.
+    pub amx_bf16: bool,
+    /// AMX-TILE and AMX-INT8, likewise.
+    pub amx_int8: bool,
+    /// The CPU and OS have AMX, whether or not the process was granted the tile state (so a
+    /// caller can tell "no AMX here" from "AMX not requested").
+    pub amx_hardware: bool,
+}
+
+impl Cpu {
+    /// No optional instruction set: only the scalar kernels.
+    pub const SCALAR: Cpu = Cpu {
+        avx512f: false,
+        avx512_bf16: false,
+        avx512_vnni: false,
+        avx_vnni: false,
+        amx_bf16: false,
+        amx_int8: false,
+        amx_hardware: false,
+    };
+
+    /// This CPU's features. `amx_granted`: whether the process holds the AMX tile permission
+    /// (on Linux, the std side's `arch_prctl` succeeded; on an OS without that step, whether the
+    /// OS enables tiles for every process). AMX kernels are only offered when it is true.
+    pub fn detect(amx_granted: bool) -> Cpu {
+        #[cfg(target_arch = "x86_64")]
+        {
+            x86::detect(amx_granted)
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            let _ = amx_granted;
+            Cpu::SCALAR
+        }
+    }
+
+    /// The features both `self` and `other` have (to run a test or bench on a weaker path).
+    pub fn intersect(self, other: Cpu) -> Cpu {
+        Cpu {
+            avx512f: self.avx512f && other.avx512f,
+            avx512_bf16: self.avx512_bf16 && other.avx512_bf16,
+            avx512_vnni: self.avx512_vnni && other.avx512_vnni,
+            avx_vnni: self.avx_vnni && other.avx_vnni,
+            amx_bf16: self.amx_bf16 && other.amx_bf16,
+            amx_int8: self.amx_int8 && other.amx_int8,
+            amx_hardware: self.amx_hardware && other.amx_hardware,
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::Cpu;
+    use core::arch::x86_64::{__cpuid, __cpuid_count, _xgetbv};
+
+    pub(super) fn detect(amx_granted: bool) -> Cpu {
+        let bit = |r: u32, b: u32| r >> b & 1 != 0;
+        // `cpuid` exists on every x86_64 CPU; leaf 7 is read only when leaf 0 reports it.
+        // SAFETY (all cpuid calls, `unsafe` before Rust 1.94): see above.
+        #[allow(unused_unsafe)]
+        let (max_leaf, l1) = unsafe { (__cpuid(0).eax, __cpuid(1)) };
+        // Without OSXSAVE, xgetbv faults and the OS saves no vector state: scalar only.
+        if !bit(l1.ecx, 27) || max_leaf < 7 {
+            return Cpu::SCALAR;
+        }
+        #[allow(unused_unsafe)]
+        let (l7, l7_1) = unsafe { (__cpuid_count(7, 0), __cpuid_count(7, 1)) };
+        // SAFETY: OSXSAVE is set (checked above), so xgetbv is enabled.
+        let xcr0 = unsafe { xgetbv0() };
+        let ymm_saved = xcr0 & 0b110 == 0b110;
+        // opmask, upper zmm0-15 and zmm16-31 (bits 5..7) besides xmm/ymm.
+        let zmm_saved = xcr0 & 0xe6 == 0xe6;
+        // XTILECFG (bit 17) and XTILEDATA (bit 18).
+        let tiles_saved = xcr0 >> 17 & 0b11 == 0b11;
+        let avx512f = zmm_saved && bit(l7.ebx, 16);
+        let avx512bw = avx512f && bit(l7.ebx, 30);
+        let amx_tile = tiles_saved && bit(l7.edx, 24);
+        Cpu {
+            avx512f,
+            avx512_bf16: avx512bw && bit(l7_1.eax, 5),
+            avx512_vnni: avx512bw && bit(l7.ecx, 11),
+            avx_vnni: ymm_saved && bit(l7_1.eax, 4),
+            amx_bf16: amx_granted && amx_tile && bit(l7.edx, 22),
+            amx_int8: amx_granted && amx_tile && bit(l7.edx, 25),
+            amx_hardware: amx_tile && (bit(l7.edx, 22) || bit(l7.edx, 25)),
+        }
+    }
+
+    /// # Safety
+    /// CPUID.1:ECX.OSXSAVE must be set.
+    #[target_feature(enable = "xsave")]
+    unsafe fn xgetbv0() -> u64 {
+        // SAFETY: the caller checked OSXSAVE.
+        unsafe { _xgetbv(0) }
+    }
+}

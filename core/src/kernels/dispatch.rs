@@ -1,0 +1,49 @@
+//! The compute context: filled once per CPU when a stream starts, it names the micro-kernel of
+//! each operation and precision (as BLIS's context does), so the drivers never ask which ISA
+//! they run on and there is no process-wide switch. Today it covers the low-precision GEMMs of
+//! [`super::lowp`]; the model does not use it yet.
+
+use super::cpu::Cpu;
+use super::lowp::{Bf16Isa, Bf16Kernel, I8Isa, I8Kernel};
+
+/// Which kernel runs each operation, for one CPU.
+#[derive(Debug, Clone, Copy)]
+pub struct ComputeContext {
+    cpu: Cpu,
+    gemm_bf16: Bf16Kernel,
+    gemm_i8: I8Kernel,
+}
+
+impl ComputeContext {
+    /// The fastest kernel of each operation that `cpu` runs.
+    pub fn new(cpu: Cpu) -> ComputeContext {
+        let gemm_bf16 = Bf16Isa::ALL.iter().rev().find_map(|isa| isa.kernel(&cpu));
+        let gemm_i8 = I8Isa::ALL.iter().rev().find_map(|isa| isa.kernel(&cpu));
+        ComputeContext {
+            cpu,
+            // The scalar kernels run everywhere, so `find_map` always finds one.
+            gemm_bf16: gemm_bf16.unwrap_or(super::lowp::scalar::bf16_kernel()),
+            gemm_i8: gemm_i8.unwrap_or(super::lowp::scalar::i8_kernel()),
+        }
+    }
+
+    /// The scalar kernels only (the portable reference).
+    pub fn scalar() -> ComputeContext {
+        ComputeContext::new(Cpu::SCALAR)
+    }
+
+    /// The features the context was built for.
+    pub fn cpu(&self) -> &Cpu {
+        &self.cpu
+    }
+
+    /// GEMM with bf16 operands (`lowp::matmul_bf16`).
+    pub fn gemm_bf16(&self) -> &Bf16Kernel {
+        &self.gemm_bf16
+    }
+
+    /// GEMM with int8 operands (`lowp::matmul_i8`).
+    pub fn gemm_i8(&self) -> &I8Kernel {
+        &self.gemm_i8
+    }
+}

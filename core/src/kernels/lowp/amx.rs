@@ -1,0 +1,98 @@
+//! What the two AMX micro-kernels share: the tile configuration and the 2 × 2 tile loop.
+//!
+//! Stable Rust (1.95) has no AMX intrinsics (`x86_amx_intrinsics` is nightly-only), so the
+//! instructions are written with `asm!`; the compiler never uses tile registers itself (AMX
+//! is no target feature of ours), so the configuration set by `ldtilecfg` in [`begin`]
+//! survives until [`end`] on the same thread. Tiles: C = tmm0..3 (32 rows × 32 outputs of
+//! f32/i32), A = tmm4/5 (16 rows × 64 bytes each), B = tmm6/7 (one packed panel each: 16 K
+//! groups × 16 outputs). Every tile is 16 rows × 64 bytes.
+
+/// Palette 1, tiles 0..7 of 16 rows × 64 bytes (the `ldtilecfg` memory format).
+#[repr(C, align(64))]
+struct TileConfig {
+    palette: u8,
+    start_row: u8,
+    reserved: [u8; 14],
+    colsb: [u16; 16],
+    rows: [u8; 16],
+}
+
+static CONFIG: TileConfig = TileConfig {
+    palette: 1,
+    start_row: 0,
+    reserved: [0; 14],
+    colsb: [64, 64, 64, 64, 64, 64, 64, 64, 0, 0, 0, 0, 0, 0, 0, 0],
+    rows: [16, 16, 16, 16, 16, 16, 16, 16, 0, 0, 0, 0, 0, 0, 0, 0],
+};
+
+/// Loads the tile configuration on this thread.
+///
+/// # Safety
+/// The CPU has AMX-TILE and the process was granted the tile state.
+pub(super) unsafe fn begin() {
+    // SAFETY: the caller's contract; CONFIG is 64 valid bytes.
+    unsafe { core::arch::asm!("ldtilecfg [{}]", in(reg) &CONFIG, options(nostack, readonly)) };
+}
+
+/// Releases the tile state (so the OS need not save it on a context switch).
+///
+/// # Safety
+/// As for [`begin`].
+pub(super) unsafe fn end() {
+    // SAFETY: the caller's contract.
+    unsafe { core::arch::asm!("tilerelease", options(nostack, nomem)) };
+}
+
+/// The whole-K loop of one 32 × 32 block with the dot-product instruction `$insn`
+/// (`tdpbf16ps` or `tdpbssd`): each step loads two A tiles and two B tiles (64 bytes of K per
+/// row) and issues four tile products, then the four C tiles are stored into `t.c`.
+macro_rules! amx_block {
+    ($insn:literal, $t:expr, $elem:ty) => {{
+        let t = $t;
+        let lda_bytes = t.lda * core::mem::size_of::<$elem>();
+        let steps = t.kp * core::mem::size_of::<$elem>() / 64;
+        // SAFETY: the Tile contract (32 rows of A, two panels, 32 × 32 C) and `steps >= 1`
+        // (the driver never calls with K = 0); `begin` configured the tiles on this thread.
+        unsafe {
+            core::arch::asm!(
+                "tilezero tmm0",
+                "tilezero tmm1",
+                "tilezero tmm2",
+                "tilezero tmm3",
+                "2:",
+                "tileloadd tmm4, [{a0} + {sa}*1]",
+                "tileloadd tmm5, [{a1} + {sa}*1]",
+                "tileloadd tmm6, [{b0} + {sb}*1]",
+                "tileloadd tmm7, [{b1} + {sb}*1]",
+                concat!($insn, " tmm0, tmm4, tmm6"),
+                concat!($insn, " tmm1, tmm4, tmm7"),
+                concat!($insn, " tmm2, tmm5, tmm6"),
+                concat!($insn, " tmm3, tmm5, tmm7"),
+                "add {a0}, 64",
+                "add {a1}, 64",
+                "add {b0}, 1024",
+                "add {b1}, 1024",
+                "dec {n}",
+                "jnz 2b",
+                "tilestored [{c} + {sc}*1], tmm0",
+                "add {c}, 64",
+                "tilestored [{c} + {sc}*1], tmm1",
+                "add {c}, 1984",
+                "tilestored [{c} + {sc}*1], tmm2",
+                "add {c}, 64",
+                "tilestored [{c} + {sc}*1], tmm3",
+                a0 = inout(reg) t.a => _,
+                a1 = inout(reg) t.a.add(16 * t.lda) => _,
+                b0 = inout(reg) t.w => _,
+                b1 = inout(reg) t.w.add(t.kp * super::PANEL) => _,
+                n = inout(reg) steps => _,
+                c = inout(reg) t.c => _,
+                sa = in(reg) lda_bytes,
+                sb = in(reg) 64usize,
+                sc = in(reg) super::NR * 4,
+                options(nostack),
+            );
+        }
+    }};
+}
+pub(super) use amx_block;

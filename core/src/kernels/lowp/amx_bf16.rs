@@ -1,0 +1,15 @@
+//! AMX-BF16 micro-kernel: `tdpbf16ps` on 2 × 2 tiles, 32 rows × 32 outputs per call (Sapphire
+//! Rapids and later). Intel specifies the products of a K pair are added like `vdpbf16ps`'s,
+//! but not how the hardware orders its internal sums, so it is tested against an exact-sum
+//! error bound and exactly on inputs where the order cannot matter (see `tests/kernels_lowp.rs`).
+
+use super::amx::{amx_block, begin, end};
+use super::{Bf16Kernel, Tile};
+
+pub(super) const KERNEL: Bf16Kernel = Bf16Kernel { name: "amx-bf16", mr: 32, tile, begin, end };
+
+/// # Safety
+/// The [`Tile`] contract for 32 rows, `kp >= 32`; tiles configured by [`begin`].
+unsafe fn tile(t: &Tile<u16, f32>) {
+    amx_block!("tdpbf16ps", t, u16)
+}

@@ -1,0 +1,13 @@
+//! AMX-INT8 micro-kernel: `tdpbssd` (signed × signed bytes, i32 sums) on 2 × 2 tiles, 32 rows
+//! × 32 outputs per call. The sums are exact, so it agrees with the scalar reference bit for bit.
+
+use super::amx::{amx_block, begin, end};
+use super::{I8Kernel, Tile};
+
+pub(super) const KERNEL: I8Kernel = I8Kernel { name: "amx-int8", mr: 32, tile, begin, end };
+
+/// # Safety
+/// The [`Tile`] contract for 32 rows, `kp >= 64`; tiles configured by [`begin`].
+unsafe fn tile(t: &Tile<i8, i32>) {
+    amx_block!("tdpbssd", t, i8)
+}

@@ -1,0 +1,55 @@
+//! AVX512-VNNI micro-kernel: `vpdpbusd`, 8 rows × 32 outputs in 16 zmm accumulators. The
+//! instruction multiplies unsigned by signed bytes, so each activation quad is offset by 128
+//! (xor 0x80) as it is broadcast and `128 · Σ_k w` is taken back out at the end; the sums wrap
+//! in i32 and the correction wraps back, so the result is the exact signed sum (for K within
+//! `MAX_K`), identical to the scalar reference.
+
+use super::{no_setup, I8Kernel, Tile, NR, PANEL};
+use core::arch::x86_64::*;
+
+const MR: usize = 8;
+
+pub(super) const KERNEL: I8Kernel =
+    I8Kernel { name: "avx512-vnni", mr: MR, tile, begin: no_setup, end: no_setup };
+
+/// # Safety
+/// The [`Tile`] contract for `MR` rows, `wsum` non-null; the CPU has AVX512-VNNI and BW.
+unsafe fn tile(t: &Tile<i8, i32>) {
+    // SAFETY: forwarded.
+    unsafe { tile_impl(t) }
+}
+
+#[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+unsafe fn tile_impl(t: &Tile<i8, i32>) {
+    let mut acc = [[_mm512_setzero_si512(); 2]; MR];
+    let w1 = t.kp * PANEL;
+    for p in 0..t.kp / 4 {
+        // SAFETY (all loads): in bounds by the Tile contract; unaligned loads.
+        let (b0, b1) = unsafe {
+            (
+                _mm512_loadu_si512(t.w.add(p * 4 * PANEL) as *const _),
+                _mm512_loadu_si512(t.w.add(w1 + p * 4 * PANEL) as *const _),
+            )
+        };
+        for (r, acc) in acc.iter_mut().enumerate() {
+            let quad = unsafe { (t.a.add(r * t.lda + 4 * p) as *const i32).read_unaligned() };
+            let a = _mm512_set1_epi32(quad ^ 0x8080_8080u32 as i32);
+            acc[0] = _mm512_dpbusd_epi32(acc[0], a, b0);
+            acc[1] = _mm512_dpbusd_epi32(acc[1], a, b1);
+        }
+    }
+    // SAFETY: the 32 outputs' sums exist (int8 driver).
+    let (s0, s1) = unsafe {
+        (
+            _mm512_slli_epi32::<7>(_mm512_loadu_si512(t.wsum as *const _)),
+            _mm512_slli_epi32::<7>(_mm512_loadu_si512(t.wsum.add(PANEL) as *const _)),
+        )
+    };
+    for (r, acc) in acc.iter().enumerate() {
+        // SAFETY: `c` holds MR × NR.
+        unsafe {
+            _mm512_storeu_si512(t.c.add(r * NR) as *mut _, _mm512_sub_epi32(acc[0], s0));
+            _mm512_storeu_si512(t.c.add(r * NR + PANEL) as *mut _, _mm512_sub_epi32(acc[1], s1));
+        }
+    }
+}

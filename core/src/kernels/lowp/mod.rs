@@ -1,0 +1,476 @@
+//! Low-precision GEMM `y[M×N] = x[M×K] · W[N×K]ᵀ + b`: bf16 operands with f32 accumulation,
+//! and int8 operands with i32 accumulation and per-row / per-output scales. This module owns
+//! the packed layouts, the packing and the one driver loop per precision; the micro-kernels
+//! live one file per instruction set and are picked by [`super::dispatch::ComputeContext`].
+//! Not used by the model yet (see the kernels README, "Low-precision kernels").
+//!
+//! BLIS-style split: the driver (blocking, packing the activations, threading, the epilogue
+//! with bias and scales, ragged edges) never asks which ISA it runs on; a micro-kernel only
+//! computes one full `mr × 32` accumulator block over the whole padded K.
+//!
+//! Packed weights, panels of [`PANEL`] = 16 outputs (N padded to [`NR`] = 32, the width every
+//! micro-kernel covers), K padded with zeros to a whole AMX tile row (64 bytes):
+//! - bf16: `[panel][k / 2][16 outputs][2]` — the "VNNI" pair layout that both `vdpbf16ps`
+//!   (one 64-byte vector per K pair) and `tdpbf16ps` (one 16 × 64-byte B tile per 32 K) read
+//!   as they are;
+//! - int8: `[panel][k / 4][16 outputs][4]`, likewise for `vpdpbusd` and `tdpbssd`, with each
+//!   output's weight sum (for `vpdpbusd`'s unsigned-activation correction).
+//!
+//! Activations are converted into caller scratch, rows padded with zeros to [`MR`]:
+//! bf16 by round-to-nearest-even; int8 per row, symmetric (`s_r = max|x_r| / 127`, the same
+//! quantiser as the SDOT path). Results: bf16 `y = acc + b`; int8 `y = acc · (s_r · s_w) + b`.
+
+pub mod scalar;
+
+#[cfg(target_arch = "x86_64")]
+mod amx;
+#[cfg(target_arch = "x86_64")]
+mod amx_bf16;
+#[cfg(target_arch = "x86_64")]
+mod amx_int8;
+#[cfg(target_arch = "x86_64")]
+mod avx512_bf16;
+#[cfg(target_arch = "x86_64")]
+mod avx512_vnni;
+
+use super::cpu::Cpu;
+use super::gemm_sdot::{quantise_row, MAX_K};
+use crate::error::{Error, Result};
+use crate::parallel::{split_range, Parallel, SharedMut};
+use crate::weights::{Matrix, WeightData};
+use half::bf16;
+
+/// Outputs per packed weight panel (one 64-byte row of 16 f32/i32 lanes).
+pub const PANEL: usize = 16;
+/// Outputs one micro-kernel call covers (two panels); packed N is padded to it.
+pub const NR: usize = 32;
+/// Packed activation rows are padded to it; every micro-kernel's `mr` divides it.
+pub const MR: usize = 32;
+/// K granularity of the bf16 layout: 32 values = 64 bytes, one AMX tile row.
+pub const BF16_KB: usize = 32;
+/// K granularity of the int8 layout: 64 values = 64 bytes.
+pub const I8_KB: usize = 64;
+/// Bytes of packed activations a row block keeps (in L2) while every weight panel passes.
+const A_BLOCK_BYTES: usize = 1 << 20;
+
+const fn round_up(x: usize, to: usize) -> usize {
+    x.div_ceil(to) * to
+}
+
+/// One micro-kernel call: `c[mr × NR] = A[mr × kp] · B[kp × NR]` (row stride of `c`: [`NR`]).
+///
+/// `a`: the first of `mr` packed rows, `lda` elements apart; `w`: the first of two packed
+/// panels (the second follows at `kp × PANEL`); `wsum`: the 32 outputs' weight sums (int8
+/// only, else null). All pointers are valid for the whole block.
+pub(crate) struct Tile<T, C> {
+    pub a: *const T,
+    pub lda: usize,
+    pub w: *const T,
+    pub kp: usize,
+    pub c: *mut C,
+    pub wsum: *const i32,
+}
+
+/// A micro-kernel with its per-thread setup (AMX: load / release the tile configuration).
+/// Obtained only through [`Bf16Isa::kernel`] / [`I8Isa::kernel`], which check the CPU.
+pub struct MicroKernel<T, C> {
+    name: &'static str,
+    mr: usize,
+    tile: unsafe fn(&Tile<T, C>),
+    begin: unsafe fn(),
+    end: unsafe fn(),
+}
+
+impl<T, C> MicroKernel<T, C> {
+    /// The kernel's name as reported (`"amx-bf16"`, `"avx512-bf16"`, `"scalar"`, ...).
+    pub fn name(&self) -> &'static str {
+        self.name
+    }
+    /// Rows one call covers.
+    pub fn mr(&self) -> usize {
+        self.mr
+    }
+}
+
+// By hand: a derive would demand `T: Copy` and `C: Copy` for a struct of fn pointers.
+impl<T, C> Clone for MicroKernel<T, C> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+impl<T, C> Copy for MicroKernel<T, C> {}
+
+impl<T, C> core::fmt::Debug for MicroKernel<T, C> {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str(self.name)
+    }
+}
+
+/// bf16 × bf16 → f32 micro-kernel.
+pub type Bf16Kernel = MicroKernel<u16, f32>;
+/// int8 × int8 → i32 micro-kernel.
+pub type I8Kernel = MicroKernel<i8, i32>;
+
+/// No per-thread setup.
+pub(crate) unsafe fn no_setup() {}
+
+/// The bf16 micro-kernels, fastest last.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Bf16Isa {
+    /// Plain Rust, the reference: the same arithmetic as `vdpbf16ps`, in its order.
+    Scalar,
+    /// AVX512-BF16 `vdpbf16ps`.
+    Avx512Bf16,
+    /// AMX-BF16 `tdpbf16ps` tiles.
+    AmxBf16,
+}
+
+impl Bf16Isa {
+    pub const ALL: [Bf16Isa; 3] = [Bf16Isa::Scalar, Bf16Isa::Avx512Bf16, Bf16Isa::AmxBf16];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Bf16Isa::Scalar => "scalar",
+            Bf16Isa::Avx512Bf16 => "avx512-bf16",
+            Bf16Isa::AmxBf16 => "amx-bf16",
+        }
+    }
+
+    /// The kernel, if `cpu` can run it.
+    pub fn kernel(self, cpu: &Cpu) -> Option<Bf16Kernel> {
+        match self {
+            Bf16Isa::Scalar => Some(scalar::BF16),
+            #[cfg(target_arch = "x86_64")]
+            Bf16Isa::Avx512Bf16 if cpu.avx512_bf16 => Some(avx512_bf16::KERNEL),
+            #[cfg(target_arch = "x86_64")]
+            Bf16Isa::AmxBf16 if cpu.amx_bf16 => Some(amx_bf16::KERNEL),
+            _ => {
+                let _ = cpu;
+                None
+            }
+        }
+    }
+}
+
+/// The int8 micro-kernels, fastest last.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum I8Isa {
+    /// Plain Rust, the reference (exact i32 sums).
+    Scalar,
+    /// AVX512-VNNI `vpdpbusd` (activations offset to unsigned, corrected by the weight sums).
+    Avx512Vnni,
+    /// AMX-INT8 `tdpbssd` tiles.
+    AmxInt8,
+}
+
+impl I8Isa {
+    pub const ALL: [I8Isa; 3] = [I8Isa::Scalar, I8Isa::Avx512Vnni, I8Isa::AmxInt8];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            I8Isa::Scalar => "scalar",
+            I8Isa::Avx512Vnni => "avx512-vnni",
+            I8Isa::AmxInt8 => "amx-int8",
+        }
+    }
+
+    /// The kernel, if `cpu` can run it.
+    pub fn kernel(self, cpu: &Cpu) -> Option<I8Kernel> {
+        match self {
+            I8Isa::Scalar => Some(scalar::I8),
+            #[cfg(target_arch = "x86_64")]
+            I8Isa::Avx512Vnni if cpu.avx512_vnni => Some(avx512_vnni::KERNEL),
+            #[cfg(target_arch = "x86_64")]
+            I8Isa::AmxInt8 if cpu.amx_int8 => Some(amx_int8::KERNEL),
+            _ => {
+                let _ = cpu;
+                None
+            }
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------
+// Packed weights
+// ---------------------------------------------------------------------------------------
+
+/// Weights rounded to bf16 once, in the pair layout (see the module docs).
+#[derive(Debug, Clone, Copy)]
+pub struct PackedBf16<'a> {
+    pub n: usize,
+    pub k: usize,
+    data: &'a [u16],
+}
+
+/// Elements (u16) of the packed bf16 weights of an `n × k` matrix.
+pub const fn packed_bf16_len(n: usize, k: usize) -> usize {
+    round_up(n, NR) * round_up(k, BF16_KB)
+}
+
+/// Rounds `w` (f32 or f16; rows = outputs) to bf16 into `dst` ([`packed_bf16_len`] elements).
+pub fn pack_bf16<'a>(w: &Matrix<'_>, dst: &'a mut [u16]) -> Result<PackedBf16<'a>> {
+    if matches!(w.data, WeightData::I8 { .. }) {
+        return Err(Error::BadInput { what: "lowp::pack_bf16: int8 weights run on the int8 path" });
+    }
+    let (n, k) = (w.rows, w.cols);
+    let len = packed_bf16_len(n, k);
+    check_len("lowp::pack_bf16: destination", len, dst.len())?;
+    let kp = round_up(k, BF16_KB);
+    let dst = &mut dst[..len];
+    // `max(1)`: with K = 0 there is nothing to pack (and a chunk size must not be 0).
+    for (p, panel) in dst.chunks_exact_mut((kp * PANEL).max(1)).enumerate() {
+        for (j, pair) in panel.chunks_exact_mut(2).enumerate() {
+            // `pair` holds K values 2·(j / 16) and +1 of output 16·p + j % 16.
+            let (col, kk) = (p * PANEL + j % PANEL, 2 * (j / PANEL));
+            for (i, v) in pair.iter_mut().enumerate() {
+                let inside = col < n && kk + i < k;
+                *v = if inside { bf16::from_f32(w.at(col, kk + i)).to_bits() } else { 0 };
+            }
+        }
+    }
+    Ok(PackedBf16 { n, k, data: dst })
+}
+
+/// int8 weights in the quad layout, their per-output sums and scales.
+#[derive(Debug, Clone, Copy)]
+pub struct PackedI8<'a> {
+    pub n: usize,
+    pub k: usize,
+    q: &'a [i8],
+    sums: &'a [i32],
+    scale: &'a [f32],
+}
+
+/// Bytes of the packed int8 weights of an `n × k` matrix, and entries of its sums.
+pub const fn packed_i8_len(n: usize, k: usize) -> (usize, usize) {
+    (round_up(n, NR) * round_up(k, I8_KB), round_up(n, NR))
+}
+
+/// Repacks int8 weights (either orientation) into `q` and `sums` ([`packed_i8_len`]).
+pub fn pack_i8<'a>(w: &Matrix<'a>, q: &'a mut [i8], sums: &'a mut [i32]) -> Result<PackedI8<'a>> {
+    let WeightData::I8 { q: src, scale } = w.data else {
+        return Err(Error::BadInput { what: "lowp::pack_i8: weights must be int8" });
+    };
+    let (n, k) = (w.rows, w.cols);
+    if k > MAX_K {
+        return Err(Error::BadInput { what: "lowp::pack_i8: K above 131072 could overflow i32" });
+    }
+    let (len, nsum) = packed_i8_len(n, k);
+    check_len("lowp::pack_i8: destination", len, q.len())?;
+    check_len("lowp::pack_i8: sums", nsum, sums.len())?;
+    check_len("lowp::pack_i8: weight scales", n, scale.len())?;
+    check_len("lowp::pack_i8: weight values", n * k, src.len())?;
+    let kp = round_up(k, I8_KB);
+    let (q, sums) = (&mut q[..len], &mut sums[..nsum]);
+    sums.fill(0);
+    for (p, panel) in q.chunks_exact_mut((kp * PANEL).max(1)).enumerate() {
+        for (j, quad) in panel.chunks_exact_mut(4).enumerate() {
+            let (col, kk) = (p * PANEL + j % PANEL, 4 * (j / PANEL));
+            for (i, v) in quad.iter_mut().enumerate() {
+                let inside = col < n && kk + i < k;
+                let at = if w.k_major { (kk + i) * n + col } else { col * k + kk + i };
+                *v = if inside { src[at] } else { 0 };
+                sums[col] += *v as i32;
+            }
+        }
+    }
+    Ok(PackedI8 { n, k, q, sums, scale })
+}
+
+// ---------------------------------------------------------------------------------------
+// Drivers
+// ---------------------------------------------------------------------------------------
+
+/// Scratch (f32 elements) for [`matmul_bf16`]: the `m` rows converted to bf16.
+pub const fn bf16_scratch_len(m: usize, k: usize) -> usize {
+    (round_up(m, MR) * round_up(k, BF16_KB)).div_ceil(2)
+}
+
+/// Scratch (f32 elements) for [`matmul_i8`]: the quantised rows and their scales.
+pub const fn i8_scratch_len(m: usize, k: usize) -> usize {
+    (round_up(m, MR) * round_up(k, I8_KB)).div_ceil(4) + m
+}
+
+/// `y = bf16(x) · Wᵀ + b` on `kernel`: `x` is `m` dense f32 rows of `w.k`, `y` rows at stride
+/// `ldy`. Rows are converted in parallel, then the column blocks are split over `par`.
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_bf16(
+    par: &dyn Parallel,
+    kernel: &Bf16Kernel,
+    x: &[f32],
+    m: usize,
+    w: &PackedBf16<'_>,
+    bias: Option<&[f32]>,
+    y: &mut [f32],
+    ldy: usize,
+    scratch: &mut [f32],
+) -> Result<()> {
+    let (n, k) = (w.n, w.k);
+    check_io(x, m, k, n, bias, y, ldy)?;
+    check_len("lowp::matmul_bf16: scratch", bf16_scratch_len(m, k), scratch.len())?;
+    if m == 0 || n == 0 {
+        return Ok(());
+    }
+    let kp = round_up(k, BF16_KB);
+    let mp = round_up(m, MR);
+    let a: &mut [u16] = &mut bytemuck::cast_slice_mut(scratch)[..mp * kp];
+    {
+        let rows = SharedMut::new(&mut *a);
+        let tasks = par.threads().clamp(1, mp);
+        par.run(tasks, &|t| {
+            for r in split_range(mp, tasks, t) {
+                // SAFETY: task `t` owns rows `split_range(.., t)`, disjoint across tasks.
+                let dst = unsafe { rows.slice(r * kp..(r + 1) * kp) };
+                let src = if r < m { &x[r * k..(r + 1) * k] } else { &[] };
+                for (d, s) in dst.iter_mut().zip(src) {
+                    *d = bf16::from_f32(*s).to_bits();
+                }
+                dst[src.len()..].fill(0);
+            }
+        });
+    }
+    let epilogue = |_r: usize, c: usize, acc: f32| acc + bias.map_or(0.0, |b| b[c]);
+    drive(par, kernel, a, m, kp, w.data, &[], n, epilogue, y, ldy);
+    Ok(())
+}
+
+/// `y = quant(x) · Wᵀ + b` with int8 arithmetic on `kernel` (see the module docs).
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_i8(
+    par: &dyn Parallel,
+    kernel: &I8Kernel,
+    x: &[f32],
+    m: usize,
+    w: &PackedI8<'_>,
+    bias: Option<&[f32]>,
+    y: &mut [f32],
+    ldy: usize,
+    scratch: &mut [f32],
+) -> Result<()> {
+    let (n, k) = (w.n, w.k);
+    check_io(x, m, k, n, bias, y, ldy)?;
+    check_len("lowp::matmul_i8: scratch", i8_scratch_len(m, k), scratch.len())?;
+    if m == 0 || n == 0 {
+        return Ok(());
+    }
+    let kp = round_up(k, I8_KB);
+    let mp = round_up(m, MR);
+    let (qa, sa) = scratch.split_at_mut((mp * kp).div_ceil(4));
+    let a: &mut [i8] = &mut bytemuck::cast_slice_mut(qa)[..mp * kp];
+    let sa = &mut sa[..m];
+    {
+        let (rows, scales) = (SharedMut::new(&mut *a), SharedMut::new(&mut *sa));
+        let tasks = par.threads().clamp(1, mp);
+        par.run(tasks, &|t| {
+            for r in split_range(mp, tasks, t) {
+                // SAFETY: task `t` owns rows `split_range(.., t)` and their scales.
+                let dst = unsafe { rows.slice(r * kp..(r + 1) * kp) };
+                if r < m {
+                    let s = quantise_row(&x[r * k..(r + 1) * k], dst);
+                    // SAFETY: as above.
+                    unsafe { scales.slice(r..r + 1)[0] = s };
+                } else {
+                    dst.fill(0);
+                }
+            }
+        });
+    }
+    let sa = &*sa;
+    let sw = w.scale;
+    let epilogue =
+        |r: usize, c: usize, acc: i32| acc as f32 * (sa[r] * sw[c]) + bias.map_or(0.0, |b| b[c]);
+    drive(par, kernel, a, m, kp, w.q, w.sums, n, epilogue, y, ldy);
+    Ok(())
+}
+
+/// The loop nest shared by both precisions: per task a range of 32-wide column blocks; per
+/// row block of ~1 MB of packed activations (kept in L2), every column block, every `mr` rows.
+#[allow(clippy::too_many_arguments)]
+fn drive<T: Sync, C: Copy + Default>(
+    par: &dyn Parallel,
+    kernel: &MicroKernel<T, C>,
+    a: &[T],
+    m: usize,
+    kp: usize,
+    w: &[T],
+    wsum: &[i32],
+    n: usize,
+    epilogue: impl Fn(usize, usize, C) -> f32 + Sync,
+    y: &mut [f32],
+    ldy: usize,
+) {
+    let mp = round_up(m, MR);
+    let blocks = n.div_ceil(NR);
+    let rows_per_block = (A_BLOCK_BYTES / (kp * core::mem::size_of::<T>()).max(1) / MR * MR).max(MR);
+    let tasks = par.threads().clamp(1, blocks);
+    let out = SharedMut::new(y);
+    let kernel = *kernel;
+    par.run(tasks, &|t| {
+        let mut c = [C::default(); MR * NR];
+        // SAFETY: `kernel` came from `*Isa::kernel`, which checked that this CPU runs it.
+        unsafe { (kernel.begin)() };
+        for mb in (0..mp).step_by(rows_per_block) {
+            for cb in split_range(blocks, tasks, t) {
+                let c0 = cb * NR;
+                let cols = NR.min(n - c0);
+                for r0 in (mb..(mb + rows_per_block).min(mp)).step_by(kernel.mr) {
+                    let tile = Tile {
+                        a: a[r0 * kp..].as_ptr(),
+                        lda: kp,
+                        w: w[c0 * kp..].as_ptr(),
+                        kp,
+                        c: c.as_mut_ptr(),
+                        wsum: if wsum.is_empty() { core::ptr::null() } else { wsum[c0..].as_ptr() },
+                    };
+                    if kp == 0 {
+                        // K = 0: empty sums (the AMX loop needs at least one block).
+                        c.fill(C::default());
+                    } else {
+                        // SAFETY: rows r0..r0+mr of `a` exist (padded to MR, which mr divides),
+                        // the two panels at c0 exist (N padded to NR), `c` holds MR × NR.
+                        unsafe { (kernel.tile)(&tile) };
+                    }
+                    for r in r0..(r0 + kernel.mr).min(m) {
+                        // SAFETY: columns c0..c0+cols of row r belong to this task's blocks only.
+                        let dst = unsafe { out.slice(r * ldy + c0..r * ldy + c0 + cols) };
+                        let acc = &c[(r - r0) * NR..];
+                        for (j, d) in dst.iter_mut().enumerate() {
+                            *d = epilogue(r, c0 + j, acc[j]);
+                        }
+                    }
+                }
+            }
+        }
+        // SAFETY: pairs with `begin` on this thread.
+        unsafe { (kernel.end)() };
+    });
+}
+
+fn check_len(what: &'static str, needed: usize, got: usize) -> Result<()> {
+    if got < needed {
+        return Err(Error::BufferTooSmall { what, needed: needed as u64, got: got as u64 });
+    }
+    Ok(())
+}
+
+fn check_io(
+    x: &[f32],
+    m: usize,
+    k: usize,
+    n: usize,
+    bias: Option<&[f32]>,
+    y: &[f32],
+    ldy: usize,
+) -> Result<()> {
+    check_len("lowp: input rows", m * k, x.len())?;
+    if let Some(b) = bias {
+        check_len("lowp: bias", n, b.len())?;
+    }
+    if ldy < n {
+        return Err(Error::BadInput { what: "lowp: output stride below the output width" });
+    }
+    if m > 0 {
+        check_len("lowp: output", (m - 1) * ldy + n, y.len())?;
+    }
+    Ok(())
+}

@@ -1,0 +1,21 @@
+//! The process-level CPU setup the core cannot do itself (it makes no system calls): asking
+//! Linux for the AMX tile state, whose answer is handed to `ivggt_core::kernels::cpu::Cpu::detect`.
+
+/// Asks the kernel, once per process, for permission to use the AMX tile data
+/// (`arch_prctl(ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA)`); without it the first tile
+/// instruction traps. True when granted; false on CPUs or kernels without AMX (the request is
+/// then refused, and the AMX kernels are simply not offered) and on other targets.
+pub fn request_amx_tiles() -> bool {
+    #[cfg(all(target_os = "linux", target_arch = "x86_64"))]
+    {
+        const ARCH_REQ_XCOMP_PERM: libc::c_long = 0x1023;
+        const XFEATURE_XTILEDATA: libc::c_long = 18;
+        // SAFETY: arch_prctl with these arguments only changes the process's permitted xsave
+        // features; it reads and writes no user memory.
+        unsafe { libc::syscall(libc::SYS_arch_prctl, ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA) == 0 }
+    }
+    #[cfg(not(all(target_os = "linux", target_arch = "x86_64")))]
+    {
+        false
+    }
+}
