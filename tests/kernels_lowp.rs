@@ -201,6 +201,7 @@ fn bf16_amx_is_within_the_exact_sum_bound_and_exact_on_integers() {
     let mut rng = Rng(0x2545_f491_4f6c_dd1d);
     let u = 2f64.powi(-24);
     let mut same_as_sequential = true;
+    let mut worst = 0.0f64;
     for shape @ (m, k, n) in SHAPES.into_iter().chain([(130, 1030, 70)]) {
         let (x, w) = (rng.vec(m * k, 2.0), rng.vec(n * k, 0.5));
         let kp = k.div_ceil(32) * 32;
@@ -213,6 +214,9 @@ fn bf16_amx_is_within_the_exact_sum_bound_and_exact_on_integers() {
                 let err = (got[i] as f64 - exact[i]).abs();
                 assert!(err <= gamma * mag[i], "amx-bf16 {shape:?} at {i}: {} vs exact {} (bound {})", got[i], exact[i], gamma * mag[i]);
                 same_as_sequential &= got[i].to_bits() == seq[i].to_bits();
+                if mag[i] > 0.0 {
+                    worst = worst.max(err / (gamma * mag[i]));
+                }
             }
         }
         // Integers in [-8, 8]: every partial sum is an integer below 2^24, exact in any order.
@@ -225,7 +229,7 @@ fn bf16_amx_is_within_the_exact_sum_bound_and_exact_on_integers() {
             }
         }
     }
-    eprintln!("lowp: amx-bf16 on random data was bit-identical to vdpbf16ps order: {same_as_sequential}");
+    eprintln!("lowp: amx-bf16 on random data: bit-identical to vdpbf16ps order: {same_as_sequential}; worst error {worst:.3} of the bound");
 }
 
 /// The int8 path's definition: per-row symmetric quantisation, exact i32 sums.

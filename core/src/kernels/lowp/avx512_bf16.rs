@@ -26,14 +26,14 @@ unsafe fn tile_impl(t: &Tile<u16, f32>) {
         // SAFETY (all loads): in bounds by the Tile contract; unaligned loads.
         let (b0, b1): (__m512bh, __m512bh) = unsafe {
             (
-                core::mem::transmute(_mm512_loadu_si512(t.w.add(p * 2 * PANEL) as *const _)),
-                core::mem::transmute(_mm512_loadu_si512(t.w.add(w1 + p * 2 * PANEL) as *const _)),
+                core::mem::transmute::<__m512i, __m512bh>(_mm512_loadu_si512(t.w.add(p * 2 * PANEL) as *const _)),
+                core::mem::transmute::<__m512i, __m512bh>(_mm512_loadu_si512(t.w.add(w1 + p * 2 * PANEL) as *const _)),
             )
         };
         for (r, acc) in acc.iter_mut().enumerate() {
             let pair = unsafe { (t.a.add(r * t.lda + 2 * p) as *const i32).read_unaligned() };
             // SAFETY: a zmm of 32 bf16 lanes is a zmm of 16 dwords, bit for bit.
-            let a: __m512bh = unsafe { core::mem::transmute(_mm512_set1_epi32(pair)) };
+            let a = unsafe { core::mem::transmute::<__m512i, __m512bh>(_mm512_set1_epi32(pair)) };
             acc[0] = _mm512_dpbf16_ps(acc[0], a, b0);
             acc[1] = _mm512_dpbf16_ps(acc[1], a, b1);
         }

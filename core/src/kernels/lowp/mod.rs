@@ -68,6 +68,8 @@ pub(crate) struct Tile<T, C> {
     pub w: *const T,
     pub kp: usize,
     pub c: *mut C,
+    // Read only by the VNNI kernel (x86-64).
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     pub wsum: *const i32,
 }
 
