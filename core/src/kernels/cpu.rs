@@ -40,7 +40,8 @@ impl Cpu {
 
     /// This CPU's features. `amx_granted`: whether the process holds the AMX tile permission
     /// (on Linux, the std side's `arch_prctl` succeeded; on an OS without that step, whether the
-    /// OS enables tiles for every process). AMX kernels are only offered when it is true.
+    /// OS enables tiles for every process). AMX kernels are only offered when it is true; a
+    /// `true` that was not granted makes the first tile instruction trap (SIGILL on Linux).
     pub fn detect(amx_granted: bool) -> Cpu {
         #[cfg(target_arch = "x86_64")]
         {
