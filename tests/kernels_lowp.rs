@@ -62,8 +62,9 @@ fn cpu() -> Cpu {
     Cpu::detect(ivggt_cli::cpu::request_amx_tiles())
 }
 
-/// (M, K, N): ragged everywhere, plus whole blocks and K = 0.
-const SHAPES: [(usize, usize, usize); 9] = [
+/// (M, K, N): ragged everywhere, plus whole blocks and K = 0; K above one 512-byte chunk, N
+/// above one group of 4 column blocks per task, and (K = 4100) M above one row block.
+const SHAPES: [(usize, usize, usize); 11] = [
     (1, 1, 1),
     (3, 5, 7),
     (7, 33, 17),
@@ -73,6 +74,8 @@ const SHAPES: [(usize, usize, usize); 9] = [
     (70, 130, 33),
     (5, 0, 9),
     (100, 257, 40),
+    (37, 600, 300),
+    (100, 4100, 40),
 ];
 
 fn bf16_kernels(cpu: &Cpu) -> Vec<(Bf16Isa, Bf16Kernel)> {

@@ -50,11 +50,23 @@ macro_rules! amx_block {
     ($insn:literal, $t:expr, $elem:ty) => {{
         let t = $t;
         let lda_bytes = t.lda * core::mem::size_of::<$elem>();
-        let steps = t.kp * core::mem::size_of::<$elem>() / 64;
-        // SAFETY: the Tile contract (32 rows of A, two panels, 32 × 32 C) and `steps >= 1`
-        // (the driver never calls with K = 0); `begin` configured the tiles on this thread.
+        let steps = t.kc * core::mem::size_of::<$elem>() / 64;
+        // SAFETY: the Tile contract (32 rows of A, two panel chunks, 32 × 32 C) and
+        // `steps >= 1` (the driver never calls with an empty chunk); `begin` configured the
+        // tiles on this thread.
         unsafe {
             core::arch::asm!(
+                "test {acc}, {acc}",
+                "jz 3f",
+                "tileloadd tmm0, [{cl} + {sc}*1]",
+                "add {cl}, 64",
+                "tileloadd tmm1, [{cl} + {sc}*1]",
+                "add {cl}, 1984",
+                "tileloadd tmm2, [{cl} + {sc}*1]",
+                "add {cl}, 64",
+                "tileloadd tmm3, [{cl} + {sc}*1]",
+                "jmp 2f",
+                "3:",
                 "tilezero tmm0",
                 "tilezero tmm1",
                 "tilezero tmm2",
@@ -84,9 +96,11 @@ macro_rules! amx_block {
                 a0 = inout(reg) t.a => _,
                 a1 = inout(reg) t.a.add(16 * t.lda) => _,
                 b0 = inout(reg) t.w => _,
-                b1 = inout(reg) t.w.add(t.kp * super::PANEL) => _,
+                b1 = inout(reg) t.w.add(t.wpanel) => _,
                 n = inout(reg) steps => _,
                 c = inout(reg) t.c => _,
+                cl = inout(reg) t.c => _,
+                acc = in(reg) t.accumulate as usize,
                 sa = in(reg) lda_bytes,
                 sb = in(reg) 64usize,
                 sc = in(reg) super::NR * 4,

@@ -9,7 +9,7 @@ use super::{Bf16Kernel, Tile};
 pub(super) const KERNEL: Bf16Kernel = Bf16Kernel { name: "amx-bf16", mr: 32, tile, begin, end };
 
 /// # Safety
-/// The [`Tile`] contract for 32 rows, `kp >= 32`; tiles configured by [`begin`].
+/// The [`Tile`] contract for 32 rows, `kc >= 32`; tiles configured by [`begin`].
 unsafe fn tile(t: &Tile<u16, f32>) {
     amx_block!("tdpbf16ps", t, u16)
 }

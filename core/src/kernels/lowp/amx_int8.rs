@@ -7,7 +7,7 @@ use super::{I8Kernel, Tile};
 pub(super) const KERNEL: I8Kernel = I8Kernel { name: "amx-int8", mr: 32, tile, begin, end };
 
 /// # Safety
-/// The [`Tile`] contract for 32 rows, `kp >= 64`; tiles configured by [`begin`].
+/// The [`Tile`] contract for 32 rows, `kc >= 64`; tiles configured by [`begin`].
 unsafe fn tile(t: &Tile<i8, i32>) {
     amx_block!("tdpbssd", t, i8)
 }

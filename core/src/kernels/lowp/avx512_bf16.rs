@@ -21,8 +21,14 @@ unsafe fn tile(t: &Tile<u16, f32>) {
 #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
 unsafe fn tile_impl(t: &Tile<u16, f32>) {
     let mut acc = [[_mm512_setzero_ps(); 2]; MR];
-    let w1 = t.kp * PANEL;
-    for p in 0..t.kp / 2 {
+    if t.accumulate {
+        for (r, acc) in acc.iter_mut().enumerate() {
+            // SAFETY: `c` holds MR × NR.
+            unsafe { *acc = [_mm512_loadu_ps(t.c.add(r * NR)), _mm512_loadu_ps(t.c.add(r * NR + PANEL))] };
+        }
+    }
+    let w1 = t.wpanel;
+    for p in 0..t.kc / 2 {
         // SAFETY (all loads): in bounds by the Tile contract; unaligned loads.
         let (b0, b1): (__m512bh, __m512bh) = unsafe {
             (

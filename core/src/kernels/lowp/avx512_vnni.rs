@@ -21,9 +21,25 @@ unsafe fn tile(t: &Tile<i8, i32>) {
 
 #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
 unsafe fn tile_impl(t: &Tile<i8, i32>) {
+    // The first chunk starts from `−128 · Σ_k w` (the offset's correction, wrapping like the
+    // sums); later chunks continue from `c`.
     let mut acc = [[_mm512_setzero_si512(); 2]; MR];
-    let w1 = t.kp * PANEL;
-    for p in 0..t.kp / 4 {
+    for (r, acc) in acc.iter_mut().enumerate() {
+        // SAFETY: `c` holds MR × NR; the 32 outputs' sums exist (int8 driver).
+        *acc = unsafe {
+            if t.accumulate {
+                [
+                    _mm512_loadu_si512(t.c.add(r * NR) as *const _),
+                    _mm512_loadu_si512(t.c.add(r * NR + PANEL) as *const _),
+                ]
+            } else {
+                let s = |at: usize| _mm512_slli_epi32::<7>(_mm512_loadu_si512(t.wsum.add(at) as *const _));
+                [_mm512_sub_epi32(_mm512_setzero_si512(), s(0)), _mm512_sub_epi32(_mm512_setzero_si512(), s(PANEL))]
+            }
+        };
+    }
+    let w1 = t.wpanel;
+    for p in 0..t.kc / 4 {
         // SAFETY (all loads): in bounds by the Tile contract; unaligned loads.
         let (b0, b1) = unsafe {
             (
@@ -38,18 +54,11 @@ unsafe fn tile_impl(t: &Tile<i8, i32>) {
             acc[1] = _mm512_dpbusd_epi32(acc[1], a, b1);
         }
     }
-    // SAFETY: the 32 outputs' sums exist (int8 driver).
-    let (s0, s1) = unsafe {
-        (
-            _mm512_slli_epi32::<7>(_mm512_loadu_si512(t.wsum as *const _)),
-            _mm512_slli_epi32::<7>(_mm512_loadu_si512(t.wsum.add(PANEL) as *const _)),
-        )
-    };
     for (r, acc) in acc.iter().enumerate() {
         // SAFETY: `c` holds MR × NR.
         unsafe {
-            _mm512_storeu_si512(t.c.add(r * NR) as *mut _, _mm512_sub_epi32(acc[0], s0));
-            _mm512_storeu_si512(t.c.add(r * NR + PANEL) as *mut _, _mm512_sub_epi32(acc[1], s1));
+            _mm512_storeu_si512(t.c.add(r * NR) as *mut _, acc[0]);
+            _mm512_storeu_si512(t.c.add(r * NR + PANEL) as *mut _, acc[1]);
         }
     }
 }

@@ -50,23 +50,31 @@ pub const MR: usize = 32;
 pub const BF16_KB: usize = 32;
 /// K granularity of the int8 layout: 64 values = 64 bytes.
 pub const I8_KB: usize = 64;
-/// Bytes of packed activations a row block keeps (in L2) while every weight panel passes.
-const A_BLOCK_BYTES: usize = 1 << 20;
+/// Bytes of packed activations a row block keeps (in L2) while a group of weight panels passes.
+const A_BLOCK_BYTES: usize = 512 * 1024;
+/// Bytes of K per chunk: 32 rows of it (16 kB) stay in L1 while [`GROUP`] column blocks use them.
+const KC_BYTES: usize = 512;
+/// Column blocks whose accumulators a task keeps across the K chunks (16 kB of f32 / i32).
+const GROUP: usize = 4;
 
 const fn round_up(x: usize, to: usize) -> usize {
     x.div_ceil(to) * to
 }
 
-/// One micro-kernel call: `c[mr × NR] = A[mr × kp] · B[kp × NR]` (row stride of `c`: [`NR`]).
+/// One micro-kernel call: `c[mr × NR] (+)= A[mr × kc] · B[kc × NR]` (row stride of `c`: [`NR`])
+/// over one K chunk; `accumulate`: add to `c` (later chunks) rather than overwrite it (first).
 ///
-/// `a`: the first of `mr` packed rows, `lda` elements apart; `w`: the first of two packed
-/// panels (the second follows at `kp × PANEL`); `wsum`: the 32 outputs' weight sums (int8
-/// only, else null). All pointers are valid for the whole block.
+/// `a`: the chunk's first of `mr` packed rows, `lda` elements apart; `w`: the chunk's start in
+/// the first of two packed panels, the second `wpanel` elements further; `kc`: K values in the
+/// chunk, a multiple of 64 bytes; `wsum`: the 32 outputs' weight sums (int8 only, else null).
+/// All pointers are valid for the whole block.
 pub(crate) struct Tile<T, C> {
     pub a: *const T,
     pub lda: usize,
     pub w: *const T,
-    pub kp: usize,
+    pub wpanel: usize,
+    pub kc: usize,
+    pub accumulate: bool,
     pub c: *mut C,
     // Read only by the VNNI kernel (x86-64).
     #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
@@ -386,7 +394,11 @@ pub fn matmul_i8(
 }
 
 /// The loop nest shared by both precisions: per task a range of 32-wide column blocks; per
-/// row block of ~1 MB of packed activations (kept in L2), every column block, every `mr` rows.
+/// row block of ~512 kB of packed activations (kept in L2), per group of [`GROUP`] column
+/// blocks (their weights also in L2), per 32 rows, per K chunk of [`KC_BYTES`] (those rows'
+/// chunk in L1, read by every block of the group), every block, every `mr` rows. The
+/// accumulators of a group live in a 16 kB buffer across the chunks, so the order of each
+/// output's additions is still K order (what makes the scalar and AVX-512 paths exact).
 #[allow(clippy::too_many_arguments)]
 fn drive<T: Sync, C: Copy + Default>(
     par: &dyn Parallel,
@@ -403,41 +415,58 @@ fn drive<T: Sync, C: Copy + Default>(
 ) {
     let mp = round_up(m, MR);
     let blocks = n.div_ceil(NR);
-    let rows_per_block = (A_BLOCK_BYTES / (kp * core::mem::size_of::<T>()).max(1) / MR * MR).max(MR);
+    let elem = core::mem::size_of::<T>();
+    let rows_per_block = (A_BLOCK_BYTES / (kp * elem).max(1) / MR * MR).max(MR);
+    let kc = KC_BYTES / elem;
     let tasks = par.threads().clamp(1, blocks);
     let out = SharedMut::new(y);
     let kernel = *kernel;
     par.run(tasks, &|t| {
-        let mut c = [C::default(); MR * NR];
+        let mut c = [C::default(); GROUP * MR * NR];
+        let mine = split_range(blocks, tasks, t);
         // SAFETY: `kernel` came from `*Isa::kernel`, which checked that this CPU runs it.
         unsafe { (kernel.begin)() };
         for mb in (0..mp).step_by(rows_per_block) {
-            for cb in split_range(blocks, tasks, t) {
-                let c0 = cb * NR;
-                let cols = NR.min(n - c0);
-                for r0 in (mb..(mb + rows_per_block).min(mp)).step_by(kernel.mr) {
-                    let tile = Tile {
-                        a: a[r0 * kp..].as_ptr(),
-                        lda: kp,
-                        w: w[c0 * kp..].as_ptr(),
-                        kp,
-                        c: c.as_mut_ptr(),
-                        wsum: if wsum.is_empty() { core::ptr::null() } else { wsum[c0..].as_ptr() },
-                    };
-                    if kp == 0 {
-                        // K = 0: empty sums (the AMX loop needs at least one block).
-                        c.fill(C::default());
-                    } else {
-                        // SAFETY: rows r0..r0+mr of `a` exist (padded to MR, which mr divides),
-                        // the two panels at c0 exist (N padded to NR), `c` holds MR × NR.
-                        unsafe { (kernel.tile)(&tile) };
+            for g0 in mine.clone().step_by(GROUP) {
+                let group = g0..(g0 + GROUP).min(mine.end);
+                for r0 in (mb..(mb + rows_per_block).min(mp)).step_by(MR) {
+                    // K = 0: empty sums (the AMX loop needs at least one chunk).
+                    c.fill(C::default());
+                    for k0 in (0..kp).step_by(kc) {
+                        for (j, cb) in group.clone().enumerate() {
+                            for rr in (0..MR).step_by(kernel.mr) {
+                                let tile = Tile {
+                                    a: a[(r0 + rr) * kp + k0..].as_ptr(),
+                                    lda: kp,
+                                    w: w[cb * NR * kp + k0 * PANEL..].as_ptr(),
+                                    wpanel: kp * PANEL,
+                                    kc: kc.min(kp - k0),
+                                    accumulate: k0 > 0,
+                                    c: c[(j * MR + rr) * NR..].as_mut_ptr(),
+                                    wsum: if wsum.is_empty() {
+                                        core::ptr::null()
+                                    } else {
+                                        wsum[cb * NR..].as_ptr()
+                                    },
+                                };
+                                // SAFETY: rows r0+rr.. +mr of `a` exist (padded to MR, which mr
+                                // divides), the two panels of block cb exist (N padded to NR),
+                                // the chunk is within kp (a multiple of 64 bytes, as kc is), and
+                                // `c` holds mr × NR from there.
+                                unsafe { (kernel.tile)(&tile) };
+                            }
+                        }
                     }
-                    for r in r0..(r0 + kernel.mr).min(m) {
-                        // SAFETY: columns c0..c0+cols of row r belong to this task's blocks only.
-                        let dst = unsafe { out.slice(r * ldy + c0..r * ldy + c0 + cols) };
-                        let acc = &c[(r - r0) * NR..];
-                        for (j, d) in dst.iter_mut().enumerate() {
-                            *d = epilogue(r, c0 + j, acc[j]);
+                    for (j, cb) in group.clone().enumerate() {
+                        let c0 = cb * NR;
+                        let cols = NR.min(n - c0);
+                        for r in r0..(r0 + MR).min(m) {
+                            // SAFETY: columns c0..c0+cols of row r belong to this task only.
+                            let dst = unsafe { out.slice(r * ldy + c0..r * ldy + c0 + cols) };
+                            let acc = &c[(j * MR + r - r0) * NR..];
+                            for (i, d) in dst.iter_mut().enumerate() {
+                                *d = epilogue(r, c0 + i, acc[i]);
+                            }
                         }
                     }
                 }

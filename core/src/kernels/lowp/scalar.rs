@@ -44,19 +44,20 @@ pub fn bf16_pair_step(acc: f32, a: [u16; 2], b: [u16; 2]) -> f32 {
 /// # Safety
 /// The [`Tile`] contract for `MR` rows.
 unsafe fn bf16_tile(t: &Tile<u16, f32>) {
-    // SAFETY: the Tile contract: `MR` rows of `kp`, two panels of `kp × PANEL`, `MR × NR` out.
+    // SAFETY: the Tile contract: `MR` rows of `kc`, two panel chunks of `kc × PANEL` at
+    // `wpanel` apart, `MR × NR` out.
     let (a, w, c) = unsafe {
         (
-            core::slice::from_raw_parts(t.a, (MR - 1) * t.lda + t.kp),
-            core::slice::from_raw_parts(t.w, 2 * t.kp * PANEL),
+            core::slice::from_raw_parts(t.a, (MR - 1) * t.lda + t.kc),
+            core::slice::from_raw_parts(t.w, t.wpanel + t.kc * PANEL),
             core::slice::from_raw_parts_mut(t.c, MR * NR),
         )
     };
     for r in 0..MR {
-        let row = &a[r * t.lda..r * t.lda + t.kp];
+        let row = &a[r * t.lda..r * t.lda + t.kc];
         for j in 0..NR {
-            let panel = &w[(j / PANEL) * t.kp * PANEL..][..t.kp * PANEL];
-            let mut acc = 0.0f32;
+            let panel = &w[(j / PANEL) * t.wpanel..][..t.kc * PANEL];
+            let mut acc = if t.accumulate { c[r * NR + j] } else { 0.0 };
             for (p, ap) in row.chunks_exact(2).enumerate() {
                 let bp = &panel[p * 2 * PANEL + 2 * (j % PANEL)..][..2];
                 acc = bf16_pair_step(acc, [ap[0], ap[1]], [bp[0], bp[1]]);
@@ -72,16 +73,16 @@ unsafe fn i8_tile(t: &Tile<i8, i32>) {
     // SAFETY: as for `bf16_tile`.
     let (a, w, c) = unsafe {
         (
-            core::slice::from_raw_parts(t.a, (MR - 1) * t.lda + t.kp),
-            core::slice::from_raw_parts(t.w, 2 * t.kp * PANEL),
+            core::slice::from_raw_parts(t.a, (MR - 1) * t.lda + t.kc),
+            core::slice::from_raw_parts(t.w, t.wpanel + t.kc * PANEL),
             core::slice::from_raw_parts_mut(t.c, MR * NR),
         )
     };
     for r in 0..MR {
-        let row = &a[r * t.lda..r * t.lda + t.kp];
+        let row = &a[r * t.lda..r * t.lda + t.kc];
         for j in 0..NR {
-            let panel = &w[(j / PANEL) * t.kp * PANEL..][..t.kp * PANEL];
-            let mut acc = 0i32;
+            let panel = &w[(j / PANEL) * t.wpanel..][..t.kc * PANEL];
+            let mut acc = if t.accumulate { c[r * NR + j] } else { 0 };
             for (p, aq) in row.chunks_exact(4).enumerate() {
                 let bq = &panel[p * 4 * PANEL + 4 * (j % PANEL)..][..4];
                 for i in 0..4 {
