@@ -339,7 +339,12 @@ pub fn matmul_bf16(
             }
         });
     }
-    let epilogue = |_r: usize, c: usize, acc: f32| acc + bias.map_or(0.0, |b| b[c]);
+    // Whole row segments, so that the loops vectorise (per element it cost a quarter of the
+    // AMX call's time).
+    let epilogue = |_r: usize, c0: usize, acc: &[f32], dst: &mut [f32]| match bias {
+        Some(b) => dst.iter_mut().zip(acc).zip(&b[c0..]).for_each(|((d, a), b)| *d = a + b),
+        None => dst.iter_mut().zip(acc).for_each(|(d, a)| *d = a + 0.0),
+    };
     drive(par, kernel, a, m, kp, w.data, &[], n, epilogue, y, ldy);
     Ok(())
 }
@@ -387,8 +392,17 @@ pub fn matmul_i8(
     }
     let sa = &*sa;
     let sw = w.scale;
-    let epilogue =
-        |r: usize, c: usize, acc: i32| acc as f32 * (sa[r] * sw[c]) + bias.map_or(0.0, |b| b[c]);
+    let epilogue = |r: usize, c0: usize, acc: &[i32], dst: &mut [f32]| {
+        let (s, sw) = (sa[r], &sw[c0..]);
+        match bias {
+            Some(b) => dst
+                .iter_mut()
+                .zip(acc)
+                .zip(sw.iter().zip(&b[c0..]))
+                .for_each(|((d, a), (w, b))| *d = *a as f32 * (s * w) + b),
+            None => dst.iter_mut().zip(acc).zip(sw).for_each(|((d, a), w)| *d = *a as f32 * (s * w) + 0.0),
+        }
+    };
     drive(par, kernel, a, m, kp, w.q, w.sums, n, epilogue, y, ldy);
     Ok(())
 }
@@ -409,7 +423,7 @@ fn drive<T: Sync, C: Copy + Default>(
     w: &[T],
     wsum: &[i32],
     n: usize,
-    epilogue: impl Fn(usize, usize, C) -> f32 + Sync,
+    epilogue: impl Fn(usize, usize, &[C], &mut [f32]) + Sync,
     y: &mut [f32],
     ldy: usize,
 ) {
@@ -463,10 +477,7 @@ fn drive<T: Sync, C: Copy + Default>(
                         for r in r0..(r0 + MR).min(m) {
                             // SAFETY: columns c0..c0+cols of row r belong to this task only.
                             let dst = unsafe { out.slice(r * ldy + c0..r * ldy + c0 + cols) };
-                            let acc = &c[(j * MR + r - r0) * NR..];
-                            for (i, d) in dst.iter_mut().enumerate() {
-                                *d = epilogue(r, c0 + i, acc[i]);
-                            }
+                            epilogue(r, c0, &c[(j * MR + r - r0) * NR..][..cols], dst);
                         }
                     }
                 }
