@@ -171,6 +171,7 @@ pub enum IcpMethod {
 pub struct IcpParams {
     /// Pairs farther apart than this (in target units) are ignored.
     pub max_dist: f64,
+    /// Iterations of each stage (scale-refining ICP has up to two; see [`icp`]).
     pub max_iter: usize,
     pub with_scale: bool,
     pub rel_tol: f64,
@@ -186,11 +187,16 @@ impl Default for IcpParams {
 #[derive(Debug, Clone, Copy, Serialize)]
 pub struct IcpResult {
     pub transform: Sim3,
+    /// Iterations run, over all stages.
     pub iterations: usize,
-    /// Fraction of source points with a target neighbour within `max_dist`.
+    /// Fraction of source points with a target neighbour within `max_dist` (Open3D's fitness).
     pub fitness: f64,
     /// RMS distance over those inlier pairs.
     pub inlier_rmse: f64,
+    /// Scale-refining ICP only: fraction of target points with a source neighbour within
+    /// `max_dist` under the final transform (low when the source covers too little of the target).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub target_fitness: Option<f64>,
 }
 
 /// Inlier pairs under `t`: (source index, target index), fitness and inlier RMSE.
@@ -211,7 +217,52 @@ fn pairs(src: &[[f64; 3]], tree: &Knn, t: &Sim3, max_dist: f64) -> (Vec<(usize, 
     (v, fitness, rmse)
 }
 
-/// One point-to-plane Gauss–Newton step from `t`; `None` if the system is singular.
+/// Inlier pairs in both directions under `t`, as (source index, target index): every source
+/// point with its nearest target point, and every target point with its nearest source point
+/// (searched in source coordinates at `t⁻¹(q)`, the distance scaled back by `t.scale`), each
+/// kept when within `max_dist`.
+pub(crate) struct SymmetricPairs {
+    pub pairs: Vec<(usize, usize)>,
+    /// Inlier fractions of the source and of the target.
+    pub source_fitness: f64,
+    pub target_fitness: f64,
+    /// RMS distance over all kept pairs.
+    pub rmse: f64,
+}
+
+pub(crate) fn symmetric_pairs(
+    src: &[[f64; 3]],
+    src_tree: &Knn,
+    tgt: &[[f64; 3]],
+    tgt_tree: &Knn,
+    t: &Sim3,
+    max_dist: f64,
+) -> SymmetricPairs {
+    let (mut v, source_fitness, fwd_rmse) = pairs(src, tgt_tree, t, max_dist);
+    let mut se = fwd_rmse * fwd_rmse * v.len() as f64;
+    let nf = v.len();
+    let inv = t.inverse();
+    for (j, q) in tgt.iter().enumerate() {
+        let (i, d) = src_tree.nearest(&inv.apply(q));
+        let d = d * t.scale;
+        if d <= max_dist {
+            v.push((i, j));
+            se += d * d;
+        }
+    }
+    let target_fitness = (v.len() - nf) as f64 / tgt.len().max(1) as f64;
+    let rmse = if v.is_empty() { 0.0 } else { (se / v.len() as f64).sqrt() };
+    SymmetricPairs { pairs: v, source_fitness, target_fitness, rmse }
+}
+
+/// Umeyama on the paired original points.
+fn umeyama_on_pairs(src: &[[f64; 3]], tgt: &[[f64; 3]], prs: &[(usize, usize)], with_scale: bool) -> Result<Sim3, EvalError> {
+    let a: Vec<[f64; 3]> = prs.iter().map(|&(i, _)| src[i]).collect();
+    let b: Vec<[f64; 3]> = prs.iter().map(|&(_, j)| tgt[j]).collect();
+    umeyama(&a, &b, with_scale)
+}
+
+/// One rigid point-to-plane Gauss–Newton step from `t`; `None` if the system is singular.
 fn point_to_plane_step(
     src: &[[f64; 3]],
     tgt: &[[f64; 3]],
@@ -219,31 +270,22 @@ fn point_to_plane_step(
     centre: &Vector3<f64>,
     prs: &[(usize, usize)],
     t: &Sim3,
-    with_scale: bool,
 ) -> Option<Sim3> {
-    let dim = if with_scale { 7 } else { 6 };
-    let mut ata = nalgebra::DMatrix::<f64>::zeros(dim, dim);
-    let mut atb = nalgebra::DVector::<f64>::zeros(dim);
-    let mut row = [0.0f64; 7];
+    let mut ata = nalgebra::Matrix6::<f64>::zeros();
+    let mut atb = nalgebra::Vector6::<f64>::zeros();
     for &(i, j) in prs {
         let n = Vector3::from(normals[j]);
         if n.norm_squared() < 0.5 {
             continue; // undefined normal
         }
-        // Work about the target centroid so that scale and translation decouple.
+        // Work about the target centroid so that rotation and translation decouple.
         let p = Vector3::from(t.apply(&src[i])) - centre;
         let q = Vector3::from(tgt[j]) - centre;
         let pxn = p.cross(&n);
-        row[..3].copy_from_slice(pxn.as_slice());
-        row[3..6].copy_from_slice(n.as_slice());
-        row[6] = n.dot(&p);
+        let row = nalgebra::Vector6::new(pxn[0], pxn[1], pxn[2], n[0], n[1], n[2]);
         let r = n.dot(&(q - p));
-        for a in 0..dim {
-            atb[a] += row[a] * r;
-            for b in 0..dim {
-                ata[(a, b)] += row[a] * row[b];
-            }
-        }
+        atb += row * r;
+        ata += row * row.transpose();
     }
     let x = ata.cholesky()?.solve(&atb);
     if !x.iter().all(|v| v.is_finite()) {
@@ -251,20 +293,27 @@ fn point_to_plane_step(
     }
     let w = Vector3::new(x[0], x[1], x[2]);
     let dr = nalgebra::Rotation3::new(w).into_inner();
-    let ds = if with_scale { 1.0 + x[6] } else { 1.0 };
-    if !(ds > 0.0) {
-        return None;
-    }
-    // Δ(x) = c + ds·dR·(x − c) + dt, applied after `t`.
+    // Δ(x) = c + dR·(x − c) + dt, applied after `t`.
     let dt = Vector3::new(x[3], x[4], x[5]);
-    let tr = centre - dr * centre * ds + dt;
-    let delta = Sim3 { scale: ds, rotation: arr(&dr), translation: [tr[0], tr[1], tr[2]] };
+    let tr = centre - dr * centre + dt;
+    let delta = Sim3 { scale: 1.0, rotation: arr(&dr), translation: [tr[0], tr[1], tr[2]] };
     Some(delta.compose(t))
 }
 
 /// Refines `init` so that `T(src)` fits `tgt`; `tgt_tree` must index `tgt`. `tgt_normals`
 /// (one per target point) are needed for point-to-plane; pass `None` to have them estimated.
 /// If no pair is within `max_dist` from the start, `init` is returned with fitness 0.
+///
+/// Rigid ICP (`with_scale == false`) is Open3D's, one-sided: source points paired with their
+/// nearest target points. Scale-refining ICP never lets the error metric choose the scale
+/// alone, because one-sided pairs reward shrinking: a shrunken source still finds target
+/// points close by (in a corner of the target), and point-to-plane distances even vanish when
+/// it slides into the corner (the box corner collapsed to scale 0.233 for 0.588). So:
+/// 1. Sim(3) point-to-point ICP on *symmetric* pairs (see [`symmetric_pairs`]): target points
+///    left uncovered by a shrunken source pull it back out; scale, rotation and translation
+///    come from Umeyama on all pairs, until fitness and RMSE settle (`rel_tol`).
+/// 2. For point-to-plane only: rigid point-to-plane ICP from there, scale fixed by stage 1,
+///    which removes the in-plane sampling bias of nearest-neighbour pairs.
 pub fn icp(
     src: &[[f64; 3]],
     tgt: &[[f64; 3]],
@@ -286,6 +335,68 @@ pub fn icp(
             return Err(EvalError::input(format!("ICP: {} target normals for {} target points", n.len(), tgt.len())));
         }
     }
+    if !p.with_scale {
+        return one_sided_icp(src, tgt, tgt_tree, normals, init, p);
+    }
+    let src_tree = Knn::new(src);
+    let sim = symmetric_similarity_icp(src, &src_tree, tgt, tgt_tree, init, p);
+    let mut r = match (p.method, normals) {
+        (IcpMethod::PointToPlane, Some(_)) if sim.iterations > 0 || sim.fitness > 0.0 => {
+            let rigid = IcpParams { with_scale: false, ..*p };
+            let mut r = one_sided_icp(src, tgt, tgt_tree, normals, sim.transform, &rigid)?;
+            r.iterations += sim.iterations;
+            r
+        }
+        _ => sim,
+    };
+    r.target_fitness = Some(symmetric_pairs(src, &src_tree, tgt, tgt_tree, &r.transform, p.max_dist).target_fitness);
+    Ok(r)
+}
+
+/// Stage 1 of scale-refining ICP; see [`icp`]. Fitness and RMSE reported are one-sided
+/// (source → target), as Open3D's.
+pub(crate) fn symmetric_similarity_icp(
+    src: &[[f64; 3]],
+    src_tree: &Knn,
+    tgt: &[[f64; 3]],
+    tgt_tree: &Knn,
+    init: Sim3,
+    p: &IcpParams,
+) -> IcpResult {
+    let mut t = init;
+    let mut sp = symmetric_pairs(src, src_tree, tgt, tgt_tree, &t, p.max_dist);
+    let mut it = 0;
+    while it < p.max_iter && sp.pairs.len() >= 3 {
+        let Ok(next) = umeyama_on_pairs(src, tgt, &sp.pairs, true) else {
+            break; // degenerate inlier set: keep the last good transform
+        };
+        it += 1;
+        let np = symmetric_pairs(src, src_tree, tgt, tgt_tree, &next, p.max_dist);
+        if np.pairs.is_empty() {
+            break;
+        }
+        let fit = |s: &SymmetricPairs| s.source_fitness + s.target_fitness;
+        let df = (fit(&np) - fit(&sp)).abs() / fit(&np).max(1e-300);
+        let dr = (np.rmse - sp.rmse).abs() / np.rmse.max(1e-300);
+        t = next;
+        sp = np;
+        if df < p.rel_tol && dr < p.rel_tol {
+            break;
+        }
+    }
+    let (_, fitness, rmse) = pairs(src, tgt_tree, &t, p.max_dist);
+    IcpResult { transform: t, iterations: it, fitness, inlier_rmse: rmse, target_fitness: None }
+}
+
+/// Rigid, one-sided ICP (Open3D's); see the module documentation.
+fn one_sided_icp(
+    src: &[[f64; 3]],
+    tgt: &[[f64; 3]],
+    tgt_tree: &Knn,
+    normals: Option<&[[f64; 3]]>,
+    init: Sim3,
+    p: &IcpParams,
+) -> Result<IcpResult, EvalError> {
     let (centre, radius) = centroid_rms(tgt);
     let centre = Vector3::from(centre);
     let mut t = init;
@@ -293,18 +404,14 @@ pub fn icp(
     let mut it = 0;
     while it < p.max_iter && prs.len() >= 3 {
         let next = match (p.method, normals) {
-            (IcpMethod::PointToPlane, Some(n)) => match point_to_plane_step(src, tgt, n, &centre, &prs, &t, p.with_scale) {
+            (IcpMethod::PointToPlane, Some(n)) => match point_to_plane_step(src, tgt, n, &centre, &prs, &t) {
                 Some(n) => n,
                 None => break,
             },
-            _ => {
-                let a: Vec<[f64; 3]> = prs.iter().map(|&(i, _)| src[i]).collect();
-                let b: Vec<[f64; 3]> = prs.iter().map(|&(_, j)| tgt[j]).collect();
-                match umeyama(&a, &b, p.with_scale) {
-                    Ok(n) => n,
-                    Err(_) => break, // degenerate inlier set: keep the last good transform
-                }
-            }
+            _ => match umeyama_on_pairs(src, tgt, &prs, false) {
+                Ok(n) => n,
+                Err(_) => break, // degenerate inlier set: keep the last good transform
+            },
         };
         it += 1;
         let (np, nf, nr) = pairs(src, tgt_tree, &next, p.max_dist);
@@ -313,9 +420,7 @@ pub fn icp(
         }
         // Size of this iteration's update, for the point-to-plane stopping rule.
         let step = next.compose(&t.inverse());
-        let moved = step.rotation_angle_rad()
-            .max((step.scale - 1.0).abs())
-            .max(Vector3::from(step.translation).norm() / radius.max(1e-300));
+        let moved = step.rotation_angle_rad().max(Vector3::from(step.translation).norm() / radius.max(1e-300));
         t = next;
         let df = (nf - fitness).abs() / nf.max(1e-300);
         let dr = (nr - rmse).abs() / nr.max(1e-300);
@@ -326,15 +431,15 @@ pub fn icp(
             IcpMethod::PointToPoint => df < p.rel_tol && dr < p.rel_tol,
             // Sliding along surfaces barely changes nearest-neighbour distances, so Open3D's
             // fitness/RMSE test stops point-to-plane early on differently sampled clouds; stop
-            // instead when the update itself is negligible (rotation in radians, relative scale
-            // change, translation relative to the target's RMS radius all below `rel_tol`).
+            // instead when the update itself is negligible (rotation in radians, translation
+            // relative to the target's RMS radius both below `rel_tol`).
             IcpMethod::PointToPlane => moved < p.rel_tol,
         };
         if converged {
             break;
         }
     }
-    Ok(IcpResult { transform: t, iterations: it, fitness, inlier_rmse: rmse })
+    Ok(IcpResult { transform: t, iterations: it, fitness, inlier_rmse: rmse, target_fitness: None })
 }
 
 /// Centroid and RMS-radius initialisation for cloud-only alignment: translates the source

@@ -293,3 +293,39 @@ pub fn write(path: &Path, bytes: &[u8]) {
 pub fn f32ify(p: &[[f64; 3]]) -> Vec<[f64; 3]> {
     p.iter().map(|q| q.map(|c| c as f32 as f64)).collect()
 }
+
+/// The box corner: a 2 × 2 m floor (z = 0) and two 2 × 1.5 m walls (y = 0 and x = 0)
+/// meeting at the origin, `n` points spread uniformly by area (seeded). No proper rotation maps
+/// it onto itself (the floor is larger than the walls), so its alignment is unique.
+pub fn box_corner(n: usize, seed: u64) -> Vec<[f64; 3]> {
+    let mut rng = Rng::new(seed);
+    // Areas 4, 3, 3 m².
+    (0..n)
+        .map(|_| {
+            let a = rng.range(0.0, 2.0);
+            match rng.range(0.0, 10.0) {
+                x if x < 4.0 => [a, rng.range(0.0, 2.0), 0.0],
+                x if x < 7.0 => [a, 0.0, rng.range(0.0, 1.5)],
+                _ => [0.0, a, rng.range(0.0, 1.5)],
+            }
+        })
+        .collect()
+}
+
+/// A uniformly random unit axis (seeded).
+pub fn random_axis(rng: &mut Rng) -> [f64; 3] {
+    loop {
+        let v = [rng.normal(), rng.normal(), rng.normal()];
+        let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+        if n > 1e-3 {
+            return v.map(|c| c / n);
+        }
+    }
+}
+
+/// `truth⁻¹(p + noise)` for each ground-truth point: a prediction that `truth` maps back onto
+/// the ground truth up to isotropic Gaussian noise of `sigma` (ground-truth units).
+pub fn predict(gt: &[[f64; 3]], truth: &Sim3, sigma: f64, rng: &mut Rng) -> Vec<[f64; 3]> {
+    let inv = truth.inverse();
+    gt.iter().map(|p| inv.apply(&p.map(|c| c + sigma * rng.normal()))).collect()
+}
