@@ -204,9 +204,7 @@ fn pairs(src: &[[f64; 3]], tree: &Knn, t: &Sim3, max_dist: f64) -> (Vec<(usize, 
     let mut v = Vec::new();
     let mut se = 0.0;
     for (k, p) in src.iter().enumerate() {
-        let q = t.apply(p);
-        let (i, d) = tree.nearest(&q);
-        if d <= max_dist {
+        if let Some((i, d)) = tree.nearest_within(&t.apply(p), max_dist) {
             v.push((k, i));
             se += d * d;
         }
@@ -243,11 +241,9 @@ pub(crate) fn symmetric_pairs(
     let nf = v.len();
     let inv = t.inverse();
     for (j, q) in tgt.iter().enumerate() {
-        let (i, d) = src_tree.nearest(&inv.apply(q));
-        let d = d * t.scale;
-        if d <= max_dist {
+        if let Some((i, d)) = src_tree.nearest_within(&inv.apply(q), max_dist / t.scale) {
             v.push((i, j));
-            se += d * d;
+            se += (d * t.scale).powi(2);
         }
     }
     let target_fitness = (v.len() - nf) as f64 / tgt.len().max(1) as f64;

@@ -32,6 +32,16 @@ impl Knn {
         (n.item as usize, n.distance.max(0.0).sqrt())
     }
 
+    /// The nearest point within `max_dist` (inclusive) and the distance to it, if any. Much
+    /// cheaper than [`Knn::nearest`] for queries far from the set (a k-d tree must then visit
+    /// many leaves at similar distances), which misaligned ICP hypotheses produce in bulk.
+    pub fn nearest_within(&self, q: &[f64; 3], max_dist: f64) -> Option<(usize, f64)> {
+        self.tree
+            .nearest_n_within::<SquaredEuclidean>(q, max_dist * max_dist, NonZero::<usize>::MIN, true)
+            .first()
+            .map(|n| (n.item as usize, n.distance.max(0.0).sqrt()))
+    }
+
     /// The `k` nearest points (fewer if the set is smaller), nearest first, with distances.
     /// A query point that belongs to the set is its own first neighbour.
     pub fn k_nearest(&self, q: &[f64; 3], k: usize) -> Vec<(usize, f64)> {

@@ -12,6 +12,7 @@ pub mod cloud_io;
 pub mod depth;
 pub mod error;
 pub mod filter;
+pub mod global_reg;
 pub mod knn;
 pub mod lzf;
 pub mod metrics;
