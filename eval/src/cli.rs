@@ -10,6 +10,7 @@ use crate::cloud_io::{read_cloud, write_ply_binary};
 use crate::depth::{evaluate_depth_files, list_files, read_gt_depth, DepthAlign, DepthMetrics};
 use crate::error::{read_bytes, EvalError};
 use crate::filter::{random_subsample, remove_statistical_outliers, validate, voxel_downsample};
+use crate::global_reg::{global_registration, GlobalRegistration};
 use crate::knn::Knn;
 use crate::metrics::{cloud_metrics_with, median, CloudMetrics};
 use crate::normals::estimate_normals;
@@ -40,11 +41,22 @@ pub enum AlignMode {
     /// distances to the per-axis median centre, then rigid ICP. Upstream takes the medians over
     /// the same masked pixels of both; here over each cloud's points.
     FirstCamera,
-    /// Cloud only: centroid and RMS-scale initialisation (identity rotation; see
-    /// `--init-transform`), then ICP that also refines scale.
+    /// Cloud only: global registration from any pose (or, with `--cloud-init centroid`, the
+    /// centroid and RMS-scale start with identity rotation), then ICP that also refines scale.
     Cloud,
     /// Clouds are compared as they are.
     None,
+}
+
+/// How `--align cloud` finds the starting point of its ICP.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CloudInit {
+    /// Global registration ([`crate::global_reg`]): any rotation, any scale.
+    Global,
+    /// Centroids and RMS radii matched, identity rotation: for predictions already oriented
+    /// like the ground truth (e.g. by `--init-transform`).
+    Centroid,
 }
 
 /// Arguments of `ivggt eval`.
@@ -79,6 +91,10 @@ pub struct EvalArgs {
     /// Per-sequence depth alignment.
     #[arg(long, value_enum, default_value_t = DepthAlign::Median)]
     pub depth_align: DepthAlign,
+    /// Clip the aligned predicted depth to at most this (metres) before the depth metrics, as
+    /// upstream's Sintel evaluation does (`post_clip_max`, 70).
+    #[arg(long, value_name = "M")]
+    pub clip_pred_max: Option<f64>,
     /// Ground-truth trajectory, TUM format (`timestamp tx ty tz qx qy qz qw`, world-from-camera),
     /// one pose per frame in order.
     #[arg(long, value_name = "TRAJ")]
@@ -93,6 +109,9 @@ pub struct EvalArgs {
     /// Cloud alignment before the cloud metrics.
     #[arg(long, value_enum, default_value_t = AlignMode::Auto)]
     pub align: AlignMode,
+    /// Starting point of `--align cloud`'s ICP.
+    #[arg(long, value_enum, default_value_t = CloudInit::Global)]
+    pub cloud_init: CloudInit,
     /// A 3x4 or 4x4 row-major similarity (text, whitespace/comma separated) applied to the
     /// predicted cloud first, e.g. Long3D's camera-to-LiDAR extrinsic.
     #[arg(long, value_name = "FILE")]
@@ -151,10 +170,12 @@ impl EvalArgs {
             depth_scale: 1000.0,
             max_depth: None,
             depth_align: DepthAlign::Median,
+            clip_pred_max: None,
             gt_poses: None,
             gt_intrinsics: None,
             json: json.into(),
             align: AlignMode::Auto,
+            cloud_init: CloudInit::Global,
             init_transform: None,
             voxel_size: 0.0,
             outlier_neighbors: 0,
@@ -191,6 +212,11 @@ pub struct CloudDetails {
     pub align_mode: AlignMode,
     /// Total transform applied to the prediction (after `--init-transform`).
     pub alignment: Sim3,
+    /// Rotation angle of `alignment`, degrees.
+    pub alignment_angle_deg: f64,
+    /// `--align cloud` with `--cloud-init global`: what global registration found (ICP's start).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub global_registration: Option<GlobalRegistration>,
     pub icp: Option<IcpResult>,
     pub icp_method: Option<IcpMethod>,
     pub pred_points: usize,
@@ -291,7 +317,7 @@ pub fn evaluate(args: &EvalArgs) -> Result<EvalReport, EvalError> {
         let r = need_run("--gt-depth")?;
         let pred = r.depth_files()?;
         let gt = list_files(gd, &["png", "npy"])?;
-        let dm = evaluate_depth_files(&pred, &gt, args.depth_scale, args.max_depth, args.depth_align, &r.depth_dir(), gd)?;
+        let dm = evaluate_depth_files(&pred, &gt, args.depth_scale, args.max_depth, args.depth_align, args.clip_pred_max, &r.depth_dir(), gd)?;
         report.abs_rel = Some(dm.abs_rel);
         report.delta_1_25 = Some(dm.delta_1_25);
         report.depth = Some(dm);
@@ -373,6 +399,7 @@ pub fn evaluate(args: &EvalArgs) -> Result<EvalReport, EvalError> {
         });
         let mut icp_params =
             IcpParams { max_dist: args.icp_threshold, max_iter: args.icp_iters, with_scale: false, rel_tol: 1e-6, method };
+        let mut global = None;
         let init = match mode {
             AlignMode::GtPose => {
                 let r = need_run("--align gt-pose")?;
@@ -402,7 +429,14 @@ pub fn evaluate(args: &EvalArgs) -> Result<EvalReport, EvalError> {
             }
             AlignMode::Cloud => {
                 icp_params.with_scale = true;
-                centroid_rms_init(&pred, &gt)?
+                match args.cloud_init {
+                    CloudInit::Global => {
+                        let g = global_registration(&pred, &gt, args.seed)?;
+                        global = Some(g);
+                        g.transform
+                    }
+                    CloudInit::Centroid => centroid_rms_init(&pred, &gt)?,
+                }
             }
             AlignMode::None | AlignMode::Auto => Sim3::identity(),
         };
@@ -430,6 +464,8 @@ pub fn evaluate(args: &EvalArgs) -> Result<EvalReport, EvalError> {
             metrics: m,
             align_mode: mode,
             alignment: t,
+            alignment_angle_deg: t.rotation_angle_rad().to_degrees(),
+            global_registration: global,
             icp: icp_res,
             icp_method: icp_res.map(|_| method),
             pred_points: aligned.len(),
@@ -636,12 +672,15 @@ pub fn format_table(r: &EvalReport) -> String {
     let mut head = String::from("ivggt eval\n");
     if let Some(c) = &r.cloud {
         head.push_str(&format!(
-            "  cloud: {} pred / {} gt points, align {}, scale {:.6}{}\n",
+            "  cloud: {} pred / {} gt points, align {}, scale {:.6}, rotation {:.3} deg{}\n",
             c.pred_points,
             c.gt_points,
             align_name(c.align_mode),
             c.alignment.scale,
-            c.icp.map(|i| format!(", ICP {} it, fitness {:.3}", i.iterations, i.fitness)).unwrap_or_default()
+            c.alignment_angle_deg,
+            c.icp
+                .map(|i| format!(", ICP {} it, fitness {:.3}, RMSE {:.6}", i.iterations, i.fitness, i.inlier_rmse))
+                .unwrap_or_default()
         ));
     }
     let mut out = head + &s;

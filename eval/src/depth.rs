@@ -6,7 +6,9 @@
 //! 2. valid pixels are those with finite ground truth `> 0` (and `< max_depth` if given); pixels
 //!    whose predicted depth is not finite are dropped too (upstream does not check);
 //! 3. one alignment for the whole sequence (all frames' valid pixels together), see [`DepthAlign`];
-//! 4. `abs_rel = mean(|d − g| / g)`; `δ<1.25` = fraction with `max(d/g, g/d) < 1.25`, where, as
+//! 4. optionally (`--clip-pred-max M`) the aligned prediction is clipped to at most `M`, as
+//!    upstream's `depth_evaluation(post_clip_max=…)` does for Sintel (70 m);
+//! 5. `abs_rel = mean(|d − g| / g)`; `δ<1.25` = fraction with `max(d/g, g/d) < 1.25`, where, as
 //!    upstream, `d` is first clamped to at least 1e-5.
 //!
 //! Frames are paired by sorted file name order; different counts are an error.
@@ -47,6 +49,9 @@ pub struct DepthMetrics {
     pub rmse: f64,
     pub scale: f64,
     pub shift: f64,
+    /// The clip applied to the aligned prediction, if any.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub clip_pred_max: Option<f64>,
     pub valid_pixels: usize,
     pub frames: usize,
 }
@@ -248,6 +253,22 @@ fn lstsq(d: &[f64], g: &[f64], w: Option<&[f64]>) -> (f64, f64) {
 
 /// Metrics for paired values after alignment.
 pub fn depth_metrics(d: &[f64], g: &[f64], mode: DepthAlign, frames: usize) -> Result<DepthMetrics, EvalError> {
+    depth_metrics_clipped(d, g, mode, frames, None)
+}
+
+/// [`depth_metrics`], the aligned prediction first clipped to at most `clip_pred_max`.
+pub fn depth_metrics_clipped(
+    d: &[f64],
+    g: &[f64],
+    mode: DepthAlign,
+    frames: usize,
+    clip_pred_max: Option<f64>,
+) -> Result<DepthMetrics, EvalError> {
+    if let Some(m) = clip_pred_max {
+        if !(m > 0.0) || !m.is_finite() {
+            return Err(EvalError::input(format!("--clip-pred-max must be positive, got {m}")));
+        }
+    }
     if d.is_empty() {
         return Err(EvalError::input("depth evaluation: no valid ground-truth pixels (all are 0, negative or non-finite)"));
     }
@@ -258,7 +279,7 @@ pub fn depth_metrics(d: &[f64], g: &[f64], mode: DepthAlign, frames: usize) -> R
     let n = d.len() as f64;
     let (mut ar, mut sr, mut se, mut good) = (0.0, 0.0, 0.0, 0usize);
     for (&di, &gi) in d.iter().zip(g) {
-        let a = s * di + t;
+        let a = clip_pred_max.map_or(s * di + t, |m| (s * di + t).min(m));
         ar += (a - gi).abs() / gi;
         sr += (a - gi).powi(2) / gi;
         se += (a - gi).powi(2);
@@ -275,18 +296,21 @@ pub fn depth_metrics(d: &[f64], g: &[f64], mode: DepthAlign, frames: usize) -> R
         rmse: (se / n).sqrt(),
         scale: s,
         shift: t,
+        clip_pred_max,
         valid_pixels: d.len(),
         frames,
     })
 }
 
 /// Whole pipeline: predicted `.npy` maps against ground-truth files, paired in sorted order.
+#[allow(clippy::too_many_arguments)]
 pub fn evaluate_depth_files(
     pred: &[PathBuf],
     gt: &[PathBuf],
     png_scale: f64,
     max_depth: Option<f64>,
     mode: DepthAlign,
+    clip_pred_max: Option<f64>,
     pred_dir: &Path,
     gt_dir: &Path,
 ) -> Result<DepthMetrics, EvalError> {
@@ -308,5 +332,5 @@ pub fn evaluate_depth_files(
         let gm = read_gt_depth(g, png_scale)?;
         valid_pairs(&pm, &gm, max_depth, &mut pairs);
     }
-    depth_metrics(&pairs.0, &pairs.1, mode, pred.len())
+    depth_metrics_clipped(&pairs.0, &pairs.1, mode, pred.len(), clip_pred_max)
 }

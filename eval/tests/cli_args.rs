@@ -3,7 +3,7 @@
 
 use clap::{CommandFactory, Parser, Subcommand};
 use ivggt_eval::align::IcpMethod;
-use ivggt_eval::cli::{AlignMode, EvalArgs};
+use ivggt_eval::cli::{AlignMode, CloudInit, EvalArgs};
 use ivggt_eval::depth::DepthAlign;
 use std::path::PathBuf;
 
@@ -39,6 +39,7 @@ fn minimal_invocation_takes_documented_defaults() {
     assert_eq!(a.gt_cloud, Some(PathBuf::from("gt.ply")));
     assert_eq!(a.json, PathBuf::from("m.json"));
     assert_eq!(a.align, AlignMode::Auto);
+    assert_eq!((a.cloud_init, a.clip_pred_max), (CloudInit::Global, None));
     assert_eq!(a.depth_align, DepthAlign::Median);
     assert_eq!(a.depth_scale, 1000.0);
     assert_eq!((a.icp_iters, a.icp_threshold, a.icp_method), (30, 0.1, None));
@@ -47,6 +48,7 @@ fn minimal_invocation_takes_documented_defaults() {
     assert!(!a.equalize_counts && !a.drop_nonfinite && !a.quiet);
     // The library constructor has the same defaults (except `quiet`).
     let b = EvalArgs::new("out", "m.json");
+    assert_eq!((b.cloud_init, b.clip_pred_max), (CloudInit::Global, None));
     assert_eq!((b.depth_scale, b.icp_iters, b.icp_threshold, b.max_points, b.normal_k), (1000.0, 30, 0.1, 1_000_000, 30));
 }
 
@@ -54,8 +56,8 @@ fn minimal_invocation_takes_documented_defaults() {
 fn every_flag_parses() {
     let a = parse(&[
         "--pred", "out", "--gt-cloud", "dense_cloud_map.pcd", "--gt-depth", "seq/depth", "--depth-scale", "5000",
-        "--max-depth", "70", "--depth-align", "scale-shift", "--gt-poses", "traj.txt", "--gt-intrinsics", "585,585,320,240",
-        "--json", "m.json", "--align", "gt-pose", "--init-transform", "T.txt", "--voxel-size", "0.015",
+        "--max-depth", "70", "--clip-pred-max", "70", "--depth-align", "scale-shift", "--gt-poses", "traj.txt", "--gt-intrinsics", "585,585,320,240",
+        "--json", "m.json", "--align", "gt-pose", "--cloud-init", "centroid", "--init-transform", "T.txt", "--voxel-size", "0.015",
         "--outlier-neighbors", "100", "--outlier-std", "1.0", "--equalize-counts", "--max-points", "0", "--icp-iters", "200",
         "--icp-threshold", "0.05", "--icp-method", "point-to-plane", "--normal-k", "20", "--drop-nonfinite", "--seed", "7",
         "--save-aligned", "aligned.ply", "--quiet",
@@ -64,13 +66,13 @@ fn every_flag_parses() {
     assert_eq!(a.gt_depth, Some(PathBuf::from("seq/depth")));
     assert_eq!((a.depth_scale, a.max_depth, a.depth_align), (5000.0, Some(70.0), DepthAlign::ScaleShift));
     assert_eq!(a.gt_intrinsics, Some([585.0, 585.0, 320.0, 240.0]));
-    assert_eq!(a.align, AlignMode::GtPose);
+    assert_eq!((a.align, a.cloud_init, a.clip_pred_max), (AlignMode::GtPose, CloudInit::Centroid, Some(70.0)));
     assert_eq!(a.init_transform, Some(PathBuf::from("T.txt")));
     assert_eq!((a.voxel_size, a.outlier_neighbors, a.equalize_counts, a.max_points), (0.015, 100, true, 0));
     assert_eq!((a.icp_iters, a.icp_threshold, a.icp_method), (200, 0.05, Some(IcpMethod::PointToPlane)));
     assert_eq!((a.normal_k, a.drop_nonfinite, a.seed, a.quiet), (20, true, 7, true));
     assert_eq!(a.save_aligned, Some(PathBuf::from("aligned.ply")));
-    for (flag, v) in [("--align", "cameras"), ("--align", "first-camera"), ("--align", "cloud"), ("--align", "none"), ("--depth-align", "lstsq"), ("--depth-align", "none"), ("--depth-align", "scale"), ("--icp-method", "point-to-point")] {
+    for (flag, v) in [("--align", "cameras"), ("--align", "first-camera"), ("--align", "cloud"), ("--align", "none"), ("--depth-align", "lstsq"), ("--depth-align", "none"), ("--depth-align", "scale"), ("--icp-method", "point-to-point"), ("--cloud-init", "global")] {
         parse(&["--pred", "p", "--json", "j", flag, v]).unwrap_or_else(|e| panic!("{flag} {v}: {e}"));
     }
 }

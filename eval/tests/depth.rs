@@ -3,7 +3,7 @@
 
 mod common;
 use common::*;
-use ivggt_eval::depth::{depth_metrics, evaluate_depth_files, fit_alignment, read_gt_depth, resize_bicubic, DepthAlign, DepthMap};
+use ivggt_eval::depth::{depth_metrics, depth_metrics_clipped, evaluate_depth_files, fit_alignment, read_gt_depth, resize_bicubic, DepthAlign, DepthMap};
 use ivggt_eval::npy::write_npy_f32;
 
 fn gt_values(n: usize, seed: u64) -> Vec<f64> {
@@ -154,6 +154,7 @@ fn png_ground_truth_with_scale_and_invalid_zeros() {
         1000.0,
         None,
         DepthAlign::Median,
+        None,
         &pred_dir,
         &gt_dir,
     )
@@ -176,5 +177,28 @@ fn depth_errors() {
     assert_eq!(
         depth_metrics(&[], &[], DepthAlign::Median, 0).unwrap_err().to_string(),
         "depth evaluation: no valid ground-truth pixels (all are 0, negative or non-finite)"
+    );
+}
+
+#[test]
+fn clip_pred_max_clips_the_aligned_prediction() {
+    // Metric depth (no alignment): g in [0.5, 6); d = g except a quarter of the pixels, which
+    // predict 10x too far. Clipping at 8 caps those at 8: their error becomes (8 − g)/g.
+    let g = gt_values(400, 9);
+    let d: Vec<f64> = g.iter().enumerate().map(|(i, &x)| if i % 4 == 0 { 10.0 * x } else { x }).collect();
+    let m = depth_metrics_clipped(&d, &g, DepthAlign::None, 1, Some(8.0)).unwrap();
+    let expect = g.iter().step_by(4).map(|&x| ((10.0 * x).min(8.0) - x) / x).sum::<f64>() / g.len() as f64;
+    assert!((m.abs_rel - expect).abs() < 1e-12, "{} vs {expect}", m.abs_rel);
+    assert_eq!(m.clip_pred_max, Some(8.0));
+    let unclipped = depth_metrics(&d, &g, DepthAlign::None, 1).unwrap();
+    assert!((unclipped.abs_rel - 9.0 / 4.0).abs() < 1e-12 && unclipped.clip_pred_max.is_none());
+    // The clip applies after the alignment: halved predictions, median-aligned, clipped at 3.
+    let half: Vec<f64> = g.iter().map(|x| x / 2.0).collect();
+    let c = depth_metrics_clipped(&half, &g, DepthAlign::Median, 1, Some(3.0)).unwrap();
+    let expect = g.iter().map(|&x| (x.min(3.0) - x).abs() / x).sum::<f64>() / g.len() as f64;
+    assert!((c.scale - 2.0).abs() < 1e-12 && (c.abs_rel - expect).abs() < 1e-12, "{c:?}");
+    assert_eq!(
+        depth_metrics_clipped(&d, &g, DepthAlign::None, 1, Some(0.0)).unwrap_err().to_string(),
+        "--clip-pred-max must be positive, got 0"
     );
 }

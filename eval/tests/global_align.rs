@@ -118,3 +118,41 @@ fn global_registration_rejects_a_cloud_at_one_point() {
     let e = global_registration(&[[1.0, 2.0, 3.0]; 4], &box_corner(100, 1), 42).unwrap_err();
     assert_eq!(e.to_string(), "cloud alignment is undefined: a cloud has all its points at one place");
 }
+
+#[test]
+fn ivggt_eval_with_only_two_clouds_reports_the_transform_it_found() {
+    // The issue's experiment, with default options: box corner, prediction scaled by 1.7,
+    // turned 2.5 rad about an oblique axis, shifted, 5 mm noise (the issue measured acc 0.015,
+    // comp 1.36 on it with the former centroid start and collapsing ICP).
+    use ivggt_eval::cli::{run, AlignMode, EvalArgs};
+    let dir = tmpdir("global-cli");
+    let gt = f32ify(&box_corner(20_000, 31));
+    let truth = sim3(1.0 / 1.7, [1.0, 2.0, 3.0], 2.5f64.to_degrees(), [0.5, -0.2, 1.0]);
+    let pred = f32ify(&predict(&gt, &truth, 0.005, &mut Rng::new(32)));
+    let (gp, pp, json) = (dir.join("gt.ply"), dir.join("pred.ply"), dir.join("m.json"));
+    write(&gp, &ply_bytes(&gt, "binary_little_endian", None));
+    write(&pp, &ply_bytes(&pred, "binary_little_endian", None));
+    let mut a = EvalArgs::new(&pp, &json);
+    a.gt_cloud = Some(gp);
+    let rep = run(&a).unwrap();
+    let c = rep.cloud.as_ref().unwrap();
+    assert_eq!(c.align_mode, AlignMode::Cloud);
+    let ideal = cloud_metrics(&truth.apply_all(&pred), &gt, 30);
+    let (acc, comp) = (rep.acc_mean.unwrap(), rep.comp_mean.unwrap());
+    eprintln!("cli: acc {acc:.5} comp {comp:.5} (floor {:.5} {:.5}), scale {}, angle {}°", ideal.acc_mean, ideal.comp_mean, c.alignment.scale, c.alignment_angle_deg);
+    assert!(acc < 1.05 * ideal.acc_mean && comp < 1.05 * ideal.comp_mean, "acc {acc} comp {comp}");
+    assert!(rot_diff_deg(&c.alignment.rotation, &truth.rotation) < 0.5);
+    assert!((c.alignment.scale * 1.7 - 1.0).abs() < 5e-3, "scale {}", c.alignment.scale);
+    // The JSON names the transform (scale, angle, translation), the global registration and
+    // the ICP's fitness and RMSE.
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let cl = &v["cloud"];
+    assert!((cl["alignment_angle_deg"].as_f64().unwrap() - 2.5f64.to_degrees()).abs() < 0.5, "{}", cl["alignment_angle_deg"]);
+    assert!((cl["alignment"]["scale"].as_f64().unwrap() * 1.7 - 1.0).abs() < 5e-3);
+    assert_eq!(cl["alignment"]["translation"].as_array().unwrap().len(), 3);
+    assert_eq!(cl["global_registration"]["hypotheses"], 25);
+    assert!(cl["global_registration"]["score"].as_f64().unwrap() > 0.5);
+    assert!(cl["icp"]["fitness"].as_f64().unwrap() > 0.99, "{}", cl["icp"]);
+    assert!(cl["icp"]["target_fitness"].as_f64().unwrap() > 0.99, "{}", cl["icp"]);
+    assert!(cl["icp"]["inlier_rmse"].as_f64().unwrap() < 0.012, "{}", cl["icp"]);
+}
