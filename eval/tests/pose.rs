@@ -177,3 +177,36 @@ fn pose_errors() {
         "pose evaluation: alignment is undefined: all source points coincide (predicted camera centres)"
     );
 }
+
+#[test]
+fn extrinsics_taken_as_poses_give_large_errors() {
+    // Upstream's `pose_evaluation/launch.py` hands the predicted camera-from-world extrinsics
+    // to evo as if they were world-from-camera poses. On an exact prediction (in another world
+    // frame, so only the Sim(3) alignment is needed) our inversion gives zero error; taking the
+    // extrinsics as poses does not, by a large margin.
+    let mut gt = circle(30);
+    for (i, p) in gt.iter_mut().enumerate() {
+        p.t[2] = 1.0 + 0.3 * (i as f64 * 0.7).sin();
+    }
+    let pred = to_other_frame(&gt, &sim3(0.3, [1.0, 0.5, -0.2], 75.0, [4.0, -1.0, 2.0]));
+    let extrinsics: Vec<[[f64; 4]; 3]> = pred
+        .iter()
+        .map(|q| {
+            let rt = mat(&q.r).transpose();
+            let t = -(rt * Vector3::from(q.t));
+            [0, 1, 2].map(|i| [rt[(i, 0)], rt[(i, 1)], rt[(i, 2)], t[i]])
+        })
+        .collect();
+    let ours: Vec<Pose> = extrinsics.iter().map(pose_from_extrinsic).collect();
+    let m = pose_metrics(&ours, &gt, "pred", "gt").unwrap();
+    assert!(m.ate < 1e-9 && m.rpe_trans < 1e-9, "{m:?}");
+    let as_poses: Vec<Pose> = extrinsics
+        .iter()
+        .map(|e| Pose { r: [0, 1, 2].map(|i| [e[i][0], e[i][1], e[i][2]]), t: [e[0][3], e[1][3], e[2][3]] })
+        .collect();
+    let w = pose_metrics(&as_poses, &gt, "pred", "gt").unwrap();
+    eprintln!("extrinsics as poses: ATE {:.4}, RPE {:.4} / {:.3}° (trajectory radius 2)", w.ate, w.rpe_trans, w.rpe_rot);
+    // Observed: ATE 0.108 (the Sim(3) fit shrinks the scrambled centres, scale 0.15), RPE
+    // 0.73 / 19.2°, for a circle of radius 2 that ours reproduces to 1e-9.
+    assert!(w.ate > 0.05 && w.rpe_trans > 0.3 && w.rpe_rot > 5.0, "{w:?}");
+}
