@@ -7,22 +7,23 @@
 //! * [`icp`] pairs every source point (under the current transform) with its nearest target
 //!   point, keeps pairs closer than `max_dist`, and updates the transform, in one of two ways:
 //!   - [`IcpMethod::PointToPoint`]: re-solve the whole transform from the original source points
-//!     with [`umeyama`] (rigid, or with scale). This is Open3D's
-//!     `TransformationEstimationPointToPoint` (upstream 7-Scenes, rigid there).
+//!     with [`umeyama`]. This is Open3D's `TransformationEstimationPointToPoint` (upstream
+//!     7-Scenes).
 //!   - [`IcpMethod::PointToPlane`]: minimise `Σ (n_q · (T(p) − q))²` with `n_q` the target's PCA
-//!     normal, linearised in a small rotation, translation and (optionally) a scale change about
-//!     the target centroid, solved as a 6x6 / 7x7 least-squares system and composed onto the
-//!     current transform. This is Open3D's `TransformationEstimationPointToPlane` (upstream
-//!     Long3D, rigid there) extended with a scale unknown. Tangential sliding along flat surfaces
-//!     costs nothing, so differently sampled clouds do not bias it the way they bias
+//!     normal, linearised in a small rotation and translation about the target centroid, solved
+//!     as a 6x6 least-squares system and composed onto the current transform. This is Open3D's
+//!     `TransformationEstimationPointToPlane` (upstream Long3D). Tangential sliding along flat
+//!     surfaces costs nothing, so differently sampled clouds do not bias it the way they bias
 //!     point-to-point matching (whose nearest neighbours snap to the other grid).
 //!
-//!   It stops after `max_iter` iterations, or for point-to-point when both the inlier fraction
-//!   ("fitness") and the inlier RMSE change by less than `rel_tol` (relative), Open3D's
+//!   Rigid ICP stops after `max_iter` iterations, or for point-to-point when both the inlier
+//!   fraction ("fitness") and the inlier RMSE change by less than `rel_tol` (relative), Open3D's
 //!   convergence test (defaults 30 iterations, 1e-6); for point-to-plane when the update of
-//!   the iteration is below `rel_tol` (see [`icp`]'s code comment for why). Upstream's Long3D eval multiplies its initial scale guess by a
-//!   hard-coded 0.75 and never refines scale; here scale is estimated inside ICP instead, with
-//!   no fudge factor.
+//!   the iteration is below `rel_tol` (see `one_sided_icp`'s code comment for why).
+//!   Scale-refining ICP (used by `--align cloud`) never lets a one-sided error choose the
+//!   scale, which collapses it; see [`icp`] for its stages. Upstream's Long3D eval multiplies
+//!   its initial scale guess by a hard-coded 0.75 and never refines scale; here scale is
+//!   estimated instead, with no fudge factor.
 
 use crate::error::EvalError;
 use crate::knn::Knn;
@@ -297,8 +298,8 @@ fn point_to_plane_step(
 }
 
 /// Refines `init` so that `T(src)` fits `tgt`; `tgt_tree` must index `tgt`. `tgt_normals`
-/// (one per target point) are needed for point-to-plane; pass `None` to have them estimated.
-/// If no pair is within `max_dist` from the start, `init` is returned with fitness 0.
+/// (one per target point) are needed for point-to-plane and scale-refining ICP; pass `None` to
+/// have them estimated. If no pair is within `max_dist` from the start, `init` is returned with fitness 0.
 ///
 /// Rigid ICP (`with_scale == false`) is Open3D's, one-sided: source points paired with their
 /// nearest target points. Scale-refining ICP never lets the error metric choose the scale
@@ -307,7 +308,9 @@ fn point_to_plane_step(
 /// it slides into the corner (the box corner collapsed to scale 0.233 for 0.588). So:
 /// 1. Sim(3) point-to-point ICP on *symmetric* pairs (see [`symmetric_pairs`]): target points
 ///    left uncovered by a shrunken source pull it back out; scale, rotation and translation
-///    come from Umeyama on all pairs, until fitness and RMSE settle (`rel_tol`).
+///    come from Umeyama on all pairs, until fitness and RMSE settle (`rel_tol`);
+///    then a line search along the scale direction those pairs are slow to follow (see
+///    [`scale_line_search`]).
 /// 2. For point-to-plane only: rigid point-to-plane ICP from there, scale fixed by stage 1,
 ///    which removes the in-plane sampling bias of nearest-neighbour pairs.
 pub fn icp(
@@ -319,12 +322,13 @@ pub fn icp(
     p: &IcpParams,
 ) -> Result<IcpResult, EvalError> {
     let est;
-    let normals = match (p.method, tgt_normals) {
-        (IcpMethod::PointToPlane, None) => {
+    // Point-to-plane steps and the scale search of scale-refining ICP need target normals.
+    let normals = match tgt_normals {
+        None if p.method == IcpMethod::PointToPlane || p.with_scale => {
             est = crate::normals::estimate_normals(tgt, tgt_tree, crate::normals::DEFAULT_K);
             Some(est.as_slice())
         }
-        (_, n) => n,
+        n => n,
     };
     if let Some(n) = normals {
         if n.len() != tgt.len() {
@@ -335,7 +339,12 @@ pub fn icp(
         return one_sided_icp(src, tgt, tgt_tree, normals, init, p);
     }
     let src_tree = Knn::new(src);
-    let sim = symmetric_similarity_icp(src, &src_tree, tgt, tgt_tree, init, p);
+    let mut sim = symmetric_similarity_icp(src, &src_tree, tgt, tgt_tree, init, p);
+    if sim.iterations > 0 {
+        if let Some(n) = normals {
+            sim.transform = scale_line_search(src, &src_tree, tgt, tgt_tree, n, &sim.transform, p.max_dist);
+        }
+    }
     let mut r = match (p.method, normals) {
         (IcpMethod::PointToPlane, Some(_)) if sim.iterations > 0 || sim.fitness > 0.0 => {
             let rigid = IcpParams { with_scale: false, ..*p };
@@ -343,11 +352,116 @@ pub fn icp(
             r.iterations += sim.iterations;
             r
         }
-        _ => sim,
+        _ => {
+            let (_, fitness, rmse) = pairs(src, tgt_tree, &sim.transform, p.max_dist);
+            IcpResult { fitness, inlier_rmse: rmse, ..sim }
+        }
     };
     r.target_fitness = Some(symmetric_pairs(src, &src_tree, tgt, tgt_tree, &r.transform, p.max_dist).target_fitness);
     Ok(r)
 }
+
+/// Mean over both directions (source → target and target → source) of the squared
+/// nearest-neighbour distance under `t`, each capped at `gate²`: the symmetric, truncated
+/// chamfer cost that symmetric Sim(3) ICP decreases.
+fn symmetric_truncated_cost(src: &[[f64; 3]], src_tree: &Knn, tgt: &[[f64; 3]], tgt_tree: &Knn, t: &Sim3, gate: f64) -> f64 {
+    let cap = gate * gate;
+    let mut c = 0.0;
+    for p in src {
+        c += tgt_tree.nearest_within(&t.apply(p), gate).map_or(cap, |(_, d)| d * d);
+    }
+    let inv = t.inverse();
+    for q in tgt {
+        c += src_tree.nearest_within(&inv.apply(q), gate / t.scale).map_or(cap, |(_, d)| (d * t.scale).powi(2));
+    }
+    c / (src.len() + tgt.len()) as f64
+}
+
+/// Stage 1b of scale-refining ICP: a golden-section search for the scale factor `k` in
+/// [0.97, 1.03], applied about [`scale_pivot`], that minimises [`symmetric_truncated_cost`].
+/// Where the surfaces' extent rather than their normals fixes the scale (a corner of three
+/// planes: scaling about its vertex moves no plane), nearest-neighbour pairs "stick" to the
+/// other cloud's samples and point-to-point ICP only creeps along that direction; re-pairing
+/// at every trial scale does not stick. Measured on the box corner, 50k independent samples
+/// each: scale error −0.86 % after 30 ICP iterations, −0.24 % after 300 (see eval/README.md
+/// for the figure with this search). Returns `t` if nothing is better.
+fn scale_line_search(
+    src: &[[f64; 3]],
+    src_tree: &Knn,
+    tgt: &[[f64; 3]],
+    tgt_tree: &Knn,
+    tgt_normals: &[[f64; 3]],
+    t: &Sim3,
+    gate: f64,
+) -> Sim3 {
+    let c = scale_pivot(src, tgt_tree, tgt_normals, t, gate);
+    let at = |k: f64| Sim3 { scale: k, rotation: Sim3::identity().rotation, translation: c.map(|x| x - k * x) }.compose(t);
+    let cost = |k: f64| symmetric_truncated_cost(src, src_tree, tgt, tgt_tree, &at(k), gate);
+    let g = (5f64.sqrt() - 1.0) / 2.0;
+    let (mut a, mut b) = (0.97, 1.03);
+    let (mut x1, mut x2) = (b - g * (b - a), a + g * (b - a));
+    let (mut f1, mut f2) = (cost(x1), cost(x2));
+    for _ in 0..SCALE_SEARCH_STEPS {
+        if f1 <= f2 {
+            b = x2;
+            (x2, f2) = (x1, f1);
+            x1 = b - g * (b - a);
+            f1 = cost(x1);
+        } else {
+            a = x1;
+            (x1, f1) = (x2, f2);
+            x2 = a + g * (b - a);
+            f2 = cost(x2);
+        }
+    }
+    let (k, fk) = if f1 <= f2 { (x1, f1) } else { (x2, f2) };
+    if fk < cost(1.0) {
+        at(k)
+    } else {
+        *t
+    }
+}
+
+/// The point about which scaling moves the surfaces least along their normals: the least-
+/// squares solution of `n_i · (p_i − c) = 0` over the source inliers `p_i` (transformed by `t`)
+/// and their targets' normals `n_i` (the vertex of a corner, the middle of a room). Scaling
+/// about it is the direction point-to-plane distances cannot see, so the search along it is
+/// decoupled from what the rigid point-to-plane stage fixes. Falls back to the inliers'
+/// centroid along directions no normal constrains (e.g. in the plane of a single wall).
+fn scale_pivot(src: &[[f64; 3]], tgt_tree: &Knn, tgt_normals: &[[f64; 3]], t: &Sim3, gate: f64) -> [f64; 3] {
+    let (mut a, mut b, mut sum, mut n) = (Matrix3::zeros(), Vector3::zeros(), Vector3::zeros(), 0usize);
+    for p in src {
+        let q = Vector3::from(t.apply(p));
+        if let Some((j, _)) = tgt_tree.nearest_within(&[q[0], q[1], q[2]], gate) {
+            let nn = Vector3::from(tgt_normals[j]);
+            let m = nn * nn.transpose();
+            a += m;
+            b += m * q;
+            sum += q;
+            n += 1;
+        }
+    }
+    if n == 0 {
+        return [0.0; 3];
+    }
+    let centroid = sum / n as f64;
+    // Solve for the offset from the centroid, dropping directions with negligible normal weight.
+    let eig = nalgebra::SymmetricEigen::new(a);
+    let rhs = b - a * centroid;
+    let top = eig.eigenvalues.max().max(1e-300);
+    let mut d = Vector3::zeros();
+    for k in 0..3 {
+        if eig.eigenvalues[k] > 1e-6 * top {
+            let v = eig.eigenvectors.column(k);
+            d += v * (v.dot(&rhs) / eig.eigenvalues[k]);
+        }
+    }
+    let c = centroid + d;
+    [c[0], c[1], c[2]]
+}
+
+/// Golden-section steps: the bracket shrinks to 0.06 · 0.618^18 ≈ 1e-5.
+const SCALE_SEARCH_STEPS: usize = 18;
 
 /// Stage 1 of scale-refining ICP; see [`icp`]. Fitness and RMSE reported are one-sided
 /// (source → target), as Open3D's.
