@@ -68,7 +68,7 @@ fn case_truth(rng: &mut Rng, (deg, scale): (f64, f64)) -> Sim3 {
 
 #[test]
 fn box_corner_from_any_pose() {
-    let gt = box_corner(12_000, 21);
+    let gt = box_corner(8_000, 21);
     let mut rng = Rng::new(22);
     for case in CASES {
         let truth = case_truth(&mut rng, case);
@@ -80,18 +80,18 @@ fn box_corner_from_any_pose() {
 #[test]
 fn room_from_any_pose_with_different_sampling() {
     // Ground truth and prediction sample the room on grids offset by half a cell.
-    let gt = room(0.06, 0.5);
+    let gt = room(0.08, 0.5);
     let mut rng = Rng::new(23);
     for case in CASES {
         let truth = case_truth(&mut rng, case);
-        let pred = predict(&room(0.06, 0.0), &truth, 0.005, &mut rng);
+        let pred = predict(&room(0.08, 0.0), &truth, 0.005, &mut rng);
         check("room", &align(&gt, &pred, &truth, IcpMethod::PointToPlane), case);
     }
 }
 
 #[test]
 fn point_to_point_from_any_pose() {
-    let gt = box_corner(8_000, 24);
+    let gt = box_corner(6_000, 24);
     let mut rng = Rng::new(25);
     for case in [(60.0, 3.0), (170.0, 0.3)] {
         let truth = case_truth(&mut rng, case);
@@ -126,7 +126,7 @@ fn ivggt_eval_with_only_two_clouds_reports_the_transform_it_found() {
     // comp 1.36 on it with the former centroid start and collapsing ICP).
     use ivggt_eval::cli::{run, AlignMode, EvalArgs};
     let dir = tmpdir("global-cli");
-    let gt = f32ify(&box_corner(20_000, 31));
+    let gt = f32ify(&box_corner(10_000, 31));
     let truth = sim3(1.0 / 1.7, [1.0, 2.0, 3.0], 2.5f64.to_degrees(), [0.5, -0.2, 1.0]);
     let pred = f32ify(&predict(&gt, &truth, 0.005, &mut Rng::new(32)));
     let (gp, pp, json) = (dir.join("gt.ply"), dir.join("pred.ply"), dir.join("m.json"));
