@@ -484,3 +484,22 @@ fn notes_report_dropped_and_subsampled_points() {
     assert_eq!((c.pred_points, c.gt_points, c.pred_points_read), (1000, 1000, pred.len()));
     assert!(c.icp.is_none() && c.alignment == Sim3::identity());
 }
+
+#[test]
+fn clip_pred_max_reaches_the_depth_metrics() {
+    // Depth only; the scene's depth is a few metres. Clipping the aligned prediction far below
+    // that must change abs_rel, and the JSON must say the clip was applied.
+    let dir = tmpdir("e2e-clip");
+    let sc = build(&dir, 1);
+    let mut a = EvalArgs::new(&sc.run, dir.join("a.json"));
+    a.gt_depth = Some(sc.gt_depth.clone());
+    let plain = run(&a).unwrap();
+    a.clip_pred_max = Some(0.5);
+    a.json = dir.join("b.json");
+    let clipped = run(&a).unwrap();
+    let (p, c) = (plain.depth.unwrap(), clipped.depth.unwrap());
+    assert!(p.abs_rel < 0.01 && p.clip_pred_max.is_none(), "{p:?}");
+    assert!(c.abs_rel > 0.3 && c.clip_pred_max == Some(0.5), "{c:?}");
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("b.json")).unwrap()).unwrap();
+    assert_eq!(v["depth"]["clip_pred_max"], 0.5);
+}
