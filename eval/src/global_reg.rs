@@ -21,7 +21,7 @@
 //! same flat-surface feature. PCA hypotheses need neither. Hypotheses run in parallel (rayon);
 //! the choice does not depend on the thread count.
 
-use crate::align::{centroid_rms, mat, symmetric_pairs, symmetric_similarity_icp, IcpMethod, IcpParams, Sim3};
+use crate::align::{arr, centroid_rms, mat, symmetric_pairs, symmetric_similarity_icp, IcpMethod, IcpParams, Sim3};
 use crate::error::EvalError;
 use crate::filter::random_subsample;
 use crate::knn::Knn;
@@ -110,7 +110,7 @@ pub fn global_registration(src: &[[f64; 3]], tgt: &[[f64; 3]], seed: u64) -> Res
     rotations.extend(signed_permutations().into_iter().map(|p| et * p * es.transpose()));
     let hypothesis = |r: &Matrix3<f64>| {
         let t = Vector3::from(ct) - r * Vector3::from(cs) * scale;
-        Sim3 { scale, rotation: crate::align::arr(r), translation: [t[0], t[1], t[2]] }
+        Sim3 { scale, rotation: arr(r), translation: [t[0], t[1], t[2]] }
     };
 
     let mut candidates: Vec<(Sim3, f64, f64, f64)> = rotations.iter().map(|r| (hypothesis(r), 0.0, 0.0, 0.0)).collect();
