@@ -216,11 +216,9 @@ fn pairs(src: &[[f64; 3]], tree: &Knn, t: &Sim3, max_dist: f64) -> (Vec<(usize, 
     (v, fitness, rmse)
 }
 
-/// Inlier pairs in both directions under `t`, as (source index, target index): every source
-/// point with its nearest target point, and every target point with its nearest source point
-/// (searched in source coordinates at `t⁻¹(q)`, the distance scaled back by `t.scale`), each
-/// kept when within `max_dist`.
+/// Inlier pairs in both directions, from [`symmetric_pairs`].
 pub(crate) struct SymmetricPairs {
+    /// (source index, target index).
     pub pairs: Vec<(usize, usize)>,
     /// Inlier fractions of the source and of the target.
     pub source_fitness: f64,
@@ -229,6 +227,9 @@ pub(crate) struct SymmetricPairs {
     pub rmse: f64,
 }
 
+/// Inlier pairs in both directions under `t`: every source point with its nearest target
+/// point, and every target point with its nearest source point (searched in source coordinates
+/// at `t⁻¹(q)`, the distance scaled back by `t.scale`), each kept when within `max_dist`.
 pub(crate) fn symmetric_pairs(
     src: &[[f64; 3]],
     src_tree: &Knn,
