@@ -42,7 +42,7 @@ const ROUNDS: [Round; 2] = [
     Round { points: 4000, gates: &[0.05], score_gate: 0.03 },
 ];
 const ITERS: usize = 10;
-const FINALISTS: usize = 4;
+const FINALISTS: usize = 8;
 
 /// What global registration found (reported in the JSON as `cloud.global_registration`).
 #[derive(Debug, Clone, Copy, Serialize)]
@@ -57,7 +57,8 @@ pub struct GlobalRegistration {
     /// Fractions of the (subsampled) prediction and ground truth within the scoring gate.
     pub source_fitness: f64,
     pub target_fitness: f64,
-    /// The scoring gate in ground-truth units (3 % of its RMS radius).
+    /// The final scoring gate in ground-truth units (3 % of its RMS radius, at least twice the
+    /// subsample's point spacing).
     pub gate: f64,
 }
 
@@ -96,6 +97,19 @@ fn signed_permutations() -> Vec<Matrix3<f64>> {
     v
 }
 
+/// Median distance from a point to its nearest other point, over up to 500 points of `p`
+/// (which `tree` indexes).
+fn point_spacing(p: &[[f64; 3]], tree: &Knn) -> f64 {
+    let step = (p.len() / 500).max(1);
+    let d: Vec<f64> = p.iter().step_by(step).filter_map(|q| tree.k_nearest(q, 2).get(1).map(|n| n.1)).collect();
+    let m = crate::metrics::median(&d);
+    if m.is_finite() {
+        m
+    } else {
+        0.0
+    }
+}
+
 /// Finds the similarity taking `src` onto `tgt`; see the module documentation. Both clouds must
 /// be finite with at least 3 points that are not all at one place.
 pub fn global_registration(src: &[[f64; 3]], tgt: &[[f64; 3]], seed: u64) -> Result<GlobalRegistration, EvalError> {
@@ -115,6 +129,7 @@ pub fn global_registration(src: &[[f64; 3]], tgt: &[[f64; 3]], seed: u64) -> Res
 
     let mut candidates: Vec<(Sim3, f64, f64, f64)> = rotations.iter().map(|r| (hypothesis(r), 0.0, 0.0, 0.0)).collect();
     let mut ids: Vec<usize> = (0..candidates.len()).collect();
+    let mut score_gate = 0.0;
     for (k, round) in ROUNDS.iter().enumerate() {
         if k > 0 {
             // Best first; the sort is stable, so ties keep hypothesis order.
@@ -127,13 +142,18 @@ pub fn global_registration(src: &[[f64; 3]], tgt: &[[f64; 3]], seed: u64) -> Res
         let src_s = random_subsample(src, round.points, seed.wrapping_add(2 * k as u64));
         let tgt_s = random_subsample(tgt, round.points, seed.wrapping_add(2 * k as u64 + 1));
         let (src_tree, tgt_tree) = (Knn::new(&src_s), Knn::new(&tgt_s));
+        // A gate below the subsample's own point spacing would score sampling luck (a 64 m²
+        // room in 4000 points is ~6 cm apart, 3 % of its radius), so gates are floored.
+        let spacing = point_spacing(&tgt_s, &tgt_tree);
+        score_gate = (round.score_gate * rt).max(2.0 * spacing);
         let refine = |init: Sim3| {
             let mut t = init;
             for g in round.gates {
-                let p = IcpParams { max_dist: g * rt, max_iter: ITERS, with_scale: true, rel_tol: 1e-5, method: IcpMethod::PointToPoint };
+                let max_dist = (g * rt).max(3.0 * spacing);
+                let p = IcpParams { max_dist, max_iter: ITERS, with_scale: true, rel_tol: 1e-5, method: IcpMethod::PointToPoint };
                 t = symmetric_similarity_icp(&src_s, &src_tree, &tgt_s, &tgt_tree, t, &p).transform;
             }
-            let sp = symmetric_pairs(&src_s, &src_tree, &tgt_s, &tgt_tree, &t, round.score_gate * rt);
+            let sp = symmetric_pairs(&src_s, &src_tree, &tgt_s, &tgt_tree, &t, score_gate);
             let (a, b) = (sp.source_fitness, sp.target_fitness);
             let score = if a + b > 0.0 { 2.0 * a * b / (a + b) } else { 0.0 };
             (t, score, a, b)
@@ -157,6 +177,6 @@ pub fn global_registration(src: &[[f64; 3]], tgt: &[[f64; 3]], seed: u64) -> Res
         score,
         source_fitness,
         target_fitness,
-        gate: ROUNDS[ROUNDS.len() - 1].score_gate * rt,
+        gate: score_gate,
     })
 }
