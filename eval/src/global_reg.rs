@@ -9,11 +9,16 @@
 //!    because noise or a partial view may reorder close eigenvalues), plus the identity
 //!    rotation (for clouds that are already roughly oriented, e.g. by `--init-transform`).
 //! 2. Each hypothesis is refined by Sim(3) ICP on symmetric pairs (the stage that cannot
-//!    collapse, [`crate::align::icp`]) on seeded subsamples of both clouds, with gates that
-//!    shrink from 20 % to 5 % of the target's RMS radius.
-//! 3. The refined hypothesis with the best symmetric overlap wins: the harmonic mean of the
-//!    source and target inlier fractions at 3 % of the target radius. A one-sided score would
-//!    prefer a shrunken prediction that sits inside the target; the harmonic mean does not.
+//!    collapse, [`crate::align::icp`]) on seeded subsamples of both clouds (1000 points), with
+//!    gates of 25 % then 10 % of the target's RMS radius, and scored by its symmetric overlap:
+//!    the harmonic mean of the source and target inlier fractions within 5 % of that radius. A
+//!    one-sided score would prefer a shrunken prediction that sits inside the target; the
+//!    harmonic mean does not.
+//! 3. The best 8 are refined again on denser subsamples (4000 points, gate 5 %) and scored
+//!    within 3 %; the best of them wins.
+//!
+//! Every gate is at least 3 (ICP) or 2 (score) times the subsample's median point spacing, so
+//! that sparse samples of large scenes are not scored by sampling luck.
 //!
 //! Why not FPFH + RANSAC (Open3D's `registration_ransac_based_on_feature_matching`): it needs
 //! a feature radius in the prediction's unknown units and is unreliable on the planar scenes
