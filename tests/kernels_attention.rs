@@ -328,7 +328,7 @@ fn matches_reference_over_layouts_dtypes_threads_isas() {
                             nq,
                             heads,
                             d,
-                            q_gap: if nq % 2 == 0 { 5 } else { 0 },
+                            q_gap: if nq.is_multiple_of(2) { 5 } else { 0 },
                             out_gap: if nq > 1 { 3 } else { 0 },
                         };
                         let err = run(isa, par.as_ref(), &c, &q, &&views[..], &refv);

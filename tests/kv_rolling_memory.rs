@@ -2,6 +2,8 @@
 //! implementation across page boundaries, budgets below the anchor (where upstream raises),
 //! an arena too small for the budgets in flight (tightening, counted), a bounded camera cache,
 //! f16 KV storage, and the arena's byte bound.
+// The reference loops index heads and tokens by number, as the arena's layout is described.
+#![allow(clippy::needless_range_loop)]
 
 use ivggt_core::kv::arena::{arena_bytes, pool_pages, KvArena, PAGE_TOKENS};
 use ivggt_core::kv::evict::{evict_scratch_len, update_layer, NewTokens};
@@ -12,7 +14,7 @@ use ivggt_suite::{golden, parity, Tensors};
 
 /// Upstream's eviction on plain vectors: per head, normalise candidate keys, mean them, score
 /// by dot product with the mean, keep the `budget - anchor` lowest in order.
-fn naive_evict(cache: &mut Vec<Vec<Vec<f32>>>, anchor: usize, budget: usize) {
+fn naive_evict(cache: &mut [Vec<Vec<f32>>], anchor: usize, budget: usize) {
     for head in cache.iter_mut() {
         let cand = &head[anchor..];
         let norm: Vec<Vec<f32>> = cand

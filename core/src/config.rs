@@ -120,13 +120,13 @@ impl ModelConfig {
         if self.patch_size == 0 || self.embed_dim == 0 || self.num_heads == 0 {
             return Some("zero patch size, width or head count");
         }
-        if self.embed_dim % self.num_heads != 0 || self.embed_dim % self.dino_num_heads != 0 {
+        if !self.embed_dim.is_multiple_of(self.num_heads) || !self.embed_dim.is_multiple_of(self.dino_num_heads) {
             return Some("embed_dim is not a multiple of the head count");
         }
-        if self.head_in_dim() % self.camera_num_heads != 0 {
+        if !self.head_in_dim().is_multiple_of(self.camera_num_heads) {
             return Some("2*embed_dim is not a multiple of camera_num_heads");
         }
-        if self.head_dim() % 4 != 0 {
+        if !self.head_dim().is_multiple_of(4) {
             return Some("head_dim must be a multiple of 4 for 2D RoPE");
         }
         if self.depth == 0 || self.depth > MAX_DEPTH {
@@ -141,7 +141,7 @@ impl ModelConfig {
         if self.dino_grid() == 0 {
             return Some("dino_img_size is smaller than a patch");
         }
-        if self.dpt_features % 2 != 0 || self.dpt_features == 0 {
+        if !self.dpt_features.is_multiple_of(2) || self.dpt_features == 0 {
             return Some("dpt_features must be even");
         }
         let mut i = 0;
@@ -149,11 +149,13 @@ impl ModelConfig {
             if self.dpt_intermediate_layers[i] >= self.depth {
                 return Some("a DPT intermediate layer is beyond the aggregator depth");
             }
-            if self.dpt_out_channels[i] % 2 != 0 {
+            if !self.dpt_out_channels[i].is_multiple_of(2) {
                 return Some("DPT out_channels must be even (sin/cos positional embedding)");
             }
             i += 1;
         }
+        // Negated on purpose: NaN must fail this check too.
+        #[allow(clippy::neg_cmp_op_on_partial_ord)]
         if !(self.budget_temperature > 0.0) {
             return Some("budget_temperature must be positive");
         }

@@ -8,6 +8,9 @@
 //! [`kernels`] (the maths), [`kv`] (the rolling memory), [`model`] (the data flow of one frame).
 #![cfg_attr(not(feature = "std"), no_std)]
 #![deny(unsafe_op_in_unsafe_fn)]
+// `Error` keeps tensor names in fixed-size `heapless` strings: with no allocator there is nothing
+// to box them into, and errors leave the hot path, so their size costs nothing that matters.
+#![allow(clippy::result_large_err)]
 
 pub mod config;
 pub mod error;

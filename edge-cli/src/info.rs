@@ -93,8 +93,8 @@ pub fn report(a: &InfoArgs) -> Result<String> {
     };
     if a.height == 0
         || a.width == 0
-        || a.height % cfg.patch_size != 0
-        || a.width % cfg.patch_size != 0
+        || !a.height.is_multiple_of(cfg.patch_size)
+        || !a.width.is_multiple_of(cfg.patch_size)
     {
         return Err(Error::new(format!(
             "--height {} --width {}: frame sides must be positive multiples of the patch size {}",

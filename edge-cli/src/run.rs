@@ -382,7 +382,7 @@ pub fn stream(
                 kv_capacity: st.kv_capacity_tokens(),
             });
             frames += 1;
-            if a.cloud_every > 0 && frames % a.cloud_every == 0 {
+            if a.cloud_every > 0 && frames.is_multiple_of(a.cloud_every) {
                 write_snapshot(
                     &make_summary("running", None, frames, skipped, &lat, &st, &cloud, prof.report()),
                     &cloud,
@@ -441,7 +441,7 @@ pub fn stream(
 /// `ivggt run`.
 pub fn run(args: &crate::cli::RunArgs) -> Result<Summary> {
     crate::memory::program_bytes();
-    if args.width == 0 || args.width % preprocess::PATCH != 0 {
+    if args.width == 0 || !args.width.is_multiple_of(preprocess::PATCH) {
         return Err(Error::new(format!(
             "--width {}: must be a positive multiple of {}",
             args.width,

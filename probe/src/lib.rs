@@ -29,12 +29,15 @@ const _: () = assert!(
 
 /// Tries to carve the published arena out of a caller's region: on a 32-bit target this is
 /// `TooLarge` whatever the region (returns 1), never a wrapped, too-small arena.
+///
+/// # Safety
+/// `region` is null or points to `len` writable bytes that nothing else uses during the call.
 #[no_mangle]
-pub extern "C" fn ivggt_probe_published_arena(region: *mut u8, len: usize) -> u32 {
+pub unsafe extern "C" fn ivggt_probe_published_arena(region: *mut u8, len: usize) -> u32 {
     if region.is_null() {
         return 3;
     }
-    // SAFETY: the C caller passes a writable region of `len` bytes.
+    // SAFETY: the caller's contract above.
     let region = unsafe { core::slice::from_raw_parts_mut(region, len) };
     let cap = aggregator_capacity(24, 1_200_000, ModelConfig::PUBLISHED.frame_tokens(392, 518));
     match KvArena::new(region, 24, 16, 64, cap, KvDtype::F16) {

@@ -717,6 +717,8 @@ unsafe fn chunk_generic<L: Lanes, const KB: usize, const EB: usize>(
 struct Port([f32; LANES]);
 
 #[inline(always)]
+// Lane-indexed loops are what LLVM autovectorises here; iterator chains read no better.
+#[allow(clippy::needless_range_loop)]
 fn zip(a: Port, b: Port, f: impl Fn(f32, f32) -> f32) -> Port {
     let mut r = [0.0; LANES];
     for i in 0..LANES {
@@ -726,6 +728,7 @@ fn zip(a: Port, b: Port, f: impl Fn(f32, f32) -> f32) -> Port {
 }
 
 // SAFETY: uses no CPU extension beyond the build target's baseline.
+#[allow(clippy::needless_range_loop)] // lane-indexed on purpose, as `zip` above
 unsafe impl Lanes for Port {
     #[inline(always)]
     unsafe fn load(p: *const f32) -> Self {

@@ -190,6 +190,7 @@ pub const fn conv_transpose_scratch_len(
 }
 
 /// `ConvTranspose2d` with `stride == kernel == k`, no padding: `out` is `(h*k) x (w*k) x cout`.
+#[allow(clippy::too_many_arguments)] // the operation's own parameters, as torch names them
 pub fn conv_transpose(
     par: &dyn Parallel,
     x: &[f32],
@@ -202,7 +203,7 @@ pub fn conv_transpose(
 ) -> Result<()> {
     let cin = ct.in_dim();
     let n = ct.out_dim();
-    if k == 0 || n % (k * k) != 0 || x.len() < h * w * cin {
+    if k == 0 || !n.is_multiple_of(k * k) || x.len() < h * w * cin {
         return Err(Error::BadInput {
             what: "conv_transpose: input does not match the layer",
         });

@@ -53,7 +53,7 @@ pub fn try_layer_norm_into(src: &[f32], dst: &mut [f32], norm: &Norm<'_>) -> Res
 
 fn check(len: usize, norm: &Norm<'_>) -> Result<()> {
     let short = |p: Option<&[f32]>| p.is_some_and(|p| p.len() < norm.dim);
-    if norm.dim == 0 || len % norm.dim != 0 || short(norm.weight) || short(norm.bias) {
+    if norm.dim == 0 || !len.is_multiple_of(norm.dim) || short(norm.weight) || short(norm.bias) {
         return Err(Error::BadInput {
             what: "layer_norm: width, affine parameters or length mismatch",
         });

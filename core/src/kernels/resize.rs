@@ -161,10 +161,9 @@ pub fn aa_bicubic_taps(
         .max(xmin as i64) as usize;
     let n = (xmax - xmin).min(MAX_TAPS);
     let mut total = 0.0;
-    for j in 0..n {
-        let wv = bicubic((j as f64 + xmin as f64 - center + 0.5) * inv);
-        weights[j] = wv;
-        total += wv;
+    for (j, w) in weights[..n].iter_mut().enumerate() {
+        *w = bicubic((j as f64 + xmin as f64 - center + 0.5) * inv);
+        total += *w;
     }
     if total != 0.0 {
         for wv in weights[..n].iter_mut() {
@@ -238,6 +237,7 @@ pub const fn bicubic_aa_scratch_len(h: usize, ow: usize, c: usize) -> usize {
 /// `interpolate(mode="bicubic", antialias=True, align_corners=False)` on an f32 tensor: width
 /// pass then height pass, each skipped when that size is unchanged, f32 weights and sums.
 /// Does nothing if the shapes are unusable; [`try_resize_bicubic_aa`] reports them.
+#[allow(clippy::too_many_arguments)] // the tensor, its sizes, the output and its sizes, scratch
 pub fn resize_bicubic_aa(
     x: &[f32],
     h: usize,
@@ -252,6 +252,7 @@ pub fn resize_bicubic_aa(
 }
 
 /// [`resize_bicubic_aa`], failing on empty sizes or short buffers.
+#[allow(clippy::too_many_arguments)] // as resize_bicubic_aa
 pub fn try_resize_bicubic_aa(
     x: &[f32],
     h: usize,

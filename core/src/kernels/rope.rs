@@ -17,7 +17,7 @@ pub fn rope_table(base: f32, head_dim: usize, max_pos: usize, table: &mut [f32])
 
 /// [`rope_table`], failing on a short table or a head width that is not a multiple of 4.
 pub fn try_rope_table(base: f32, head_dim: usize, max_pos: usize, table: &mut [f32]) -> Result<()> {
-    if head_dim % 4 != 0
+    if !head_dim.is_multiple_of(4)
         || max_pos
             .checked_add(1)
             .and_then(|p| p.checked_mul(head_dim / 2))
@@ -72,7 +72,7 @@ pub fn try_apply_rope_2d(
     }
     let width = heads.checked_mul(head_dim);
     let need = width.and_then(|w| (tokens - 1).checked_mul(stride)?.checked_add(w));
-    if head_dim % 4 != 0 || need.is_none_or(|n| x.len() < n) {
+    if !head_dim.is_multiple_of(4) || need.is_none_or(|n| x.len() < n) {
         return Err(Error::BadInput {
             what: "rope: head_dim not a multiple of 4, or x too short",
         });

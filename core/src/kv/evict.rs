@@ -123,11 +123,10 @@ pub fn update_layer(
             idx[j] = j as u32;
         }
         // Keep the `keep` lowest scores, then restore their original order.
-        if keep < m {
-            if keep > 0 {
+        if keep < m
+            && keep > 0 {
                 idx.select_nth_unstable_by(keep - 1, |a, b| scores[*a as usize].total_cmp(&scores[*b as usize]));
             }
-        }
         let kept = &mut idx[..keep];
         kept.sort_unstable();
         // Compact in place: destinations never pass their sources, so a forward sweep is safe.

@@ -94,7 +94,7 @@ impl<'a> Aggregator<'a> {
         caches: LayerCaches<'_, '_>,
         kept: &mut [f32],
         slot: &dyn Fn(usize) -> Option<usize>,
-        tap: &mut dyn FnMut(usize, &[f32], &[f32]),
+        tap: &mut super::LayerTap<'_>,
         ws: &mut Bump<'_>,
         threads: usize,
         max_layer_tokens: usize,

@@ -76,6 +76,7 @@ impl<'a> Dino<'a> {
 
     /// Embeds `image` (`[3, h, w]` in [0, 1]) into `x` (`frame_tokens x dim`):
     /// `[cls, registers, patches]`, normalised by the final LayerNorm.
+    #[allow(clippy::too_many_arguments)] // the frame, its size, the output, scratch and threads
     pub fn forward(&self, par: &dyn Parallel, image: &[f32], h: usize, w: usize, x: &mut [f32], ws: &mut Bump<'_>, threads: usize) -> Result<()> {
         let (c, p) = (self.dim, self.patch_size);
         let (gh, gw) = (h / p, w / p);
@@ -105,8 +106,8 @@ impl<'a> Dino<'a> {
         for (t, pv) in x[start..n * c].iter_mut().zip(pos.iter()) {
             *t += *pv;
         }
-        for i in 0..c {
-            x[i] = self.cls[i] + self.pos[i];
+        for ((xi, cls), pos) in x[..c].iter_mut().zip(&self.cls[..c]).zip(&self.pos[..c]) {
+            *xi = cls + pos;
         }
         x[c..start].copy_from_slice(self.registers);
 

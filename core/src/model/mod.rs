@@ -24,6 +24,10 @@ pub use camera_head::POSE_DIM;
 pub use stream::{stream_sizes, workspace_len, Stream, StreamOptions, StreamSizes};
 pub use crate::weights::TensorRole;
 
+/// A caller's look at each aggregator layer's output as it is made: `(layer, frame-block
+/// tokens, global-block tokens)` (the parity tests compare intermediate layers through it).
+pub type LayerTap<'a> = dyn FnMut(usize, &[f32], &[f32]) + 'a;
+
 use crate::config::ModelConfig;
 use crate::error::{Error, Result};
 use crate::kv::budget::layer_budgets;
@@ -137,7 +141,7 @@ impl<'a> StreamVggt<'a> {
         image: &[f32],
         ws: &mut [f32],
         out: FrameOutputs<'_>,
-        tap: &mut dyn FnMut(usize, &[f32], &[f32]),
+        tap: &mut LayerTap<'_>,
     ) -> Result<FrameInfo> {
         self.run_frame(par, stream, image, ws, out, tap, &mut Profile::off())
     }
@@ -164,7 +168,7 @@ impl<'a> StreamVggt<'a> {
         image: &[f32],
         ws: &mut [f32],
         out: FrameOutputs<'_>,
-        tap: &mut dyn FnMut(usize, &[f32], &[f32]),
+        tap: &mut LayerTap<'_>,
         prof: &mut Profile<'_>,
     ) -> Result<FrameInfo> {
         let cfg = &self.cfg;

@@ -244,7 +244,7 @@ impl<'w> Stream<'w> {
 
 /// Frames must be whole patches, at least one.
 pub(crate) fn check_frame_size(cfg: &ModelConfig, h: usize, w: usize) -> Result<()> {
-    if h == 0 || w == 0 || h % cfg.patch_size != 0 || w % cfg.patch_size != 0 {
+    if h == 0 || w == 0 || !h.is_multiple_of(cfg.patch_size) || !w.is_multiple_of(cfg.patch_size) {
         return Err(Error::BadInput { what: "frame height and width must be positive multiples of the patch size" });
     }
     Ok(())

@@ -24,7 +24,7 @@ pub struct DemoSource {
 
 impl DemoSource {
     pub fn new(frames: u64, width: usize) -> Result<Self> {
-        if width == 0 || width % preprocess::PATCH != 0 {
+        if width == 0 || !width.is_multiple_of(preprocess::PATCH) {
             return Err(Error::new(format!(
                 "--width {width}: must be a positive multiple of {}",
                 preprocess::PATCH
