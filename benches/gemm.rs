@@ -9,11 +9,15 @@
 //! process's divided by the thread count for 2 (an estimate of uncontended wall time, which
 //! counts any pool spinning as work).
 
+#[path = "support/cpu_time.rs"]
+mod support;
+
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use half::f16;
 use ivggt_core::kernels::gemm::{gemm_scratch_len, matmul, Dense};
 use ivggt_core::weights::{Matrix, WeightData};
 use std::time::Duration;
+use support::cpu_time;
 
 fn rand_vec(n: usize, seed: u64) -> Vec<f32> {
     let mut s = seed | 1;
@@ -25,29 +29,6 @@ fn rand_vec(n: usize, seed: u64) -> Vec<f32> {
             (s >> 40) as f32 / (1u64 << 24) as f32 - 0.5
         })
         .collect()
-}
-
-#[cfg(target_os = "linux")]
-fn cpu_time(threads: usize) -> Duration {
-    #[repr(C)]
-    struct Timespec {
-        sec: i64,
-        nsec: i64,
-    }
-    extern "C" {
-        fn clock_gettime(clock: i32, t: *mut Timespec) -> i32;
-    }
-    // CLOCK_PROCESS_CPUTIME_ID = 2, CLOCK_THREAD_CPUTIME_ID = 3.
-    let clock = if threads == 1 { 3 } else { 2 };
-    let mut t = Timespec { sec: 0, nsec: 0 };
-    // SAFETY: clock_gettime writes one timespec through a valid pointer.
-    unsafe { clock_gettime(clock, &mut t) };
-    Duration::new(t.sec as u64, t.nsec as u32) / threads as u32
-}
-
-#[cfg(not(target_os = "linux"))]
-fn cpu_time(_threads: usize) -> Duration {
-    unimplemented!("IVGGT_BENCH_CPU needs Linux")
 }
 
 fn bench(c: &mut Criterion) {
