@@ -17,19 +17,7 @@ use half::f16;
 use ivggt_core::kernels::gemm::{gemm_scratch_len, matmul, Dense};
 use ivggt_core::weights::{Matrix, WeightData};
 use std::time::Duration;
-use support::cpu_time;
-
-fn rand_vec(n: usize, seed: u64) -> Vec<f32> {
-    let mut s = seed | 1;
-    (0..n)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 40) as f32 / (1u64 << 24) as f32 - 0.5
-        })
-        .collect()
-}
+use support::{cpu_time, rand_vec};
 
 fn bench(c: &mut Criterion) {
     let use_cpu = std::env::var_os("IVGGT_BENCH_CPU").is_some_and(|v| v != "0");

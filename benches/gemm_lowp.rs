@@ -18,19 +18,7 @@ use ivggt_core::kernels::lowp::{
 };
 use ivggt_core::weights::{Matrix, WeightData};
 use std::time::Duration;
-use support::cpu_time;
-
-fn rand_vec(n: usize, seed: u64) -> Vec<f32> {
-    let mut s = seed | 1;
-    (0..n)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 40) as f32 / (1u64 << 24) as f32 - 0.5
-        })
-        .collect()
-}
+use support::{cpu_time, rand_vec};
 
 fn timed(b: &mut criterion::Bencher<'_>, use_cpu: bool, threads: usize, call: &mut dyn FnMut()) {
     if use_cpu {

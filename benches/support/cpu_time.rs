@@ -1,5 +1,6 @@
-//! CPU time for benches on a shared machine: the calling thread's for 1 thread, the process's
-//! divided by the thread count otherwise (an estimate of uncontended wall time).
+//! What the GEMM benches share: CPU time on a shared machine (the calling thread's for 1
+//! thread, the process's divided by the thread count otherwise: an estimate of uncontended wall
+//! time) and seeded operands.
 
 use std::time::Duration;
 
@@ -24,4 +25,17 @@ pub fn cpu_time(threads: usize) -> Duration {
 #[cfg(not(target_os = "linux"))]
 pub fn cpu_time(_threads: usize) -> Duration {
     unimplemented!("IVGGT_BENCH_CPU needs Linux")
+}
+
+/// `n` values in [-0.5, 0.5) from a seeded xorshift, the same on every run.
+pub fn rand_vec(n: usize, seed: u64) -> Vec<f32> {
+    let mut s = seed | 1;
+    (0..n)
+        .map(|_| {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 40) as f32 / (1u64 << 24) as f32 - 0.5
+        })
+        .collect()
 }
