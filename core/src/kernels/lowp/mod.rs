@@ -301,6 +301,19 @@ pub const fn i8_scratch_len(m: usize, k: usize) -> usize {
     (round_up(m, MR) * round_up(k, I8_KB)).div_ceil(4) + m
 }
 
+/// Fills the `mp` operand rows of `a` (`kp` elements each) in parallel, `row(r, dst)` once per
+/// row: the activation conversion both precisions run before their loop nest.
+fn pack_rows<T: Send>(par: &dyn Parallel, a: &mut [T], mp: usize, kp: usize, row: &(dyn Fn(usize, &mut [T]) + Sync)) {
+    let rows = SharedMut::new(a);
+    let tasks = par.threads().clamp(1, mp);
+    par.run(tasks, &|t| {
+        for r in split_range(mp, tasks, t) {
+            // SAFETY: task `t` owns rows `split_range(.., t)`, disjoint across tasks.
+            row(r, unsafe { rows.slice(r * kp..(r + 1) * kp) });
+        }
+    });
+}
+
 /// `y = bf16(x) · Wᵀ + b` on `kernel`: `x` is `m` dense f32 rows of `w.k`, `y` rows at stride
 /// `ldy`. Rows are converted in parallel, then the column blocks are split over `par`.
 #[allow(clippy::too_many_arguments)]
@@ -324,21 +337,13 @@ pub fn matmul_bf16(
     let kp = round_up(k, BF16_KB);
     let mp = round_up(m, MR);
     let a: &mut [u16] = &mut bytemuck::cast_slice_mut(scratch)[..mp * kp];
-    {
-        let rows = SharedMut::new(&mut *a);
-        let tasks = par.threads().clamp(1, mp);
-        par.run(tasks, &|t| {
-            for r in split_range(mp, tasks, t) {
-                // SAFETY: task `t` owns rows `split_range(.., t)`, disjoint across tasks.
-                let dst = unsafe { rows.slice(r * kp..(r + 1) * kp) };
-                let src = if r < m { &x[r * k..(r + 1) * k] } else { &[] };
-                for (d, s) in dst.iter_mut().zip(src) {
-                    *d = bf16::from_f32(*s).to_bits();
-                }
-                dst[src.len()..].fill(0);
-            }
-        });
-    }
+    pack_rows(par, a, mp, kp, &|r, dst| {
+        let src = if r < m { &x[r * k..(r + 1) * k] } else { &[] };
+        for (d, s) in dst.iter_mut().zip(src) {
+            *d = bf16::from_f32(*s).to_bits();
+        }
+        dst[src.len()..].fill(0);
+    });
     // Whole row segments, so that the loops vectorise (per element it cost a quarter of the
     // AMX call's time).
     let epilogue = |_r: usize, c0: usize, acc: &[f32], dst: &mut [f32]| match bias {
@@ -374,19 +379,14 @@ pub fn matmul_i8(
     let a: &mut [i8] = &mut bytemuck::cast_slice_mut(qa)[..mp * kp];
     let sa = &mut sa[..m];
     {
-        let (rows, scales) = (SharedMut::new(&mut *a), SharedMut::new(&mut *sa));
-        let tasks = par.threads().clamp(1, mp);
-        par.run(tasks, &|t| {
-            for r in split_range(mp, tasks, t) {
-                // SAFETY: task `t` owns rows `split_range(.., t)` and their scales.
-                let dst = unsafe { rows.slice(r * kp..(r + 1) * kp) };
-                if r < m {
-                    let s = quantise_row(&x[r * k..(r + 1) * k], dst);
-                    // SAFETY: as above.
-                    unsafe { scales.slice(r..r + 1)[0] = s };
-                } else {
-                    dst.fill(0);
-                }
+        let scales = SharedMut::new(&mut *sa);
+        pack_rows(par, a, mp, kp, &|r, dst| {
+            if r < m {
+                let s = quantise_row(&x[r * k..(r + 1) * k], dst);
+                // SAFETY: `pack_rows` hands each row `r` to exactly one call, so scale `r` too.
+                unsafe { scales.slice(r..r + 1)[0] = s };
+            } else {
+                dst.fill(0);
             }
         });
     }
