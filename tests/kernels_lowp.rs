@@ -10,8 +10,14 @@
 //!   `u = 2⁻²⁴`: any order of `kp` rounded additions of exact products stays within it; an
 //!   indexing or tail bug is off by a whole product), and bit-identical on small integers,
 //!   whose sums are exact in any order.
-//! - int8, every kernel: i32 sums are exact, so bit-identical to the reference, including the
-//!   extreme ±127 values where `vpdpbusd`'s unsigned offset wraps.
+//! - bf16, aarch64 `bfmmla`: bit-identical to the Arm ARM's definition (round to odd, per K
+//!   pair; see `bf16_bfmmla_is_bit_identical_to_the_arm_definition`).
+//! - int8, every kernel (scalar, AVX-VNNI, AVX512-VNNI, AMX, SDOT, I8MM): i32 sums are exact,
+//!   so bit-identical to the reference, including the extreme ±127 values where `vpdpbusd`'s
+//!   unsigned offset wraps.
+//!
+//! Each kernel's weights are packed in its own layout (`pack_*_for`). Under qemu-aarch64
+//! (`.ci/arm.sh`, `QEMU_CPU=max`) the aarch64 kernels run and must all be detected.
 //!
 //! The tests print the paths this CPU could not run (the CPUs of CI machines vary).
 
@@ -19,8 +25,8 @@ use half::bf16;
 use ivggt_core::kernels::cpu::Cpu;
 use ivggt_core::kernels::dispatch::ComputeContext;
 use ivggt_core::kernels::lowp::{
-    bf16_scratch_len, i8_scratch_len, matmul_bf16, matmul_i8, pack_bf16, pack_i8, packed_bf16_len,
-    packed_i8_len, Bf16Isa, Bf16Kernel, I8Isa, I8Kernel,
+    bf16_scratch_len, i8_scratch_len, matmul_bf16, matmul_i8, pack_bf16, pack_bf16_for, pack_i8, pack_i8_for,
+    packed_bf16_len, packed_i8_len, Bf16Isa, Bf16Kernel, I8Isa, I8Kernel,
 };
 use ivggt_core::weights::{Matrix, WeightData};
 use ivggt_core::{Error, Parallel, Sequential};
@@ -57,9 +63,9 @@ impl Rng {
     }
 }
 
-/// The CPU with the AMX permission requested as `ivggt` does.
+/// The CPU as `ivggt` sees it: the AMX permission requested, aarch64 extensions detected.
 fn cpu() -> Cpu {
-    Cpu::detect(ivggt_cli::cpu::request_amx_tiles())
+    ivggt_cli::cpu::detect()
 }
 
 /// (M, K, N): ragged everywhere, plus whole blocks and K = 0; K above one 512-byte chunk, N
@@ -156,7 +162,7 @@ fn run_bf16(
 ) -> Vec<f32> {
     let mat = Matrix { data: WeightData::F32(w), rows: n, cols: k, k_major: false };
     let mut packed = vec![0u16; packed_bf16_len(n, k)];
-    let pw = pack_bf16(&mat, &mut packed).unwrap();
+    let pw = pack_bf16_for(kern, &mat, &mut packed).unwrap();
     let mut scratch = vec![f32::NAN; bf16_scratch_len(m, k)];
     // Stride above N: the columns past N must stay untouched.
     let ldy = n + 3;
@@ -178,7 +184,7 @@ fn bf16_scalar_and_avx512_are_bit_identical_to_the_reference() {
         for bias in [None, Some(&b[..])] {
             let want = bf16_reference(&x, &w, m, k, n, bias);
             for (isa, kern) in bf16_kernels(&cpu) {
-                if isa == Bf16Isa::AmxBf16 {
+                if matches!(isa, Bf16Isa::AmxBf16 | Bf16Isa::NeonBfmmla) {
                     continue;
                 }
                 for par in [&Sequential as &dyn Parallel, &Threads(2)] {
@@ -262,7 +268,7 @@ fn run_i8(
     let (n, k) = (mat.rows, mat.cols);
     let (ql, sl) = packed_i8_len(n, k);
     let (mut q, mut sums) = (vec![0i8; ql], vec![0i32; sl]);
-    let pw = pack_i8(mat, &mut q, &mut sums).unwrap();
+    let pw = pack_i8_for(kern, mat, &mut q, &mut sums).unwrap();
     let mut scratch = vec![f32::NAN; i8_scratch_len(m, k)];
     let mut y = vec![0.0f32; m * n];
     matmul_i8(par, kern, x, m, &pw, bias, &mut y, n, &mut scratch).unwrap();
@@ -309,6 +315,8 @@ fn the_context_names_the_fastest_kernel_this_cpu_runs() {
         "amx-bf16"
     } else if cpu.avx512_bf16 {
         "avx512-bf16"
+    } else if cpu.bf16 {
+        "neon-bfmmla"
     } else {
         "scalar"
     };
@@ -316,6 +324,12 @@ fn the_context_names_the_fastest_kernel_this_cpu_runs() {
         "amx-int8"
     } else if cpu.avx512_vnni {
         "avx512-vnni"
+    } else if cpu.avx_vnni {
+        "avx-vnni"
+    } else if cpu.i8mm {
+        "neon-i8mm"
+    } else if cpu.dotprod {
+        "neon-sdot"
     } else {
         "scalar"
     };
@@ -325,6 +339,16 @@ fn the_context_names_the_fastest_kernel_this_cpu_runs() {
     // Without the tile permission, no AMX kernel is offered.
     let ungranted = ComputeContext::new(Cpu::detect(false));
     assert!(!ungranted.gemm_bf16().name().starts_with("amx") && !ungranted.gemm_i8().name().starts_with("amx"));
+    // A CPU with AVX-VNNI but no AVX-512 (Alder Lake) gets the ymm kernel; ARM without I8MM, SDOT.
+    let alder = ComputeContext::new(cpu.intersect(Cpu { avx_vnni: true, dotprod: true, ..Cpu::SCALAR }));
+    let want = if cpu.avx_vnni {
+        "avx-vnni"
+    } else if cpu.dotprod {
+        "neon-sdot"
+    } else {
+        "scalar"
+    };
+    assert_eq!(alder.gemm_i8().name(), want);
     eprintln!("lowp: this CPU: {cpu:?}; context: gemm bf16 `{bf16}`, gemm int8 `{i8}`");
 }
 
@@ -372,4 +396,153 @@ fn bad_buffers_and_weights_are_refused_with_clear_errors() {
     let mut scratch = vec![0.0f32; i8_scratch_len(3, 10) - 1];
     let e = matmul_i8(&Sequential, &ik, &x, 3, &pw, None, &mut y, 8, &mut scratch).unwrap_err();
     assert_eq!(e.to_string(), "lowp::matmul_i8: scratch too small: needs 515, got 514");
+}
+
+/// One rounding to odd of an exact value `hi + lo` (`hi` its nearest-even f32, `lo` the exact
+/// remainder): truncate toward zero, then set the last bit if anything was cut off.
+fn round_to_odd(hi: f32, lo: f32) -> f32 {
+    if lo == 0.0 || !hi.is_finite() {
+        return hi;
+    }
+    // `hi` was rounded away from zero when `lo` has the opposite sign: step back toward zero.
+    let bits = if (lo < 0.0) != (hi < 0.0) { hi.to_bits() - 1 } else { hi.to_bits() };
+    f32::from_bits(bits | 1)
+}
+
+/// `a + b` rounded to odd (Knuth's two-sum gives the exact remainder), flushed to zero when
+/// subnormal (exact sums below 2⁻¹²⁶ never round up to it, so flushing before or after rounding
+/// is the same).
+fn add_odd(a: f32, b: f32) -> f32 {
+    let s = a + b;
+    let bb = s - a;
+    let lo = (a - (s - bb)) + (b - bb);
+    ftz(round_to_odd(s, lo))
+}
+
+/// A product of two bf16 values: exact in f32 (8 + 8 significant bits) unless it underflows,
+/// when BFMul flushes it to zero.
+fn mul_bf16(a: f32, b: f32) -> f32 {
+    let p = a as f64 * b as f64;
+    if p != 0.0 && p.abs() < f32::MIN_POSITIVE as f64 {
+        0.0f32.copysign(p as f32)
+    } else {
+        p as f32
+    }
+}
+
+/// The Arm ARM's BFMMLA (FEAT_BF16, FPCR.EBF = 0; `BFMatMulAdd` calling `BFDotAdd`), per
+/// output: for each K pair in K order (K zero-padded to 32), `sum = R(sum + R(a₀b₀ + a₁b₁))`,
+/// products exact, `R` round-to-odd with results flushed to zero (`BFRound`), subnormal
+/// inputs flushed to zero (`BFUnpack`). FPCR is ignored.
+fn bfmmla_reference(x: &[f32], w: &[f32], m: usize, k: usize, n: usize, b: Option<&[f32]>) -> Vec<f32> {
+    let kp = k.div_ceil(32) * 32;
+    let at = |v: &[f32], row: usize, i: usize| if i < k { ftz(bf(v[row * k + i])) } else { 0.0 };
+    let mut y = vec![0.0; m * n];
+    for r in 0..m {
+        for c in 0..n {
+            let mut acc = 0.0f32;
+            for p in (0..kp).step_by(2) {
+                let prod = add_odd(mul_bf16(at(x, r, p), at(w, c, p)), mul_bf16(at(x, r, p + 1), at(w, c, p + 1)));
+                acc = add_odd(acc, prod);
+            }
+            y[r * n + c] = acc + b.map_or(0.0, |b| b[c]);
+        }
+    }
+    y
+}
+
+#[test]
+fn round_to_odd_reference_rounds_to_odd() {
+    let u = 2f32.powi(-23);
+    // 1 + 2⁻²⁴: nearest-even gives 1, round-to-odd the odd neighbour 1 + 2⁻²³.
+    assert_eq!(add_odd(1.0, u / 2.0), 1.0 + u);
+    assert_eq!(add_odd(-1.0, -u / 2.0), -1.0 - u);
+    // 1 − 2⁻²⁵: below 1, truncated to 1 − 2⁻²⁴ (already odd).
+    assert_eq!(add_odd(1.0, -u / 4.0), 1.0 - u / 2.0);
+    // (1 + 2⁻²³) + 2⁻²⁴: nearest-even rounds up to 1 + 2⁻²², round-to-odd keeps 1 + 2⁻²³.
+    assert_eq!(add_odd(1.0 + u, u / 2.0), 1.0 + u);
+    // Exact sums are unchanged; results below 2⁻¹²⁶ flush to zero.
+    assert_eq!(add_odd(1.5, 0.25), 1.75);
+    assert_eq!(add_odd(f32::MIN_POSITIVE, -f32::MIN_POSITIVE / 2.0).to_bits(), 0);
+    assert_eq!(mul_bf16(1e-20, 1e-20), 0.0);
+}
+
+#[test]
+fn bf16_bfmmla_is_bit_identical_to_the_arm_definition() {
+    let cpu = cpu();
+    let Some(kern) = Bf16Isa::NeonBfmmla.kernel(&cpu) else {
+        eprintln!("lowp: bf16 path `neon-bfmmla` not available on this CPU: not run");
+        return;
+    };
+    let mut rng = Rng(0x5851_f42d_4c95_7f2d);
+    let mut differs_from_nearest_even = 0usize;
+    for shape @ (m, k, n) in SHAPES {
+        let (mut x, w, b) = (rng.vec(m * k, 2.0), rng.vec(n * k, 0.5), rng.vec(n, 1.0));
+        // Some tiny activations: their products underflow and must be flushed.
+        for v in x.iter_mut().step_by(7) {
+            *v *= 1e-36;
+        }
+        for bias in [None, Some(&b[..])] {
+            let want = bfmmla_reference(&x, &w, m, k, n, bias);
+            let nearest = bf16_reference(&x, &w, m, k, n, bias);
+            for par in [&Sequential as &dyn Parallel, &Threads(2)] {
+                let got = run_bf16(par, &kern, &x, &w, shape, bias);
+                for (i, (g, e)) in got.iter().zip(&want).enumerate() {
+                    assert_eq!(g.to_bits(), e.to_bits(), "neon-bfmmla {shape:?} at {i}: {g} vs {e}");
+                }
+            }
+            differs_from_nearest_even += want.iter().zip(&nearest).filter(|(a, b)| a.to_bits() != b.to_bits()).count();
+        }
+    }
+    // The test tells the two roundings apart (else it could not catch a nearest-even kernel).
+    assert!(differs_from_nearest_even > 1000, "{differs_from_nearest_even}");
+    eprintln!("lowp: neon-bfmmla bit-identical to the Arm definition; {differs_from_nearest_even} outputs differ from vdpbf16ps's");
+}
+
+#[test]
+fn weights_packed_for_another_layout_are_refused() {
+    let cpu = cpu();
+    let w = vec![0.5f32; 8 * 10];
+    let mat = Matrix { data: WeightData::F32(&w), rows: 8, cols: 10, k_major: false };
+    let (x, mut y) = (vec![1.0f32; 3 * 10], vec![0.0f32; 3 * 8]);
+    let mut packed = vec![0u16; packed_bf16_len(8, 10)];
+    let mut scratch = vec![0.0f32; bf16_scratch_len(3, 10).max(i8_scratch_len(3, 10))];
+    let mut checked = 0;
+    for (_, kern) in bf16_kernels(&cpu) {
+        if kern.kgroup() != 2 {
+            let pw = pack_bf16(&mat, &mut packed).unwrap();
+            let e = matmul_bf16(&Sequential, &kern, &x, 3, &pw, None, &mut y, 8, &mut scratch).unwrap_err();
+            assert_eq!(e.to_string(), "bad input: lowp::matmul_bf16: weights packed for another kernel's layout");
+            checked += 1;
+        }
+    }
+    let (q, s) = (vec![1i8; 80], vec![1.0f32; 8]);
+    let qmat = Matrix { data: WeightData::I8 { q: &q, scale: &s }, rows: 8, cols: 10, k_major: false };
+    let (ql, sl) = packed_i8_len(8, 10);
+    let (mut pq, mut ps) = (vec![0i8; ql], vec![0i32; sl]);
+    for kern in i8_kernels(&cpu) {
+        if kern.kgroup() != 4 {
+            let pw = pack_i8(&qmat, &mut pq, &mut ps).unwrap();
+            let e = matmul_i8(&Sequential, &kern, &x, 3, &pw, None, &mut y, 8, &mut scratch).unwrap_err();
+            assert_eq!(e.to_string(), "bad input: lowp::matmul_i8: weights packed for another kernel's layout");
+            checked += 1;
+        }
+    }
+    eprintln!("lowp: {checked} kernels with their own layout refused the pair/quad layout");
+}
+
+/// `.ci/arm.sh` runs this binary under `QEMU_CPU=max`, whose CPU has every extension: a
+/// detection or registration bug must fail here rather than quietly skip the kernels.
+#[test]
+fn the_emulated_arm_cpu_runs_every_aarch64_kernel() {
+    if !cfg!(target_arch = "aarch64") || std::env::var("QEMU_CPU").as_deref() != Ok("max") {
+        eprintln!("lowp: not aarch64 under QEMU_CPU=max: not run");
+        return;
+    }
+    let cpu = cpu();
+    assert!(cpu.dotprod && cpu.i8mm && cpu.bf16 && cpu.fhm, "{cpu:?}");
+    assert!(I8Isa::NeonSdot.kernel(&cpu).is_some() && I8Isa::NeonI8mm.kernel(&cpu).is_some());
+    assert!(Bf16Isa::NeonBfmmla.kernel(&cpu).is_some());
+    let ctx = ComputeContext::new(cpu);
+    assert_eq!((ctx.gemm_bf16().name(), ctx.gemm_i8().name()), ("neon-bfmmla", "neon-i8mm"));
 }

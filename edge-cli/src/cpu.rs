@@ -1,5 +1,26 @@
 //! The process-level CPU setup the core cannot do itself (it makes no system calls): asking
-//! Linux for the AMX tile state, whose answer is handed to `ivggt_core::kernels::cpu::Cpu::detect`.
+//! Linux for the AMX tile state, whose answer is handed to `ivggt_core::kernels::cpu::Cpu::detect`,
+//! and, on aarch64, detecting the optional extensions at run time (the core sees only the
+//! build's target features).
+
+use ivggt_core::kernels::cpu::Cpu;
+
+/// This CPU's features for the low-precision kernels: [`Cpu::detect`] with the AMX permission
+/// requested, and on aarch64 the extensions the OS reports (`is_aarch64_feature_detected!`,
+/// from the ID registers / HWCAPs) added to those the build enables.
+pub fn detect() -> Cpu {
+    let cpu = Cpu::detect(request_amx_tiles());
+    #[cfg(target_arch = "aarch64")]
+    let cpu = Cpu {
+        dotprod: cpu.dotprod || std::arch::is_aarch64_feature_detected!("dotprod"),
+        i8mm: cpu.i8mm || std::arch::is_aarch64_feature_detected!("i8mm"),
+        bf16: cpu.bf16 || std::arch::is_aarch64_feature_detected!("bf16"),
+        fhm: cpu.fhm
+            || (std::arch::is_aarch64_feature_detected!("fp16") && std::arch::is_aarch64_feature_detected!("fhm")),
+        ..cpu
+    };
+    cpu
+}
 
 /// Asks the kernel, once per process, for permission to use the AMX tile data
 /// (`arch_prctl(ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA)`); without it the first tile

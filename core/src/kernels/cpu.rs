@@ -1,5 +1,9 @@
 //! What this CPU can run for the low-precision kernels, detected once at run time on x86-64
-//! (`cpuid` + `xgetbv`, no std needed) and fixed at compile time elsewhere.
+//! (`cpuid` + `xgetbv`, no std needed). On aarch64 the core sees only the build's target
+//! features (`cfg!(target_feature)`: reading the ID registers needs the OS's help on Linux, and
+//! `is_aarch64_feature_detected!` is std-only), so the std side adds what it detects at run
+//! time (`ivggt_cli::cpu::detect`): one binary then uses I8MM / BF16 / FP16 where the CPU has
+//! them, and bare metal builds name their CPU's features at compile time.
 //!
 //! AMX is special: the OS enables the tile state (XCR0 bits 17/18), but on Linux a process may
 //! only use it after asking the kernel once (`arch_prctl(ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA)`);
@@ -24,6 +28,14 @@ pub struct Cpu {
     /// The CPU and OS have AMX, whether or not the process was granted the tile state (so a
     /// caller can tell "no AMX here" from "AMX not requested").
     pub amx_hardware: bool,
+    /// aarch64 FEAT_DotProd (`sdot`): Cortex-A55/A75 and later.
+    pub dotprod: bool,
+    /// aarch64 FEAT_I8MM (`smmla`): Cortex-A510/A710/X2, Neoverse V1/N2 and later.
+    pub i8mm: bool,
+    /// aarch64 FEAT_BF16 (`bfmmla`, `bfdot`): the same cores as I8MM.
+    pub bf16: bool,
+    /// aarch64 FEAT_FHM (`fmlal`: f16 × f16 products accumulated in f32), with FEAT_FP16.
+    pub fhm: bool,
 }
 
 impl Cpu {
@@ -36,6 +48,10 @@ impl Cpu {
         amx_bf16: false,
         amx_int8: false,
         amx_hardware: false,
+        dotprod: false,
+        i8mm: false,
+        bf16: false,
+        fhm: false,
     };
 
     /// This CPU's features. `amx_granted`: whether the process holds the AMX tile permission
@@ -47,7 +63,18 @@ impl Cpu {
         {
             x86::detect(amx_granted)
         }
-        #[cfg(not(target_arch = "x86_64"))]
+        #[cfg(target_arch = "aarch64")]
+        {
+            let _ = amx_granted;
+            Cpu {
+                dotprod: cfg!(target_feature = "dotprod"),
+                i8mm: cfg!(target_feature = "i8mm"),
+                bf16: cfg!(target_feature = "bf16"),
+                fhm: cfg!(all(target_feature = "fp16", target_feature = "fhm")),
+                ..Cpu::SCALAR
+            }
+        }
+        #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
         {
             let _ = amx_granted;
             Cpu::SCALAR
@@ -64,6 +91,10 @@ impl Cpu {
             amx_bf16: self.amx_bf16 && other.amx_bf16,
             amx_int8: self.amx_int8 && other.amx_int8,
             amx_hardware: self.amx_hardware && other.amx_hardware,
+            dotprod: self.dotprod && other.dotprod,
+            i8mm: self.i8mm && other.i8mm,
+            bf16: self.bf16 && other.bf16,
+            fhm: self.fhm && other.fhm,
         }
     }
 }
@@ -99,10 +130,12 @@ mod x86 {
             avx512f,
             avx512_bf16: avx512bw && bit(l7_1.eax, 5),
             avx512_vnni: avx512bw && bit(l7.ecx, 11),
-            avx_vnni: ymm_saved && bit(l7_1.eax, 4),
+            // AVX2 too: the VEX `vpdpbusd` kernel uses AVX2 loads and shifts.
+            avx_vnni: ymm_saved && bit(l7.ebx, 5) && bit(l7_1.eax, 4),
             amx_bf16: amx_granted && amx_tile && bit(l7.edx, 22),
             amx_int8: amx_granted && amx_tile && bit(l7.edx, 25),
             amx_hardware: amx_tile && (bit(l7.edx, 22) || bit(l7.edx, 25)),
+            ..Cpu::SCALAR
         }
     }
 

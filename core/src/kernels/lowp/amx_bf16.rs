@@ -6,7 +6,7 @@
 use super::amx::{amx_block, begin, end};
 use super::{Bf16Kernel, Tile};
 
-pub(super) const KERNEL: Bf16Kernel = Bf16Kernel { name: "amx-bf16", mr: 32, tile, begin, end };
+pub(super) const KERNEL: Bf16Kernel = Bf16Kernel { name: "amx-bf16", mr: 32, kgroup: 2, tile, begin, end };
 
 /// # Safety
 /// The [`Tile`] contract for 32 rows, `kc >= 32`; tiles configured by [`begin`].

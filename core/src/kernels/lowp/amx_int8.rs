@@ -4,7 +4,7 @@
 use super::amx::{amx_block, begin, end};
 use super::{I8Kernel, Tile};
 
-pub(super) const KERNEL: I8Kernel = I8Kernel { name: "amx-int8", mr: 32, tile, begin, end };
+pub(super) const KERNEL: I8Kernel = I8Kernel { name: "amx-int8", mr: 32, kgroup: 4, tile, begin, end };
 
 /// # Safety
 /// The [`Tile`] contract for 32 rows, `kc >= 64`; tiles configured by [`begin`].

@@ -16,6 +16,11 @@
 //! - int8: `[panel][k / 4][16 outputs][4]`, likewise for `vpdpbusd` and `tdpbssd`, with each
 //!   output's weight sum (for `vpdpbusd`'s unsigned-activation correction).
 //!
+//! The number of K values an output keeps together (2 and 4 above) is a property of the kernel
+//! ([`MicroKernel::kgroup`]): aarch64's `bfmmla` reads 4 bf16 per output (`[k / 4][16][4]`) and
+//! `smmla` 8 int8 (`[k / 8][16][8]`). Pack with [`pack_bf16_for`] / [`pack_i8_for`]; a kernel
+//! refuses weights packed for another group.
+//!
 //! Activations are converted into caller scratch, rows padded with zeros to [`MR`]:
 //! bf16 by round-to-nearest-even; int8 per row, symmetric (`s_r = max|x_r| / 127`, the same
 //! quantiser as the SDOT path). Results: bf16 `y = acc + b`; int8 `y = acc · (s_r · s_w) + b`.
@@ -32,6 +37,14 @@ mod amx_int8;
 mod avx512_bf16;
 #[cfg(target_arch = "x86_64")]
 mod avx512_vnni;
+#[cfg(target_arch = "x86_64")]
+mod avx_vnni;
+#[cfg(target_arch = "aarch64")]
+mod neon_bf16;
+#[cfg(target_arch = "aarch64")]
+mod neon_i8mm;
+#[cfg(target_arch = "aarch64")]
+mod neon_sdot;
 
 use super::cpu::Cpu;
 use super::gemm_sdot::{quantise_row, MAX_K};
@@ -86,6 +99,7 @@ pub(crate) struct Tile<T, C> {
 pub struct MicroKernel<T, C> {
     name: &'static str,
     mr: usize,
+    kgroup: usize,
     tile: unsafe fn(&Tile<T, C>),
     begin: unsafe fn(),
     end: unsafe fn(),
@@ -99,6 +113,10 @@ impl<T, C> MicroKernel<T, C> {
     /// Rows one call covers.
     pub fn mr(&self) -> usize {
         self.mr
+    }
+    /// K values of one output stored together in its packed panel (the packed layout it reads).
+    pub fn kgroup(&self) -> usize {
+        self.kgroup
     }
 }
 
@@ -133,16 +151,19 @@ pub enum Bf16Isa {
     Avx512Bf16,
     /// AMX-BF16 `tdpbf16ps` tiles.
     AmxBf16,
+    /// aarch64 FEAT_BF16 `bfmmla` (round-to-odd: its own definition, see `neon_bf16.rs`).
+    NeonBfmmla,
 }
 
 impl Bf16Isa {
-    pub const ALL: [Bf16Isa; 3] = [Bf16Isa::Scalar, Bf16Isa::Avx512Bf16, Bf16Isa::AmxBf16];
+    pub const ALL: [Bf16Isa; 4] = [Bf16Isa::Scalar, Bf16Isa::Avx512Bf16, Bf16Isa::AmxBf16, Bf16Isa::NeonBfmmla];
 
     pub fn name(self) -> &'static str {
         match self {
             Bf16Isa::Scalar => "scalar",
             Bf16Isa::Avx512Bf16 => "avx512-bf16",
             Bf16Isa::AmxBf16 => "amx-bf16",
+            Bf16Isa::NeonBfmmla => "neon-bfmmla",
         }
     }
 
@@ -154,6 +175,8 @@ impl Bf16Isa {
             Bf16Isa::Avx512Bf16 if cpu.avx512_bf16 => Some(avx512_bf16::KERNEL),
             #[cfg(target_arch = "x86_64")]
             Bf16Isa::AmxBf16 if cpu.amx_bf16 => Some(amx_bf16::KERNEL),
+            #[cfg(target_arch = "aarch64")]
+            Bf16Isa::NeonBfmmla if cpu.bf16 => Some(neon_bf16::KERNEL),
             _ => {
                 let _ = cpu;
                 None
@@ -171,16 +194,27 @@ pub enum I8Isa {
     Avx512Vnni,
     /// AMX-INT8 `tdpbssd` tiles.
     AmxInt8,
+    /// AVX-VNNI `vpdpbusd` on ymm (VEX; Alder Lake and other CPUs without AVX-512).
+    AvxVnni,
+    /// aarch64 FEAT_DotProd `sdot`.
+    NeonSdot,
+    /// aarch64 FEAT_I8MM `smmla`.
+    NeonI8mm,
 }
 
 impl I8Isa {
-    pub const ALL: [I8Isa; 3] = [I8Isa::Scalar, I8Isa::Avx512Vnni, I8Isa::AmxInt8];
+    /// Fastest last within each architecture.
+    pub const ALL: [I8Isa; 6] =
+        [I8Isa::Scalar, I8Isa::AvxVnni, I8Isa::Avx512Vnni, I8Isa::AmxInt8, I8Isa::NeonSdot, I8Isa::NeonI8mm];
 
     pub fn name(self) -> &'static str {
         match self {
             I8Isa::Scalar => "scalar",
             I8Isa::Avx512Vnni => "avx512-vnni",
             I8Isa::AmxInt8 => "amx-int8",
+            I8Isa::AvxVnni => "avx-vnni",
+            I8Isa::NeonSdot => "neon-sdot",
+            I8Isa::NeonI8mm => "neon-i8mm",
         }
     }
 
@@ -192,6 +226,12 @@ impl I8Isa {
             I8Isa::Avx512Vnni if cpu.avx512_vnni => Some(avx512_vnni::KERNEL),
             #[cfg(target_arch = "x86_64")]
             I8Isa::AmxInt8 if cpu.amx_int8 => Some(amx_int8::KERNEL),
+            #[cfg(target_arch = "x86_64")]
+            I8Isa::AvxVnni if cpu.avx_vnni => Some(avx_vnni::KERNEL),
+            #[cfg(target_arch = "aarch64")]
+            I8Isa::NeonSdot if cpu.dotprod => Some(neon_sdot::KERNEL),
+            #[cfg(target_arch = "aarch64")]
+            I8Isa::NeonI8mm if cpu.i8mm => Some(neon_i8mm::KERNEL),
             _ => {
                 let _ = cpu;
                 None
@@ -209,6 +249,7 @@ impl I8Isa {
 pub struct PackedBf16<'a> {
     pub n: usize,
     pub k: usize,
+    kgroup: usize,
     data: &'a [u16],
 }
 
@@ -217,8 +258,19 @@ pub const fn packed_bf16_len(n: usize, k: usize) -> usize {
     round_up(n, NR) * round_up(k, BF16_KB)
 }
 
-/// Rounds `w` (f32 or f16; rows = outputs) to bf16 into `dst` ([`packed_bf16_len`] elements).
+/// Rounds `w` (f32 or f16; rows = outputs) to bf16 into `dst` ([`packed_bf16_len`] elements),
+/// in the pair layout of the x86 kernels and the scalar one.
 pub fn pack_bf16<'a>(w: &Matrix<'_>, dst: &'a mut [u16]) -> Result<PackedBf16<'a>> {
+    pack_bf16_grouped(w, dst, 2)
+}
+
+/// [`pack_bf16`] in the layout `kernel` reads.
+pub fn pack_bf16_for<'a>(kernel: &Bf16Kernel, w: &Matrix<'_>, dst: &'a mut [u16]) -> Result<PackedBf16<'a>> {
+    pack_bf16_grouped(w, dst, kernel.kgroup)
+}
+
+/// `[panel][k / g][16][g]`; `g` divides [`BF16_KB`].
+fn pack_bf16_grouped<'a>(w: &Matrix<'_>, dst: &'a mut [u16], g: usize) -> Result<PackedBf16<'a>> {
     if matches!(w.data, WeightData::I8 { .. }) {
         return Err(Error::BadInput { what: "lowp::pack_bf16: int8 weights run on the int8 path" });
     }
@@ -229,16 +281,16 @@ pub fn pack_bf16<'a>(w: &Matrix<'_>, dst: &'a mut [u16]) -> Result<PackedBf16<'a
     let dst = &mut dst[..len];
     // `max(1)`: with K = 0 there is nothing to pack (and a chunk size must not be 0).
     for (p, panel) in dst.chunks_exact_mut((kp * PANEL).max(1)).enumerate() {
-        for (j, pair) in panel.chunks_exact_mut(2).enumerate() {
-            // `pair` holds K values 2·(j / 16) and +1 of output 16·p + j % 16.
-            let (col, kk) = (p * PANEL + j % PANEL, 2 * (j / PANEL));
+        for (j, pair) in panel.chunks_exact_mut(g).enumerate() {
+            // `pair` holds K values g·(j / 16) .. +g of output 16·p + j % 16.
+            let (col, kk) = (p * PANEL + j % PANEL, g * (j / PANEL));
             for (i, v) in pair.iter_mut().enumerate() {
                 let inside = col < n && kk + i < k;
                 *v = if inside { bf16::from_f32(w.at(col, kk + i)).to_bits() } else { 0 };
             }
         }
     }
-    Ok(PackedBf16 { n, k, data: dst })
+    Ok(PackedBf16 { n, k, kgroup: g, data: dst })
 }
 
 /// int8 weights in the quad layout, their per-output sums and scales.
@@ -246,6 +298,7 @@ pub fn pack_bf16<'a>(w: &Matrix<'_>, dst: &'a mut [u16]) -> Result<PackedBf16<'a
 pub struct PackedI8<'a> {
     pub n: usize,
     pub k: usize,
+    kgroup: usize,
     q: &'a [i8],
     sums: &'a [i32],
     scale: &'a [f32],
@@ -256,8 +309,19 @@ pub const fn packed_i8_len(n: usize, k: usize) -> (usize, usize) {
     (round_up(n, NR) * round_up(k, I8_KB), round_up(n, NR))
 }
 
-/// Repacks int8 weights (either orientation) into `q` and `sums` ([`packed_i8_len`]).
+/// Repacks int8 weights (either orientation) into `q` and `sums` ([`packed_i8_len`]), in the
+/// quad layout of the x86 kernels, the scalar one and SDOT.
 pub fn pack_i8<'a>(w: &Matrix<'a>, q: &'a mut [i8], sums: &'a mut [i32]) -> Result<PackedI8<'a>> {
+    pack_i8_grouped(w, q, sums, 4)
+}
+
+/// [`pack_i8`] in the layout `kernel` reads.
+pub fn pack_i8_for<'a>(kernel: &I8Kernel, w: &Matrix<'a>, q: &'a mut [i8], sums: &'a mut [i32]) -> Result<PackedI8<'a>> {
+    pack_i8_grouped(w, q, sums, kernel.kgroup)
+}
+
+/// `[panel][k / g][16][g]`; `g` divides [`I8_KB`].
+fn pack_i8_grouped<'a>(w: &Matrix<'a>, q: &'a mut [i8], sums: &'a mut [i32], g: usize) -> Result<PackedI8<'a>> {
     let WeightData::I8 { q: src, scale } = w.data else {
         return Err(Error::BadInput { what: "lowp::pack_i8: weights must be int8" });
     };
@@ -274,8 +338,8 @@ pub fn pack_i8<'a>(w: &Matrix<'a>, q: &'a mut [i8], sums: &'a mut [i32]) -> Resu
     let (q, sums) = (&mut q[..len], &mut sums[..nsum]);
     sums.fill(0);
     for (p, panel) in q.chunks_exact_mut((kp * PANEL).max(1)).enumerate() {
-        for (j, quad) in panel.chunks_exact_mut(4).enumerate() {
-            let (col, kk) = (p * PANEL + j % PANEL, 4 * (j / PANEL));
+        for (j, quad) in panel.chunks_exact_mut(g).enumerate() {
+            let (col, kk) = (p * PANEL + j % PANEL, g * (j / PANEL));
             for (i, v) in quad.iter_mut().enumerate() {
                 let inside = col < n && kk + i < k;
                 let at = if w.k_major { (kk + i) * n + col } else { col * k + kk + i };
@@ -284,7 +348,7 @@ pub fn pack_i8<'a>(w: &Matrix<'a>, q: &'a mut [i8], sums: &'a mut [i32]) -> Resu
             }
         }
     }
-    Ok(PackedI8 { n, k, q, sums, scale })
+    Ok(PackedI8 { n, k, kgroup: g, q, sums, scale })
 }
 
 // ---------------------------------------------------------------------------------------
@@ -331,6 +395,9 @@ pub fn matmul_bf16(
     let (n, k) = (w.n, w.k);
     check_io(x, m, k, n, bias, y, ldy)?;
     check_len("lowp::matmul_bf16: scratch", bf16_scratch_len(m, k), scratch.len())?;
+    if w.kgroup != kernel.kgroup {
+        return Err(Error::BadInput { what: "lowp::matmul_bf16: weights packed for another kernel's layout" });
+    }
     if m == 0 || n == 0 {
         return Ok(());
     }
@@ -370,6 +437,9 @@ pub fn matmul_i8(
     let (n, k) = (w.n, w.k);
     check_io(x, m, k, n, bias, y, ldy)?;
     check_len("lowp::matmul_i8: scratch", i8_scratch_len(m, k), scratch.len())?;
+    if w.kgroup != kernel.kgroup {
+        return Err(Error::BadInput { what: "lowp::matmul_i8: weights packed for another kernel's layout" });
+    }
     if m == 0 || n == 0 {
         return Ok(());
     }
