@@ -13,7 +13,7 @@ mod support;
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use ivggt_core::kernels::cpu::Cpu;
 use ivggt_core::kernels::lowp::{
-    bf16_scratch_len, i8_scratch_len, matmul_bf16, matmul_i8, pack_bf16, pack_i8, packed_bf16_len,
+    bf16_scratch_len, i8_scratch_len, matmul_bf16, matmul_i8, pack_bf16_for, pack_i8_for, packed_bf16_len,
     packed_i8_len, Bf16Isa, I8Isa,
 };
 use ivggt_core::weights::{Matrix, WeightData};
@@ -36,7 +36,7 @@ fn timed(b: &mut criterion::Bencher<'_>, use_cpu: bool, threads: usize, call: &m
 
 fn bench(c: &mut Criterion) {
     let use_cpu = std::env::var_os("IVGGT_BENCH_CPU").is_some_and(|v| v != "0");
-    let cpu = Cpu::detect(ivggt_cli::cpu::request_amx_tiles());
+    let cpu: Cpu = ivggt_cli::cpu::detect();
     println!("gemm_lowp: {cpu:?}");
     const M: usize = 1041;
     let mut g = c.benchmark_group("gemm_lowp");
@@ -50,11 +50,9 @@ fn bench(c: &mut Criterion) {
         let mut y = vec![0.0f32; M * n];
         let mut wb = vec![0u16; packed_bf16_len(n, k)];
         let fmat = Matrix { data: WeightData::F32(&wf), rows: n, cols: k, k_major: false };
-        let pb = pack_bf16(&fmat, &mut wb).unwrap();
         let (ql, sl) = packed_i8_len(n, k);
         let (mut q, mut sums) = (vec![0i8; ql], vec![0i32; sl]);
         let qmat = Matrix { data: WeightData::I8 { q: &wq, scale: &sc }, rows: n, cols: k, k_major: false };
-        let pq = pack_i8(&qmat, &mut q, &mut sums).unwrap();
         let mut scratch = vec![0.0f32; bf16_scratch_len(M, k).max(i8_scratch_len(M, k))];
         g.throughput(Throughput::Elements((2 * M * n * k) as u64));
         for threads in [1, 2] {
@@ -62,12 +60,15 @@ fn bench(c: &mut Criterion) {
             let id = |name: &str| BenchmarkId::new(format!("{name}/t{threads}"), format!("{M}x{k}x{n}"));
             for isa in &Bf16Isa::ALL[1..] {
                 let Some(kern) = isa.kernel(&cpu) else { continue };
+                // Each kernel's own layout, packed outside the timing.
+                let pb = pack_bf16_for(&kern, &fmat, &mut wb).unwrap();
                 let mut call =
                     || matmul_bf16(par.as_ref(), &kern, &a, M, &pb, Some(&bias), &mut y, n, &mut scratch).unwrap();
                 g.bench_function(id(kern.name()), |b| timed(b, use_cpu, threads, &mut call));
             }
             for isa in &I8Isa::ALL[1..] {
                 let Some(kern) = isa.kernel(&cpu) else { continue };
+                let pq = pack_i8_for(&kern, &qmat, &mut q, &mut sums).unwrap();
                 let mut call =
                     || matmul_i8(par.as_ref(), &kern, &a, M, &pq, Some(&bias), &mut y, n, &mut scratch).unwrap();
                 g.bench_function(id(kern.name()), |b| timed(b, use_cpu, threads, &mut call));

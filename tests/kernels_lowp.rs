@@ -16,6 +16,9 @@
 //!   so bit-identical to the reference, including the extreme ±127 values where `vpdpbusd`'s
 //!   unsigned offset wraps.
 //!
+//! - activation conversion (`lowp::convert`): the SIMD bf16 rounding and int8 quantisation
+//!   bit-identical to the scalar ones (`half::bf16::from_f32`, the SDOT quantiser).
+//!
 //! Each kernel's weights are packed in its own layout (`pack_*_for`). Under qemu-aarch64
 //! (`.ci/arm.sh`, `QEMU_CPU=max`) the aarch64 kernels run and must all be detected.
 //!
@@ -23,6 +26,7 @@
 
 use half::bf16;
 use ivggt_core::kernels::cpu::Cpu;
+use ivggt_core::kernels::lowp::convert::RowConverter;
 use ivggt_core::kernels::dispatch::ComputeContext;
 use ivggt_core::kernels::lowp::{
     bf16_scratch_len, i8_scratch_len, matmul_bf16, matmul_i8, pack_bf16, pack_bf16_for, pack_i8, pack_i8_for,
@@ -545,4 +549,85 @@ fn the_emulated_arm_cpu_runs_every_aarch64_kernel() {
     assert!(Bf16Isa::NeonBfmmla.kernel(&cpu).is_some());
     let ctx = ComputeContext::new(cpu);
     assert_eq!((ctx.gemm_bf16().name(), ctx.gemm_i8().name()), ("neon-bfmmla", "neon-i8mm"));
+}
+
+/// The converters this CPU runs, besides the scalar one (which is the definition).
+fn converters(cpu: &Cpu) -> Vec<RowConverter> {
+    let all = [Cpu { avx512f: true, ..Cpu::SCALAR }, Cpu { avx512f: true, avx512_bf16: true, ..Cpu::SCALAR }];
+    let mut out: Vec<RowConverter> = vec![];
+    for want in all {
+        let c = RowConverter::new(&cpu.intersect(want));
+        if c.name() == "scalar" {
+            eprintln!("lowp: converter for {want:?} not available on this CPU: not run");
+        } else if out.iter().all(|o| o.name() != c.name()) {
+            out.push(c);
+        }
+    }
+    out
+}
+
+/// Every f32 class: zeros, subnormals (which `vcvtneps2bf16` alone would flush), exact ties
+/// (odd and even), overflow to infinity, infinities, quiet and signalling NaNs with payloads,
+/// then random bit patterns.
+fn conversion_inputs() -> Vec<f32> {
+    let mut bits: Vec<u32> = vec![
+        0, 0x8000_0000, 1, 0x8000_0001, 0x0000_8000, 0x0000_8001, 0x0001_8000, 0x007f_ffff, 0x807f_ffff,
+        0x0080_0000, 0x3f80_8000, 0x3f81_8000, 0x3f80_7fff, 0x7f7f_ffff, 0xff7f_ffff, 0x7f7f_8000, 0x7f80_0000,
+        0xff80_0000, 0x7fc0_0000, 0x7f80_0001, 0xff81_2345, 0x7fff_ffff,
+    ];
+    let mut r = 0x853c_49e6_748f_ea9bu64;
+    for _ in 0..20_000 {
+        r ^= r << 13;
+        r ^= r >> 7;
+        r ^= r << 17;
+        bits.push((r >> 32) as u32);
+    }
+    bits.into_iter().map(f32::from_bits).collect()
+}
+
+#[test]
+fn simd_bf16_conversion_matches_half_bit_for_bit() {
+    let x = conversion_inputs();
+    let want: Vec<u16> = x.iter().map(|v| bf16::from_f32(*v).to_bits()).collect();
+    for conv in [RowConverter::scalar()].into_iter().chain(converters(&cpu())) {
+        // Every tail length of a 16-lane block, and the K padding zeroed.
+        for len in (x.len() - 17..=x.len()).chain([0, 1, 15, 16, 17]) {
+            let mut got = vec![0xdeadu16; len + 9];
+            conv.bf16_row(&x[..len], &mut got);
+            assert!(got[len..].iter().all(|&v| v == 0), "{}: padding not zeroed", conv.name());
+            for (i, (g, e)) in got[..len].iter().zip(&want).enumerate() {
+                assert_eq!(g, e, "{}: bf16 of {:#010x} at {i}", conv.name(), x[i].to_bits());
+            }
+        }
+    }
+}
+
+#[test]
+fn simd_int8_quantisation_matches_the_scalar_quantiser() {
+    let scalar = RowConverter::scalar();
+    let mut rng = Rng(0x6a09_e667_f3bc_c908);
+    let mut rows: Vec<Vec<f32>> = vec![
+        // amax 127: the scale's inverse is 1, so the halves are exact ties (to even).
+        [127.0, -126.5, -125.5, 0.5, 1.5, 2.5, -0.5].into_iter().chain((-120..120).map(|i| i as f32 + 0.5)).collect(),
+        vec![0.0; 33],
+        vec![-0.0, 1e-40, -1e-40, 3.0],
+        vec![1.0, f32::NAN, -2.0, 0.5],
+        vec![1.0, f32::INFINITY, -2.0],
+        vec![f32::NAN; 5],
+        vec![],
+    ];
+    for len in [1, 15, 16, 17, 31, 1000, 1027] {
+        rows.push(rng.vec(len, 50.0));
+    }
+    for conv in converters(&cpu()) {
+        for row in &rows {
+            let (mut want, mut got) = (vec![99i8; row.len() + 5], vec![-99i8; row.len() + 5]);
+            let (sw, sg) = (scalar.i8_row(row, &mut want), conv.i8_row(row, &mut got));
+            assert_eq!((sg.to_bits(), &got), (sw.to_bits(), &want), "{} on a row of {}", conv.name(), row.len());
+        }
+    }
+    // The scalar quantiser is the driver's definition (`i8_reference` above): ties to even.
+    let mut q = vec![0i8; rows[0].len()];
+    assert_eq!(scalar.i8_row(&rows[0], &mut q), 1.0);
+    assert_eq!(&q[..7], &[127, -126, -126, 0, 2, 2, 0]);
 }

@@ -60,11 +60,20 @@ pub const fn i8_scratch_len(m: usize, k: usize) -> usize {
     (m * kpad(k)).div_ceil(4) + m
 }
 
+/// A row's scale and its inverse from its largest magnitude (NaNs ignored): `(amax / 127,
+/// 127 / amax)`. A zero (or non-finite) row quantises to zeros rather than dividing by zero.
+pub(crate) fn row_scales(amax: f32) -> (f32, f32) {
+    if amax > 0.0 && amax.is_finite() {
+        (amax / 127.0, 127.0 / amax)
+    } else {
+        (0.0, 0.0)
+    }
+}
+
 /// Quantises one row into `dst` (`kpad(src.len())` bytes, zero-padded); returns its scale.
 pub(crate) fn quantise_row(src: &[f32], dst: &mut [i8]) -> f32 {
     let amax = src.iter().fold(0.0f32, |m, x| m.max(x.abs()));
-    // A zero (or non-finite) row quantises to zeros rather than dividing by zero.
-    let (scale, inv) = if amax > 0.0 && amax.is_finite() { (amax / 127.0, 127.0 / amax) } else { (0.0, 0.0) };
+    let (scale, inv) = row_scales(amax);
     for (d, x) in dst.iter_mut().zip(src) {
         // Saturating float-to-int cast; NaN becomes 0.
         *d = (libm::rintf(x * inv) as i32).clamp(-127, 127) as i8;

@@ -25,6 +25,7 @@
 //! bf16 by round-to-nearest-even; int8 per row, symmetric (`s_r = max|x_r| / 127`, the same
 //! quantiser as the SDOT path). Results: bf16 `y = acc + b`; int8 `y = acc · (s_r · s_w) + b`.
 
+pub mod convert;
 pub mod scalar;
 
 #[cfg(target_arch = "x86_64")]

@@ -1,0 +1,172 @@
+//! The activation conversions the low-precision drivers run before their loop nests, in SIMD:
+//! f32 → bf16 (round to nearest even) and the per-row symmetric int8 quantisation
+//! (`s = max|x| / 127`). A [`RowConverter`] is picked once per CPU, like a micro-kernel; every
+//! converter gives bit-identical results to the scalar one (`half::bf16::from_f32` and
+//! `gemm_sdot::quantise_row`, the driver's today), so swapping them changes no output.
+//!
+//! `vcvtneps2bf16` (AVX512-BF16) rounds to nearest even and quiets NaNs exactly as `half`
+//! does, but treats subnormal inputs as zero (Intel's pseudocode: DAZ, no MXCSR), where `half`
+//! rounds them to the nearest bf16 subnormal. The AVX512-BF16 converter therefore redoes the
+//! lanes whose input has a zero exponent with the integer rounding (`(x + 0x7fff + lsb) >> 16`,
+//! exact for every non-NaN input), so it matches `half` bit for bit; plain AVX-512F CPUs use
+//! that integer rounding for every lane.
+
+use super::super::gemm_sdot::{quantise_row, row_scales};
+use crate::kernels::cpu::Cpu;
+use half::bf16;
+
+/// Row conversions for one CPU.
+#[derive(Debug, Clone, Copy)]
+pub struct RowConverter {
+    name: &'static str,
+    bf16: fn(&[f32], &mut [u16]),
+    i8: fn(&[f32], &mut [i8]) -> f32,
+}
+
+impl RowConverter {
+    /// The fastest converter `cpu` runs.
+    pub fn new(cpu: &Cpu) -> RowConverter {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if cpu.avx512_bf16 {
+                return x86::AVX512_BF16;
+            }
+            if cpu.avx512f {
+                return x86::AVX512F;
+            }
+        }
+        let _ = cpu;
+        RowConverter::scalar()
+    }
+
+    /// Plain Rust, any target: the definition the others are tested against.
+    pub fn scalar() -> RowConverter {
+        RowConverter { name: "scalar", bf16: bf16_row_scalar, i8: quantise_row_scalar }
+    }
+
+    /// `"avx512-bf16"`, `"avx512f"` or `"scalar"`.
+    pub fn name(&self) -> &'static str {
+        self.name
+    }
+
+    /// `dst[i] = bf16(src[i])` (bits, round to nearest even) for the first `src.len()` values;
+    /// the rest of `dst` is zeroed (the K padding). `dst` must hold `src.len()` values.
+    pub fn bf16_row(&self, src: &[f32], dst: &mut [u16]) {
+        assert!(dst.len() >= src.len(), "lowp::convert: bf16 row shorter than its source");
+        (self.bf16)(src, &mut dst[..src.len()]);
+        dst[src.len()..].fill(0);
+    }
+
+    /// Quantises `src` into `dst` (zero-padded past `src.len()`), returning the row's scale:
+    /// `q = clamp(round_even(x · 127 / amax), ±127)`, NaN → 0, a zero or non-finite `amax` → all
+    /// zeros and scale 0.
+    pub fn i8_row(&self, src: &[f32], dst: &mut [i8]) -> f32 {
+        assert!(dst.len() >= src.len(), "lowp::convert: int8 row shorter than its source");
+        let s = (self.i8)(src, &mut dst[..src.len()]);
+        dst[src.len()..].fill(0);
+        s
+    }
+}
+
+fn bf16_row_scalar(src: &[f32], dst: &mut [u16]) {
+    for (d, s) in dst.iter_mut().zip(src) {
+        *d = bf16::from_f32(*s).to_bits();
+    }
+}
+
+fn quantise_row_scalar(src: &[f32], dst: &mut [i8]) -> f32 {
+    quantise_row(src, dst)
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::{row_scales, RowConverter};
+    use core::arch::x86_64::*;
+
+    pub(super) const AVX512_BF16: RowConverter =
+        RowConverter { name: "avx512-bf16", bf16: |s, d| unsafe { bf16_cvtne(s, d) }, i8: |s, d| unsafe { quantise(s, d) } };
+    pub(super) const AVX512F: RowConverter =
+        RowConverter { name: "avx512f", bf16: |s, d| unsafe { bf16_integer(s, d) }, i8: |s, d| unsafe { quantise(s, d) } };
+
+    /// Lanes `0..len` of a 16-lane block (the row's tail is a partial block).
+    fn lanes(len: usize) -> __mmask16 {
+        if len >= 16 { 0xffff } else { (1u16 << len) - 1 }
+    }
+
+    /// Round to nearest even in integers: `(x + 0x7fff + bit16) >> 16`, NaNs quieted
+    /// (`x >> 16 | 0x40`) — `half::bf16::from_f32` exactly, subnormals included.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    fn rne_integer(x: __m512i) -> __m512i {
+        let lsb = _mm512_and_si512(_mm512_srli_epi32::<16>(x), _mm512_set1_epi32(1));
+        let rounded = _mm512_srli_epi32::<16>(_mm512_add_epi32(x, _mm512_add_epi32(lsb, _mm512_set1_epi32(0x7fff))));
+        let nan = _mm512_cmpgt_epu32_mask(_mm512_and_si512(x, _mm512_set1_epi32(0x7fff_ffff)), _mm512_set1_epi32(0x7f80_0000));
+        let quiet = _mm512_or_si512(_mm512_srli_epi32::<16>(x), _mm512_set1_epi32(0x40));
+        _mm512_mask_blend_epi32(nan, rounded, quiet)
+    }
+
+    /// # Safety
+    /// The CPU has AVX-512F; `dst.len() == src.len()`.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn bf16_integer(src: &[f32], dst: &mut [u16]) {
+        for (i, s) in src.chunks(16).enumerate() {
+            let m = lanes(s.len());
+            // SAFETY: masked lanes stay within the chunk and its destination.
+            unsafe {
+                let x = _mm512_maskz_loadu_epi32(m, s.as_ptr() as *const i32);
+                _mm512_mask_cvtepi32_storeu_epi16(dst.as_mut_ptr().add(16 * i) as *mut _, m, rne_integer(x));
+            }
+        }
+    }
+
+    /// # Safety
+    /// The CPU has AVX512-BF16 (and F); `dst.len() == src.len()`.
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    unsafe fn bf16_cvtne(src: &[f32], dst: &mut [u16]) {
+        for (i, s) in src.chunks(16).enumerate() {
+            let m = lanes(s.len());
+            // SAFETY: masked lanes stay within the chunk and its destination.
+            unsafe {
+                let x = _mm512_maskz_loadu_epi32(m, s.as_ptr() as *const i32);
+                let cvt = core::mem::transmute::<__m256bh, __m256i>(_mm512_cvtneps_pbh(_mm512_castsi512_ps(x)));
+                let mut out = _mm512_cvtepu16_epi32(cvt);
+                // Zero-exponent inputs (subnormals; zeros give the same either way), which the
+                // instruction flushes: redo them in integers.
+                let tiny = _mm512_testn_epi32_mask(x, _mm512_set1_epi32(0x7f80_0000));
+                if tiny != 0 {
+                    out = _mm512_mask_blend_epi32(tiny, out, rne_integer(x));
+                }
+                _mm512_mask_cvtepi32_storeu_epi16(dst.as_mut_ptr().add(16 * i) as *mut _, m, out);
+            }
+        }
+    }
+
+    /// # Safety
+    /// The CPU has AVX-512F; `dst.len() == src.len()`.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn quantise(src: &[f32], dst: &mut [i8]) -> f32 {
+        // max(|x|, m): `vmaxps` returns its second operand when the first is NaN, so NaNs are
+        // skipped as `f32::max` skips them.
+        let mut mx = _mm512_setzero_ps();
+        for s in src.chunks(16) {
+            // SAFETY: masked lanes stay within the chunk.
+            let x = unsafe { _mm512_maskz_loadu_ps(lanes(s.len()), s.as_ptr()) };
+            mx = _mm512_max_ps(_mm512_abs_ps(x), mx);
+        }
+        let (scale, inv) = row_scales(_mm512_reduce_max_ps(mx));
+        let (inv, lo, hi) = (_mm512_set1_ps(inv), _mm512_set1_ps(-127.0), _mm512_set1_ps(127.0));
+        for (i, s) in src.chunks(16).enumerate() {
+            let m = lanes(s.len());
+            // SAFETY: masked lanes stay within the chunk and its destination.
+            unsafe {
+                let v = _mm512_mul_ps(_mm512_maskz_loadu_ps(m, s.as_ptr()), inv);
+                // Round to nearest even (as `rintf` in the default mode), clamp, NaN → 0.
+                let r = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(v);
+                let ordered = _mm512_cmp_ps_mask::<_CMP_ORD_Q>(v, v);
+                let q = _mm512_maskz_cvttps_epi32(ordered, _mm512_min_ps(_mm512_max_ps(r, lo), hi));
+                _mm512_mask_cvtepi32_storeu_epi8(dst.as_mut_ptr().add(16 * i) as *mut _, m, q);
+            }
+        }
+        scale
+    }
+}
