@@ -16,6 +16,8 @@
 //!   so bit-identical to the reference, including the extreme ±127 values where `vpdpbusd`'s
 //!   unsigned offset wraps.
 //!
+//! - f16 (`lowp::f16`), scalar and aarch64 `fmlal`: bit-identical to f16 operands whose exact
+//!   products are added to an f32 sum in K order.
 //! - activation conversion (`lowp::convert`): the SIMD bf16 rounding and int8 quantisation
 //!   bit-identical to the scalar ones (`half::bf16::from_f32`, the SDOT quantiser).
 //!
@@ -24,9 +26,10 @@
 //!
 //! The tests print the paths this CPU could not run (the CPUs of CI machines vary).
 
-use half::bf16;
+use half::{bf16, f16};
 use ivggt_core::kernels::cpu::Cpu;
 use ivggt_core::kernels::lowp::convert::RowConverter;
+use ivggt_core::kernels::lowp::f16::{f16_scratch_len, matmul_f16, pack_f16, packed_f16_len, F16Isa};
 use ivggt_core::kernels::dispatch::ComputeContext;
 use ivggt_core::kernels::lowp::{
     bf16_scratch_len, i8_scratch_len, matmul_bf16, matmul_i8, pack_bf16, pack_bf16_for, pack_i8, pack_i8_for,
@@ -338,6 +341,15 @@ fn the_context_names_the_fastest_kernel_this_cpu_runs() {
         "scalar"
     };
     assert_eq!((ctx.gemm_bf16().name(), ctx.gemm_i8().name()), (bf16, i8));
+    let f16 = if cpu.fhm { "neon-fhm" } else { "scalar" };
+    let convert = if cpu.avx512_bf16 {
+        "avx512-bf16"
+    } else if cpu.avx512f {
+        "avx512f"
+    } else {
+        "scalar"
+    };
+    assert_eq!((ctx.gemm_f16().name(), ctx.convert().name()), (f16, convert));
     let scalar = ComputeContext::scalar();
     assert_eq!((scalar.gemm_bf16().name(), scalar.gemm_i8().name()), ("scalar", "scalar"));
     // Without the tile permission, no AMX kernel is offered.
@@ -547,8 +559,10 @@ fn the_emulated_arm_cpu_runs_every_aarch64_kernel() {
     assert!(cpu.dotprod && cpu.i8mm && cpu.bf16 && cpu.fhm, "{cpu:?}");
     assert!(I8Isa::NeonSdot.kernel(&cpu).is_some() && I8Isa::NeonI8mm.kernel(&cpu).is_some());
     assert!(Bf16Isa::NeonBfmmla.kernel(&cpu).is_some());
+    assert_eq!(F16Isa::best(&cpu).name(), "neon-fhm");
     let ctx = ComputeContext::new(cpu);
     assert_eq!((ctx.gemm_bf16().name(), ctx.gemm_i8().name()), ("neon-bfmmla", "neon-i8mm"));
+    assert_eq!(ctx.gemm_f16().name(), "neon-fhm");
 }
 
 /// The converters this CPU runs, besides the scalar one (which is the definition).
@@ -630,4 +644,80 @@ fn simd_int8_quantisation_matches_the_scalar_quantiser() {
     let mut q = vec![0i8; rows[0].len()];
     assert_eq!(scalar.i8_row(&rows[0], &mut q), 1.0);
     assert_eq!(&q[..7], &[127, -126, -126, 0, 2, 2, 0]);
+}
+
+/// The f16 precision's definition (`fmlal`): f16 operands, each exact product added to an f32
+/// sum in K order, one rounding per addition.
+fn f16_reference(x: &[f32], w: &[f32], m: usize, k: usize, n: usize, b: Option<&[f32]>) -> Vec<f32> {
+    let h = |v: f32| f16::from_f32(v).to_f32();
+    let mut y = vec![0.0; m * n];
+    for r in 0..m {
+        for c in 0..n {
+            let mut acc = 0.0f32;
+            for i in 0..k {
+                acc += h(x[r * k + i]) * h(w[c * k + i]);
+            }
+            y[r * n + c] = acc + b.map_or(0.0, |b| b[c]);
+        }
+    }
+    y
+}
+
+#[test]
+fn f16_paths_are_bit_identical_to_the_fmlal_definition() {
+    let cpu = cpu();
+    let mut kernels = vec![];
+    for isa in F16Isa::ALL {
+        match isa.kernel(&cpu) {
+            Some(k) => kernels.push(k),
+            None => eprintln!("lowp: f16 path `{}` not available on this CPU: not run", isa.name()),
+        }
+    }
+    assert_eq!(F16Isa::best(&cpu).name(), kernels.last().unwrap().name());
+    let mut rng = Rng(0xbb67_ae85_84ca_a73b);
+    for shape @ (m, k, n) in SHAPES {
+        // Weights from an f16 file (exact), activations rounded to f16 on the way in; some tiny
+        // values, whose f16 forms are subnormal.
+        let (mut x, b) = (rng.vec(m * k, 4.0), rng.vec(n, 1.0));
+        for v in x.iter_mut().step_by(11) {
+            *v *= 1e-5;
+        }
+        let wh: Vec<f16> = rng.vec(n * k, 0.5).iter().map(|v| f16::from_f32(*v)).collect();
+        let wf: Vec<f32> = wh.iter().map(|v| v.to_f32()).collect();
+        let mat = Matrix { data: WeightData::F16(&wh), rows: n, cols: k, k_major: false };
+        let mut packed = vec![f16::ZERO; packed_f16_len(n, k)];
+        let pw = pack_f16(&mat, &mut packed).unwrap();
+        for bias in [None, Some(&b[..])] {
+            let want = f16_reference(&x, &wf, m, k, n, bias);
+            for kern in &kernels {
+                for par in [&Sequential as &dyn Parallel, &Threads(2)] {
+                    let mut scratch = vec![f32::NAN; f16_scratch_len(m, k)];
+                    let ldy = n + 3;
+                    let mut y = vec![-7.0f32; m * ldy];
+                    matmul_f16(par, kern, &x, m, &pw, bias, &mut y, ldy, &mut scratch).unwrap();
+                    for r in 0..m {
+                        assert!(y[r * ldy + n..(r + 1) * ldy].iter().all(|&v| v == -7.0), "{}: wrote past N", kern.name());
+                        for c in 0..n {
+                            let (g, e) = (y[r * ldy + c], want[r * n + c]);
+                            assert_eq!(g.to_bits(), e.to_bits(), "{} {shape:?} at {r},{c}: {g} vs {e}", kern.name());
+                        }
+                    }
+                }
+            }
+        }
+    }
+    let (q, s) = (vec![1i8; 80], vec![1.0f32; 8]);
+    let qmat = Matrix { data: WeightData::I8 { q: &q, scale: &s }, rows: 8, cols: 10, k_major: false };
+    let mut packed = vec![f16::ZERO; packed_f16_len(8, 10)];
+    let e = pack_f16(&qmat, &mut packed).unwrap_err();
+    assert_eq!(e.to_string(), "bad input: lowp::pack_f16: int8 weights run on the int8 path");
+    let w = vec![0.5f32; 80];
+    let mat = Matrix { data: WeightData::F32(&w), rows: 8, cols: 10, k_major: false };
+    let e = pack_f16(&mat, &mut packed[..1023]).unwrap_err();
+    assert_eq!(e.to_string(), "lowp::pack_f16: destination too small: needs 1024, got 1023");
+    let pw = pack_f16(&mat, &mut packed).unwrap();
+    let (x, mut y) = (vec![1.0f32; 30], vec![0.0f32; 24]);
+    let mut scratch = vec![0.0f32; f16_scratch_len(3, 10) - 1];
+    let e = matmul_f16(&Sequential, &kernels[0], &x, 3, &pw, None, &mut y, 8, &mut scratch).unwrap_err();
+    assert_eq!(e.to_string(), "lowp::matmul_f16: scratch too small: needs 512, got 511");
 }

@@ -4,6 +4,8 @@
 //! [`super::lowp`]; the model does not use it yet.
 
 use super::cpu::Cpu;
+use super::lowp::convert::RowConverter;
+use super::lowp::f16::{F16Isa, F16Kernel};
 use super::lowp::{Bf16Isa, Bf16Kernel, I8Isa, I8Kernel};
 
 /// Which kernel runs each operation, for one CPU.
@@ -12,6 +14,8 @@ pub struct ComputeContext {
     cpu: Cpu,
     gemm_bf16: Bf16Kernel,
     gemm_i8: I8Kernel,
+    gemm_f16: F16Kernel,
+    convert: RowConverter,
 }
 
 impl ComputeContext {
@@ -24,6 +28,8 @@ impl ComputeContext {
             // The scalar kernels run everywhere, so `find_map` always finds one.
             gemm_bf16: gemm_bf16.unwrap_or(super::lowp::scalar::bf16_kernel()),
             gemm_i8: gemm_i8.unwrap_or(super::lowp::scalar::i8_kernel()),
+            gemm_f16: F16Isa::best(&cpu),
+            convert: RowConverter::new(&cpu),
         }
     }
 
@@ -45,5 +51,15 @@ impl ComputeContext {
     /// GEMM with int8 operands (`lowp::matmul_i8`).
     pub fn gemm_i8(&self) -> &I8Kernel {
         &self.gemm_i8
+    }
+
+    /// GEMM with f16 operands and f32 sums (`lowp::f16::matmul_f16`).
+    pub fn gemm_f16(&self) -> &F16Kernel {
+        &self.gemm_f16
+    }
+
+    /// The activation conversions (f32 → bf16, int8 rows) of `lowp::convert`.
+    pub fn convert(&self) -> &RowConverter {
+        &self.convert
     }
 }

@@ -11,7 +11,7 @@
 //! exact for every non-NaN input), so it matches `half` bit for bit; plain AVX-512F CPUs use
 //! that integer rounding for every lane.
 
-use super::super::gemm_sdot::{quantise_row, row_scales};
+use crate::kernels::gemm_sdot::quantise_row;
 use crate::kernels::cpu::Cpu;
 use half::bf16;
 
@@ -80,7 +80,8 @@ fn quantise_row_scalar(src: &[f32], dst: &mut [i8]) -> f32 {
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::{row_scales, RowConverter};
+    use super::RowConverter;
+    use crate::kernels::gemm_sdot::row_scales;
     use core::arch::x86_64::*;
 
     pub(super) const AVX512_BF16: RowConverter =

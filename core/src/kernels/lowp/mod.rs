@@ -26,6 +26,7 @@
 //! quantiser as the SDOT path). Results: bf16 `y = acc + b`; int8 `y = acc · (s_r · s_w) + b`.
 
 pub mod convert;
+pub mod f16;
 pub mod scalar;
 
 #[cfg(target_arch = "x86_64")]
@@ -42,6 +43,8 @@ mod avx512_vnni;
 mod avx_vnni;
 #[cfg(target_arch = "aarch64")]
 mod neon_bf16;
+#[cfg(target_arch = "aarch64")]
+mod neon_fhm;
 #[cfg(target_arch = "aarch64")]
 mod neon_i8mm;
 #[cfg(target_arch = "aarch64")]
