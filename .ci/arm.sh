@@ -73,7 +73,9 @@ step probe-host env CARGO_TARGET_DIR="$TGT/probe" cargo build --release --manife
 
 # 4. Tests on aarch64 under qemu. The kernel suites run every path the emulated CPU has (the
 # scalar reference, NEON GEMM and attention) against the references; tests/arm_paths.rs fails
-# if a NEON path is missing on aarch64.
+# if a NEON path is missing on aarch64. tests/kernels_lowp.rs runs the low-precision kernels
+# (sdot, smmla, bfmmla, fmlal: detected at run time, no extra build) bit-exact against their
+# definitions, and fails if QEMU_CPU=max does not offer all of them.
 cross_test() {
     cargo test --release --target "$TRIPLE" "$@"
 }
