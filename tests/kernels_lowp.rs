@@ -607,7 +607,7 @@ fn simd_bf16_conversion_matches_half_bit_for_bit() {
         // Every tail length of a 16-lane block, and the K padding zeroed.
         for len in (x.len() - 17..=x.len()).chain([0, 1, 15, 16, 17]) {
             let mut got = vec![0xdeadu16; len + 9];
-            conv.bf16_row(&x[..len], &mut got);
+            conv.bf16_row(&x[..len], &mut got).unwrap();
             assert!(got[len..].iter().all(|&v| v == 0), "{}: padding not zeroed", conv.name());
             for (i, (g, e)) in got[..len].iter().zip(&want).enumerate() {
                 assert_eq!(g, e, "{}: bf16 of {:#010x} at {i}", conv.name(), x[i].to_bits());
@@ -636,14 +636,21 @@ fn simd_int8_quantisation_matches_the_scalar_quantiser() {
     for conv in converters(&cpu()) {
         for row in &rows {
             let (mut want, mut got) = (vec![99i8; row.len() + 5], vec![-99i8; row.len() + 5]);
-            let (sw, sg) = (scalar.i8_row(row, &mut want), conv.i8_row(row, &mut got));
+            let (sw, sg) = (scalar.i8_row(row, &mut want).unwrap(), conv.i8_row(row, &mut got).unwrap());
             assert_eq!((sg.to_bits(), &got), (sw.to_bits(), &want), "{} on a row of {}", conv.name(), row.len());
         }
     }
     // The scalar quantiser is the driver's definition (`i8_reference` above): ties to even.
     let mut q = vec![0i8; rows[0].len()];
-    assert_eq!(scalar.i8_row(&rows[0], &mut q), 1.0);
+    assert_eq!(scalar.i8_row(&rows[0], &mut q).unwrap(), 1.0);
     assert_eq!(&q[..7], &[127, -126, -126, 0, 2, 2, 0]);
+    // A destination shorter than the row is refused, not overrun.
+    for conv in [scalar].into_iter().chain(converters(&cpu())) {
+        let e = conv.i8_row(&[1.0; 17], &mut q[..16]).unwrap_err();
+        assert_eq!(e.to_string(), "lowp::convert: int8 row too small: needs 17, got 16");
+        let e = conv.bf16_row(&[1.0; 17], &mut [0u16; 16]).unwrap_err();
+        assert_eq!(e.to_string(), "lowp::convert: bf16 row too small: needs 17, got 16");
+    }
 }
 
 /// The f16 precision's definition (`fmlal`): f16 operands, each exact product added to an f32

@@ -12,6 +12,8 @@
 //! that integer rounding for every lane.
 
 use crate::kernels::gemm_sdot::quantise_row;
+use super::check_len;
+use crate::error::Result;
 use crate::kernels::cpu::Cpu;
 use half::bf16;
 
@@ -51,20 +53,21 @@ impl RowConverter {
 
     /// `dst[i] = bf16(src[i])` (bits, round to nearest even) for the first `src.len()` values;
     /// the rest of `dst` is zeroed (the K padding). `dst` must hold `src.len()` values.
-    pub fn bf16_row(&self, src: &[f32], dst: &mut [u16]) {
-        assert!(dst.len() >= src.len(), "lowp::convert: bf16 row shorter than its source");
+    pub fn bf16_row(&self, src: &[f32], dst: &mut [u16]) -> Result<()> {
+        check_len("lowp::convert: bf16 row", src.len(), dst.len())?;
         (self.bf16)(src, &mut dst[..src.len()]);
         dst[src.len()..].fill(0);
+        Ok(())
     }
 
     /// Quantises `src` into `dst` (zero-padded past `src.len()`), returning the row's scale:
     /// `q = clamp(round_even(x · 127 / amax), ±127)`, NaN → 0, a zero or non-finite `amax` → all
     /// zeros and scale 0.
-    pub fn i8_row(&self, src: &[f32], dst: &mut [i8]) -> f32 {
-        assert!(dst.len() >= src.len(), "lowp::convert: int8 row shorter than its source");
+    pub fn i8_row(&self, src: &[f32], dst: &mut [i8]) -> Result<f32> {
+        check_len("lowp::convert: int8 row", src.len(), dst.len())?;
         let s = (self.i8)(src, &mut dst[..src.len()]);
         dst[src.len()..].fill(0);
-        s
+        Ok(s)
     }
 }
 
