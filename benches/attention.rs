@@ -2,7 +2,13 @@
 //! 1k, 10k and 50k tokens held in 64-token head-major pages (the KV arena's layout), f32 and
 //! f16, on 1 and 2 threads. Throughput is reported in FLOPs (4·Nq·Nk·heads·d per call).
 //!
-//! `IVGGT_BENCH_KEYS=1000,10000` limits the cache sizes.
+//! `IVGGT_BENCH_KEYS=1000,10000` limits the cache sizes. With `IVGGT_BENCH_CPU=1` (Linux)
+//! each call is timed by CPU time, as in `benches/gemm.rs` (wall time on a shared machine
+//! mostly measures the other tenants).
+
+#[path = "support/cpu_time.rs"]
+#[allow(dead_code)] // only `cpu_time` is used here
+mod support;
 
 use criterion::{
     criterion_group, criterion_main, BenchmarkId, Criterion, SamplingMode, Throughput,
@@ -10,6 +16,7 @@ use criterion::{
 use half::f16;
 use ivggt_core::kernels::attention::{attention, attention_scratch_len, Heads, KvBlock, KvData};
 use std::time::Duration;
+use support::cpu_time;
 
 const NQ: usize = 1041;
 const HEADS: usize = 16;
@@ -72,6 +79,7 @@ fn bench(c: &mut Criterion) {
         .ok()
         .map(|s| s.split(',').filter_map(|x| x.trim().parse().ok()).collect())
         .unwrap_or_else(|| vec![1000, 10_000, 50_000]);
+    let use_cpu = std::env::var_os("IVGGT_BENCH_CPU").is_some_and(|v| v != "0");
     let q = values(NQ * HEADS * D, 3);
     let mut out = vec![0.0f32; NQ * HEADS * D];
     let pars: Vec<_> = [1, 2]
@@ -95,25 +103,37 @@ fn bench(c: &mut Criterion) {
                     format!("{}_{}t", if half { "f16" } else { "f32" }, par.threads()),
                     nk,
                 );
+                let threads = par.threads();
+                let mut call = || {
+                    let shape = Heads {
+                        n: NQ,
+                        heads: HEADS,
+                        head_dim: D,
+                    };
+                    attention(
+                        par.as_ref(),
+                        shape,
+                        &q,
+                        HEADS * D,
+                        &&blocks[..],
+                        &mut out,
+                        HEADS * D,
+                        &mut scratch,
+                    )
+                    .unwrap();
+                };
                 g.bench_function(id, |b| {
-                    b.iter(|| {
-                        let shape = Heads {
-                            n: NQ,
-                            heads: HEADS,
-                            head_dim: D,
-                        };
-                        attention(
-                            par.as_ref(),
-                            shape,
-                            &q,
-                            HEADS * D,
-                            &&blocks[..],
-                            &mut out,
-                            HEADS * D,
-                            &mut scratch,
-                        )
-                        .unwrap();
-                    })
+                    if use_cpu {
+                        b.iter_custom(|iters| {
+                            let t0 = cpu_time(threads);
+                            for _ in 0..iters {
+                                call();
+                            }
+                            cpu_time(threads) - t0
+                        })
+                    } else {
+                        b.iter(&mut call)
+                    }
                 });
             }
         }

@@ -1,7 +1,7 @@
 //! NEON instantiation: 16 lanes as four 128-bit registers, with fused multiply-adds (which
 //! the portable code cannot get: Rust never contracts `a * b + c`).
 
-use super::{chunk_generic, Bufs, Chunk, Lanes, EXP2_C, EXP2_MIN, ROUND_MAGIC};
+use super::{chunk_each_tile, Bufs, Chunk, Lanes, EXP2_C, EXP2_MIN, ROUND_MAGIC};
 use core::arch::aarch64::*;
 
 #[derive(Clone, Copy)]
@@ -95,9 +95,9 @@ unsafe impl Lanes for Neon {
 }
 
 /// # Safety
-/// See `chunk_generic`.
+/// See `chunk_each_tile`.
 pub(super) unsafe fn chunk_neon(b: &Bufs, tiles: usize, d: usize, c: Chunk) {
     // SAFETY: forwarded contract; NEON is baseline. 32 registers: 4 keys x 4 quarters of
     // accumulators plus the query vector.
-    unsafe { chunk_generic::<Neon, 4, 4>(b, tiles, d, c) }
+    unsafe { chunk_each_tile::<Neon, 4, 4>(b, tiles, d, c) }
 }

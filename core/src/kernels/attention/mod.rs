@@ -95,9 +95,9 @@ const KT: usize = 64;
 const ALIGN: usize = 16;
 
 /// Scratch (f32 elements) of one task: transposed queries and accumulators of a group, its
-/// running max and sum, one tile's scores, and a widened K and V chunk for f16 storage.
+/// running max and sum, every tile's scores, and a widened K and V chunk for f16 storage.
 const fn per_task(head_dim: usize) -> usize {
-    2 * GROUP * head_dim + 2 * GROUP + KT * LANES + 2 * KT * head_dim + ALIGN
+    2 * GROUP * head_dim + 2 * GROUP + GROUP * KT + 2 * KT * head_dim + ALIGN
 }
 
 /// Scratch (f32 elements) for [`attention`] with `threads` tasks and heads of `head_dim`.
@@ -415,7 +415,7 @@ impl Ctx<'_> {
         let (ot, rest) = rest.split_at_mut(GROUP * d);
         let (m, rest) = rest.split_at_mut(GROUP);
         let (l, rest) = rest.split_at_mut(GROUP);
-        let (s, rest) = rest.split_at_mut(KT * LANES);
+        let (s, rest) = rest.split_at_mut(GROUP * KT);
         let (kbuf, vbuf) = rest.split_at_mut(KT * d);
 
         // Transposed, pre-scaled queries: tile t, element e, lane i at t*LANES*d + e*LANES + i.
@@ -608,108 +608,174 @@ pub(crate) fn exp2_lane(x: f32) -> f32 {
     p * f32::from_bits(((n + 127) << 23) as u32)
 }
 
-/// The updates of one chunk for `tiles` tiles: scores, online-softmax rescale, P·V.
+/// The updates of one chunk for the `T` tiles `t0..t0 + T` of the group: scores,
+/// online-softmax rescale, P·V.
 ///
-/// `KB` keys are scored at once and `EB` output elements accumulated at once (register
-/// blocking: `KB` and `EB` vector accumulators).
+/// Register-blocked like a GEMM micro-kernel, across tiles as well as keys: the scores use
+/// `T x KB` vector accumulators (per element of a key row, `T` query loads and `KB` broadcasts
+/// feed `T·KB` FMAs), the P·V update `T x EB` (per key, `T` weight loads and `EB` broadcasts).
+/// With one tile at a time every FMA needed its own broadcast: the loop was load-bound.
 ///
 /// # Safety
 /// As for [`Kernels::chunk`]: `b` holds the buffers split off in `Ctx::item`, `c` valid rows,
-/// and `L` must be usable on this CPU.
+/// `t0 + T <= TILES`, and `L` must be usable on this CPU.
 // Index loops over the register blocks are meant to be fully unrolled.
 #[allow(clippy::needless_range_loop)]
 #[inline(always)]
-unsafe fn chunk_generic<L: Lanes, const KB: usize, const EB: usize>(
+unsafe fn chunk_tiles<L: Lanes, const T: usize, const KB: usize, const EB: usize>(
     b: &Bufs,
-    tiles: usize,
+    t0: usize,
     d: usize,
     c: Chunk,
 ) {
     let n = c.len;
-    for t in 0..tiles {
-        // SAFETY (whole block): every offset below stays inside the buffer it indexes: qt/ot
-        // hold TILES*LANES*d, m/l TILES*LANES, s KT*LANES with n <= KT, and K/V rows j < n
-        // hold d elements at j*stride.
-        unsafe {
-            let qt = b.qt.add(t * LANES * d);
-            let ot = b.ot.add(t * LANES * d);
-            let s = b.s;
-            // Scores for this tile, key-major: s[j*LANES + lane].
-            let mut mx = L::splat(f32::NEG_INFINITY);
-            let mut j = 0;
-            while j + KB <= n {
-                let mut acc = [L::splat(0.0); KB];
-                let mut krow = [core::ptr::null(); KB];
-                for r in 0..KB {
-                    krow[r] = c.k.add((j + r) * c.k_stride);
-                }
-                for e in 0..d {
-                    let qv = L::load(qt.add(e * LANES));
-                    for r in 0..KB {
-                        acc[r] = qv.mul_add(L::splat(*krow[r].add(e)), acc[r]);
-                    }
-                }
-                for r in 0..KB {
-                    acc[r].store(s.add((j + r) * LANES));
-                    mx = mx.max(acc[r]);
-                }
-                j += KB;
-            }
-            while j < n {
-                let krow = c.k.add(j * c.k_stride);
-                let mut acc = L::splat(0.0);
-                for e in 0..d {
-                    acc = L::load(qt.add(e * LANES)).mul_add(L::splat(*krow.add(e)), acc);
-                }
-                acc.store(s.add(j * LANES));
-                mx = mx.max(acc);
-                j += 1;
-            }
+    // SAFETY (whole block): every offset stays inside the buffer it indexes: qt/ot hold
+    // TILES*LANES*d, m/l TILES*LANES, s TILES*KT*LANES with n <= KT, and K/V rows j < n hold d
+    // elements at j*stride; t0 + T <= TILES (caller).
+    unsafe {
+        let mut mx = [L::splat(f32::NEG_INFINITY); T];
+        // Wide blocks first, then narrower ones for the keys left over (64 = 6·10 + 4).
+        let mut j = scores::<L, T, KB>(b, t0, d, c, 0, &mut mx);
+        j = scores::<L, T, 4>(b, t0, d, c, j, &mut mx);
+        scores::<L, T, 1>(b, t0, d, c, j, &mut mx);
 
-            // Online softmax: new running max, rescale factor of everything so far, weights.
-            let m_old = L::load(b.m.add(t * LANES));
-            let m_new = m_old.max(mx);
-            let corr = m_old.sub(m_new).exp2();
+        // Online softmax per tile: new running max, rescale factor of everything so far, and
+        // the weights, written over the scores.
+        let mut corr = [L::splat(0.0); T];
+        for t in 0..T {
+            let s = b.s.add(t * KT * LANES);
+            let (m, l) = (b.m.add((t0 + t) * LANES), b.l.add((t0 + t) * LANES));
+            let m_old = L::load(m);
+            let m_new = m_old.max(mx[t]);
+            corr[t] = m_old.sub(m_new).exp2();
             let mut sum = L::splat(0.0);
             for j in 0..n {
                 let p = L::load(s.add(j * LANES)).sub(m_new).exp2();
                 p.store(s.add(j * LANES));
                 sum = sum.add(p);
             }
-            L::load(b.l.add(t * LANES))
-                .mul_add(corr, sum)
-                .store(b.l.add(t * LANES));
-            m_new.store(b.m.add(t * LANES));
+            L::load(l).mul_add(corr[t], sum).store(l);
+            m_new.store(m);
+        }
 
-            // ot[e] = ot[e] * corr + sum_j p[j] * v[j][e].
-            let mut e = 0;
-            while e + EB <= d {
-                let mut acc = [L::splat(0.0); EB];
-                for r in 0..EB {
-                    acc[r] = L::load(ot.add((e + r) * LANES)).mul(corr);
+        let mut e = weighted_values::<L, T, EB>(b, t0, d, c, 0, &corr);
+        e = weighted_values::<L, T, 4>(b, t0, d, c, e, &corr);
+        weighted_values::<L, T, 1>(b, t0, d, c, e, &corr);
+    }
+}
+
+/// Scores of keys `j..` in blocks of `KB` while a whole block fits, for tiles `t0..t0 + T`:
+/// `s[t][key] = q[t] · k[key]` (query-lane major), folding each into the tile's max `mx[t]`.
+/// Returns the first key not scored.
+///
+/// # Safety
+/// As for [`chunk_tiles`].
+#[allow(clippy::needless_range_loop)]
+#[inline(always)]
+unsafe fn scores<L: Lanes, const T: usize, const KB: usize>(
+    b: &Bufs,
+    t0: usize,
+    d: usize,
+    c: Chunk,
+    mut j: usize,
+    mx: &mut [L; T],
+) -> usize {
+    // SAFETY: see `chunk_tiles`; keys j..j + KB < n are rows of the chunk.
+    unsafe {
+        let qt = b.qt.add(t0 * LANES * d);
+        while j + KB <= c.len {
+            let mut acc = [[L::splat(0.0); KB]; T];
+            let krow = c.k.add(j * c.k_stride);
+            for e in 0..d {
+                let mut qv = [L::splat(0.0); T];
+                for t in 0..T {
+                    qv[t] = L::load(qt.add((t * d + e) * LANES));
                 }
-                for j in 0..n {
-                    let p = L::load(s.add(j * LANES));
-                    let vrow = c.v.add(j * c.v_stride + e);
-                    for r in 0..EB {
-                        acc[r] = p.mul_add(L::splat(*vrow.add(r)), acc[r]);
+                for r in 0..KB {
+                    let kv = L::splat(*krow.add(r * c.k_stride + e));
+                    for t in 0..T {
+                        acc[t][r] = qv[t].mul_add(kv, acc[t][r]);
                     }
                 }
-                for r in 0..EB {
-                    acc[r].store(ot.add((e + r) * LANES));
-                }
-                e += EB;
             }
-            while e < d {
-                let mut acc = L::load(ot.add(e * LANES)).mul(corr);
-                for j in 0..n {
-                    acc = L::load(s.add(j * LANES))
-                        .mul_add(L::splat(*c.v.add(j * c.v_stride + e)), acc);
+            for t in 0..T {
+                let s = b.s.add(t * KT * LANES);
+                for r in 0..KB {
+                    acc[t][r].store(s.add((j + r) * LANES));
+                    mx[t] = mx[t].max(acc[t][r]);
                 }
-                acc.store(ot.add(e * LANES));
-                e += 1;
             }
+            j += KB;
         }
+        j
+    }
+}
+
+/// `ot[t][e] = ot[t][e] · corr[t] + Σ_key p[t][key] · v[key][e]` for output elements `e..` in
+/// blocks of `EB` while a whole block fits, for tiles `t0..t0 + T`. Returns the first element
+/// not updated.
+///
+/// # Safety
+/// As for [`chunk_tiles`]; the scores already hold the weights.
+#[allow(clippy::needless_range_loop)]
+#[inline(always)]
+unsafe fn weighted_values<L: Lanes, const T: usize, const EB: usize>(
+    b: &Bufs,
+    t0: usize,
+    d: usize,
+    c: Chunk,
+    mut e: usize,
+    corr: &[L; T],
+) -> usize {
+    // SAFETY: see `chunk_tiles`; elements e..e + EB <= d of every value row.
+    unsafe {
+        let ot = b.ot.add(t0 * LANES * d);
+        while e + EB <= d {
+            let mut acc = [[L::splat(0.0); EB]; T];
+            for t in 0..T {
+                for r in 0..EB {
+                    acc[t][r] = L::load(ot.add((t * d + e + r) * LANES)).mul(corr[t]);
+                }
+            }
+            for j in 0..c.len {
+                let mut p = [L::splat(0.0); T];
+                for t in 0..T {
+                    p[t] = L::load(b.s.add((t * KT + j) * LANES));
+                }
+                let vrow = c.v.add(j * c.v_stride + e);
+                for r in 0..EB {
+                    let vv = L::splat(*vrow.add(r));
+                    for t in 0..T {
+                        acc[t][r] = p[t].mul_add(vv, acc[t][r]);
+                    }
+                }
+            }
+            for t in 0..T {
+                for r in 0..EB {
+                    acc[t][r].store(ot.add((t * d + e + r) * LANES));
+                }
+            }
+            e += EB;
+        }
+        e
+    }
+}
+
+/// [`chunk_tiles`] one tile at a time, for vector types that fill the registers with one
+/// tile's accumulators (16 lanes take several registers there).
+///
+/// # Safety
+/// As for [`Kernels::chunk`].
+#[inline(always)]
+unsafe fn chunk_each_tile<L: Lanes, const KB: usize, const EB: usize>(
+    b: &Bufs,
+    tiles: usize,
+    d: usize,
+    c: Chunk,
+) {
+    for t in 0..tiles {
+        // SAFETY: forwarded contract; t < tiles <= TILES.
+        unsafe { chunk_tiles::<L, 1, KB, EB>(b, t, d, c) }
     }
 }
 

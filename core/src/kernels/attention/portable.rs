@@ -1,7 +1,7 @@
 //! Portable instantiation: 16 lanes as a plain array, autovectorised by LLVM for the build
 //! target's baseline (NEON on aarch64, SSE2 on x86-64).
 
-use super::{chunk_generic, exp2_lane, Bufs, Chunk, Lanes, LANES};
+use super::{chunk_each_tile, exp2_lane, Bufs, Chunk, Lanes, LANES};
 
 /// Portable lanes: plain arrays; LLVM turns the per-lane loops into the target's vectors.
 #[derive(Clone, Copy)]
@@ -70,8 +70,8 @@ unsafe impl Lanes for Port {
 }
 
 /// # Safety
-/// See [`chunk_generic`].
+/// See [`chunk_each_tile`].
 pub(super) unsafe fn chunk_portable(b: &Bufs, tiles: usize, d: usize, c: Chunk) {
     // SAFETY: forwarded contract; Port needs no CPU extension.
-    unsafe { chunk_generic::<Port, 4, 4>(b, tiles, d, c) }
+    unsafe { chunk_each_tile::<Port, 4, 4>(b, tiles, d, c) }
 }

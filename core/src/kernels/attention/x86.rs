@@ -1,7 +1,8 @@
 //! AVX2 and AVX-512 instantiations, and run-time feature detection without std.
 
 use super::{
-    chunk_generic, widen_portable, Bufs, Chunk, Lanes, EXP2_C, EXP2_MIN, LANES, ROUND_MAGIC,
+    chunk_each_tile, chunk_tiles, widen_portable, Bufs, Chunk, Lanes, EXP2_C, EXP2_MIN, LANES,
+    ROUND_MAGIC,
 };
 use core::arch::x86_64::*;
 use core::sync::atomic::{AtomicU8, Ordering};
@@ -225,20 +226,29 @@ unsafe impl Lanes for Avx512 {
 }
 
 /// # Safety
-/// See `chunk_generic`; the CPU must have AVX2, FMA and F16C.
+/// See `chunk_each_tile`; the CPU must have AVX2, FMA and F16C.
 #[target_feature(enable = "avx2,fma,f16c")]
 pub(super) unsafe fn chunk_avx2(b: &Bufs, tiles: usize, d: usize, c: Chunk) {
     // SAFETY: forwarded contract; this function has the features Avx2 needs. 16 registers:
     // 4 keys x 2 halves of accumulators leaves room for the query vector and broadcasts.
-    unsafe { chunk_generic::<Avx2, 4, 4>(b, tiles, d, c) }
+    unsafe { chunk_each_tile::<Avx2, 4, 4>(b, tiles, d, c) }
 }
 
 /// # Safety
-/// See `chunk_generic`; the CPU must have AVX-512F.
+/// See `chunk_each_tile`; the CPU must have AVX-512F.
 #[target_feature(enable = "avx512f,avx2,fma,f16c")]
 pub(super) unsafe fn chunk_avx512(b: &Bufs, tiles: usize, d: usize, c: Chunk) {
-    // SAFETY: forwarded contract; this function has the features Avx512 needs.
-    unsafe { chunk_generic::<Avx512, 8, 8>(b, tiles, d, c) }
+    // SAFETY: forwarded contract (tiles <= TILES); this function has the features Avx512
+    // needs. 32 registers: 4 tiles x 6 keys (or elements) of accumulators, 4 query (weight)
+    // vectors, a broadcast; fewer tiles leave room for 8 keys.
+    unsafe {
+        match tiles {
+            4 => chunk_tiles::<Avx512, 4, 6, 6>(b, 0, d, c),
+            3 => chunk_tiles::<Avx512, 3, 8, 8>(b, 0, d, c),
+            2 => chunk_tiles::<Avx512, 2, 8, 8>(b, 0, d, c),
+            _ => chunk_tiles::<Avx512, 1, 8, 8>(b, 0, d, c),
+        }
+    }
 }
 
 /// # Safety
