@@ -684,6 +684,15 @@ unsafe fn scores<L: Lanes, const T: usize, const KB: usize>(
     unsafe {
         let qt = b.qt.add(t0 * LANES * d);
         while j + KB <= c.len {
+            // The P·V pass reads the value rows a few elements at a time, down the rows: no
+            // stream the hardware prefetcher follows, and on the arena's pages it missed L1 on
+            // every line. Fetching these keys' value rows now hides that behind the FMAs.
+            for r in 0..KB {
+                let vrow = c.v.add((j + r) * c.v_stride);
+                for o in (0..d).step_by(LINE) {
+                    prefetch(vrow.add(o));
+                }
+            }
             let mut acc = [[L::splat(0.0); KB]; T];
             let krow = c.k.add(j * c.k_stride);
             for e in 0..d {
@@ -709,6 +718,27 @@ unsafe fn scores<L: Lanes, const T: usize, const KB: usize>(
         }
         j
     }
+}
+
+/// f32 per cache line (64 bytes on every target this runs on; only a prefetch distance).
+const LINE: usize = 16;
+
+/// Asks for the cache line holding `p` in L1: a hint, which never faults and changes no result.
+#[inline(always)]
+fn prefetch(p: *const f32) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: PREFETCHT0 is SSE (baseline on x86-64) and never faults.
+    unsafe {
+        use core::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        _mm_prefetch::<_MM_HINT_T0>(p.cast())
+    }
+    #[cfg(target_arch = "aarch64")]
+    // SAFETY: PRFM is a hint and never faults.
+    unsafe {
+        core::arch::asm!("prfm pldl1keep, [{0}]", in(reg) p, options(nostack, readonly, preserves_flags))
+    }
+    #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
+    let _ = p;
 }
 
 /// `ot[t][e] = ot[t][e] · corr[t] + Σ_key p[t][key] · v[key][e]` for output elements `e..` in
