@@ -85,8 +85,11 @@ impl<const N: usize> KvBlocks for [KvBlock<'_>; N] {
 
 /// Queries per tile: one vector lane each.
 pub const LANES: usize = 16;
-/// Tiles of one head that share each K/V chunk.
-pub const TILES: usize = 4;
+/// Tiles of one head that share each K/V chunk: the chunk is fetched from memory once and then
+/// read from L1/L2 by the others, so more tiles means fewer cache-miss stalls per FMA.
+pub const TILES: usize = 16;
+/// Most tiles the micro-kernel updates at once (its register block; see [`chunk_tiles`]).
+const BLOCK_TILES: usize = 4;
 /// Queries per work item (one head of `GROUP` consecutive queries).
 const GROUP: usize = LANES * TILES;
 /// Keys scored per step of the recurrence.
@@ -97,7 +100,7 @@ const ALIGN: usize = 16;
 /// Scratch (f32 elements) of one task: transposed queries and accumulators of a group, its
 /// running max and sum, every tile's scores, and a widened K and V chunk for f16 storage.
 const fn per_task(head_dim: usize) -> usize {
-    2 * GROUP * head_dim + 2 * GROUP + GROUP * KT + 2 * KT * head_dim + ALIGN
+    2 * GROUP * head_dim + 2 * GROUP + BLOCK_TILES * LANES * KT + 2 * KT * head_dim + ALIGN
 }
 
 /// Scratch (f32 elements) for [`attention`] with `threads` tasks and heads of `head_dim`.
@@ -415,7 +418,7 @@ impl Ctx<'_> {
         let (ot, rest) = rest.split_at_mut(GROUP * d);
         let (m, rest) = rest.split_at_mut(GROUP);
         let (l, rest) = rest.split_at_mut(GROUP);
-        let (s, rest) = rest.split_at_mut(GROUP * KT);
+        let (s, rest) = rest.split_at_mut(BLOCK_TILES * LANES * KT);
         let (kbuf, vbuf) = rest.split_at_mut(KT * d);
 
         // Transposed, pre-scaled queries: tile t, element e, lane i at t*LANES*d + e*LANES + i.
@@ -618,7 +621,7 @@ pub(crate) fn exp2_lane(x: f32) -> f32 {
 ///
 /// # Safety
 /// As for [`Kernels::chunk`]: `b` holds the buffers split off in `Ctx::item`, `c` valid rows,
-/// `t0 + T <= TILES`, and `L` must be usable on this CPU.
+/// `T <= BLOCK_TILES`, `t0 + T <= TILES`, and `L` must be usable on this CPU.
 // Index loops over the register blocks are meant to be fully unrolled.
 #[allow(clippy::needless_range_loop)]
 #[inline(always)]
@@ -630,8 +633,8 @@ unsafe fn chunk_tiles<L: Lanes, const T: usize, const KB: usize, const EB: usize
 ) {
     let n = c.len;
     // SAFETY (whole block): every offset stays inside the buffer it indexes: qt/ot hold
-    // TILES*LANES*d, m/l TILES*LANES, s TILES*KT*LANES with n <= KT, and K/V rows j < n hold d
-    // elements at j*stride; t0 + T <= TILES (caller).
+    // TILES*LANES*d, m/l TILES*LANES, s BLOCK_TILES*KT*LANES with n <= KT, and K/V rows j < n
+    // hold d elements at j*stride; T <= BLOCK_TILES and t0 + T <= TILES (caller).
     unsafe {
         let mut mx = [L::splat(f32::NEG_INFINITY); T];
         // Wide blocks first, then narrower ones for the keys left over (64 = 6·10 + 4).
@@ -686,11 +689,14 @@ unsafe fn scores<L: Lanes, const T: usize, const KB: usize>(
         while j + KB <= c.len {
             // The P·V pass reads the value rows a few elements at a time, down the rows: no
             // stream the hardware prefetcher follows, and on the arena's pages it missed L1 on
-            // every line. Fetching these keys' value rows now hides that behind the FMAs.
-            for r in 0..KB {
-                let vrow = c.v.add((j + r) * c.v_stride);
-                for o in (0..d).step_by(LINE) {
-                    prefetch(vrow.add(o));
+            // every line. Fetching these keys' value rows now hides that behind the FMAs (once
+            // per chunk: the group's later tiles find them in L1/L2).
+            if t0 == 0 {
+                for r in 0..KB {
+                    let vrow = c.v.add((j + r) * c.v_stride);
+                    for o in (0..d).step_by(LINE) {
+                        prefetch(vrow.add(o));
+                    }
                 }
             }
             let mut acc = [[L::splat(0.0); KB]; T];

@@ -238,15 +238,42 @@ pub(super) unsafe fn chunk_avx2(b: &Bufs, tiles: usize, d: usize, c: Chunk) {
 /// See `chunk_each_tile`; the CPU must have AVX-512F.
 #[target_feature(enable = "avx512f,avx2,fma,f16c")]
 pub(super) unsafe fn chunk_avx512(b: &Bufs, tiles: usize, d: usize, c: Chunk) {
-    // SAFETY: forwarded contract (tiles <= TILES); this function has the features Avx512
-    // needs. 32 registers: 4 tiles x 6 keys (or elements) of accumulators, 4 query (weight)
-    // vectors, a broadcast; fewer tiles leave room for 8 keys.
+    // SAFETY: forwarded contract.
     unsafe {
-        match tiles {
-            4 => chunk_tiles::<Avx512, 4, 6, 6>(b, 0, d, c),
-            3 => chunk_tiles::<Avx512, 3, 8, 8>(b, 0, d, c),
-            2 => chunk_tiles::<Avx512, 2, 8, 8>(b, 0, d, c),
-            _ => chunk_tiles::<Avx512, 1, 8, 8>(b, 0, d, c),
+        // The model's heads are 64 wide and chunk rows are packed (stride d): with both
+        // constant, each block's rows are addressed from one register by immediate offsets
+        // (the generic loop ran out of general registers and reloaded pointers from the stack).
+        if d == 64 && c.k_stride == 64 && c.v_stride == 64 {
+            let c = Chunk {
+                k_stride: 64,
+                v_stride: 64,
+                ..c
+            };
+            blocks_avx512(b, tiles, 64, c)
+        } else {
+            blocks_avx512(b, tiles, d, c)
+        }
+    }
+}
+
+/// # Safety
+/// As for `chunk_avx512`, from code compiled with AVX-512F.
+#[inline(always)]
+unsafe fn blocks_avx512(b: &Bufs, tiles: usize, d: usize, c: Chunk) {
+    // SAFETY: forwarded contract (tiles <= TILES, each block at most BLOCK_TILES = 4). 32
+    // registers: 4 tiles x 6 keys (or elements) of accumulators, 4 query (weight) vectors, a
+    // broadcast; fewer tiles leave room for 8 keys.
+    unsafe {
+        let mut t0 = 0;
+        while t0 + 4 <= tiles {
+            chunk_tiles::<Avx512, 4, 6, 6>(b, t0, d, c);
+            t0 += 4;
+        }
+        match tiles - t0 {
+            3 => chunk_tiles::<Avx512, 3, 8, 8>(b, t0, d, c),
+            2 => chunk_tiles::<Avx512, 2, 8, 8>(b, t0, d, c),
+            1 => chunk_tiles::<Avx512, 1, 8, 8>(b, t0, d, c),
+            _ => {}
         }
     }
 }
