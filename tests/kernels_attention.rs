@@ -494,3 +494,40 @@ fn f16_widening_is_exact_for_every_value() {
         );
     }
 }
+
+#[test]
+fn several_groups_and_partial_register_blocks() {
+    // 256 queries share each K/V chunk and the micro-kernel takes 4 tiles of 16 at a time:
+    // these counts leave a last group of 3 tiles (304), 5 tiles (336: 4 + 1) and 5.5 tiles
+    // (600: 4 + 2, the last one partial), with 64-wide heads (the packed fast path) and 48-wide
+    // ones (the generic path, an element tail in every block).
+    let mut rng = Rng(19);
+    let pars = executors();
+    for &(nq, d) in &[(304usize, 64usize), (336, 48), (600, 64), (600, 48)] {
+        let (heads, nk) = (2, 300);
+        for half in [false, true] {
+            let kv = Kv::new(&mut rng, nk, heads, d, 2.0, half);
+            let q = rng.vec(nq * heads * d, 2.0);
+            let refv = reference(&q, nq, &kv);
+            let blocks = Blocks::paged(&kv, &[64, 64, 64, 64, 44], 64, half);
+            let views = blocks.views();
+            for isa in isas() {
+                for par in &pars {
+                    let c = Case {
+                        nq,
+                        heads,
+                        d,
+                        q_gap: 1,
+                        out_gap: 2,
+                    };
+                    let err = run(isa, par.as_ref(), &c, &q, &&views[..], &refv);
+                    assert!(
+                        err < TOL,
+                        "nq {nq} d {d} f16 {half} {isa:?} {} threads: error {err:e}",
+                        par.threads()
+                    );
+                }
+            }
+        }
+    }
+}
