@@ -2,13 +2,16 @@
 //! visited chunk by chunk with a running max and running sum per query, so the `Nq x Nk` score
 //! matrix never exists and scratch is O(tile), whatever the cache length.
 //!
-//! How it is fast: queries are processed as tiles of [`LANES`] (one SIMD lane per query), so
-//! each key or value element loaded from memory is broadcast once and used by 16 queries. Up to
-//! [`TILES`] tiles of one head share every K/V chunk while it is hot in L1/L2. Scores, the
-//! softmax statistics and the output accumulator all live "query-lane major", so the row max,
-//! the exponentials and the rescaling are plain vector operations with no horizontal reductions.
-//! The exponent uses base 2 (log2(e) is folded into the query scale) and a branch-free
-//! polynomial, so it vectorises too. f16 chunks are widened once per chunk into scratch.
+//! How it is fast: queries are processed as tiles of [`LANES`] (one SIMD lane per query), and
+//! [`TILES`] tiles of one head (256 queries) share every K/V chunk, so a chunk comes from memory
+//! once and from L1/L2 for the rest of the group. The micro-kernel is register-blocked like a
+//! GEMM's, across up to `BLOCK_TILES` (4) tiles and several keys (or output elements) at once:
+//! each broadcast K or V element feeds one FMA per tile. Scores, the softmax statistics and the
+//! output accumulator all live "query-lane major", so the row max, the exponentials and the
+//! rescaling are plain vector operations with no horizontal reductions. The exponent uses base
+//! 2 (log2(e) is folded into the query scale) and a branch-free polynomial, so it vectorises
+//! too. f16 chunks are widened once per chunk into scratch; f32 pages are read in place, their
+//! value rows prefetched while the keys are scored.
 //!
 //! The inner loops are written once, generically over a 16-lane vector type ([`Lanes`]), and
 //! instantiated for a portable array type (autovectorised by LLVM: NEON on aarch64, SSE2 on
