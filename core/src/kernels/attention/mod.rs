@@ -2,17 +2,21 @@
 //! visited chunk by chunk with a running max and running sum per query, so the `Nq x Nk` score
 //! matrix never exists and scratch is O(tile), whatever the cache length.
 //!
-//! How it is fast: queries are processed as tiles of [`LANES`] (one SIMD lane per query), so
-//! each key or value element loaded from memory is broadcast once and used by 16 queries. Up to
-//! [`TILES`] tiles of one head share every K/V chunk while it is hot in L1/L2. Scores, the
-//! softmax statistics and the output accumulator all live "query-lane major", so the row max,
-//! the exponentials and the rescaling are plain vector operations with no horizontal reductions.
-//! The exponent uses base 2 (log2(e) is folded into the query scale) and a branch-free
-//! polynomial, so it vectorises too. f16 chunks are widened once per chunk into scratch.
+//! How it is fast: queries are processed as tiles of [`LANES`] (one SIMD lane per query), and
+//! [`TILES`] tiles of one head (256 queries) share every K/V chunk, so a chunk comes from memory
+//! once and from L1/L2 for the rest of the group. The micro-kernel is register-blocked like a
+//! GEMM's, across up to `BLOCK_TILES` (4) tiles and several keys (or output elements) at once:
+//! each broadcast K or V element feeds one FMA per tile. Scores, the softmax statistics and the
+//! output accumulator all live "query-lane major", so the row max, the exponentials and the
+//! rescaling are plain vector operations with no horizontal reductions. The exponent uses base
+//! 2 (log2(e) is folded into the query scale) and a branch-free polynomial, so it vectorises
+//! too. f16 chunks are widened once per chunk into scratch; f32 pages are read in place, their
+//! value rows prefetched while the keys are scored.
 //!
 //! The inner loops are written once, generically over a 16-lane vector type ([`Lanes`]), and
 //! instantiated for a portable array type (autovectorised by LLVM: NEON on aarch64, SSE2 on
 //! x86-64) and, on x86-64, for AVX2+FMA+F16C and AVX-512F, picked at run time via CPUID.
+//! One file per instruction set: `portable.rs`, `x86.rs` (AVX2, AVX-512), `arm.rs` (NEON).
 
 use crate::error::{Error, Result};
 use crate::parallel::{split_range, Parallel};
@@ -84,8 +88,11 @@ impl<const N: usize> KvBlocks for [KvBlock<'_>; N] {
 
 /// Queries per tile: one vector lane each.
 pub const LANES: usize = 16;
-/// Tiles of one head that share each K/V chunk.
-pub const TILES: usize = 4;
+/// Tiles of one head that share each K/V chunk: the chunk is fetched from memory once and then
+/// read from L1/L2 by the others, so more tiles means fewer cache-miss stalls per FMA.
+pub const TILES: usize = 16;
+/// Most tiles the micro-kernel updates at once (its register block; see [`chunk_tiles`]).
+const BLOCK_TILES: usize = 4;
 /// Queries per work item (one head of `GROUP` consecutive queries).
 const GROUP: usize = LANES * TILES;
 /// Keys scored per step of the recurrence.
@@ -94,9 +101,9 @@ const KT: usize = 64;
 const ALIGN: usize = 16;
 
 /// Scratch (f32 elements) of one task: transposed queries and accumulators of a group, its
-/// running max and sum, one tile's scores, and a widened K and V chunk for f16 storage.
+/// running max and sum, every tile's scores, and a widened K and V chunk for f16 storage.
 const fn per_task(head_dim: usize) -> usize {
-    2 * GROUP * head_dim + 2 * GROUP + KT * LANES + 2 * KT * head_dim + ALIGN
+    2 * GROUP * head_dim + 2 * GROUP + BLOCK_TILES * LANES * KT + 2 * KT * head_dim + ALIGN
 }
 
 /// Scratch (f32 elements) for [`attention`] with `threads` tasks and heads of `head_dim`.
@@ -414,7 +421,7 @@ impl Ctx<'_> {
         let (ot, rest) = rest.split_at_mut(GROUP * d);
         let (m, rest) = rest.split_at_mut(GROUP);
         let (l, rest) = rest.split_at_mut(GROUP);
-        let (s, rest) = rest.split_at_mut(KT * LANES);
+        let (s, rest) = rest.split_at_mut(BLOCK_TILES * LANES * KT);
         let (kbuf, vbuf) = rest.split_at_mut(KT * d);
 
         // Transposed, pre-scaled queries: tile t, element e, lane i at t*LANES*d + e*LANES + i.
@@ -607,182 +614,208 @@ pub(crate) fn exp2_lane(x: f32) -> f32 {
     p * f32::from_bits(((n + 127) << 23) as u32)
 }
 
-/// The updates of one chunk for `tiles` tiles: scores, online-softmax rescale, P·V.
+/// The updates of one chunk for the `T` tiles `t0..t0 + T` of the group: scores,
+/// online-softmax rescale, P·V.
 ///
-/// `KB` keys are scored at once and `EB` output elements accumulated at once (register
-/// blocking: `KB` and `EB` vector accumulators).
+/// Register-blocked like a GEMM micro-kernel, across tiles as well as keys: the scores use
+/// `T x KB` vector accumulators (per element of a key row, `T` query loads and `KB` broadcasts
+/// feed `T·KB` FMAs), the P·V update `T x EB` (per key, `T` weight loads and `EB` broadcasts).
+/// With one tile at a time every FMA needed its own broadcast: the loop was load-bound.
 ///
 /// # Safety
 /// As for [`Kernels::chunk`]: `b` holds the buffers split off in `Ctx::item`, `c` valid rows,
-/// and `L` must be usable on this CPU.
+/// `T <= BLOCK_TILES`, `t0 + T <= TILES`, and `L` must be usable on this CPU.
 // Index loops over the register blocks are meant to be fully unrolled.
 #[allow(clippy::needless_range_loop)]
 #[inline(always)]
-unsafe fn chunk_generic<L: Lanes, const KB: usize, const EB: usize>(
+unsafe fn chunk_tiles<L: Lanes, const T: usize, const KB: usize, const EB: usize>(
     b: &Bufs,
-    tiles: usize,
+    t0: usize,
     d: usize,
     c: Chunk,
 ) {
     let n = c.len;
-    for t in 0..tiles {
-        // SAFETY (whole block): every offset below stays inside the buffer it indexes: qt/ot
-        // hold TILES*LANES*d, m/l TILES*LANES, s KT*LANES with n <= KT, and K/V rows j < n
-        // hold d elements at j*stride.
-        unsafe {
-            let qt = b.qt.add(t * LANES * d);
-            let ot = b.ot.add(t * LANES * d);
-            let s = b.s;
-            // Scores for this tile, key-major: s[j*LANES + lane].
-            let mut mx = L::splat(f32::NEG_INFINITY);
-            let mut j = 0;
-            while j + KB <= n {
-                let mut acc = [L::splat(0.0); KB];
-                let mut krow = [core::ptr::null(); KB];
-                for r in 0..KB {
-                    krow[r] = c.k.add((j + r) * c.k_stride);
-                }
-                for e in 0..d {
-                    let qv = L::load(qt.add(e * LANES));
-                    for r in 0..KB {
-                        acc[r] = qv.mul_add(L::splat(*krow[r].add(e)), acc[r]);
-                    }
-                }
-                for r in 0..KB {
-                    acc[r].store(s.add((j + r) * LANES));
-                    mx = mx.max(acc[r]);
-                }
-                j += KB;
-            }
-            while j < n {
-                let krow = c.k.add(j * c.k_stride);
-                let mut acc = L::splat(0.0);
-                for e in 0..d {
-                    acc = L::load(qt.add(e * LANES)).mul_add(L::splat(*krow.add(e)), acc);
-                }
-                acc.store(s.add(j * LANES));
-                mx = mx.max(acc);
-                j += 1;
-            }
+    // SAFETY (whole block): every offset stays inside the buffer it indexes: qt/ot hold
+    // TILES*LANES*d, m/l TILES*LANES, s BLOCK_TILES*KT*LANES with n <= KT, and K/V rows j < n
+    // hold d elements at j*stride; T <= BLOCK_TILES and t0 + T <= TILES (caller).
+    unsafe {
+        let mut mx = [L::splat(f32::NEG_INFINITY); T];
+        // Wide blocks first, then narrower ones for the keys left over (64 = 6·10 + 4).
+        let mut j = scores::<L, T, KB>(b, t0, d, c, 0, &mut mx);
+        j = scores::<L, T, 4>(b, t0, d, c, j, &mut mx);
+        scores::<L, T, 1>(b, t0, d, c, j, &mut mx);
 
-            // Online softmax: new running max, rescale factor of everything so far, weights.
-            let m_old = L::load(b.m.add(t * LANES));
-            let m_new = m_old.max(mx);
-            let corr = m_old.sub(m_new).exp2();
+        // Online softmax per tile: new running max, rescale factor of everything so far, and
+        // the weights, written over the scores.
+        let mut corr = [L::splat(0.0); T];
+        for t in 0..T {
+            let s = b.s.add(t * KT * LANES);
+            let (m, l) = (b.m.add((t0 + t) * LANES), b.l.add((t0 + t) * LANES));
+            let m_old = L::load(m);
+            let m_new = m_old.max(mx[t]);
+            corr[t] = m_old.sub(m_new).exp2();
             let mut sum = L::splat(0.0);
             for j in 0..n {
                 let p = L::load(s.add(j * LANES)).sub(m_new).exp2();
                 p.store(s.add(j * LANES));
                 sum = sum.add(p);
             }
-            L::load(b.l.add(t * LANES))
-                .mul_add(corr, sum)
-                .store(b.l.add(t * LANES));
-            m_new.store(b.m.add(t * LANES));
+            L::load(l).mul_add(corr[t], sum).store(l);
+            m_new.store(m);
+        }
 
-            // ot[e] = ot[e] * corr + sum_j p[j] * v[j][e].
-            let mut e = 0;
-            while e + EB <= d {
-                let mut acc = [L::splat(0.0); EB];
-                for r in 0..EB {
-                    acc[r] = L::load(ot.add((e + r) * LANES)).mul(corr);
-                }
-                for j in 0..n {
-                    let p = L::load(s.add(j * LANES));
-                    let vrow = c.v.add(j * c.v_stride + e);
-                    for r in 0..EB {
-                        acc[r] = p.mul_add(L::splat(*vrow.add(r)), acc[r]);
+        let mut e = weighted_values::<L, T, EB>(b, t0, d, c, 0, &corr);
+        e = weighted_values::<L, T, 4>(b, t0, d, c, e, &corr);
+        weighted_values::<L, T, 1>(b, t0, d, c, e, &corr);
+    }
+}
+
+/// Scores of keys `j..` in blocks of `KB` while a whole block fits, for tiles `t0..t0 + T`:
+/// `s[t][key] = q[t] · k[key]` (query-lane major), folding each into the tile's max `mx[t]`.
+/// Returns the first key not scored.
+///
+/// # Safety
+/// As for [`chunk_tiles`].
+#[allow(clippy::needless_range_loop)]
+#[inline(always)]
+unsafe fn scores<L: Lanes, const T: usize, const KB: usize>(
+    b: &Bufs,
+    t0: usize,
+    d: usize,
+    c: Chunk,
+    mut j: usize,
+    mx: &mut [L; T],
+) -> usize {
+    // SAFETY: see `chunk_tiles`; keys j..j + KB < n are rows of the chunk.
+    unsafe {
+        let qt = b.qt.add(t0 * LANES * d);
+        while j + KB <= c.len {
+            // The P·V pass reads the value rows a few elements at a time, down the rows: no
+            // stream the hardware prefetcher follows, and on the arena's pages it missed L1 on
+            // every line. Fetching these keys' value rows now hides that behind the FMAs (once
+            // per chunk: the group's later tiles find them in L1/L2).
+            if t0 == 0 {
+                for r in 0..KB {
+                    let vrow = c.v.add((j + r) * c.v_stride);
+                    for o in (0..d).step_by(LINE) {
+                        prefetch(vrow.add(o));
                     }
                 }
-                for r in 0..EB {
-                    acc[r].store(ot.add((e + r) * LANES));
-                }
-                e += EB;
             }
-            while e < d {
-                let mut acc = L::load(ot.add(e * LANES)).mul(corr);
-                for j in 0..n {
-                    acc = L::load(s.add(j * LANES))
-                        .mul_add(L::splat(*c.v.add(j * c.v_stride + e)), acc);
+            let mut acc = [[L::splat(0.0); KB]; T];
+            let krow = c.k.add(j * c.k_stride);
+            for e in 0..d {
+                let mut qv = [L::splat(0.0); T];
+                for t in 0..T {
+                    qv[t] = L::load(qt.add((t * d + e) * LANES));
                 }
-                acc.store(ot.add(e * LANES));
-                e += 1;
+                for r in 0..KB {
+                    let kv = L::splat(*krow.add(r * c.k_stride + e));
+                    for t in 0..T {
+                        acc[t][r] = qv[t].mul_add(kv, acc[t][r]);
+                    }
+                }
             }
+            for t in 0..T {
+                let s = b.s.add(t * KT * LANES);
+                for r in 0..KB {
+                    acc[t][r].store(s.add((j + r) * LANES));
+                    mx[t] = mx[t].max(acc[t][r]);
+                }
+            }
+            j += KB;
         }
+        j
     }
 }
 
-/// Portable lanes: plain arrays; LLVM turns the per-lane loops into the target's vectors.
-#[derive(Clone, Copy)]
-struct Port([f32; LANES]);
+/// f32 per cache line (64 bytes on every target this runs on; only a prefetch distance).
+const LINE: usize = 16;
 
+/// Asks for the cache line holding `p` in L1: a hint, which never faults and changes no result.
 #[inline(always)]
-// Lane-indexed loops are what LLVM autovectorises here; iterator chains read no better.
-#[allow(clippy::needless_range_loop)]
-fn zip(a: Port, b: Port, f: impl Fn(f32, f32) -> f32) -> Port {
-    let mut r = [0.0; LANES];
-    for i in 0..LANES {
-        r[i] = f(a.0[i], b.0[i]);
+fn prefetch(p: *const f32) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: PREFETCHT0 is SSE (baseline on x86-64) and never faults.
+    unsafe {
+        use core::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        _mm_prefetch::<_MM_HINT_T0>(p.cast())
     }
-    Port(r)
+    #[cfg(target_arch = "aarch64")]
+    // SAFETY: PRFM is a hint and never faults.
+    unsafe {
+        core::arch::asm!("prfm pldl1keep, [{0}]", in(reg) p, options(nostack, readonly, preserves_flags))
+    }
+    #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
+    let _ = p;
 }
 
-// SAFETY: uses no CPU extension beyond the build target's baseline.
-#[allow(clippy::needless_range_loop)] // lane-indexed on purpose, as `zip` above
-unsafe impl Lanes for Port {
-    #[inline(always)]
-    unsafe fn load(p: *const f32) -> Self {
-        // SAFETY: the caller guarantees LANES readable values.
-        Port(unsafe { p.cast::<[f32; LANES]>().read_unaligned() })
-    }
-    #[inline(always)]
-    unsafe fn store(self, p: *mut f32) {
-        // SAFETY: the caller guarantees LANES writable values.
-        unsafe { p.cast::<[f32; LANES]>().write_unaligned(self.0) }
-    }
-    #[inline(always)]
-    fn splat(x: f32) -> Self {
-        Port([x; LANES])
-    }
-    #[inline(always)]
-    fn mul_add(self, b: Self, c: Self) -> Self {
-        let mut r = [0.0; LANES];
-        for i in 0..LANES {
-            r[i] = self.0[i] * b.0[i] + c.0[i];
-        }
-        Port(r)
-    }
-    #[inline(always)]
-    fn mul(self, b: Self) -> Self {
-        zip(self, b, |x, y| x * y)
-    }
-    #[inline(always)]
-    fn add(self, b: Self) -> Self {
-        zip(self, b, |x, y| x + y)
-    }
-    #[inline(always)]
-    fn sub(self, b: Self) -> Self {
-        zip(self, b, |x, y| x - y)
-    }
-    #[inline(always)]
-    fn max(self, b: Self) -> Self {
-        zip(self, b, |x, y| if x > y { x } else { y })
-    }
-    #[inline(always)]
-    fn exp2(self) -> Self {
-        let mut r = [0.0; LANES];
-        for i in 0..LANES {
-            r[i] = exp2_lane(self.0[i]);
-        }
-        Port(r)
-    }
-}
-
+/// `ot[t][e] = ot[t][e] · corr[t] + Σ_key p[t][key] · v[key][e]` for output elements `e..` in
+/// blocks of `EB` while a whole block fits, for tiles `t0..t0 + T`. Returns the first element
+/// not updated.
+///
 /// # Safety
-/// See [`chunk_generic`].
-unsafe fn chunk_portable(b: &Bufs, tiles: usize, d: usize, c: Chunk) {
-    // SAFETY: forwarded contract; Port needs no CPU extension.
-    unsafe { chunk_generic::<Port, 4, 4>(b, tiles, d, c) }
+/// As for [`chunk_tiles`]; the scores already hold the weights.
+#[allow(clippy::needless_range_loop)]
+#[inline(always)]
+unsafe fn weighted_values<L: Lanes, const T: usize, const EB: usize>(
+    b: &Bufs,
+    t0: usize,
+    d: usize,
+    c: Chunk,
+    mut e: usize,
+    corr: &[L; T],
+) -> usize {
+    // SAFETY: see `chunk_tiles`; elements e..e + EB <= d of every value row.
+    unsafe {
+        let ot = b.ot.add(t0 * LANES * d);
+        while e + EB <= d {
+            let mut acc = [[L::splat(0.0); EB]; T];
+            for t in 0..T {
+                for r in 0..EB {
+                    acc[t][r] = L::load(ot.add((t * d + e + r) * LANES)).mul(corr[t]);
+                }
+            }
+            for j in 0..c.len {
+                let mut p = [L::splat(0.0); T];
+                for t in 0..T {
+                    p[t] = L::load(b.s.add((t * KT + j) * LANES));
+                }
+                let vrow = c.v.add(j * c.v_stride + e);
+                for r in 0..EB {
+                    let vv = L::splat(*vrow.add(r));
+                    for t in 0..T {
+                        acc[t][r] = p[t].mul_add(vv, acc[t][r]);
+                    }
+                }
+            }
+            for t in 0..T {
+                for r in 0..EB {
+                    acc[t][r].store(ot.add((t * d + e + r) * LANES));
+                }
+            }
+            e += EB;
+        }
+        e
+    }
+}
+
+/// [`chunk_tiles`] one tile at a time, for vector types that fill the registers with one
+/// tile's accumulators (16 lanes take several registers there).
+///
+/// # Safety
+/// As for [`Kernels::chunk`].
+#[inline(always)]
+unsafe fn chunk_each_tile<L: Lanes, const KB: usize, const EB: usize>(
+    b: &Bufs,
+    tiles: usize,
+    d: usize,
+    c: Chunk,
+) {
+    for t in 0..tiles {
+        // SAFETY: forwarded contract; t < tiles <= TILES.
+        unsafe { chunk_tiles::<L, 1, KB, EB>(b, t, d, c) }
+    }
 }
 
 /// Exact f16 → f32 of one value, branch-free so that loops over it vectorise: the exponent is
@@ -819,387 +852,11 @@ unsafe fn widen_portable(src: *const f16, dst: *mut f32, n: usize) {
     f16_to_f32(s, d)
 }
 
+mod portable;
+use portable::chunk_portable;
+
 #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
-mod arm {
-    //! NEON instantiation: 16 lanes as four 128-bit registers, with fused multiply-adds (which
-    //! the portable code cannot get: Rust never contracts `a * b + c`).
-    use super::{chunk_generic, Bufs, Chunk, Lanes, EXP2_C, EXP2_MIN, ROUND_MAGIC};
-    use core::arch::aarch64::*;
-
-    #[derive(Clone, Copy)]
-    struct Neon([float32x4_t; 4]);
-
-    #[inline(always)]
-    fn map(a: Neon, f: impl Fn(float32x4_t) -> float32x4_t) -> Neon {
-        Neon([f(a.0[0]), f(a.0[1]), f(a.0[2]), f(a.0[3])])
-    }
-
-    #[inline(always)]
-    fn zip(a: Neon, b: Neon, f: impl Fn(float32x4_t, float32x4_t) -> float32x4_t) -> Neon {
-        Neon([
-            f(a.0[0], b.0[0]),
-            f(a.0[1], b.0[1]),
-            f(a.0[2], b.0[2]),
-            f(a.0[3], b.0[3]),
-        ])
-    }
-
-    // SAFETY: NEON is enabled for the whole build (this module is cfg'd on it).
-    unsafe impl Lanes for Neon {
-        #[inline(always)]
-        unsafe fn load(p: *const f32) -> Self {
-            // SAFETY: 16 readable values (caller).
-            unsafe {
-                Neon([
-                    vld1q_f32(p),
-                    vld1q_f32(p.add(4)),
-                    vld1q_f32(p.add(8)),
-                    vld1q_f32(p.add(12)),
-                ])
-            }
-        }
-        #[inline(always)]
-        unsafe fn store(self, p: *mut f32) {
-            // SAFETY: 16 writable values (caller).
-            unsafe {
-                for i in 0..4 {
-                    vst1q_f32(p.add(4 * i), self.0[i]);
-                }
-            }
-        }
-        #[inline(always)]
-        fn splat(x: f32) -> Self {
-            // SAFETY: NEON is baseline here.
-            Neon([unsafe { vdupq_n_f32(x) }; 4])
-        }
-        #[inline(always)]
-        fn mul_add(self, b: Self, c: Self) -> Self {
-            // SAFETY: NEON is baseline here.
-            Neon([0, 1, 2, 3].map(|i| unsafe { vfmaq_f32(c.0[i], self.0[i], b.0[i]) }))
-        }
-        #[inline(always)]
-        fn mul(self, b: Self) -> Self {
-            // SAFETY: NEON is baseline here.
-            zip(self, b, |x, y| unsafe { vmulq_f32(x, y) })
-        }
-        #[inline(always)]
-        fn add(self, b: Self) -> Self {
-            // SAFETY: NEON is baseline here.
-            zip(self, b, |x, y| unsafe { vaddq_f32(x, y) })
-        }
-        #[inline(always)]
-        fn sub(self, b: Self) -> Self {
-            // SAFETY: NEON is baseline here.
-            zip(self, b, |x, y| unsafe { vsubq_f32(x, y) })
-        }
-        #[inline(always)]
-        fn max(self, b: Self) -> Self {
-            // SAFETY: NEON is baseline here.
-            zip(self, b, |x, y| unsafe { vmaxq_f32(x, y) })
-        }
-        #[inline(always)]
-        fn exp2(self) -> Self {
-            // SAFETY: NEON is baseline here. Same algorithm as `exp2_lane`.
-            map(self, |x| unsafe {
-                let x = vmaxq_f32(x, vdupq_n_f32(EXP2_MIN));
-                let t = vaddq_f32(x, vdupq_n_f32(ROUND_MAGIC));
-                let f = vsubq_f32(x, vsubq_f32(t, vdupq_n_f32(ROUND_MAGIC)));
-                let mut p = vdupq_n_f32(EXP2_C[6]);
-                for c in EXP2_C[..6].iter().rev() {
-                    p = vfmaq_f32(vdupq_n_f32(*c), p, f);
-                }
-                p = vfmaq_f32(vdupq_n_f32(1.0), p, f);
-                let bias = 127 - ROUND_MAGIC.to_bits() as i32;
-                let e = vshlq_n_s32::<23>(vaddq_s32(vreinterpretq_s32_f32(t), vdupq_n_s32(bias)));
-                vmulq_f32(p, vreinterpretq_f32_s32(e))
-            })
-        }
-    }
-
-    /// # Safety
-    /// See `chunk_generic`.
-    pub(super) unsafe fn chunk_neon(b: &Bufs, tiles: usize, d: usize, c: Chunk) {
-        // SAFETY: forwarded contract; NEON is baseline. 32 registers: 4 keys x 4 quarters of
-        // accumulators plus the query vector.
-        unsafe { chunk_generic::<Neon, 4, 4>(b, tiles, d, c) }
-    }
-}
+mod arm;
 
 #[cfg(target_arch = "x86_64")]
-mod x86 {
-    //! AVX2 and AVX-512 instantiations, and run-time feature detection without std.
-    use super::{
-        chunk_generic, widen_portable, Bufs, Chunk, Lanes, EXP2_C, EXP2_MIN, LANES, ROUND_MAGIC,
-    };
-    use core::arch::x86_64::*;
-    use core::sync::atomic::{AtomicU8, Ordering};
-    use half::f16;
-
-    /// 0: not probed yet; otherwise bit 0 set, bit 1 AVX2 set, bit 2 AVX-512 set.
-    static FEATURES: AtomicU8 = AtomicU8::new(0);
-
-    /// (AVX2+FMA+F16C usable, AVX-512F usable too).
-    pub(super) fn features() -> (bool, bool) {
-        let mut f = FEATURES.load(Ordering::Relaxed);
-        if f == 0 {
-            f = probe();
-            FEATURES.store(f, Ordering::Relaxed);
-        }
-        (f & 2 != 0, f & 4 != 0)
-    }
-
-    fn probe() -> u8 {
-        // SAFETY: CPUID exists on every x86-64 CPU.
-        #[allow(unused_unsafe)]
-        let (l0, l1) = unsafe { (__cpuid(0), __cpuid(1)) };
-        let fma = l1.ecx & (1 << 12) != 0;
-        let osxsave = l1.ecx & (1 << 27) != 0;
-        let avx = l1.ecx & (1 << 28) != 0;
-        let f16c = l1.ecx & (1 << 29) != 0;
-        if !(osxsave && avx && fma && f16c) || l0.eax < 7 {
-            return 1;
-        }
-        // SAFETY: leaf 7 exists (max leaf >= 7); XGETBV is enabled by the OS (OSXSAVE set).
-        #[allow(unused_unsafe)]
-        let (l7, xcr0) = unsafe { (__cpuid_count(7, 0), xgetbv0()) };
-        // The OS must save the YMM state (bits 1, 2), and for AVX-512 also opmask and ZMM (5-7).
-        let ymm = xcr0 & 0x6 == 0x6;
-        let zmm = xcr0 & 0xe6 == 0xe6;
-        let avx2 = ymm && l7.ebx & (1 << 5) != 0;
-        let avx512 = avx2 && zmm && l7.ebx & (1 << 16) != 0;
-        1 | (avx2 as u8) << 1 | (avx512 as u8) << 2
-    }
-
-    #[target_feature(enable = "xsave")]
-    unsafe fn xgetbv0() -> u64 {
-        // SAFETY: the caller checked OSXSAVE, so XGETBV is enabled.
-        unsafe { _xgetbv(0) }
-    }
-
-    /// 16 lanes as two AVX registers.
-    #[derive(Clone, Copy)]
-    struct Avx2([__m256; 2]);
-
-    // SAFETY: only instantiated by `chunk_avx2`, which is compiled with and dispatched on
-    // AVX2+FMA+F16C (see `Isa::is_available`).
-    unsafe impl Lanes for Avx2 {
-        #[inline(always)]
-        unsafe fn load(p: *const f32) -> Self {
-            // SAFETY: 16 readable values (caller); AVX available (trait contract).
-            unsafe { Avx2([_mm256_loadu_ps(p), _mm256_loadu_ps(p.add(8))]) }
-        }
-        #[inline(always)]
-        unsafe fn store(self, p: *mut f32) {
-            // SAFETY: as for load.
-            unsafe {
-                _mm256_storeu_ps(p, self.0[0]);
-                _mm256_storeu_ps(p.add(8), self.0[1]);
-            }
-        }
-        #[inline(always)]
-        fn splat(x: f32) -> Self {
-            // SAFETY: AVX available (trait contract).
-            unsafe { Avx2([_mm256_set1_ps(x); 2]) }
-        }
-        #[inline(always)]
-        fn mul_add(self, b: Self, c: Self) -> Self {
-            // SAFETY: FMA available (trait contract).
-            unsafe {
-                Avx2([
-                    _mm256_fmadd_ps(self.0[0], b.0[0], c.0[0]),
-                    _mm256_fmadd_ps(self.0[1], b.0[1], c.0[1]),
-                ])
-            }
-        }
-        #[inline(always)]
-        fn mul(self, b: Self) -> Self {
-            // SAFETY: AVX available (trait contract).
-            unsafe {
-                Avx2([
-                    _mm256_mul_ps(self.0[0], b.0[0]),
-                    _mm256_mul_ps(self.0[1], b.0[1]),
-                ])
-            }
-        }
-        #[inline(always)]
-        fn add(self, b: Self) -> Self {
-            // SAFETY: AVX available (trait contract).
-            unsafe {
-                Avx2([
-                    _mm256_add_ps(self.0[0], b.0[0]),
-                    _mm256_add_ps(self.0[1], b.0[1]),
-                ])
-            }
-        }
-        #[inline(always)]
-        fn sub(self, b: Self) -> Self {
-            // SAFETY: AVX available (trait contract).
-            unsafe {
-                Avx2([
-                    _mm256_sub_ps(self.0[0], b.0[0]),
-                    _mm256_sub_ps(self.0[1], b.0[1]),
-                ])
-            }
-        }
-        #[inline(always)]
-        fn max(self, b: Self) -> Self {
-            // SAFETY: AVX available (trait contract).
-            unsafe {
-                Avx2([
-                    _mm256_max_ps(self.0[0], b.0[0]),
-                    _mm256_max_ps(self.0[1], b.0[1]),
-                ])
-            }
-        }
-        #[inline(always)]
-        fn exp2(self) -> Self {
-            // SAFETY: AVX2+FMA available (trait contract).
-            unsafe { Avx2([exp2_256(self.0[0]), exp2_256(self.0[1])]) }
-        }
-    }
-
-    /// `exp2_lane` on 8 lanes.
-    ///
-    /// # Safety
-    /// The CPU must have AVX2 and FMA.
-    #[inline(always)]
-    unsafe fn exp2_256(x: __m256) -> __m256 {
-        // SAFETY: the caller's contract.
-        unsafe {
-            let x = _mm256_max_ps(x, _mm256_set1_ps(EXP2_MIN));
-            let t = _mm256_add_ps(x, _mm256_set1_ps(ROUND_MAGIC));
-            let f = _mm256_sub_ps(x, _mm256_sub_ps(t, _mm256_set1_ps(ROUND_MAGIC)));
-            let mut p = _mm256_set1_ps(EXP2_C[6]);
-            for c in EXP2_C[..6].iter().rev() {
-                p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(*c));
-            }
-            p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(1.0));
-            let bias = 127 - ROUND_MAGIC.to_bits() as i32;
-            let e = _mm256_slli_epi32::<23>(_mm256_add_epi32(
-                _mm256_castps_si256(t),
-                _mm256_set1_epi32(bias),
-            ));
-            _mm256_mul_ps(p, _mm256_castsi256_ps(e))
-        }
-    }
-
-    /// 16 lanes in one AVX-512 register.
-    #[derive(Clone, Copy)]
-    struct Avx512(__m512);
-
-    // SAFETY: only instantiated by `chunk_avx512`, which is compiled with and dispatched on
-    // AVX-512F (see `Isa::is_available`).
-    unsafe impl Lanes for Avx512 {
-        #[inline(always)]
-        unsafe fn load(p: *const f32) -> Self {
-            // SAFETY: 16 readable values (caller); AVX-512F available (trait contract).
-            unsafe { Avx512(_mm512_loadu_ps(p)) }
-        }
-        #[inline(always)]
-        unsafe fn store(self, p: *mut f32) {
-            // SAFETY: as for load.
-            unsafe { _mm512_storeu_ps(p, self.0) }
-        }
-        #[inline(always)]
-        fn splat(x: f32) -> Self {
-            // SAFETY: AVX-512F available (trait contract).
-            unsafe { Avx512(_mm512_set1_ps(x)) }
-        }
-        #[inline(always)]
-        fn mul_add(self, b: Self, c: Self) -> Self {
-            // SAFETY: AVX-512F available (trait contract).
-            unsafe { Avx512(_mm512_fmadd_ps(self.0, b.0, c.0)) }
-        }
-        #[inline(always)]
-        fn mul(self, b: Self) -> Self {
-            // SAFETY: AVX-512F available (trait contract).
-            unsafe { Avx512(_mm512_mul_ps(self.0, b.0)) }
-        }
-        #[inline(always)]
-        fn add(self, b: Self) -> Self {
-            // SAFETY: AVX-512F available (trait contract).
-            unsafe { Avx512(_mm512_add_ps(self.0, b.0)) }
-        }
-        #[inline(always)]
-        fn sub(self, b: Self) -> Self {
-            // SAFETY: AVX-512F available (trait contract).
-            unsafe { Avx512(_mm512_sub_ps(self.0, b.0)) }
-        }
-        #[inline(always)]
-        fn max(self, b: Self) -> Self {
-            // SAFETY: AVX-512F available (trait contract).
-            unsafe { Avx512(_mm512_max_ps(self.0, b.0)) }
-        }
-        #[inline(always)]
-        fn exp2(self) -> Self {
-            // SAFETY: AVX-512F available (trait contract). Same algorithm as `exp2_lane`.
-            unsafe {
-                let x = _mm512_max_ps(self.0, _mm512_set1_ps(EXP2_MIN));
-                let t = _mm512_add_ps(x, _mm512_set1_ps(ROUND_MAGIC));
-                let f = _mm512_sub_ps(x, _mm512_sub_ps(t, _mm512_set1_ps(ROUND_MAGIC)));
-                let mut p = _mm512_set1_ps(EXP2_C[6]);
-                for c in EXP2_C[..6].iter().rev() {
-                    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(*c));
-                }
-                p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.0));
-                let bias = 127 - ROUND_MAGIC.to_bits() as i32;
-                let e = _mm512_slli_epi32::<23>(_mm512_add_epi32(
-                    _mm512_castps_si512(t),
-                    _mm512_set1_epi32(bias),
-                ));
-                Avx512(_mm512_mul_ps(p, _mm512_castsi512_ps(e)))
-            }
-        }
-    }
-
-    /// # Safety
-    /// See `chunk_generic`; the CPU must have AVX2, FMA and F16C.
-    #[target_feature(enable = "avx2,fma,f16c")]
-    pub(super) unsafe fn chunk_avx2(b: &Bufs, tiles: usize, d: usize, c: Chunk) {
-        // SAFETY: forwarded contract; this function has the features Avx2 needs. 16 registers:
-        // 4 keys x 2 halves of accumulators leaves room for the query vector and broadcasts.
-        unsafe { chunk_generic::<Avx2, 4, 4>(b, tiles, d, c) }
-    }
-
-    /// # Safety
-    /// See `chunk_generic`; the CPU must have AVX-512F.
-    #[target_feature(enable = "avx512f,avx2,fma,f16c")]
-    pub(super) unsafe fn chunk_avx512(b: &Bufs, tiles: usize, d: usize, c: Chunk) {
-        // SAFETY: forwarded contract; this function has the features Avx512 needs.
-        unsafe { chunk_generic::<Avx512, 8, 8>(b, tiles, d, c) }
-    }
-
-    /// # Safety
-    /// `src` has `n` readable values, `dst` room for `n`; the CPU must have F16C.
-    #[target_feature(enable = "avx,f16c")]
-    pub(super) unsafe fn widen_f16c(src: *const f16, dst: *mut f32, n: usize) {
-        let mut i = 0;
-        // SAFETY: i + 8 <= n values are read and written; F16C available (caller).
-        unsafe {
-            while i + 8 <= n {
-                let h = _mm_loadu_si128(src.add(i).cast());
-                _mm256_storeu_ps(dst.add(i), _mm256_cvtph_ps(h));
-                i += 8;
-            }
-            widen_portable(src.add(i), dst.add(i), n - i);
-        }
-    }
-
-    /// # Safety
-    /// `src` has `n` readable values, `dst` room for `n`; the CPU must have AVX-512F.
-    #[target_feature(enable = "avx512f,avx,f16c")]
-    pub(super) unsafe fn widen_avx512(src: *const f16, dst: *mut f32, n: usize) {
-        let mut i = 0;
-        // SAFETY: i + 16 <= n values are read and written; AVX-512F available (caller).
-        unsafe {
-            while i + 16 <= n {
-                let h = _mm256_loadu_si256(src.add(i).cast());
-                _mm512_storeu_ps(dst.add(i), _mm512_cvtph_ps(h));
-                i += 16;
-            }
-            widen_f16c(src.add(i), dst.add(i), n - i);
-        }
-    }
-
-    const _: () = assert!(LANES == 16);
-}
+mod x86;
