@@ -1,10 +1,13 @@
 //! Global attention of one 518x392 frame (1041 queries, 16 heads of 64) against 10k cached
-//! keys in 64-token pages stored as f16 and as int8 (the `--kv int8` arena), one thread: what
-//! widening int8 chunks costs next to widening f16 ones. FLOPs are 4·Nq·Nk·heads·d per call.
+//! keys in 64-token pages stored as f16 and as int8 (the `--kv int8` arena), one thread: f16
+//! pages (widened per chunk), int8 pages widened per chunk (the f32 kernel, the fallback), and
+//! int8 pages on the int8 dot products (QK int8; P·V int8 or f32 on V widened per chunk).
+//! FLOPs are 4·Nq·Nk·heads·d per call.
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, SamplingMode, Throughput};
 use half::f16;
-use ivggt_core::kernels::attention::{attention, attention_scratch_len, Heads, KvBlock, KvData};
+use ivggt_core::kernels::attention::{attention_isa, attention_scratch_len, Heads, Isa, KvBlock, KvData};
+use ivggt_core::kernels::attention_i8::{attention_i8, DotIsa, Pv};
 use ivggt_core::kernels::kv_int8::quantise_row;
 use ivggt_core::Sequential;
 use std::time::Duration;
@@ -58,14 +61,23 @@ fn bench(c: &mut Criterion) {
     let mut g = c.benchmark_group("kv_pages_1041q_16h_64d_10k");
     g.sample_size(10).sampling_mode(SamplingMode::Flat).warm_up_time(Duration::from_millis(500)).measurement_time(Duration::from_secs(3));
     g.throughput(Throughput::Elements((4 * NQ * KEYS * HEADS * D) as u64));
-    for int8 in [false, true] {
-        let b = blocks(int8);
-        g.bench_function(BenchmarkId::new(if int8 { "int8" } else { "f16" }, KEYS), |bch| {
-            bch.iter(|| {
-                let shape = Heads { n: NQ, heads: HEADS, head_dim: D };
-                attention(&Sequential, shape, &q, HEADS * D, &&b[..], &mut out, HEADS * D, &mut scratch).unwrap();
-            })
-        });
+    let shape = Heads { n: NQ, heads: HEADS, head_dim: D };
+    let (b16, b8) = (blocks(false), blocks(true));
+    g.bench_function(BenchmarkId::new("f16", KEYS), |bch| {
+        bch.iter(|| attention_isa(Isa::best(), &Sequential, shape, &q, HEADS * D, &&b16[..], &mut out, HEADS * D, &mut scratch).unwrap())
+    });
+    g.bench_function(BenchmarkId::new("int8-widened", KEYS), |bch| {
+        bch.iter(|| attention_isa(Isa::best(), &Sequential, shape, &q, HEADS * D, &&b8[..], &mut out, HEADS * D, &mut scratch).unwrap())
+    });
+    match DotIsa::best() {
+        Some(isa) => {
+            for (pv, name) in [(Pv::Int8, "int8-dot"), (Pv::F32, "int8-dot-f32pv")] {
+                g.bench_function(BenchmarkId::new(format!("{name}-{}", isa.name()), KEYS), |bch| {
+                    bch.iter(|| attention_i8(isa, pv, &Sequential, shape, &q, HEADS * D, &&b8[..], &mut out, HEADS * D, &mut scratch).unwrap())
+                });
+            }
+        }
+        None => eprintln!("no int8 dot-product path on this CPU: int8-dot not measured"),
     }
     g.finish();
 }

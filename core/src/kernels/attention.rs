@@ -175,6 +175,9 @@ pub fn attention(
     out_stride: usize,
     scratch: &mut [f32],
 ) -> Result<()> {
+    if let Some(r) = super::attention_i8::dispatch(par, shape, q, q_stride, kv, out, out_stride, scratch) {
+        return r; // int8 pages on a CPU with int8 dot products
+    }
     attention_isa(
         Isa::best(),
         par,

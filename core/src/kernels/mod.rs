@@ -3,6 +3,7 @@
 
 pub mod act;
 pub mod attention;
+pub mod attention_i8;
 pub mod conv;
 pub mod cpu;
 pub mod dispatch;

@@ -1,0 +1,972 @@
+//! Blockwise attention over int8 KV pages on the CPU's int8 dot-product units (`vpdpbusd`:
+//! AVX512-VNNI, AVX-VNNI; `sdot`/`udot`: aarch64 FEAT_DotProd), the same online-softmax
+//! recurrence as [`super::attention`] with the K and V pages read as bytes.
+//!
+//! The arithmetic (every path computes exactly this, so all agree bit for bit):
+//! - Each query row of a head is quantised once per call like the KV rows
+//!   ([`super::kv_int8::quantise_row`]: `q ≈ q8 · s_q`), and the scores are exact integers:
+//!   `x_ij = (Σ_e q8_ie · k8_je) as f32 · (s_q,i · c) · s_k,j` with `c = log2 e / √d` (base-2
+//!   softmax, as the f32 kernel).
+//! - Softmax statistics (running max, sum, the rescale) and the output accumulator stay f32.
+//! - P·V, [`Pv::Int8`] (the default): the V row scales are folded into the weights, `p'_ij =
+//!   p_ij · s_v,j`, which are quantised per (query, chunk of 64 keys) to u8 with their own scale
+//!   `σ_i = max_j p'_ij / 255`; the chunk's sum `Σ_j u8(p'_ij) · v8_je` is an exact integer,
+//!   added to the accumulator as `acc · σ_i`. [`Pv::F32`]: V dequantised per chunk, f32 P·V.
+//!
+//! Layouts: queries query-lane major as in the f32 kernel, in the VNNI layout `[d/4][16
+//! lanes][4 bytes]`, so one vector holds a 4-byte group of 16 queries and meets one broadcast
+//! 4-byte group of a key row. `vpdpbusd` multiplies unsigned by signed bytes, so on x86 the
+//! queries are stored offset (`q8 + 128`) and `128 · Σ_e k8_je` (summed per chunk) is taken
+//! back out; `sdot` is signed × signed and needs no offset. For P·V the weights are the vector
+//! (`[j/4][16][4]`, u8) and the V chunk is transposed to `[e][j/4][4]`; on aarch64, which has
+//! no unsigned × signed dot without I8MM, V is offset to unsigned (`udot`) and `128 · Σ_j u8(p')`
+//! taken out. All sums fit i32 exactly (|Σ| ≤ 64 · 255 · 127 per chunk, d · 255 · 127 for QK).
+//!
+//! Only the dot products are per instruction set; the f32 steps are one portable code path,
+//! inlined into each instruction set's function (Rust never fuses `a * b + c`, so every path
+//! rounds identically). [`attention_i8`] runs a chosen path (`DotIsa::Scalar` anywhere);
+//! [`super::attention::attention`] calls [`dispatch`] first, which takes int8 calls when the
+//! CPU has a dot-product path and leaves everything else to the f32 kernel (which then also
+//! reports every error).
+
+use super::attention::{exp2_lane, Heads, KvBlock, KvBlocks, KvData};
+use super::kv_int8::quantise_row;
+use crate::error::{Error, Result};
+use crate::parallel::{split_range, Parallel};
+use core::sync::atomic::{AtomicBool, Ordering};
+
+/// Queries per tile: one lane each (a zmm of i32, two ymm, four NEON registers).
+const LANES: usize = 16;
+/// Tiles of one head that share each K/V chunk.
+const TILES: usize = 4;
+/// Queries per work item.
+const GROUP: usize = LANES * TILES;
+/// Keys per step of the recurrence (also the span of one P quantisation scale).
+const KT: usize = 64;
+/// Key groups of 4 per chunk.
+const KQ: usize = KT / 4;
+/// Largest head dimension: the QK sums (`d · 255 · 127` with the x86 offset) stay in i32.
+const MAX_HEAD_DIM: usize = 65_536;
+/// Largest quantised weight: u8.
+const PMAX: f32 = 255.0;
+
+/// How P·V is computed (QK always uses the int8 dot products).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Pv {
+    /// Weights quantised to u8 per (query, chunk), V rows' scales folded in, i32 dot products.
+    Int8,
+    /// V dequantised per chunk, f32 multiply-adds.
+    F32,
+}
+
+/// The int8 dot-product paths.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DotIsa {
+    /// Plain Rust integer loops, any target: the reference the others are tested against.
+    Scalar,
+    /// x86-64 AVX512-VNNI (`vpdpbusd` on zmm, 16 queries per vector), with AVX512-BW.
+    Avx512Vnni,
+    /// x86-64 AVX-VNNI (`vpdpbusd` on ymm, two vectors per 16 queries), with AVX2.
+    AvxVnni,
+    /// aarch64 `sdot` / `udot` (FEAT_DotProd), compiled in when the build enables `dotprod`.
+    Sdot,
+}
+
+impl DotIsa {
+    /// Every path, the reference first.
+    pub const ALL: [DotIsa; 4] = [DotIsa::Scalar, DotIsa::Avx512Vnni, DotIsa::AvxVnni, DotIsa::Sdot];
+
+    /// Whether this CPU (x86-64: detected at run time) or build (aarch64) has the path.
+    pub fn is_available(self) -> bool {
+        match self {
+            DotIsa::Scalar => true,
+            #[cfg(target_arch = "x86_64")]
+            DotIsa::Avx512Vnni => x86::features().0,
+            #[cfg(target_arch = "x86_64")]
+            DotIsa::AvxVnni => x86::features().1,
+            #[cfg(all(target_arch = "aarch64", target_feature = "dotprod"))]
+            DotIsa::Sdot => true,
+            #[allow(unreachable_patterns)]
+            _ => false,
+        }
+    }
+
+    /// The fastest dot-product instructions this CPU has, or `None` (then int8 pages are
+    /// dequantised per chunk by the f32 kernel; the scalar path is a reference, not faster).
+    pub fn best() -> Option<DotIsa> {
+        [DotIsa::Avx512Vnni, DotIsa::Sdot, DotIsa::AvxVnni].into_iter().find(|i| i.is_available())
+    }
+
+    /// The kernel's name, as `info` prints it.
+    pub fn name(self) -> &'static str {
+        match self {
+            DotIsa::Scalar => "int8-scalar",
+            DotIsa::Avx512Vnni => "avx512-vnni",
+            DotIsa::AvxVnni => "avx-vnni",
+            DotIsa::Sdot => "neon-sdot",
+        }
+    }
+}
+
+/// Scratch (f32 elements) of one task, `None` if it overflows. Within
+/// [`super::attention::attention_scratch_len`] for every `head_dim` ≥ 8, so callers size
+/// scratch once for both kernels.
+const fn per_task(d: usize) -> Option<usize> {
+    // Queries (bytes) and their scales, accumulators, max and sum, scores, key sums and scales,
+    // transposed V (bytes), quantised weights (bytes) and their scales, a dequantised V chunk,
+    // one query row (bytes), alignment slack.
+    let Some(gd) = GROUP.checked_mul(d) else { return None };
+    let Some(kd) = KT.checked_mul(d) else { return None };
+    let fixed = 3 * GROUP + KT * LANES + 2 * KT + KT * LANES / 4 + LANES + 16;
+    // gd/4 + gd + kd/4 + kd + d/4 + 1, without overflow: each term is at most gd + kd.
+    let Some(var) = (gd / 4 + kd / 4 + d / 4 + 1).checked_add(gd) else { return None };
+    let Some(var) = var.checked_add(kd) else { return None };
+    var.checked_add(fixed)
+}
+
+/// Scratch (f32 elements) [`attention_i8`] needs for `threads` tasks.
+pub const fn attention_i8_scratch_len(threads: usize, head_dim: usize) -> usize {
+    match per_task(head_dim) {
+        Some(p) => threads.saturating_mul(p),
+        None => usize::MAX,
+    }
+}
+
+/// The hook of [`super::attention::attention`]: runs the call on the fastest dot-product path
+/// and returns its result when every block is int8, the CPU has the instructions and the call
+/// is well formed; `None` otherwise (the f32 kernel then runs it, or reports what is wrong).
+#[allow(clippy::too_many_arguments)]
+pub fn dispatch(
+    par: &dyn Parallel,
+    shape: Heads,
+    q: &[f32],
+    q_stride: usize,
+    kv: &dyn KvBlocks,
+    out: &mut [f32],
+    out_stride: usize,
+    scratch: &mut [f32],
+) -> Option<Result<()>> {
+    let isa = DotIsa::best()?;
+    if shape.n == 0 || shape.heads == 0 || shape.head_dim == 0 {
+        return None;
+    }
+    let mut int8 = true;
+    let mut keys = 0usize;
+    kv.for_each_block(&mut |b| {
+        int8 &= matches!(b.k, KvData::I8 { .. });
+        keys = keys.saturating_add(b.len);
+    });
+    if !int8 || keys == 0 || check(shape, q, q_stride, kv, out, out_stride, scratch.len(), par.threads()).is_err() {
+        return None;
+    }
+    Some(attention_i8(isa, Pv::Int8, par, shape, q, q_stride, kv, out, out_stride, scratch))
+}
+
+/// Why a call cannot run here (the f32 kernel's messages, so both kernels refuse alike).
+#[allow(clippy::too_many_arguments)]
+fn check(
+    shape: Heads,
+    q: &[f32],
+    q_stride: usize,
+    kv: &dyn KvBlocks,
+    out: &[f32],
+    out_stride: usize,
+    scratch: usize,
+    threads: usize,
+) -> Result<()> {
+    let Heads { n, heads, head_dim: d } = shape;
+    let bad = |what| Err(Error::BadInput { what });
+    if !d.is_multiple_of(4) || d > MAX_HEAD_DIM {
+        return bad("attention_i8: head_dim must be a multiple of 4, at most 65536");
+    }
+    let Some(width) = heads.checked_mul(d) else { return bad("attention: shape overflows") };
+    let need = |stride: usize| (n - 1).checked_mul(stride).and_then(|v| v.checked_add(width));
+    if need(q_stride).is_none_or(|v| q.len() < v) || need(out_stride).is_none_or(|v| out.len() < v) {
+        return bad("attention: query or output buffer too short");
+    }
+    if n > 1 && out_stride < width {
+        return bad("attention: output rows overlap");
+    }
+    let mut ok = true;
+    kv.for_each_block(&mut |b| ok &= block_ok(b, heads, d));
+    if !ok {
+        return bad("attention_i8: KV block is not int8 or shorter than its strides imply");
+    }
+    let items = n.div_ceil(GROUP).saturating_mul(heads);
+    let tasks = threads.max(1).min(items);
+    let needed = attention_i8_scratch_len(tasks, d);
+    if scratch < needed {
+        return Err(Error::BufferTooSmall { what: "attention_i8 scratch", needed: needed as u64, got: scratch as u64 });
+    }
+    Ok(())
+}
+
+/// An int8 block whose every row lies inside its slices, starts on a multiple of `d` and has
+/// its scale.
+fn block_ok(b: &KvBlock<'_>, heads: usize, d: usize) -> bool {
+    let (KvData::I8 { q: kq, scale: ks }, KvData::I8 { q: vq, scale: vs }) = (b.k, b.v) else {
+        return false;
+    };
+    if b.len == 0 {
+        return true;
+    }
+    let last = (b.len - 1)
+        .checked_mul(b.token_stride)
+        .and_then(|v| v.checked_add((heads - 1).checked_mul(b.head_stride)?))
+        .and_then(|v| v.checked_add(d));
+    let rows = |q: &[i8], s: &[f32]| s.len().checked_mul(d).is_some_and(|n| q.len() <= n);
+    last.is_some_and(|v| v <= kq.len() && v <= vq.len())
+        && b.token_stride.is_multiple_of(d)
+        && b.head_stride.is_multiple_of(d)
+        && rows(kq, ks)
+        && rows(vq, vs)
+}
+
+/// `out = softmax(q · kᵀ / √d) · v` per head over int8 blocks, on a chosen dot-product path
+/// (fails if the CPU lacks it) with a chosen P·V arithmetic. Same arguments and layout as
+/// [`super::attention::attention`]; `head_dim` must be a multiple of 4 and every block int8;
+/// scratch is [`attention_i8_scratch_len`] (at most the f32 kernel's for `head_dim` ≥ 8).
+#[allow(clippy::too_many_arguments)]
+pub fn attention_i8(
+    isa: DotIsa,
+    pv: Pv,
+    par: &dyn Parallel,
+    shape: Heads,
+    q: &[f32],
+    q_stride: usize,
+    kv: &dyn KvBlocks,
+    out: &mut [f32],
+    out_stride: usize,
+    scratch: &mut [f32],
+) -> Result<()> {
+    let Heads { n, heads, head_dim: d } = shape;
+    if n == 0 || heads == 0 || d == 0 {
+        return Ok(());
+    }
+    if !isa.is_available() {
+        return Err(Error::BadInput { what: "attention_i8: instruction set not supported by this CPU" });
+    }
+    check(shape, q, q_stride, kv, out, out_stride, scratch.len(), par.threads())?;
+    let groups = n.div_ceil(GROUP);
+    let items = groups * heads; // no overflow: checked in `check`
+    let tasks = par.threads().max(1).min(items);
+    let per = attention_i8_scratch_len(1, d);
+    let ctx = Ctx {
+        n,
+        heads,
+        d,
+        q,
+        q_stride,
+        out: Raw(out.as_mut_ptr()),
+        out_stride,
+        scale: core::f32::consts::LOG2_E / libm::sqrtf(d as f32),
+        pv,
+        chunk: chunk_fn(isa),
+        offsets: offsets(isa),
+        failed: AtomicBool::new(false),
+    };
+    let scr = Raw(scratch.as_mut_ptr());
+    par.run(tasks, &|t| {
+        // SAFETY: task t alone uses elements [t*per, (t+1)*per) of scratch, which is at least
+        // tasks*per long (checked); the borrow outlives `run`.
+        let s = unsafe { core::slice::from_raw_parts_mut(scr.ptr().add(t * per), per) };
+        for item in split_range(items, tasks, t) {
+            // Head-major, as the f32 kernel: consecutive items reuse one head's pages.
+            ctx.item(item % groups, item / groups, kv, s);
+        }
+    });
+    if ctx.failed.load(Ordering::Relaxed) {
+        return Err(Error::BadInput { what: "attention: KV blocks changed during the call" });
+    }
+    Ok(())
+}
+
+/// A raw pointer tasks write through at disjoint elements.
+#[derive(Clone, Copy)]
+struct Raw(*mut f32);
+impl Raw {
+    fn ptr(&self) -> *mut f32 {
+        self.0
+    }
+}
+// SAFETY: tasks write disjoint elements (see `attention_i8` and `Ctx::item`).
+unsafe impl Sync for Raw {}
+unsafe impl Send for Raw {}
+
+struct Ctx<'a> {
+    n: usize,
+    heads: usize,
+    d: usize,
+    q: &'a [f32],
+    q_stride: usize,
+    out: Raw,
+    out_stride: usize,
+    scale: f32,
+    pv: Pv,
+    chunk: ChunkFn,
+    /// The (query, V) byte offsets of the path (see [`offsets`]).
+    offsets: (u8, u8),
+    failed: AtomicBool,
+}
+
+/// One task's buffers for one item (see [`per_task`]).
+struct Bufs {
+    /// Queries, `[tile][d/4][LANES][4]` bytes (offset per [`Dot::Q_XOR`]).
+    qt: *mut u8,
+    /// `s_q · c` per query.
+    sq: *mut f32,
+    /// Accumulators `[tile][d][LANES]`, running max and sum `[tile][LANES]`.
+    ot: *mut f32,
+    m: *mut f32,
+    l: *mut f32,
+    /// Scores of one tile, `[KT][LANES]`: i32 dot products, then f32 weights in place.
+    s: *mut f32,
+    /// Per key of the chunk: `Σ_e k8` and the row scale.
+    ksum: *mut i32,
+    kscale: *mut f32,
+    /// V chunk transposed, `[d][KQ][4]` bytes (offset per [`Dot::V_XOR`]); V dequantised `[KT][d]`.
+    vt: *mut u8,
+    vf: *mut f32,
+    /// Quantised weights `[KQ][LANES][4]` and their scales `[LANES]`.
+    pq: *mut u8,
+    ps: *mut f32,
+}
+
+/// One chunk of `len` keys of one head: int8 rows `stride` apart (V is staged in `Bufs`).
+#[derive(Clone, Copy)]
+struct Chunk {
+    k: *const i8,
+    stride: usize,
+    len: usize,
+}
+
+type ChunkFn = unsafe fn(&Bufs, usize, usize, Pv, Chunk);
+
+impl Ctx<'_> {
+    /// Queries `[g*GROUP, ...)` of head `h` against every key.
+    fn item(&self, g: usize, h: usize, kv: &dyn KvBlocks, scratch: &mut [f32]) {
+        let d = self.d;
+        let q0 = g * GROUP;
+        let nq = GROUP.min(self.n - q0);
+        let tiles = nq.div_ceil(LANES);
+        let off = scratch.as_ptr().align_offset(64).min(16);
+        let rest = &mut scratch[off..];
+        // Byte regions are carved as f32 runs (lengths multiples of 4 bytes: d % 4 == 0).
+        let (qt, rest) = rest.split_at_mut(GROUP * d / 4);
+        let (sq, rest) = rest.split_at_mut(GROUP);
+        let (ot, rest) = rest.split_at_mut(GROUP * d);
+        let (m, rest) = rest.split_at_mut(GROUP);
+        let (l, rest) = rest.split_at_mut(GROUP);
+        let (s, rest) = rest.split_at_mut(KT * LANES);
+        let (ksum, rest) = rest.split_at_mut(KT);
+        let (kscale, rest) = rest.split_at_mut(KT);
+        let (vt, rest) = rest.split_at_mut(KT * d / 4);
+        let (pq, rest) = rest.split_at_mut(KT * LANES / 4);
+        let (ps, rest) = rest.split_at_mut(LANES);
+        let (vf, rest) = rest.split_at_mut(KT * d);
+        let row = &mut rest[..d / 4 + 1];
+        // SAFETY: `row` holds d / 4 + 1 f32, i.e. at least d bytes, and is not used otherwise.
+        let row8 = unsafe { core::slice::from_raw_parts_mut(row.as_mut_ptr().cast::<i8>(), d) };
+        // SAFETY: `qt` holds GROUP*d bytes; viewed as bytes only from here on.
+        let qt8 = unsafe { core::slice::from_raw_parts_mut(qt.as_mut_ptr().cast::<u8>(), GROUP * d) };
+
+        // Padding lanes are zero (score 0, finite) and never written out.
+        let qxor = self.offsets.0;
+        qt8.fill(qxor);
+        sq.fill(0.0);
+        for i in 0..nq {
+            let src = &self.q[(q0 + i) * self.q_stride + h * d..][..d];
+            sq[i] = quantise_row(src, row8) * self.scale;
+            let dst = &mut qt8[(i / LANES) * LANES * d + (i % LANES) * 4..];
+            for (e, &x) in row8.iter().enumerate() {
+                dst[(e / 4) * LANES * 4 + e % 4] = x as u8 ^ qxor;
+            }
+        }
+        ot.fill(0.0);
+        m.fill(f32::NEG_INFINITY);
+        l.fill(0.0);
+        let bufs = Bufs {
+            qt: qt8.as_mut_ptr(),
+            sq: sq.as_mut_ptr(),
+            ot: ot.as_mut_ptr(),
+            m: m.as_mut_ptr(),
+            l: l.as_mut_ptr(),
+            s: s.as_mut_ptr(),
+            ksum: ksum.as_mut_ptr().cast::<i32>(),
+            kscale: kscale.as_mut_ptr(),
+            vt: vt.as_mut_ptr().cast::<u8>(),
+            vf: vf.as_mut_ptr(),
+            pq: pq.as_mut_ptr().cast::<u8>(),
+            ps: ps.as_mut_ptr(),
+        };
+        kv.for_each_block(&mut |b| {
+            if !block_ok(b, self.heads, d) {
+                self.failed.store(true, Ordering::Relaxed);
+                return;
+            }
+            let (KvData::I8 { q: kq, scale: ks }, KvData::I8 { q: vq, scale: vs }) = (b.k, b.v) else {
+                return;
+            };
+            let base = h * b.head_stride;
+            let mut t0 = 0;
+            while t0 < b.len {
+                let len = KT.min(b.len - t0);
+                let first = base + t0 * b.token_stride;
+                for j in 0..len {
+                    let o = first + j * b.token_stride;
+                    // In bounds (block_ok): rows end by the block's last element, scales exist.
+                    let krow = &kq[o..o + d];
+                    // SAFETY: j < len <= KT, the length of ksum and kscale.
+                    unsafe {
+                        *bufs.ksum.add(j) = krow.iter().map(|&x| x as i32).sum();
+                        *bufs.kscale.add(j) = ks[o / d];
+                    }
+                }
+                // V: the per-row scales, then the chunk's rows in the layout P·V reads.
+                // SAFETY: the regions hold KT*d bytes / KT*d f32; nothing else refers to them.
+                let (vt8, vf32) = unsafe {
+                    (
+                        core::slice::from_raw_parts_mut(bufs.vt, KT * d),
+                        core::slice::from_raw_parts_mut(bufs.vf, KT * d),
+                    )
+                };
+                match self.pv {
+                    Pv::Int8 => {
+                        let vxor = self.offsets.1;
+                        let len4 = len.div_ceil(4) * 4;
+                        for j in 0..len4 {
+                            for e in 0..d {
+                                // Rows past the chunk's end are padding: weight 0, any value.
+                                let x = if j < len { vq[first + j * b.token_stride + e] as u8 } else { 0 };
+                                vt8[(e * KQ + j / 4) * 4 + j % 4] = x ^ vxor;
+                            }
+                        }
+                        // The V row scales, folded into the weights by the chunk step.
+                        for j in 0..len {
+                            vf32[j] = vs[(first + j * b.token_stride) / d];
+                        }
+                    }
+                    Pv::F32 => {
+                        for j in 0..len {
+                            let o = first + j * b.token_stride;
+                            super::kv_int8::dequantise_row(&vq[o..o + d], vs[o / d], &mut vf32[j * d..(j + 1) * d]);
+                        }
+                    }
+                }
+                let c = Chunk { k: kq[first..].as_ptr(), stride: b.token_stride, len };
+                // SAFETY: the chunk's rows are `len` rows of d bytes at `stride` (checked by
+                // block_ok), the buffers are as split above, and `chunk` was chosen for a path
+                // this CPU has.
+                unsafe { (self.chunk)(&bufs, tiles, d, self.pv, c) };
+                t0 += len;
+            }
+        });
+
+        for i in 0..nq {
+            let (t, lane) = (i / LANES, i % LANES);
+            let sum = l[t * LANES + lane];
+            let inv = if sum > 0.0 { 1.0 / sum } else { 0.0 };
+            let row = (q0 + i) * self.out_stride + h * d;
+            for e in 0..d {
+                let v = ot[t * LANES * d + e * LANES + lane] * inv;
+                // SAFETY: row + e < (n-1)*out_stride + width <= out.len() (checked); (query,
+                // head) pairs are split among tasks without overlap, and out_stride >= width.
+                unsafe { self.out.ptr().add(row + e).write(v) };
+            }
+        }
+    }
+}
+
+/// The offsets (xor 0x80: signed to unsigned) each path stores queries and transposed V with:
+/// `vpdpbusd` wants the left operand unsigned (queries in QK; the weights, already unsigned,
+/// in P·V), `udot` both operands (V in P·V), `sdot` neither.
+fn offsets(isa: DotIsa) -> (u8, u8) {
+    match isa {
+        DotIsa::Avx512Vnni | DotIsa::AvxVnni => (0x80, 0),
+        DotIsa::Sdot => (0, 0x80),
+        DotIsa::Scalar => (0, 0),
+    }
+}
+
+fn chunk_fn(isa: DotIsa) -> ChunkFn {
+    match isa {
+        #[cfg(target_arch = "x86_64")]
+        DotIsa::Avx512Vnni => x86::chunk_avx512,
+        #[cfg(target_arch = "x86_64")]
+        DotIsa::AvxVnni => x86::chunk_avx,
+        #[cfg(all(target_arch = "aarch64", target_feature = "dotprod"))]
+        DotIsa::Sdot => arm::chunk_sdot,
+        _ => chunk_scalar,
+    }
+}
+
+/// The dot products of one path. Both write exact integers, `LANES` per row.
+///
+/// # Safety
+/// Implementations may use CPU extensions: only called from functions compiled with them and
+/// dispatched on CPUs that have them.
+unsafe trait Dot {
+    /// `dots[j][lane] = Σ_e q8[lane][e] · k8[j][e]` for `j < n`: `qt` one tile's queries
+    /// (`[d/4][LANES][4]`), key row `j` at `k + j * stride`, `ksum[j] = Σ_e k8[j][e]`.
+    ///
+    /// # Safety
+    /// Pointers valid for those extents.
+    unsafe fn qk(qt: *const u8, k: *const i8, stride: usize, ksum: *const i32, n: usize, d: usize, dots: *mut i32);
+    /// `acc[e][lane] = Σ_j pq[j][lane] · v8[j][e]` over `kq` groups of 4 keys: `pq`
+    /// (`[kq][LANES][4]`), `vt` (`[d][KQ][4]`).
+    ///
+    /// # Safety
+    /// Pointers valid for those extents.
+    unsafe fn pv(pq: *const u8, vt: *const u8, kq: usize, d: usize, acc: *mut i32);
+}
+
+struct Scalar;
+
+// SAFETY: plain Rust.
+unsafe impl Dot for Scalar {
+    unsafe fn qk(qt: *const u8, k: *const i8, stride: usize, _ksum: *const i32, n: usize, d: usize, dots: *mut i32) {
+        for j in 0..n {
+            for lane in 0..LANES {
+                let mut acc = 0i32;
+                for e in 0..d {
+                    // SAFETY: the caller's extents.
+                    unsafe {
+                        let qv = *qt.add((e / 4) * LANES * 4 + lane * 4 + e % 4) as i8;
+                        acc += qv as i32 * *k.add(j * stride + e) as i32;
+                    }
+                }
+                // SAFETY: as above.
+                unsafe { *dots.add(j * LANES + lane) = acc };
+            }
+        }
+    }
+    unsafe fn pv(pq: *const u8, vt: *const u8, kq: usize, d: usize, acc: *mut i32) {
+        for e in 0..d {
+            for lane in 0..LANES {
+                let mut a = 0i32;
+                for j in 0..kq * 4 {
+                    // SAFETY: the caller's extents.
+                    unsafe {
+                        let p = *pq.add((j / 4) * LANES * 4 + lane * 4 + j % 4) as i32;
+                        a += p * *vt.add((e * KQ + j / 4) * 4 + j % 4) as i8 as i32;
+                    }
+                }
+                // SAFETY: as above.
+                unsafe { *acc.add(e * LANES + lane) = a };
+            }
+        }
+    }
+}
+
+/// # Safety
+/// See [`chunk_generic`].
+unsafe fn chunk_scalar(b: &Bufs, tiles: usize, d: usize, pv: Pv, c: Chunk) {
+    // SAFETY: forwarded; Scalar needs no extension.
+    unsafe { chunk_generic::<Scalar>(b, tiles, d, pv, c) }
+}
+
+/// One chunk for `tiles` tiles: integer scores, the f32 online softmax, P·V.
+///
+/// # Safety
+/// `b` holds the buffers of `Ctx::item` with the chunk's key sums and scales (and the V layout
+/// of `pv`) filled in, `c` valid rows, and `D` usable on this CPU.
+#[inline(always)]
+unsafe fn chunk_generic<D: Dot>(b: &Bufs, tiles: usize, d: usize, pv: Pv, c: Chunk) {
+    let n = c.len;
+    let kq = n.div_ceil(4);
+    for t in 0..tiles {
+        // SAFETY (whole block): every offset stays inside its buffer: qt holds TILES*LANES*d
+        // bytes, ot TILES*LANES*d, m/l/sq TILES*LANES, s KT*LANES with n <= KT, pq KT*LANES
+        // bytes, vt/vf KT*d, ksum/kscale KT; the dot products' contracts hold.
+        unsafe {
+            let ot = core::slice::from_raw_parts_mut(b.ot.add(t * LANES * d), LANES * d);
+            let m = &mut *b.m.add(t * LANES).cast::<[f32; LANES]>();
+            let l = &mut *b.l.add(t * LANES).cast::<[f32; LANES]>();
+            let sq = &*b.sq.add(t * LANES).cast::<[f32; LANES]>();
+            D::qk(b.qt.add(t * LANES * d), c.k, c.stride, b.ksum, n, d, b.s.cast::<i32>());
+            // The i32 dot products become base-2 scores in place: (dot · s_q c) · s_k.
+            let ks = core::slice::from_raw_parts(b.kscale, n);
+            let mut mx = *m;
+            for (j, &kscale) in ks.iter().enumerate() {
+                let dots = *b.s.add(j * LANES).cast::<[i32; LANES]>();
+                let mut x = [0.0f32; LANES];
+                for i in 0..LANES {
+                    x[i] = dots[i] as f32 * sq[i] * kscale;
+                    mx[i] = if x[i] > mx[i] { x[i] } else { mx[i] };
+                }
+                b.s.add(j * LANES).cast::<[f32; LANES]>().write(x);
+            }
+            let s = core::slice::from_raw_parts_mut(b.s, KT * LANES);
+            let mut corr = [0.0f32; LANES];
+            for i in 0..LANES {
+                corr[i] = exp2_lane(m[i] - mx[i]);
+            }
+            let mut sum = [0.0f32; LANES];
+            for j in 0..n {
+                let row = &mut s[j * LANES..(j + 1) * LANES];
+                for i in 0..LANES {
+                    row[i] = exp2_lane(row[i] - mx[i]);
+                    sum[i] += row[i];
+                }
+            }
+            for i in 0..LANES {
+                l[i] = l[i] * corr[i] + sum[i];
+            }
+            *m = mx;
+            match pv {
+                Pv::Int8 => {
+                    let vs = core::slice::from_raw_parts(b.vf, n);
+                    // Weights with the V scales folded in, their per-query max and scale.
+                    let mut pmax = [0.0f32; LANES];
+                    for (j, &v) in vs.iter().enumerate() {
+                        let row = &mut s[j * LANES..(j + 1) * LANES];
+                        for i in 0..LANES {
+                            row[i] *= v;
+                            // NaN (a faulty V row) wins, so it reaches the output.
+                            pmax[i] = if row[i] > pmax[i] || row[i].is_nan() { row[i] } else { pmax[i] };
+                        }
+                    }
+                    let ps = &mut *b.ps.cast::<[f32; LANES]>();
+                    let mut inv = [0.0f32; LANES];
+                    for i in 0..LANES {
+                        ps[i] = pmax[i] / PMAX;
+                        inv[i] = if pmax[i] > 0.0 { PMAX / pmax[i] } else { 0.0 };
+                    }
+                    let pq = core::slice::from_raw_parts_mut(b.pq, kq * 4 * LANES);
+                    for j in 0..kq * 4 {
+                        for i in 0..LANES {
+                            // p' >= 0: rounding half up; 255.5 at most, saturated to 255.
+                            let x = if j < n { (s[j * LANES + i] * inv[i] + 0.5) as u8 } else { 0 };
+                            pq[(j / 4) * LANES * 4 + i * 4 + j % 4] = x;
+                        }
+                    }
+                    // The integer sums go to `s` (free now), then into the accumulators.
+                    let acc = b.s.cast::<i32>();
+                    for e0 in (0..d).step_by(KT) {
+                        let de = KT.min(d - e0);
+                        D::pv(b.pq, b.vt.add(e0 * KQ * 4), kq, de, acc);
+                        for e in 0..de {
+                            let a = core::slice::from_raw_parts(acc.add(e * LANES), LANES);
+                            let o = &mut ot[(e0 + e) * LANES..(e0 + e + 1) * LANES];
+                            for i in 0..LANES {
+                                o[i] = o[i] * corr[i] + a[i] as f32 * ps[i];
+                            }
+                        }
+                    }
+                }
+                Pv::F32 => {
+                    let vf = core::slice::from_raw_parts(b.vf, n * d);
+                    for e in 0..d {
+                        let o = &mut ot[e * LANES..(e + 1) * LANES];
+                        let mut a = [0.0f32; LANES];
+                        for i in 0..LANES {
+                            a[i] = o[i] * corr[i];
+                        }
+                        for j in 0..n {
+                            let v = vf[j * d + e];
+                            for i in 0..LANES {
+                                a[i] += s[j * LANES + i] * v;
+                            }
+                        }
+                        o.copy_from_slice(&a);
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    //! `vpdpbusd` on zmm (AVX512-VNNI) and ymm (AVX-VNNI), detected once at run time.
+    use super::{chunk_generic, Bufs, Chunk, Dot, Pv, KQ, LANES};
+    use crate::kernels::attention::Isa;
+    use crate::kernels::cpu::Cpu;
+    use core::arch::x86_64::*;
+    use core::sync::atomic::{AtomicU8, Ordering};
+
+    /// 0: not probed yet; else bit 0 set, bit 1 AVX512-VNNI, bit 2 AVX-VNNI (with AVX2).
+    static FEATURES: AtomicU8 = AtomicU8::new(0);
+
+    /// (AVX512-VNNI with BW usable, AVX-VNNI with AVX2 usable).
+    pub(super) fn features() -> (bool, bool) {
+        let mut f = FEATURES.load(Ordering::Relaxed);
+        if f == 0 {
+            // The tile permission is irrelevant here: no AMX.
+            let cpu = Cpu::detect(false);
+            let avx2 = Isa::Avx2.is_available();
+            f = 1 | (cpu.avx512_vnni as u8) << 1 | ((cpu.avx_vnni && avx2) as u8) << 2;
+            FEATURES.store(f, Ordering::Relaxed);
+        }
+        (f & 2 != 0, f & 4 != 0)
+    }
+
+    /// A 4-byte group, broadcast.
+    #[inline(always)]
+    unsafe fn quad(p: *const u8) -> i32 {
+        // SAFETY: 4 readable bytes (caller).
+        unsafe { p.cast::<i32>().read_unaligned() }
+    }
+
+    struct Zmm;
+
+    // SAFETY: only instantiated by `chunk_avx512`, compiled with and dispatched on AVX512-VNNI.
+    unsafe impl Dot for Zmm {
+        #[inline(always)]
+        unsafe fn qk(qt: *const u8, k: *const i8, stride: usize, ksum: *const i32, n: usize, d: usize, dots: *mut i32) {
+            const KB: usize = 8;
+            let k = k.cast::<u8>();
+            let mut j = 0;
+            // SAFETY (whole body): the trait's extents; unaligned loads and stores.
+            unsafe {
+                while j < n {
+                    let kb = KB.min(n - j);
+                    let mut acc = [_mm512_setzero_si512(); KB];
+                    for p in 0..d / 4 {
+                        let qv = _mm512_loadu_si512(qt.add(p * 4 * LANES).cast());
+                        for r in 0..KB {
+                            if r < kb {
+                                let kv = _mm512_set1_epi32(quad(k.add((j + r) * stride + 4 * p)));
+                                acc[r] = _mm512_dpbusd_epi32(acc[r], qv, kv);
+                            }
+                        }
+                    }
+                    for r in 0..kb {
+                        // The queries were offset by 128: take 128 · Σ k back out (wrapping, as
+                        // the sums did).
+                        let off = _mm512_set1_epi32(ksum.add(j + r).read().wrapping_shl(7));
+                        _mm512_storeu_si512(dots.add((j + r) * LANES).cast(), _mm512_sub_epi32(acc[r], off));
+                    }
+                    j += kb;
+                }
+            }
+        }
+        #[inline(always)]
+        unsafe fn pv(pq: *const u8, vt: *const u8, kq: usize, d: usize, acc: *mut i32) {
+            const EB: usize = 8;
+            let mut e = 0;
+            // SAFETY (whole body): the trait's extents.
+            unsafe {
+                while e < d {
+                    let eb = EB.min(d - e);
+                    let mut a = [_mm512_setzero_si512(); EB];
+                    for g in 0..kq {
+                        let pv = _mm512_loadu_si512(pq.add(g * 4 * LANES).cast());
+                        for r in 0..EB {
+                            if r < eb {
+                                let vv = _mm512_set1_epi32(quad(vt.add(((e + r) * KQ + g) * 4)));
+                                a[r] = _mm512_dpbusd_epi32(a[r], pv, vv);
+                            }
+                        }
+                    }
+                    for r in 0..eb {
+                        _mm512_storeu_si512(acc.add((e + r) * LANES).cast(), a[r]);
+                    }
+                    e += eb;
+                }
+            }
+        }
+    }
+
+    struct Ymm;
+
+    // SAFETY: only instantiated by `chunk_avx`, compiled with and dispatched on AVX-VNNI + AVX2.
+    unsafe impl Dot for Ymm {
+        #[inline(always)]
+        unsafe fn qk(qt: *const u8, k: *const i8, stride: usize, ksum: *const i32, n: usize, d: usize, dots: *mut i32) {
+            const KB: usize = 4;
+            let k = k.cast::<u8>();
+            let mut j = 0;
+            // SAFETY (whole body): the trait's extents; unaligned loads and stores.
+            unsafe {
+                while j < n {
+                    let kb = KB.min(n - j);
+                    let mut acc = [[_mm256_setzero_si256(); 2]; KB];
+                    for p in 0..d / 4 {
+                        let q0 = _mm256_loadu_si256(qt.add(p * 4 * LANES).cast());
+                        let q1 = _mm256_loadu_si256(qt.add(p * 4 * LANES + 32).cast());
+                        for r in 0..KB {
+                            if r < kb {
+                                let kv = _mm256_set1_epi32(quad(k.add((j + r) * stride + 4 * p)));
+                                acc[r][0] = _mm256_dpbusd_avx_epi32(acc[r][0], q0, kv);
+                                acc[r][1] = _mm256_dpbusd_avx_epi32(acc[r][1], q1, kv);
+                            }
+                        }
+                    }
+                    for r in 0..kb {
+                        let off = _mm256_set1_epi32(ksum.add(j + r).read().wrapping_shl(7));
+                        let o = dots.add((j + r) * LANES);
+                        _mm256_storeu_si256(o.cast(), _mm256_sub_epi32(acc[r][0], off));
+                        _mm256_storeu_si256(o.add(8).cast(), _mm256_sub_epi32(acc[r][1], off));
+                    }
+                    j += kb;
+                }
+            }
+        }
+        #[inline(always)]
+        unsafe fn pv(pq: *const u8, vt: *const u8, kq: usize, d: usize, acc: *mut i32) {
+            const EB: usize = 4;
+            let mut e = 0;
+            // SAFETY (whole body): the trait's extents.
+            unsafe {
+                while e < d {
+                    let eb = EB.min(d - e);
+                    let mut a = [[_mm256_setzero_si256(); 2]; EB];
+                    for g in 0..kq {
+                        let p0 = _mm256_loadu_si256(pq.add(g * 4 * LANES).cast());
+                        let p1 = _mm256_loadu_si256(pq.add(g * 4 * LANES + 32).cast());
+                        for r in 0..EB {
+                            if r < eb {
+                                let vv = _mm256_set1_epi32(quad(vt.add(((e + r) * KQ + g) * 4)));
+                                a[r][0] = _mm256_dpbusd_avx_epi32(a[r][0], p0, vv);
+                                a[r][1] = _mm256_dpbusd_avx_epi32(a[r][1], p1, vv);
+                            }
+                        }
+                    }
+                    for r in 0..eb {
+                        let o = acc.add((e + r) * LANES);
+                        _mm256_storeu_si256(o.cast(), a[r][0]);
+                        _mm256_storeu_si256(o.add(8).cast(), a[r][1]);
+                    }
+                    e += eb;
+                }
+            }
+        }
+    }
+
+    /// # Safety
+    /// See `chunk_generic`; the CPU has AVX512-VNNI and AVX512-BW.
+    #[target_feature(enable = "avx512f,avx512bw,avx512vnni,avx2,fma")]
+    pub(super) unsafe fn chunk_avx512(b: &Bufs, tiles: usize, d: usize, pv: Pv, c: Chunk) {
+        // SAFETY: forwarded; this function has the features Zmm needs.
+        unsafe { chunk_generic::<Zmm>(b, tiles, d, pv, c) }
+    }
+
+    /// # Safety
+    /// See `chunk_generic`; the CPU has AVX-VNNI and AVX2.
+    #[target_feature(enable = "avxvnni,avx2,fma")]
+    pub(super) unsafe fn chunk_avx(b: &Bufs, tiles: usize, d: usize, pv: Pv, c: Chunk) {
+        // SAFETY: forwarded; this function has the features Ymm needs.
+        unsafe { chunk_generic::<Ymm>(b, tiles, d, pv, c) }
+    }
+}
+
+#[cfg(all(target_arch = "aarch64", target_feature = "dotprod"))]
+mod arm {
+    //! `sdot` (QK, signed × signed) and `udot` (P·V: u8 weights × V offset to u8), compiled in
+    //! when the build enables `dotprod`. Inline asm: the `vdotq_*` intrinsics are not stable.
+    use super::{chunk_generic, Bufs, Chunk, Dot, Pv, KQ, LANES};
+    use core::arch::aarch64::*;
+    use core::arch::asm;
+
+    #[inline(always)]
+    fn sdot(acc: int32x4_t, a: int8x16_t, b: int8x16_t) -> int32x4_t {
+        let mut acc = acc;
+        // SAFETY: a register-only instruction, present because the build enables dotprod.
+        unsafe {
+            asm!("sdot {acc:v}.4s, {a:v}.16b, {b:v}.16b", acc = inout(vreg) acc, a = in(vreg) a,
+                 b = in(vreg) b, options(pure, nomem, nostack, preserves_flags));
+        }
+        acc
+    }
+
+    #[inline(always)]
+    fn udot(acc: uint32x4_t, a: uint8x16_t, b: uint8x16_t) -> uint32x4_t {
+        let mut acc = acc;
+        // SAFETY: as for `sdot`.
+        unsafe {
+            asm!("udot {acc:v}.4s, {a:v}.16b, {b:v}.16b", acc = inout(vreg) acc, a = in(vreg) a,
+                 b = in(vreg) b, options(pure, nomem, nostack, preserves_flags));
+        }
+        acc
+    }
+
+    /// A 4-byte group, broadcast.
+    #[inline(always)]
+    unsafe fn quad(p: *const u8) -> uint32x4_t {
+        // SAFETY: 4 readable bytes (caller); NEON is baseline.
+        unsafe { vdupq_n_u32(p.cast::<u32>().read_unaligned()) }
+    }
+
+    struct Neon;
+
+    // SAFETY: dotprod and NEON are enabled for the whole build (this module is cfg'd on them).
+    unsafe impl Dot for Neon {
+        #[inline(always)]
+        unsafe fn qk(qt: *const u8, k: *const i8, stride: usize, _ksum: *const i32, n: usize, d: usize, dots: *mut i32) {
+            const KB: usize = 4;
+            let k = k.cast::<u8>();
+            let mut j = 0;
+            // SAFETY (whole body): the trait's extents.
+            unsafe {
+                while j < n {
+                    let kb = KB.min(n - j);
+                    let mut acc = [[vdupq_n_s32(0); 4]; KB];
+                    for p in 0..d / 4 {
+                        let qv = [0, 1, 2, 3].map(|x| vld1q_s8(qt.add(p * 4 * LANES + 16 * x).cast()));
+                        for r in 0..KB {
+                            if r < kb {
+                                let kv = vreinterpretq_s8_u32(quad(k.add((j + r) * stride + 4 * p)));
+                                for x in 0..4 {
+                                    acc[r][x] = sdot(acc[r][x], qv[x], kv);
+                                }
+                            }
+                        }
+                    }
+                    for r in 0..kb {
+                        for x in 0..4 {
+                            vst1q_s32(dots.add((j + r) * LANES + 4 * x), acc[r][x]);
+                        }
+                    }
+                    j += kb;
+                }
+            }
+        }
+        #[inline(always)]
+        unsafe fn pv(pq: *const u8, vt: *const u8, kq: usize, d: usize, acc: *mut i32) {
+            const EB: usize = 4;
+            // SAFETY (whole body): the trait's extents.
+            unsafe {
+                // V was offset by 128: Σ p·(v+128) − 128·Σ p, the weights' sums per query.
+                let mut psum = [vdupq_n_u32(0); 4];
+                let ones = vdupq_n_u8(1);
+                for g in 0..kq {
+                    for x in 0..4 {
+                        psum[x] = udot(psum[x], vld1q_u8(pq.add(g * 4 * LANES + 16 * x)), ones);
+                    }
+                }
+                let off = psum.map(|p| vreinterpretq_s32_u32(vshlq_n_u32::<7>(p)));
+                let mut e = 0;
+                while e < d {
+                    let eb = EB.min(d - e);
+                    let mut a = [[vdupq_n_u32(0); 4]; EB];
+                    for g in 0..kq {
+                        let pv = [0, 1, 2, 3].map(|x| vld1q_u8(pq.add(g * 4 * LANES + 16 * x)));
+                        for r in 0..EB {
+                            if r < eb {
+                                let vv = vreinterpretq_u8_u32(quad(vt.add(((e + r) * KQ + g) * 4)));
+                                for x in 0..4 {
+                                    a[r][x] = udot(a[r][x], pv[x], vv);
+                                }
+                            }
+                        }
+                    }
+                    for r in 0..eb {
+                        for x in 0..4 {
+                            let v = vsubq_s32(vreinterpretq_s32_u32(a[r][x]), off[x]);
+                            vst1q_s32(acc.add((e + r) * LANES + 4 * x), v);
+                        }
+                    }
+                    e += eb;
+                }
+            }
+        }
+    }
+
+    /// # Safety
+    /// See `chunk_generic`.
+    pub(super) unsafe fn chunk_sdot(b: &Bufs, tiles: usize, d: usize, pv: Pv, c: Chunk) {
+        // SAFETY: forwarded; dotprod is enabled for the build.
+        unsafe { chunk_generic::<Neon>(b, tiles, d, pv, c) }
+    }
+}
