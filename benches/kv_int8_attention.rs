@@ -2,7 +2,11 @@
 //! keys in 64-token pages stored as f16 and as int8 (the `--kv int8` arena), one thread: f16
 //! pages (widened per chunk), int8 pages widened per chunk (the f32 kernel, the fallback), and
 //! int8 pages on the int8 dot products (QK int8; P·V int8 or f32 on V widened per chunk).
-//! FLOPs are 4·Nq·Nk·heads·d per call.
+//! FLOPs are 4·Nq·Nk·heads·d per call. `IVGGT_BENCH_CPU=1` times each call by
+//! the thread's CPU time (for shared machines).
+
+#[path = "support/cpu_time.rs"]
+mod support;
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, SamplingMode, Throughput};
 use half::f16;
@@ -11,6 +15,7 @@ use ivggt_core::kernels::attention_i8::{attention_i8, DotIsa, Pv};
 use ivggt_core::kernels::kv_int8::quantise_row;
 use ivggt_core::Sequential;
 use std::time::Duration;
+use support::{cpu_time, rand_vec};
 
 const NQ: usize = 1041;
 const HEADS: usize = 16;
@@ -18,14 +23,24 @@ const D: usize = 64;
 const PAGE: usize = 64;
 const KEYS: usize = 10_000;
 
+/// `n` values in [-1, 1), seeded.
 fn values(n: usize, seed: u64) -> Vec<f32> {
-    let mut s = seed;
-    (0..n)
-        .map(|_| {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            ((s >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 2.0
+    rand_vec(n, seed).into_iter().map(|x| 2.0 * x).collect()
+}
+
+/// Times `call` by wall clock, or by this thread's CPU time with `IVGGT_BENCH_CPU=1`.
+fn timed(b: &mut criterion::Bencher<'_>, call: &mut dyn FnMut()) {
+    if std::env::var_os("IVGGT_BENCH_CPU").is_some_and(|v| v != "0") {
+        b.iter_custom(|iters| {
+            let t0 = cpu_time(1);
+            for _ in 0..iters {
+                call();
+            }
+            cpu_time(1) - t0
         })
-        .collect()
+    } else {
+        b.iter(&mut *call)
+    }
 }
 
 fn int8(x: &[f32]) -> (Vec<i8>, Vec<f32>) {
@@ -64,16 +79,16 @@ fn bench(c: &mut Criterion) {
     let shape = Heads { n: NQ, heads: HEADS, head_dim: D };
     let (b16, b8) = (blocks(false), blocks(true));
     g.bench_function(BenchmarkId::new("f16", KEYS), |bch| {
-        bch.iter(|| attention_isa(Isa::best(), &Sequential, shape, &q, HEADS * D, &&b16[..], &mut out, HEADS * D, &mut scratch).unwrap())
+        timed(bch, &mut || attention_isa(Isa::best(), &Sequential, shape, &q, HEADS * D, &&b16[..], &mut out, HEADS * D, &mut scratch).unwrap())
     });
     g.bench_function(BenchmarkId::new("int8-widened", KEYS), |bch| {
-        bch.iter(|| attention_isa(Isa::best(), &Sequential, shape, &q, HEADS * D, &&b8[..], &mut out, HEADS * D, &mut scratch).unwrap())
+        timed(bch, &mut || attention_isa(Isa::best(), &Sequential, shape, &q, HEADS * D, &&b8[..], &mut out, HEADS * D, &mut scratch).unwrap())
     });
     match DotIsa::best() {
         Some(isa) => {
             for (pv, name) in [(Pv::Int8, "int8-dot"), (Pv::F32, "int8-dot-f32pv")] {
                 g.bench_function(BenchmarkId::new(format!("{name}-{}", isa.name()), KEYS), |bch| {
-                    bch.iter(|| attention_i8(isa, pv, &Sequential, shape, &q, HEADS * D, &&b8[..], &mut out, HEADS * D, &mut scratch).unwrap())
+                    timed(bch, &mut || attention_i8(isa, pv, &Sequential, shape, &q, HEADS * D, &&b8[..], &mut out, HEADS * D, &mut scratch).unwrap())
                 });
             }
         }

@@ -18,7 +18,7 @@
 //! 4-byte group of a key row. `vpdpbusd` multiplies unsigned by signed bytes, so on x86 the
 //! queries are stored offset (`q8 + 128`) and `128 · Σ_e k8_je` (summed per chunk) is taken
 //! back out; `sdot` is signed × signed and needs no offset. For P·V the weights are the vector
-//! (`[j/4][16][4]`, u8) and the V chunk is transposed to `[e][j/4][4]`; on aarch64, which has
+//! (`[j/4][16][4]`, u8) and the V chunk is regrouped to `[j/4][e][4]`; on aarch64, which has
 //! no unsigned × signed dot without I8MM, V is offset to unsigned (`udot`) and `128 · Σ_j u8(p')`
 //! taken out. All sums fit i32 exactly (|Σ| ≤ 64 · 255 · 127 per chunk, d · 255 · 127 for QK).
 //!
@@ -113,11 +113,11 @@ impl DotIsa {
 /// scratch once for both kernels.
 const fn per_task(d: usize) -> Option<usize> {
     // Queries (bytes) and their scales, accumulators, max and sum, scores, key sums and scales,
-    // transposed V (bytes), quantised weights (bytes) and their scales, a dequantised V chunk,
+    // regrouped V (bytes), quantised weights (bytes), a dequantised V chunk (or V's scales),
     // one query row (bytes), alignment slack.
     let Some(gd) = GROUP.checked_mul(d) else { return None };
     let Some(kd) = KT.checked_mul(d) else { return None };
-    let fixed = 3 * GROUP + KT * LANES + 2 * KT + KT * LANES / 4 + LANES + 16;
+    let fixed = 3 * GROUP + KT * LANES + 2 * KT + KT * LANES / 4 + 16;
     // gd/4 + gd + kd/4 + kd + d/4 + 1, without overflow: each term is at most gd + kd.
     let Some(var) = (gd / 4 + kd / 4 + d / 4 + 1).checked_add(gd) else { return None };
     let Some(var) = var.checked_add(kd) else { return None };
@@ -324,12 +324,12 @@ struct Bufs {
     /// Per key of the chunk: `Σ_e k8` and the row scale.
     ksum: *mut i32,
     kscale: *mut f32,
-    /// V chunk transposed, `[d][KQ][4]` bytes (offset per [`Dot::V_XOR`]); V dequantised `[KT][d]`.
+    /// V chunk as groups of 4 keys, `[KQ][d][4]` bytes (offset per [`offsets`]); or V
+    /// dequantised, `[KT][d]` f32.
     vt: *mut u8,
     vf: *mut f32,
-    /// Quantised weights `[KQ][LANES][4]` and their scales `[LANES]`.
+    /// Quantised weights `[KQ][LANES][4]`.
     pq: *mut u8,
-    ps: *mut f32,
 }
 
 /// One chunk of `len` keys of one head: int8 rows `stride` apart (V is staged in `Bufs`).
@@ -360,9 +360,8 @@ impl Ctx<'_> {
         let (s, rest) = rest.split_at_mut(KT * LANES);
         let (ksum, rest) = rest.split_at_mut(KT);
         let (kscale, rest) = rest.split_at_mut(KT);
-        let (vt, rest) = rest.split_at_mut(KT * d / 4);
+        let (vt, rest) = rest.split_at_mut(KQ * d);
         let (pq, rest) = rest.split_at_mut(KT * LANES / 4);
-        let (ps, rest) = rest.split_at_mut(LANES);
         let (vf, rest) = rest.split_at_mut(KT * d);
         let row = &mut rest[..d / 4 + 1];
         // SAFETY: `row` holds d / 4 + 1 f32, i.e. at least d bytes, and is not used otherwise.
@@ -397,7 +396,6 @@ impl Ctx<'_> {
             vt: vt.as_mut_ptr().cast::<u8>(),
             vf: vf.as_mut_ptr(),
             pq: pq.as_mut_ptr().cast::<u8>(),
-            ps: ps.as_mut_ptr(),
         };
         kv.for_each_block(&mut |b| {
             if !block_ok(b, self.heads, d) {
@@ -418,28 +416,26 @@ impl Ctx<'_> {
                     let krow = &kq[o..o + d];
                     // SAFETY: j < len <= KT, the length of ksum and kscale.
                     unsafe {
-                        *bufs.ksum.add(j) = krow.iter().map(|&x| x as i32).sum();
+                        *bufs.ksum.add(j) = row_sum(krow);
                         *bufs.kscale.add(j) = ks[o / d];
                     }
                 }
                 // V: the per-row scales, then the chunk's rows in the layout P·V reads.
-                // SAFETY: the regions hold KT*d bytes / KT*d f32; nothing else refers to them.
-                let (vt8, vf32) = unsafe {
-                    (
-                        core::slice::from_raw_parts_mut(bufs.vt, KT * d),
-                        core::slice::from_raw_parts_mut(bufs.vf, KT * d),
-                    )
-                };
+                // SAFETY: the region holds KT*d f32; nothing else refers to it.
+                let vf32 = unsafe { core::slice::from_raw_parts_mut(bufs.vf, KT * d) };
                 match self.pv {
                     Pv::Int8 => {
-                        let vxor = self.offsets.1;
-                        let len4 = len.div_ceil(4) * 4;
-                        for j in 0..len4 {
-                            for e in 0..d {
-                                // Rows past the chunk's end are padding: weight 0, any value.
-                                let x = if j < len { vq[first + j * b.token_stride + e] as u8 } else { 0 };
-                                vt8[(e * KQ + j / 4) * 4 + j % 4] = x ^ vxor;
-                            }
+                        let vx = u32::from_ne_bytes([self.offsets.1; 4]);
+                        // SAFETY: the region holds KT*d bytes = KQ*d u32, 4-byte aligned (carved
+                        // from f32).
+                        let vt32 = unsafe { core::slice::from_raw_parts_mut(bufs.vt.cast::<u32>(), KQ * d) };
+                        for g in 0..len.div_ceil(4) {
+                            // Rows past the chunk's end are padding: weight 0, any value (row 0).
+                            let row = |r: usize| {
+                                let j = if 4 * g + r < len { 4 * g + r } else { 0 };
+                                &vq[first + j * b.token_stride..][..d]
+                            };
+                            regroup(&[row(0), row(1), row(2), row(3)], vx, &mut vt32[g * d..(g + 1) * d]);
                         }
                         // The V row scales, folded into the weights by the chunk step.
                         for j in 0..len {
@@ -477,6 +473,39 @@ impl Ctx<'_> {
     }
 }
 
+/// `out[e]` = the bytes `rows[0..4][e]` as one little-endian u32, xor `x`: four V rows
+/// regrouped for the P·V dot products. Blocks of 16 as arrays, which LLVM turns into vector
+/// shuffles (per element it stays scalar).
+fn regroup(rows: &[&[i8]; 4], x: u32, out: &mut [u32]) {
+    const B: usize = 16;
+    let d = out.len();
+    let mut e = 0;
+    while e + B <= d {
+        let r: [[i8; B]; 4] = core::array::from_fn(|k| rows[k][e..e + B].try_into().unwrap_or([0; B]));
+        let mut o = [0u32; B];
+        for i in 0..B {
+            o[i] = u32::from_le_bytes([r[0][i] as u8, r[1][i] as u8, r[2][i] as u8, r[3][i] as u8]) ^ x;
+        }
+        out[e..e + B].copy_from_slice(&o);
+        e += B;
+    }
+    for (i, o) in out.iter_mut().enumerate().skip(e) {
+        *o = u32::from_le_bytes([rows[0][i] as u8, rows[1][i] as u8, rows[2][i] as u8, rows[3][i] as u8]) ^ x;
+    }
+}
+
+/// `Σ row` in i32, in blocks of 16 (vectorised).
+fn row_sum(row: &[i8]) -> i32 {
+    let mut acc = [0i32; 16];
+    let mut blocks = row.chunks_exact(16);
+    for b in &mut blocks {
+        for (a, &v) in acc.iter_mut().zip(b) {
+            *a += v as i32;
+        }
+    }
+    acc.iter().sum::<i32>() + blocks.remainder().iter().map(|&v| v as i32).sum::<i32>()
+}
+
 /// The offsets (xor 0x80: signed to unsigned) each path stores queries and transposed V with:
 /// `vpdpbusd` wants the left operand unsigned (queries in QK; the weights, already unsigned,
 /// in P·V), `udot` both operands (V in P·V), `sdot` neither.
@@ -512,12 +541,13 @@ unsafe trait Dot {
     /// # Safety
     /// Pointers valid for those extents.
     unsafe fn qk(qt: *const u8, k: *const i8, stride: usize, ksum: *const i32, n: usize, d: usize, dots: *mut i32);
-    /// `acc[e][lane] = Σ_j pq[j][lane] · v8[j][e]` over `kq` groups of 4 keys: `pq`
-    /// (`[kq][LANES][4]`), `vt` (`[d][KQ][4]`).
+    /// `acc[e][lane] = Σ_j pq[j][lane] · v8[j][e]` for `e < de`, over `kq` groups of 4 keys:
+    /// `pq` (`[kq][LANES][4]`), key group `g`'s 4 values of element `e` at `vt + (g · stride +
+    /// e) · 4`.
     ///
     /// # Safety
     /// Pointers valid for those extents.
-    unsafe fn pv(pq: *const u8, vt: *const u8, kq: usize, d: usize, acc: *mut i32);
+    unsafe fn pv(pq: *const u8, vt: *const u8, stride: usize, kq: usize, de: usize, acc: *mut i32);
 }
 
 struct Scalar;
@@ -540,15 +570,15 @@ unsafe impl Dot for Scalar {
             }
         }
     }
-    unsafe fn pv(pq: *const u8, vt: *const u8, kq: usize, d: usize, acc: *mut i32) {
-        for e in 0..d {
+    unsafe fn pv(pq: *const u8, vt: *const u8, stride: usize, kq: usize, de: usize, acc: *mut i32) {
+        for e in 0..de {
             for lane in 0..LANES {
                 let mut a = 0i32;
                 for j in 0..kq * 4 {
                     // SAFETY: the caller's extents.
                     unsafe {
                         let p = *pq.add((j / 4) * LANES * 4 + lane * 4 + j % 4) as i32;
-                        a += p * *vt.add((e * KQ + j / 4) * 4 + j % 4) as i8 as i32;
+                        a += p * *vt.add(((j / 4) * stride + e) * 4 + j % 4) as i8 as i32;
                     }
                 }
                 // SAFETY: as above.
@@ -579,96 +609,111 @@ unsafe fn chunk_generic<D: Dot>(b: &Bufs, tiles: usize, d: usize, pv: Pv, c: Chu
         // bytes, ot TILES*LANES*d, m/l/sq TILES*LANES, s KT*LANES with n <= KT, pq KT*LANES
         // bytes, vt/vf KT*d, ksum/kscale KT; the dot products' contracts hold.
         unsafe {
-            let ot = core::slice::from_raw_parts_mut(b.ot.add(t * LANES * d), LANES * d);
             let m = &mut *b.m.add(t * LANES).cast::<[f32; LANES]>();
             let l = &mut *b.l.add(t * LANES).cast::<[f32; LANES]>();
             let sq = &*b.sq.add(t * LANES).cast::<[f32; LANES]>();
             D::qk(b.qt.add(t * LANES * d), c.k, c.stride, b.ksum, n, d, b.s.cast::<i32>());
-            // The i32 dot products become base-2 scores in place: (dot · s_q c) · s_k.
-            let ks = core::slice::from_raw_parts(b.kscale, n);
+            // The i32 dot products become base-2 scores in place: (dot · s_q c) · s_k. Rows
+            // are handled as `[f32; LANES]` arrays so that LLVM sees whole vectors.
+            let rows = b.s.cast::<[f32; LANES]>();
             let mut mx = *m;
-            for (j, &kscale) in ks.iter().enumerate() {
-                let dots = *b.s.add(j * LANES).cast::<[i32; LANES]>();
+            for j in 0..n {
+                let dots = *rows.add(j).cast::<[i32; LANES]>();
+                let kscale = *b.kscale.add(j);
                 let mut x = [0.0f32; LANES];
                 for i in 0..LANES {
                     x[i] = dots[i] as f32 * sq[i] * kscale;
                     mx[i] = if x[i] > mx[i] { x[i] } else { mx[i] };
                 }
-                b.s.add(j * LANES).cast::<[f32; LANES]>().write(x);
+                rows.add(j).write(x);
             }
-            let s = core::slice::from_raw_parts_mut(b.s, KT * LANES);
             let mut corr = [0.0f32; LANES];
             for i in 0..LANES {
                 corr[i] = exp2_lane(m[i] - mx[i]);
             }
             let mut sum = [0.0f32; LANES];
             for j in 0..n {
-                let row = &mut s[j * LANES..(j + 1) * LANES];
+                let mut x = *rows.add(j);
                 for i in 0..LANES {
-                    row[i] = exp2_lane(row[i] - mx[i]);
-                    sum[i] += row[i];
+                    x[i] = exp2_lane(x[i] - mx[i]);
+                    sum[i] += x[i];
                 }
+                rows.add(j).write(x);
             }
             for i in 0..LANES {
                 l[i] = l[i] * corr[i] + sum[i];
             }
             *m = mx;
+            let ot = b.ot.add(t * LANES * d).cast::<[f32; LANES]>();
             match pv {
                 Pv::Int8 => {
-                    let vs = core::slice::from_raw_parts(b.vf, n);
-                    // Weights with the V scales folded in, their per-query max and scale.
+                    // Weights with the V scales folded in, their per-query max and scale. A NaN
+                    // (a faulty V row) reaches the scale through `nan` (NaN · 0 is NaN, x · 0 is
+                    // 0), so it reaches the output as with f32 storage.
                     let mut pmax = [0.0f32; LANES];
-                    for (j, &v) in vs.iter().enumerate() {
-                        let row = &mut s[j * LANES..(j + 1) * LANES];
+                    let mut nan = [0.0f32; LANES];
+                    for j in 0..n {
+                        let v = *b.vf.add(j);
+                        let mut x = *rows.add(j);
                         for i in 0..LANES {
-                            row[i] *= v;
-                            // NaN (a faulty V row) wins, so it reaches the output.
-                            pmax[i] = if row[i] > pmax[i] || row[i].is_nan() { row[i] } else { pmax[i] };
+                            x[i] *= v;
+                            pmax[i] = if x[i] > pmax[i] { x[i] } else { pmax[i] };
+                            nan[i] += x[i] * 0.0;
                         }
+                        rows.add(j).write(x);
                     }
-                    let ps = &mut *b.ps.cast::<[f32; LANES]>();
+                    let mut ps = [0.0f32; LANES];
                     let mut inv = [0.0f32; LANES];
                     for i in 0..LANES {
-                        ps[i] = pmax[i] / PMAX;
+                        ps[i] = pmax[i] / PMAX + nan[i];
                         inv[i] = if pmax[i] > 0.0 { PMAX / pmax[i] } else { 0.0 };
                     }
-                    let pq = core::slice::from_raw_parts_mut(b.pq, kq * 4 * LANES);
-                    for j in 0..kq * 4 {
+                    // Weights past the chunk's end are 0; four keys' bytes pack into one u32
+                    // per lane (the `[j/4][LANES][4]` layout).
+                    for j in n..kq * 4 {
+                        rows.add(j).write([0.0; LANES]);
+                    }
+                    let pq = b.pq.cast::<[u32; LANES]>();
+                    for g in 0..kq {
+                        let w = *rows.add(4 * g).cast::<[[f32; LANES]; 4]>();
+                        let mut o = [0u32; LANES];
                         for i in 0..LANES {
-                            // p' >= 0: rounding half up; 255.5 at most, saturated to 255.
-                            let x = if j < n { (s[j * LANES + i] * inv[i] + 0.5) as u8 } else { 0 };
-                            pq[(j / 4) * LANES * 4 + i * 4 + j % 4] = x;
+                            // p' >= 0: rounding half up (255.5 at most, truncated to 255). The
+                            // clamp (NaN to 0) makes the unchecked conversion sound, and lets it
+                            // vectorise where the saturating `as` does not.
+                            let u = |r: usize| {
+                                let x = (w[r][i] * inv[i] + 0.5).max(0.0).min(255.0);
+                                // SAFETY (the enclosing block's): x is finite, in [0, 255].
+                                x.to_int_unchecked::<i32>() as u32
+                            };
+                            o[i] = u(0) | u(1) << 8 | u(2) << 16 | u(3) << 24;
                         }
+                        pq.add(g).write(o);
                     }
                     // The integer sums go to `s` (free now), then into the accumulators.
                     let acc = b.s.cast::<i32>();
                     for e0 in (0..d).step_by(KT) {
                         let de = KT.min(d - e0);
-                        D::pv(b.pq, b.vt.add(e0 * KQ * 4), kq, de, acc);
+                        D::pv(b.pq, b.vt.add(e0 * 4), d, kq, de, acc);
                         for e in 0..de {
-                            let a = core::slice::from_raw_parts(acc.add(e * LANES), LANES);
-                            let o = &mut ot[(e0 + e) * LANES..(e0 + e + 1) * LANES];
+                            let a = *acc.add(e * LANES).cast::<[i32; LANES]>();
+                            let mut o = *ot.add(e0 + e);
                             for i in 0..LANES {
                                 o[i] = o[i] * corr[i] + a[i] as f32 * ps[i];
                             }
+                            ot.add(e0 + e).write(o);
                         }
                     }
                 }
                 Pv::F32 => {
-                    let vf = core::slice::from_raw_parts(b.vf, n * d);
-                    for e in 0..d {
-                        let o = &mut ot[e * LANES..(e + 1) * LANES];
-                        let mut a = [0.0f32; LANES];
-                        for i in 0..LANES {
-                            a[i] = o[i] * corr[i];
-                        }
-                        for j in 0..n {
-                            let v = vf[j * d + e];
-                            for i in 0..LANES {
-                                a[i] += s[j * LANES + i] * v;
-                            }
-                        }
-                        o.copy_from_slice(&a);
+                    let mut e = 0;
+                    while e + 8 <= d {
+                        pv_f32::<8>(ot, &corr, rows, b.vf, n, d, e);
+                        e += 8;
+                    }
+                    while e < d {
+                        pv_f32::<4>(ot, &corr, rows, b.vf, n, d, e);
+                        e += 4;
                     }
                 }
             }
@@ -676,10 +721,41 @@ unsafe fn chunk_generic<D: Dot>(b: &Bufs, tiles: usize, d: usize, pv: Pv, c: Chu
     }
 }
 
+/// `ot[e..e + EB] = ot · corr + Σ_j p_j · v_j[e..e + EB]` for one tile: `EB` accumulator
+/// vectors held over the chunk (f32 P·V on V dequantised into `vf`, `[n][d]`).
+///
+/// # Safety
+/// `ot` holds rows `e..e + EB`, `p` `n` rows, `vf` `n · d` values, `e + EB <= d`.
+#[inline(always)]
+unsafe fn pv_f32<const EB: usize>(ot: *mut [f32; LANES], corr: &[f32; LANES], p: *const [f32; LANES], vf: *const f32, n: usize, d: usize, e: usize) {
+    // SAFETY (whole body): the caller's extents.
+    unsafe {
+        let mut a = [[0.0f32; LANES]; EB];
+        for (r, a) in a.iter_mut().enumerate() {
+            let o = *ot.add(e + r);
+            for i in 0..LANES {
+                a[i] = o[i] * corr[i];
+            }
+        }
+        for j in 0..n {
+            let p = *p.add(j);
+            for (r, a) in a.iter_mut().enumerate() {
+                let v = *vf.add(j * d + e + r);
+                for i in 0..LANES {
+                    a[i] += p[i] * v;
+                }
+            }
+        }
+        for (r, a) in a.iter().enumerate() {
+            ot.add(e + r).write(*a);
+        }
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 mod x86 {
     //! `vpdpbusd` on zmm (AVX512-VNNI) and ymm (AVX-VNNI), detected once at run time.
-    use super::{chunk_generic, Bufs, Chunk, Dot, Pv, KQ, LANES};
+    use super::{chunk_generic, Bufs, Chunk, Dot, Pv, LANES};
     use crate::kernels::attention::Isa;
     use crate::kernels::cpu::Cpu;
     use core::arch::x86_64::*;
@@ -708,62 +784,136 @@ mod x86 {
         unsafe { p.cast::<i32>().read_unaligned() }
     }
 
+    /// `KB` keys from `j` against one tile (zmm): `KB` accumulators over the whole `d`.
+    ///
+    /// # Safety
+    /// [`Dot::qk`]'s extents for keys `j..j + KB`; AVX512-VNNI.
+    #[inline(always)]
+    unsafe fn qk_zmm<const KB: usize>(qt: *const u8, k: *const u8, stride: usize, ksum: *const i32, j: usize, d: usize, dots: *mut i32) {
+        // SAFETY (whole body): the caller's extents; unaligned loads and stores.
+        unsafe {
+            let mut acc = [_mm512_setzero_si512(); KB];
+            for p in 0..d / 4 {
+                let qv = _mm512_loadu_si512(qt.add(p * 4 * LANES).cast());
+                for (r, a) in acc.iter_mut().enumerate() {
+                    *a = _mm512_dpbusd_epi32(*a, qv, _mm512_set1_epi32(quad(k.add((j + r) * stride + 4 * p))));
+                }
+            }
+            for (r, a) in acc.iter().enumerate() {
+                // The queries were offset by 128: take 128 · Σ k back out (wrapping, as the
+                // sums did).
+                let off = _mm512_set1_epi32(ksum.add(j + r).read().wrapping_shl(7));
+                _mm512_storeu_si512(dots.add((j + r) * LANES).cast(), _mm512_sub_epi32(*a, off));
+            }
+        }
+    }
+
+    /// `EB` output elements from `e` (zmm): `EB` accumulators over the chunk's key groups.
+    ///
+    /// # Safety
+    /// [`Dot::pv`]'s extents for elements `e..e + EB`; AVX512-VNNI.
+    #[inline(always)]
+    unsafe fn pv_zmm<const EB: usize>(pq: *const u8, vt: *const u8, stride: usize, kq: usize, e: usize, acc: *mut i32) {
+        // SAFETY (whole body): the caller's extents.
+        unsafe {
+            let mut a = [_mm512_setzero_si512(); EB];
+            for g in 0..kq {
+                let pv = _mm512_loadu_si512(pq.add(g * 4 * LANES).cast());
+                for (r, a) in a.iter_mut().enumerate() {
+                    *a = _mm512_dpbusd_epi32(*a, pv, _mm512_set1_epi32(quad(vt.add((g * stride + e + r) * 4))));
+                }
+            }
+            for (r, a) in a.iter().enumerate() {
+                _mm512_storeu_si512(acc.add((e + r) * LANES).cast(), *a);
+            }
+        }
+    }
+
     struct Zmm;
 
     // SAFETY: only instantiated by `chunk_avx512`, compiled with and dispatched on AVX512-VNNI.
     unsafe impl Dot for Zmm {
         #[inline(always)]
         unsafe fn qk(qt: *const u8, k: *const i8, stride: usize, ksum: *const i32, n: usize, d: usize, dots: *mut i32) {
-            const KB: usize = 8;
-            let k = k.cast::<u8>();
-            let mut j = 0;
-            // SAFETY (whole body): the trait's extents; unaligned loads and stores.
+            let (k, mut j) = (k.cast::<u8>(), 0);
+            // SAFETY: blocks within the trait's extents (j + KB <= n).
             unsafe {
+                while j + 8 <= n {
+                    qk_zmm::<8>(qt, k, stride, ksum, j, d, dots);
+                    j += 8;
+                }
                 while j < n {
-                    let kb = KB.min(n - j);
-                    let mut acc = [_mm512_setzero_si512(); KB];
-                    for p in 0..d / 4 {
-                        let qv = _mm512_loadu_si512(qt.add(p * 4 * LANES).cast());
-                        for r in 0..KB {
-                            if r < kb {
-                                let kv = _mm512_set1_epi32(quad(k.add((j + r) * stride + 4 * p)));
-                                acc[r] = _mm512_dpbusd_epi32(acc[r], qv, kv);
-                            }
-                        }
-                    }
-                    for r in 0..kb {
-                        // The queries were offset by 128: take 128 · Σ k back out (wrapping, as
-                        // the sums did).
-                        let off = _mm512_set1_epi32(ksum.add(j + r).read().wrapping_shl(7));
-                        _mm512_storeu_si512(dots.add((j + r) * LANES).cast(), _mm512_sub_epi32(acc[r], off));
-                    }
-                    j += kb;
+                    qk_zmm::<1>(qt, k, stride, ksum, j, d, dots);
+                    j += 1;
                 }
             }
         }
         #[inline(always)]
-        unsafe fn pv(pq: *const u8, vt: *const u8, kq: usize, d: usize, acc: *mut i32) {
-            const EB: usize = 8;
+        unsafe fn pv(pq: *const u8, vt: *const u8, stride: usize, kq: usize, d: usize, acc: *mut i32) {
             let mut e = 0;
-            // SAFETY (whole body): the trait's extents.
+            // SAFETY: blocks within the trait's extents (e + EB <= d).
             unsafe {
-                while e < d {
-                    let eb = EB.min(d - e);
-                    let mut a = [_mm512_setzero_si512(); EB];
-                    for g in 0..kq {
-                        let pv = _mm512_loadu_si512(pq.add(g * 4 * LANES).cast());
-                        for r in 0..EB {
-                            if r < eb {
-                                let vv = _mm512_set1_epi32(quad(vt.add(((e + r) * KQ + g) * 4)));
-                                a[r] = _mm512_dpbusd_epi32(a[r], pv, vv);
-                            }
-                        }
-                    }
-                    for r in 0..eb {
-                        _mm512_storeu_si512(acc.add((e + r) * LANES).cast(), a[r]);
-                    }
-                    e += eb;
+                while e + 8 <= d {
+                    pv_zmm::<8>(pq, vt, stride, kq, e, acc);
+                    e += 8;
                 }
+                while e < d {
+                    pv_zmm::<1>(pq, vt, stride, kq, e, acc);
+                    e += 1;
+                }
+            }
+        }
+    }
+
+    /// [`qk_zmm`] on ymm pairs (16 lanes = two vectors); AVX-VNNI.
+    ///
+    /// # Safety
+    /// As for [`qk_zmm`], with AVX-VNNI.
+    #[inline(always)]
+    unsafe fn qk_ymm<const KB: usize>(qt: *const u8, k: *const u8, stride: usize, ksum: *const i32, j: usize, d: usize, dots: *mut i32) {
+        // SAFETY (whole body): the caller's extents; unaligned loads and stores.
+        unsafe {
+            let mut acc = [[_mm256_setzero_si256(); 2]; KB];
+            for p in 0..d / 4 {
+                let q0 = _mm256_loadu_si256(qt.add(p * 4 * LANES).cast());
+                let q1 = _mm256_loadu_si256(qt.add(p * 4 * LANES + 32).cast());
+                for (r, a) in acc.iter_mut().enumerate() {
+                    let kv = _mm256_set1_epi32(quad(k.add((j + r) * stride + 4 * p)));
+                    a[0] = _mm256_dpbusd_avx_epi32(a[0], q0, kv);
+                    a[1] = _mm256_dpbusd_avx_epi32(a[1], q1, kv);
+                }
+            }
+            for (r, a) in acc.iter().enumerate() {
+                let off = _mm256_set1_epi32(ksum.add(j + r).read().wrapping_shl(7));
+                let o = dots.add((j + r) * LANES);
+                _mm256_storeu_si256(o.cast(), _mm256_sub_epi32(a[0], off));
+                _mm256_storeu_si256(o.add(8).cast(), _mm256_sub_epi32(a[1], off));
+            }
+        }
+    }
+
+    /// [`pv_zmm`] on ymm pairs; AVX-VNNI.
+    ///
+    /// # Safety
+    /// As for [`pv_zmm`], with AVX-VNNI.
+    #[inline(always)]
+    unsafe fn pv_ymm<const EB: usize>(pq: *const u8, vt: *const u8, stride: usize, kq: usize, e: usize, acc: *mut i32) {
+        // SAFETY (whole body): the caller's extents.
+        unsafe {
+            let mut a = [[_mm256_setzero_si256(); 2]; EB];
+            for g in 0..kq {
+                let p0 = _mm256_loadu_si256(pq.add(g * 4 * LANES).cast());
+                let p1 = _mm256_loadu_si256(pq.add(g * 4 * LANES + 32).cast());
+                for (r, a) in a.iter_mut().enumerate() {
+                    let vv = _mm256_set1_epi32(quad(vt.add((g * stride + e + r) * 4)));
+                    a[0] = _mm256_dpbusd_avx_epi32(a[0], p0, vv);
+                    a[1] = _mm256_dpbusd_avx_epi32(a[1], p1, vv);
+                }
+            }
+            for (r, a) in a.iter().enumerate() {
+                let o = acc.add((e + r) * LANES);
+                _mm256_storeu_si256(o.cast(), a[0]);
+                _mm256_storeu_si256(o.add(8).cast(), a[1]);
             }
         }
     }
@@ -774,61 +924,31 @@ mod x86 {
     unsafe impl Dot for Ymm {
         #[inline(always)]
         unsafe fn qk(qt: *const u8, k: *const i8, stride: usize, ksum: *const i32, n: usize, d: usize, dots: *mut i32) {
-            const KB: usize = 4;
-            let k = k.cast::<u8>();
-            let mut j = 0;
-            // SAFETY (whole body): the trait's extents; unaligned loads and stores.
+            let (k, mut j) = (k.cast::<u8>(), 0);
+            // SAFETY: blocks within the trait's extents.
             unsafe {
+                while j + 4 <= n {
+                    qk_ymm::<4>(qt, k, stride, ksum, j, d, dots);
+                    j += 4;
+                }
                 while j < n {
-                    let kb = KB.min(n - j);
-                    let mut acc = [[_mm256_setzero_si256(); 2]; KB];
-                    for p in 0..d / 4 {
-                        let q0 = _mm256_loadu_si256(qt.add(p * 4 * LANES).cast());
-                        let q1 = _mm256_loadu_si256(qt.add(p * 4 * LANES + 32).cast());
-                        for r in 0..KB {
-                            if r < kb {
-                                let kv = _mm256_set1_epi32(quad(k.add((j + r) * stride + 4 * p)));
-                                acc[r][0] = _mm256_dpbusd_avx_epi32(acc[r][0], q0, kv);
-                                acc[r][1] = _mm256_dpbusd_avx_epi32(acc[r][1], q1, kv);
-                            }
-                        }
-                    }
-                    for r in 0..kb {
-                        let off = _mm256_set1_epi32(ksum.add(j + r).read().wrapping_shl(7));
-                        let o = dots.add((j + r) * LANES);
-                        _mm256_storeu_si256(o.cast(), _mm256_sub_epi32(acc[r][0], off));
-                        _mm256_storeu_si256(o.add(8).cast(), _mm256_sub_epi32(acc[r][1], off));
-                    }
-                    j += kb;
+                    qk_ymm::<1>(qt, k, stride, ksum, j, d, dots);
+                    j += 1;
                 }
             }
         }
         #[inline(always)]
-        unsafe fn pv(pq: *const u8, vt: *const u8, kq: usize, d: usize, acc: *mut i32) {
-            const EB: usize = 4;
+        unsafe fn pv(pq: *const u8, vt: *const u8, stride: usize, kq: usize, d: usize, acc: *mut i32) {
             let mut e = 0;
-            // SAFETY (whole body): the trait's extents.
+            // SAFETY: blocks within the trait's extents.
             unsafe {
+                while e + 4 <= d {
+                    pv_ymm::<4>(pq, vt, stride, kq, e, acc);
+                    e += 4;
+                }
                 while e < d {
-                    let eb = EB.min(d - e);
-                    let mut a = [[_mm256_setzero_si256(); 2]; EB];
-                    for g in 0..kq {
-                        let p0 = _mm256_loadu_si256(pq.add(g * 4 * LANES).cast());
-                        let p1 = _mm256_loadu_si256(pq.add(g * 4 * LANES + 32).cast());
-                        for r in 0..EB {
-                            if r < eb {
-                                let vv = _mm256_set1_epi32(quad(vt.add(((e + r) * KQ + g) * 4)));
-                                a[r][0] = _mm256_dpbusd_avx_epi32(a[r][0], p0, vv);
-                                a[r][1] = _mm256_dpbusd_avx_epi32(a[r][1], p1, vv);
-                            }
-                        }
-                    }
-                    for r in 0..eb {
-                        let o = acc.add((e + r) * LANES);
-                        _mm256_storeu_si256(o.cast(), a[r][0]);
-                        _mm256_storeu_si256(o.add(8).cast(), a[r][1]);
-                    }
-                    e += eb;
+                    pv_ymm::<1>(pq, vt, stride, kq, e, acc);
+                    e += 1;
                 }
             }
         }
@@ -855,7 +975,7 @@ mod x86 {
 mod arm {
     //! `sdot` (QK, signed × signed) and `udot` (P·V: u8 weights × V offset to u8), compiled in
     //! when the build enables `dotprod`. Inline asm: the `vdotq_*` intrinsics are not stable.
-    use super::{chunk_generic, Bufs, Chunk, Dot, Pv, KQ, LANES};
+    use super::{chunk_generic, Bufs, Chunk, Dot, Pv, LANES};
     use core::arch::aarch64::*;
     use core::arch::asm;
 
@@ -923,7 +1043,7 @@ mod arm {
             }
         }
         #[inline(always)]
-        unsafe fn pv(pq: *const u8, vt: *const u8, kq: usize, d: usize, acc: *mut i32) {
+        unsafe fn pv(pq: *const u8, vt: *const u8, stride: usize, kq: usize, d: usize, acc: *mut i32) {
             const EB: usize = 4;
             // SAFETY (whole body): the trait's extents.
             unsafe {
@@ -944,7 +1064,7 @@ mod arm {
                         let pv = [0, 1, 2, 3].map(|x| vld1q_u8(pq.add(g * 4 * LANES + 16 * x)));
                         for r in 0..EB {
                             if r < eb {
-                                let vv = vreinterpretq_u8_u32(quad(vt.add(((e + r) * KQ + g) * 4)));
+                                let vv = vreinterpretq_u8_u32(quad(vt.add((g * stride + e + r) * 4)));
                                 for x in 0..4 {
                                     a[r][x] = udot(a[r][x], pv[x], vv);
                                 }
