@@ -9,6 +9,7 @@
 //!   quantisation's derived bounds;
 //! - `attention` takes the dot path for int8 pages where the CPU has one, and only then;
 //! - refusals, and the scratch fitting the f32 kernel's.
+//!
 //! On aarch64 CI runs these under qemu twice (plain: scalar only; `+dotprod`: SDOT too). Each
 //! test prints the paths this CPU could not run.
 
@@ -53,12 +54,15 @@ fn available() -> Vec<DotIsa> {
     yes
 }
 
+/// One block: K bytes and scales, V bytes and scales, length, token stride, head stride.
+type Block = (Vec<i8>, Vec<f32>, Vec<i8>, Vec<f32>, usize, usize, usize);
+
 /// int8 KV in blocks, with the dequantised values `[t][h][e]` and the raw rows.
 struct Kv {
     heads: usize,
     d: usize,
     /// Per block: K and V bytes, their scales, length, token and head stride.
-    blocks: Vec<(Vec<i8>, Vec<f32>, Vec<i8>, Vec<f32>, usize, usize, usize)>,
+    blocks: Vec<Block>,
     /// Per key, dequantised `[t][h][e]`, and the stored `(scale, row)` per (t, h).
     k: Vec<f32>,
     v: Vec<f32>,

@@ -682,6 +682,7 @@ unsafe fn chunk_generic<D: Dot>(b: &Bufs, tiles: usize, d: usize, pv: Pv, c: Chu
                             // clamp (NaN to 0) makes the unchecked conversion sound, and lets it
                             // vectorise where the saturating `as` does not.
                             let u = |r: usize| {
+                                #[allow(clippy::manual_clamp)] // clamp keeps NaN; this maps it to 0
                                 let x = (w[r][i] * inv[i] + 0.5).max(0.0).min(255.0);
                                 // SAFETY (the enclosing block's): x is finite, in [0, 255].
                                 x.to_int_unchecked::<i32>() as u32
