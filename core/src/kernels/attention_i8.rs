@@ -332,15 +332,68 @@ struct Bufs {
     pq: *mut u8,
 }
 
-/// One chunk of `len` keys of one head: int8 rows `stride` apart (V is staged in `Bufs`).
+/// One chunk of `len` keys of one head: the block's int8 rows from element `first`, `stride`
+/// apart (in bounds and starting on multiples of `d`: `block_ok`), and the V byte offset.
 #[derive(Clone, Copy)]
-struct Chunk {
-    k: *const i8,
+struct Chunk<'a> {
+    kq: &'a [i8],
+    ks: &'a [f32],
+    vq: &'a [i8],
+    vs: &'a [f32],
+    first: usize,
     stride: usize,
     len: usize,
+    vx: u32,
 }
 
-type ChunkFn = unsafe fn(&Bufs, usize, usize, Pv, Chunk);
+type ChunkFn = unsafe fn(&Bufs, usize, usize, Pv, Chunk<'_>);
+
+/// Stages one chunk in `b`: key sums and scales, and V as P·V reads it (regrouped bytes and
+/// scales, or dequantised rows). Inlined into each path's function, so it is compiled for that
+/// instruction set.
+///
+/// # Safety
+/// `b` holds the buffers of `Ctx::item`; `c` is in bounds.
+#[inline(always)]
+unsafe fn stage(b: &Bufs, d: usize, pv: Pv, c: &Chunk<'_>) {
+    let (len, first, stride) = (c.len, c.first, c.stride);
+    // Rows start on multiples of d (block_ok): row r's scale is at r / d.
+    let (srow, sstep) = (first / d, stride / d);
+    for j in 0..len {
+        let o = first + j * stride;
+        // SAFETY: j < len <= KT, the length of ksum and kscale.
+        unsafe {
+            *b.ksum.add(j) = row_sum(&c.kq[o..o + d]);
+            *b.kscale.add(j) = c.ks[srow + j * sstep];
+        }
+    }
+    // SAFETY: the region holds KT*d f32; nothing else refers to it during staging.
+    let vf32 = unsafe { core::slice::from_raw_parts_mut(b.vf, KT * d) };
+    match pv {
+        Pv::Int8 => {
+            // SAFETY: the region holds KT*d bytes = KQ*d u32, 4-byte aligned (carved from f32).
+            let vt32 = unsafe { core::slice::from_raw_parts_mut(b.vt.cast::<u32>(), KQ * d) };
+            for g in 0..len.div_ceil(4) {
+                // Rows past the chunk's end are padding: weight 0, any value (row 0).
+                let row = |r: usize| {
+                    let j = if 4 * g + r < len { 4 * g + r } else { 0 };
+                    &c.vq[first + j * stride..][..d]
+                };
+                regroup(&[row(0), row(1), row(2), row(3)], c.vx, &mut vt32[g * d..(g + 1) * d]);
+            }
+            // The V row scales, folded into the weights by the chunk step.
+            for (j, v) in vf32[..len].iter_mut().enumerate() {
+                *v = c.vs[srow + j * sstep];
+            }
+        }
+        Pv::F32 => {
+            for j in 0..len {
+                let o = first + j * stride;
+                super::kv_int8::dequantise_row(&c.vq[o..o + d], c.vs[srow + j * sstep], &mut vf32[j * d..(j + 1) * d]);
+            }
+        }
+    }
+}
 
 impl Ctx<'_> {
     /// Queries `[g*GROUP, ...)` of head `h` against every key.
@@ -410,46 +463,7 @@ impl Ctx<'_> {
             while t0 < b.len {
                 let len = KT.min(b.len - t0);
                 let first = base + t0 * b.token_stride;
-                for j in 0..len {
-                    let o = first + j * b.token_stride;
-                    // In bounds (block_ok): rows end by the block's last element, scales exist.
-                    let krow = &kq[o..o + d];
-                    // SAFETY: j < len <= KT, the length of ksum and kscale.
-                    unsafe {
-                        *bufs.ksum.add(j) = row_sum(krow);
-                        *bufs.kscale.add(j) = ks[o / d];
-                    }
-                }
-                // V: the per-row scales, then the chunk's rows in the layout P·V reads.
-                // SAFETY: the region holds KT*d f32; nothing else refers to it.
-                let vf32 = unsafe { core::slice::from_raw_parts_mut(bufs.vf, KT * d) };
-                match self.pv {
-                    Pv::Int8 => {
-                        let vx = u32::from_ne_bytes([self.offsets.1; 4]);
-                        // SAFETY: the region holds KT*d bytes = KQ*d u32, 4-byte aligned (carved
-                        // from f32).
-                        let vt32 = unsafe { core::slice::from_raw_parts_mut(bufs.vt.cast::<u32>(), KQ * d) };
-                        for g in 0..len.div_ceil(4) {
-                            // Rows past the chunk's end are padding: weight 0, any value (row 0).
-                            let row = |r: usize| {
-                                let j = if 4 * g + r < len { 4 * g + r } else { 0 };
-                                &vq[first + j * b.token_stride..][..d]
-                            };
-                            regroup(&[row(0), row(1), row(2), row(3)], vx, &mut vt32[g * d..(g + 1) * d]);
-                        }
-                        // The V row scales, folded into the weights by the chunk step.
-                        for j in 0..len {
-                            vf32[j] = vs[(first + j * b.token_stride) / d];
-                        }
-                    }
-                    Pv::F32 => {
-                        for j in 0..len {
-                            let o = first + j * b.token_stride;
-                            super::kv_int8::dequantise_row(&vq[o..o + d], vs[o / d], &mut vf32[j * d..(j + 1) * d]);
-                        }
-                    }
-                }
-                let c = Chunk { k: kq[first..].as_ptr(), stride: b.token_stride, len };
+                let c = Chunk { kq, ks, vq, vs, first, stride: b.token_stride, len, vx: u32::from_ne_bytes([self.offsets.1; 4]) };
                 // SAFETY: the chunk's rows are `len` rows of d bytes at `stride` (checked by
                 // block_ok), the buffers are as split above, and `chunk` was chosen for a path
                 // this CPU has.
@@ -590,7 +604,7 @@ unsafe impl Dot for Scalar {
 
 /// # Safety
 /// See [`chunk_generic`].
-unsafe fn chunk_scalar(b: &Bufs, tiles: usize, d: usize, pv: Pv, c: Chunk) {
+unsafe fn chunk_scalar(b: &Bufs, tiles: usize, d: usize, pv: Pv, c: Chunk<'_>) {
     // SAFETY: forwarded; Scalar needs no extension.
     unsafe { chunk_generic::<Scalar>(b, tiles, d, pv, c) }
 }
@@ -598,12 +612,14 @@ unsafe fn chunk_scalar(b: &Bufs, tiles: usize, d: usize, pv: Pv, c: Chunk) {
 /// One chunk for `tiles` tiles: integer scores, the f32 online softmax, P·V.
 ///
 /// # Safety
-/// `b` holds the buffers of `Ctx::item` with the chunk's key sums and scales (and the V layout
-/// of `pv`) filled in, `c` valid rows, and `D` usable on this CPU.
+/// `b` holds the buffers of `Ctx::item`, `c` valid rows, and `D` is usable on this CPU.
 #[inline(always)]
-unsafe fn chunk_generic<D: Dot>(b: &Bufs, tiles: usize, d: usize, pv: Pv, c: Chunk) {
+unsafe fn chunk_generic<D: Dot>(b: &Bufs, tiles: usize, d: usize, pv: Pv, c: Chunk<'_>) {
+    // SAFETY: forwarded.
+    unsafe { stage(b, d, pv, &c) };
     let n = c.len;
     let kq = n.div_ceil(4);
+    let k = c.kq[c.first..].as_ptr();
     for t in 0..tiles {
         // SAFETY (whole block): every offset stays inside its buffer: qt holds TILES*LANES*d
         // bytes, ot TILES*LANES*d, m/l/sq TILES*LANES, s KT*LANES with n <= KT, pq KT*LANES
@@ -612,7 +628,7 @@ unsafe fn chunk_generic<D: Dot>(b: &Bufs, tiles: usize, d: usize, pv: Pv, c: Chu
             let m = &mut *b.m.add(t * LANES).cast::<[f32; LANES]>();
             let l = &mut *b.l.add(t * LANES).cast::<[f32; LANES]>();
             let sq = &*b.sq.add(t * LANES).cast::<[f32; LANES]>();
-            D::qk(b.qt.add(t * LANES * d), c.k, c.stride, b.ksum, n, d, b.s.cast::<i32>());
+            D::qk(b.qt.add(t * LANES * d), k, c.stride, b.ksum, n, d, b.s.cast::<i32>());
             // The i32 dot products become base-2 scores in place: (dot · s_q c) · s_k. Rows
             // are handled as `[f32; LANES]` arrays so that LLVM sees whole vectors.
             let rows = b.s.cast::<[f32; LANES]>();
@@ -958,7 +974,7 @@ mod x86 {
     /// # Safety
     /// See `chunk_generic`; the CPU has AVX512-VNNI and AVX512-BW.
     #[target_feature(enable = "avx512f,avx512bw,avx512vnni,avx2,fma")]
-    pub(super) unsafe fn chunk_avx512(b: &Bufs, tiles: usize, d: usize, pv: Pv, c: Chunk) {
+    pub(super) unsafe fn chunk_avx512(b: &Bufs, tiles: usize, d: usize, pv: Pv, c: Chunk<'_>) {
         // SAFETY: forwarded; this function has the features Zmm needs.
         unsafe { chunk_generic::<Zmm>(b, tiles, d, pv, c) }
     }
@@ -966,7 +982,7 @@ mod x86 {
     /// # Safety
     /// See `chunk_generic`; the CPU has AVX-VNNI and AVX2.
     #[target_feature(enable = "avxvnni,avx2,fma")]
-    pub(super) unsafe fn chunk_avx(b: &Bufs, tiles: usize, d: usize, pv: Pv, c: Chunk) {
+    pub(super) unsafe fn chunk_avx(b: &Bufs, tiles: usize, d: usize, pv: Pv, c: Chunk<'_>) {
         // SAFETY: forwarded; this function has the features Ymm needs.
         unsafe { chunk_generic::<Ymm>(b, tiles, d, pv, c) }
     }
@@ -1086,7 +1102,7 @@ mod arm {
 
     /// # Safety
     /// See `chunk_generic`.
-    pub(super) unsafe fn chunk_sdot(b: &Bufs, tiles: usize, d: usize, pv: Pv, c: Chunk) {
+    pub(super) unsafe fn chunk_sdot(b: &Bufs, tiles: usize, d: usize, pv: Pv, c: Chunk<'_>) {
         // SAFETY: forwarded; dotprod is enabled for the build.
         unsafe { chunk_generic::<Neon>(b, tiles, d, pv, c) }
     }
