@@ -490,6 +490,7 @@ impl Ctx<'_> {
 /// `out[e]` = the bytes `rows[0..4][e]` as one little-endian u32, xor `x`: four V rows
 /// regrouped for the P·V dot products. Blocks of 16 as arrays, which LLVM turns into vector
 /// shuffles (per element it stays scalar).
+#[inline(always)]
 fn regroup(rows: &[&[i8]; 4], x: u32, out: &mut [u32]) {
     const B: usize = 16;
     let d = out.len();
@@ -509,6 +510,7 @@ fn regroup(rows: &[&[i8]; 4], x: u32, out: &mut [u32]) {
 }
 
 /// `Σ row` in i32, in blocks of 16 (vectorised).
+#[inline(always)]
 fn row_sum(row: &[i8]) -> i32 {
     let mut acc = [0i32; 16];
     let mut blocks = row.chunks_exact(16);
