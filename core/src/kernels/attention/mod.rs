@@ -16,7 +16,8 @@
 //! The inner loops are written once, generically over a 16-lane vector type ([`Lanes`]), and
 //! instantiated for a portable array type (autovectorised by LLVM: NEON on aarch64, SSE2 on
 //! x86-64) and, on x86-64, for AVX2+FMA+F16C and AVX-512F, picked at run time via CPUID.
-//! One file per instruction set: `portable.rs`, `x86.rs` (AVX2, AVX-512), `arm.rs` (NEON).
+//! One file per instruction set: `portable.rs`, `x86.rs` (AVX2, AVX-512), `arm.rs` (NEON);
+//! int8 KV pages on int8 dot products (VNNI, SDOT) in `int8_dot.rs`, entered from [`attention`].
 
 use crate::error::{Error, Result};
 use crate::parallel::{split_range, Parallel};
@@ -182,6 +183,9 @@ pub fn attention(
     out_stride: usize,
     scratch: &mut [f32],
 ) -> Result<()> {
+    if let Some(r) = int8_dot::dispatch(par, shape, q, q_stride, kv, out, out_stride, scratch) {
+        return r; // int8 pages on a CPU with int8 dot products
+    }
     attention_isa(
         Isa::best(),
         par,
@@ -860,3 +864,5 @@ mod arm;
 
 #[cfg(target_arch = "x86_64")]
 mod x86;
+
+pub mod int8_dot;
