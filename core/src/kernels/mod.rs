@@ -6,6 +6,7 @@ pub mod attention;
 pub mod conv;
 pub mod cpu;
 pub mod dispatch;
+pub mod epilogue;
 pub mod gemm;
 pub mod linear;
 pub mod lowp;

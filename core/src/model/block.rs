@@ -7,7 +7,8 @@ use super::workspace::{total, Bump};
 use crate::error::Result;
 use crate::kernels::attention::{attention, attention_scratch_len, Heads, KvBlock, KvData};
 use crate::kernels::linear::{linear, linear_scratch_len};
-use crate::kernels::{act, norm, rope};
+use crate::kernels::epilogue::{linear_then, Epilogue};
+use crate::kernels::{norm, rope};
 use crate::kv::arena::KvArena;
 use crate::kv::evict::{update_layer, NewTokens, Update};
 use crate::parallel::{for_row_chunks, Parallel};
@@ -207,14 +208,12 @@ impl<'a> Block<'a> {
                 Some(u)
             }
         };
-        linear(par, att, n, &self.proj, h, c, s.gemm)?;
-        add_scaled(par, x, h, self.ls1, c);
+        // The LayerScaled residual adds and the GELU run inside the GEMMs (kernels::epilogue).
+        linear_then(par, att, n, &self.proj, &Epilogue::scaled_residual(x, c, self.ls1), h, c, s.gemm)?;
 
         layer_norm_rows(par, x, h, &self.norm2)?;
-        linear(par, h, n, &self.fc1, mlp, hidden, s.gemm)?;
-        for_row_chunks(par, mlp, hidden, &|_, rows| act::gelu(rows));
-        linear(par, mlp, n, &self.fc2, h, c, s.gemm)?;
-        add_scaled(par, x, h, self.ls2, c);
+        linear_then(par, h, n, &self.fc1, &Epilogue::Gelu, mlp, hidden, s.gemm)?;
+        linear_then(par, mlp, n, &self.fc2, &Epilogue::scaled_residual(x, c, self.ls2), h, c, s.gemm)?;
         Ok(update)
     }
 }
@@ -230,15 +229,4 @@ fn layer_norm_rows(par: &dyn Parallel, src: &[f32], dst: &mut [f32], nm: &Norm<'
     let dst = &mut dst[..src.len()];
     for_row_chunks(par, dst, nm.dim, &|rows, d| norm::layer_norm_into(&src[rows.start * nm.dim..rows.end * nm.dim], d, nm));
     Ok(())
-}
-
-/// `x += gamma ⊙ y`, row by row, the rows split over the executor.
-fn add_scaled(par: &dyn Parallel, x: &mut [f32], y: &[f32], gamma: &[f32], c: usize) {
-    for_row_chunks(par, x, c, &|rows, xs| {
-        for (xr, yr) in xs.chunks_exact_mut(c).zip(y[rows.start * c..].chunks_exact(c)) {
-            for ((xv, yv), g) in xr.iter_mut().zip(yr).zip(gamma) {
-                *xv += g * yv;
-            }
-        }
-    });
 }

@@ -14,7 +14,8 @@ use super::block::{Block, BlockScratch, BlockShape, KvTarget};
 use super::workspace::{total, Bump};
 use crate::config::{ModelConfig, MAX_CAMERA_DEPTH};
 use crate::error::{Error, Result};
-use crate::kernels::gemm::{gemm_scratch_len, matmul, Dense};
+use crate::kernels::epilogue::Epilogue;
+use crate::kernels::gemm::{gemm_scratch_len, matmul, matmul_fused, Dense};
 use crate::kernels::{act, norm};
 use crate::kv::arena::KvArena;
 use crate::kv::evict::evict_scratch_len;
@@ -124,8 +125,7 @@ impl<'a> CameraHead<'a> {
                 block.forward(par, x, 1, None, kv, &mut s)?;
             }
             norm::try_layer_norm(x, &self.trunk_norm)?;
-            matmul(par, &Dense::new(x, 1, d), &self.fc1.w, self.fc1.b, hid, d / 2, gemm)?;
-            act::gelu(hid);
+            matmul_fused(par, &Dense::new(x, 1, d), &self.fc1.w, self.fc1.b, &Epilogue::Gelu, hid, d / 2, gemm)?;
             matmul(par, &Dense::new(hid, 1, d / 2), &self.fc2.w, self.fc2.b, delta, POSE_DIM, gemm)?;
             for (p, dl) in pred.iter_mut().zip(delta.iter()) {
                 *p += *dl;

@@ -21,6 +21,9 @@
 //! ```
 //!
 //! The first K block stores `acc + bias`, later ones add into `y`, so `y` needs no init pass.
+//! After the last K block an [`Epilogue`] (GELU, a LayerScaled residual add) finishes each
+//! MR x NC piece of `y` while it is still in L1 ([`matmul_fused`]), so the block code needs no
+//! separate pass over its 1041 x 4096 activations.
 //! A tap-major convolution (`matmul_tap_major`, used by `conv`) packs its weight panels with K
 //! permuted from torch's `(ci, tap)` to `(tap, ci)`, the order its im2col rows are gathered in.
 //! f16/int8 weights cost the same as f32 in the micro-kernel: they are converted once per
@@ -39,6 +42,7 @@
 //! x86_64 also has an experimental int8 x int8 GEMM ([`matmul_i8_vnni`], AVX-512 VNNI, per-row
 //! dynamic activation quantisation), ~3x the f32 path; the model does not use it.
 
+use super::epilogue::Epilogue;
 use crate::error::{Error, Result};
 use crate::parallel::{Parallel, SharedMut};
 use crate::weights::{Matrix, WeightData};
@@ -247,7 +251,39 @@ pub fn matmul_with(
     ldy: usize,
     scratch: &mut [f32],
 ) -> Result<()> {
-    matmul_impl(path, par, a, w, 1, bias, y, ldy, scratch)
+    matmul_impl(path, par, a, w, 1, bias, &Epilogue::None, y, ldy, scratch)
+}
+
+/// [`matmul`], then `ep` applied to every output element, fused: each piece of `y` is finished
+/// right after its last K block, while it is in L1.
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_fused(
+    par: &dyn Parallel,
+    a: &dyn RowSource,
+    w: &Matrix<'_>,
+    bias: Option<&[f32]>,
+    ep: &Epilogue<'_>,
+    y: &mut [f32],
+    ldy: usize,
+    scratch: &mut [f32],
+) -> Result<()> {
+    matmul_fused_with(GemmPath::best(), par, a, w, bias, ep, y, ldy, scratch)
+}
+
+/// [`matmul_fused`] on a chosen path (`Err` if this CPU cannot run it).
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_fused_with(
+    path: GemmPath,
+    par: &dyn Parallel,
+    a: &dyn RowSource,
+    w: &Matrix<'_>,
+    bias: Option<&[f32]>,
+    ep: &Epilogue<'_>,
+    y: &mut [f32],
+    ldy: usize,
+    scratch: &mut [f32],
+) -> Result<()> {
+    matmul_impl(path, par, a, w, 1, bias, ep, y, ldy, scratch)
 }
 
 /// [`matmul`] for a convolution whose left operand's columns are in `(tap, ci)` order while
@@ -269,7 +305,7 @@ pub(crate) fn matmul_tap_major(
             what: "matmul: tap-major weights must be row-major with K a multiple of the taps",
         });
     }
-    matmul_impl(GemmPath::best(), par, a, w, taps, bias, y, ldy, scratch)
+    matmul_impl(GemmPath::best(), par, a, w, taps, bias, &Epilogue::None, y, ldy, scratch)
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -280,6 +316,7 @@ fn matmul_impl(
     w: &Matrix<'_>,
     taps: usize,
     bias: Option<&[f32]>,
+    ep: &Epilogue<'_>,
     y: &mut [f32],
     ldy: usize,
     scratch: &mut [f32],
@@ -291,6 +328,7 @@ fn matmul_impl(
     }
     let (m, k, n) = (a.rows(), a.cols(), w.rows);
     check(a, w, bias, y.len(), ldy)?;
+    ep.validate(m, n)?;
     if m == 0 || n == 0 {
         return Ok(());
     }
@@ -301,6 +339,8 @@ fn matmul_impl(
                 Some(b) => yr.copy_from_slice(&b[..n]),
                 None => yr.fill(0.0),
             }
+            // SAFETY: validated above; one thread.
+            unsafe { ep.apply_segment(r, 0, yr) };
         }
         return Ok(());
     }
@@ -320,6 +360,7 @@ fn matmul_impl(
         a,
         w,
         bias,
+        ep,
         out,
         ldy,
         path,
@@ -447,10 +488,11 @@ struct OutPtr(*mut f32);
 unsafe impl Sync for OutPtr {}
 unsafe impl Send for OutPtr {}
 
-struct Job<'j, 'w> {
+struct Job<'j, 'w, 'e> {
     a: &'j dyn RowSource,
     w: &'j Matrix<'w>,
     bias: Option<&'j [f32]>,
+    ep: &'j Epilogue<'e>,
     out: OutPtr,
     ldy: usize,
     path: GemmPath,
@@ -458,7 +500,7 @@ struct Job<'j, 'w> {
     taps: usize,
 }
 
-impl Job<'_, '_> {
+impl Job<'_, '_, '_> {
     fn run(&self, rows: Range<usize>, cols: Range<usize>, s: &mut [f32]) {
         match self.path {
             #[cfg(target_arch = "x86_64")]
@@ -530,7 +572,7 @@ fn split_scratch(s: &mut [f32]) -> (&mut [f32], &mut [f32]) {
 /// The CPU supports `K`'s features; `rows x cols` is inside the checked output and no other
 /// task writes it.
 unsafe fn drive<K: Kernels>(
-    job: &Job<'_, '_>,
+    job: &Job<'_, '_, '_>,
     rows: Range<usize>,
     cols: Range<usize>,
     s: &mut [f32],
@@ -606,6 +648,17 @@ unsafe fn drive<K: Kernels>(
                         } else {
                             // SAFETY: as above, for the partial tile.
                             unsafe { tail_tile::<K>(im, pn, kc, a_ptr, w_ptr, c, job.ldy, st) };
+                        }
+                    }
+                    if k0 + kc == k && !job.ep.is_none() {
+                        for r in m0 + i0..m0 + i0 + im {
+                            // SAFETY: row r, columns n0 .. n0 + nb are this task's, complete
+                            // (last K block) and inside the checked output; `matmul_impl`
+                            // validated the epilogue for the whole output.
+                            unsafe {
+                                let seg = core::slice::from_raw_parts_mut(job.out.0.add(r * job.ldy + n0), nb);
+                                job.ep.apply_segment(r, n0, seg);
+                            }
                         }
                     }
                     i0 += im;

@@ -1,0 +1,137 @@
+//! `Epilogue`: the elementwise step a GEMM driver applies to a finished segment of an output row
+//! (all of K summed, bias added) while that segment is still in L1, instead of a separate pass
+//! over the whole activation matrix afterwards: GELU after a block's `fc1`, the LayerScaled
+//! residual add `x += gamma ⊙ y` after `proj` and `fc2`.
+//!
+//! Any driver can use it: it calls [`Epilogue::apply_segment`] once per row segment it
+//! finishes (the f32 GEMM does it per MR-row panel and NC-column block). A driver that cannot
+//! fuse runs [`Epilogue::apply_rows`] after its product; the arithmetic is the same either way,
+//! element by element, so fused and unfused results are bit-identical.
+
+use super::act;
+use super::gemm::{matmul_fused, Dense};
+use super::linear::linear;
+use crate::error::{Error, Result};
+use crate::parallel::{for_row_chunks, Parallel, SharedMut};
+use crate::weights::{Linear, WeightData};
+
+/// What happens to each output element `y[r][j]` once it is complete.
+pub enum Epilogue<'a> {
+    /// Nothing: `y` as the product left it.
+    None,
+    /// `y = gelu(y)` (exact GELU, [`act::gelu`]).
+    Gelu,
+    /// `x[r * ld + j] += gamma[j] * y[r][j]`; `y` itself is left as it is.
+    ScaledResidual(Residual<'a>),
+}
+
+/// The target of [`Epilogue::ScaledResidual`]: a residual stream and its LayerScale.
+pub struct Residual<'a> {
+    x: SharedMut<'a, f32>,
+    len: usize,
+    ld: usize,
+    gamma: &'a [f32],
+}
+
+impl<'a> Epilogue<'a> {
+    /// `x[r * ld + j] += gamma[j] * y[r][j]` for every output element.
+    pub fn scaled_residual(x: &'a mut [f32], ld: usize, gamma: &'a [f32]) -> Self {
+        let len = x.len();
+        Epilogue::ScaledResidual(Residual { x: SharedMut::new(x), len, ld, gamma })
+    }
+
+    pub fn is_none(&self) -> bool {
+        matches!(self, Epilogue::None)
+    }
+
+    /// Checks that an `m x n` output can be finished without indexing out of bounds; drivers
+    /// call it once before the product, so [`apply_segment`](Self::apply_segment) cannot fail.
+    pub fn validate(&self, m: usize, n: usize) -> Result<()> {
+        let Epilogue::ScaledResidual(r) = self else { return Ok(()) };
+        if r.gamma.len() < n {
+            return Err(Error::BadInput { what: "epilogue: LayerScale gamma shorter than the output width" });
+        }
+        if m == 0 || n == 0 {
+            return Ok(());
+        }
+        let need = (m - 1).checked_mul(r.ld).and_then(|v| v.checked_add(n));
+        if r.ld < n || need.is_none_or(|need| r.len < need) {
+            return Err(Error::BufferTooSmall {
+                what: "epilogue residual",
+                needed: need.unwrap_or(usize::MAX) as u64,
+                got: r.len as u64,
+            });
+        }
+        Ok(())
+    }
+
+    /// Finishes `seg`, the outputs `col0 .. col0 + seg.len()` of row `row`.
+    ///
+    /// # Safety
+    /// [`validate`](Self::validate) passed for a shape containing the segment, and no other
+    /// thread finishes an overlapping segment (same row, overlapping columns) at the same time.
+    pub(crate) unsafe fn apply_segment(&self, row: usize, col0: usize, seg: &mut [f32]) {
+        match self {
+            Epilogue::None => {}
+            Epilogue::Gelu => act::gelu(seg),
+            Epilogue::ScaledResidual(r) => {
+                let s = row * r.ld + col0;
+                // SAFETY: in bounds by `validate`; disjoint from other threads' segments by the
+                // caller's contract.
+                let x = unsafe { r.x.slice(s..s + seg.len()) };
+                // Multiply then add, not a fused multiply-add: the same rounding as the
+                // unfused residual pass this replaces.
+                for ((xv, yv), g) in x.iter_mut().zip(seg.iter()).zip(&r.gamma[col0..]) {
+                    *xv += g * yv;
+                }
+            }
+        }
+    }
+
+    /// The unfused form: finishes all `m x n` outputs of `y` (row stride `ldy`) in one pass,
+    /// the rows split over the executor.
+    pub fn apply_rows(&self, par: &dyn Parallel, y: &mut [f32], m: usize, n: usize, ldy: usize) -> Result<()> {
+        self.validate(m, n)?;
+        if self.is_none() || m == 0 || n == 0 {
+            return Ok(());
+        }
+        if ldy < n || y.len() < (m - 1) * ldy + n {
+            return Err(Error::BufferTooSmall { what: "epilogue output", needed: ((m - 1) * ldy + n) as u64, got: y.len() as u64 });
+        }
+        // Rows of `ldy` elements; the last row may be only `n` long, so pad the view to full rows
+        // where `y` allows and finish the last row separately otherwise.
+        let full = (y.len() / ldy).min(m);
+        for_row_chunks(par, &mut y[..full * ldy], ldy, &|rows, chunk| {
+            for (i, yr) in chunk.chunks_exact_mut(ldy).enumerate() {
+                // SAFETY: validated above; each task owns its rows.
+                unsafe { self.apply_segment(rows.start + i, 0, &mut yr[..n]) };
+            }
+        });
+        for r in full..m {
+            // SAFETY: validated above; the parallel pass has finished.
+            unsafe { self.apply_segment(r, 0, &mut y[r * ldy..r * ldy + n]) };
+        }
+        Ok(())
+    }
+}
+
+/// A dense layer `y = x·Wᵀ + b` followed by `ep`: fused into the f32 GEMM for f32/f16 weights;
+/// int8 weights take [`linear`]'s route (int8 arithmetic where the CPU has it) and then the
+/// unfused pass.
+#[allow(clippy::too_many_arguments)]
+pub fn linear_then(
+    par: &dyn Parallel,
+    x: &[f32],
+    rows: usize,
+    lin: &Linear<'_>,
+    ep: &Epilogue<'_>,
+    y: &mut [f32],
+    ldy: usize,
+    scratch: &mut [f32],
+) -> Result<()> {
+    if matches!(lin.w.data, WeightData::I8 { .. }) {
+        linear(par, x, rows, lin, y, ldy, scratch)?;
+        return ep.apply_rows(par, y, rows, lin.w.rows, ldy);
+    }
+    matmul_fused(par, &Dense::new(x, rows, lin.in_dim()), &lin.w, lin.b, ep, y, ldy, scratch)
+}
