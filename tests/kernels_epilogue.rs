@@ -40,9 +40,9 @@ fn paths() -> Vec<GemmPath> {
     GemmPath::ALL.into_iter().filter(|p| p.is_available()).collect()
 }
 
-/// (m, k, n): one row (the camera head), tails of every micro-tile, K > KC = 512, N > NC = 256,
-/// M > MC = 1056.
-const SHAPES: &[(usize, usize, usize)] = &[(1, 9, 9), (7, 17, 33), (37, 1030, 70), (30, 50, 450), (1100, 27, 20)];
+/// (m, k, n): one and three rows (the camera head; few-row products skip packing, here also
+/// split over tasks), tails of every micro-tile, K > KC = 512, N > NC = 256, M > MC = 1056.
+const SHAPES: &[(usize, usize, usize)] = &[(1, 9, 9), (1, 1030, 300), (3, 64, 700), (7, 17, 33), (37, 1030, 70), (30, 50, 450), (1100, 27, 20)];
 
 #[derive(Clone, Copy, Debug)]
 enum Kind {

@@ -29,6 +29,9 @@
 //! f16/int8 weights cost the same as f32 in the micro-kernel: they are converted once per
 //! packed panel and that panel is reused by all MC rows of the block.
 //!
+//! Products of at most four rows with f32 row-major weights (the camera head's single token)
+//! skip packing: `gemv` reads each weight row once, in place.
+//!
 //! Paths ([`GemmPath`]): a portable scalar kernel (always compiled, always available), AVX2+FMA
 //! and AVX-512F kernels on x86_64 chosen at run time by `cpuid` (no std needed), and a NEON
 //! kernel on aarch64. [`matmul`] uses [`GemmPath::best`]; [`matmul_with`] forces one, so tests
@@ -48,6 +51,7 @@ use crate::parallel::{Parallel, SharedMut};
 use crate::weights::{Matrix, WeightData};
 use core::ops::Range;
 
+mod gemv;
 #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
 mod neon;
 mod scalar;
@@ -354,6 +358,14 @@ fn matmul_impl(
             needed: need as u64,
             got: scratch.len() as u64,
         });
+    }
+    if gemv::applies(m, w, taps) && m * k <= need {
+        let arows = &mut scratch[..m * k];
+        for (r, row) in arows.chunks_exact_mut(k).enumerate() {
+            a.row_segment(r, 0, row);
+        }
+        gemv::gemv(path, par, arows, m, w, bias, ep, y, ldy);
+        return Ok(());
     }
     let out = OutPtr(y.as_mut_ptr());
     let job = Job {
