@@ -67,29 +67,11 @@ pub fn try_apply_rope_2d(
     table: &[f32],
     pos: &dyn Fn(usize) -> (usize, usize),
 ) -> Result<()> {
+    check_rope_2d(x.len(), tokens, stride, heads, head_dim, table, pos)?;
     if tokens == 0 {
         return Ok(());
     }
-    let width = heads.checked_mul(head_dim);
-    let need = width.and_then(|w| (tokens - 1).checked_mul(stride)?.checked_add(w));
-    if !head_dim.is_multiple_of(4) || need.is_none_or(|n| x.len() < n) {
-        return Err(Error::BadInput {
-            what: "rope: head_dim not a multiple of 4, or x too short",
-        });
-    }
-    let rows = if head_dim == 0 {
-        usize::MAX
-    } else {
-        table.len() / (head_dim / 2)
-    };
-    if (0..tokens).any(|t| {
-        let (py, px) = pos(t);
-        py.max(px) >= rows
-    }) {
-        return Err(Error::BadInput {
-            what: "rope: position past the end of the table",
-        });
-    }
+    let rows = if head_dim == 0 { usize::MAX } else { table.len() / (head_dim / 2) };
     let nf = head_dim / 4;
     let half = head_dim / 2;
     for t in 0..tokens {
@@ -111,6 +93,43 @@ pub fn try_apply_rope_2d(
                 }
             }
         }
+    }
+    Ok(())
+}
+
+/// The checks of [`try_apply_rope_2d`] on an `x` of `x_len` elements, without rotating: a
+/// caller that splits the rows over threads checks all of them once, up front.
+pub fn check_rope_2d(
+    x_len: usize,
+    tokens: usize,
+    stride: usize,
+    heads: usize,
+    head_dim: usize,
+    table: &[f32],
+    pos: &dyn Fn(usize) -> (usize, usize),
+) -> Result<()> {
+    if tokens == 0 {
+        return Ok(());
+    }
+    let width = heads.checked_mul(head_dim);
+    let need = width.and_then(|w| (tokens - 1).checked_mul(stride)?.checked_add(w));
+    if !head_dim.is_multiple_of(4) || need.is_none_or(|n| x_len < n) {
+        return Err(Error::BadInput {
+            what: "rope: head_dim not a multiple of 4, or x too short",
+        });
+    }
+    let rows = if head_dim == 0 {
+        usize::MAX
+    } else {
+        table.len() / (head_dim / 2)
+    };
+    if (0..tokens).any(|t| {
+        let (py, px) = pos(t);
+        py.max(px) >= rows
+    }) {
+        return Err(Error::BadInput {
+            what: "rope: position past the end of the table",
+        });
     }
     Ok(())
 }

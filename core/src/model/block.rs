@@ -168,9 +168,15 @@ impl<'a> Block<'a> {
                 norm::try_layer_norm(&mut qkv[..c], qk)?;
             }
         }
-        if self.q_norm.is_some() || self.k_norm.is_some() {
-            for_row_chunks(par, qkv, 3 * c, &|_, rows| {
-                for row in rows.chunks_exact_mut(3 * c) {
+        if let Some(r) = rope {
+            // Checked for all tokens here; the row chunks below then cannot fail.
+            rope::check_rope_2d(qkv.len(), n, 3 * c, heads, d, r.table, r.pos)?;
+            rope::check_rope_2d(qkv.len() - c, n, 3 * c, heads, d, r.table, r.pos)?;
+        }
+        if self.q_norm.is_some() || self.k_norm.is_some() || rope.is_some() {
+            // QK-norm and RoPE in one pass over the rows, split over the executor.
+            for_row_chunks(par, qkv, 3 * c, &|rows, chunk| {
+                for row in chunk.chunks_exact_mut(3 * c) {
                     if let Some(qn) = &self.q_norm {
                         norm::layer_norm(&mut row[..c], qn);
                     }
@@ -178,11 +184,12 @@ impl<'a> Block<'a> {
                         norm::layer_norm(&mut row[c..2 * c], kn);
                     }
                 }
+                if let Some(r) = rope {
+                    let pos = |t: usize| (r.pos)(rows.start + t);
+                    rope::apply_rope_2d(chunk, rows.len(), 3 * c, heads, d, r.table, &pos);
+                    rope::apply_rope_2d(&mut chunk[c..], rows.len(), 3 * c, heads, d, r.table, &pos);
+                }
             });
-        }
-        if let Some(r) = rope {
-            rope::try_apply_rope_2d(qkv, n, 3 * c, heads, d, r.table, r.pos)?;
-            rope::try_apply_rope_2d(&mut qkv[c..], n, 3 * c, heads, d, r.table, r.pos)?;
         }
         let shape = Heads { n, heads, head_dim: d };
         let update = match kv {
@@ -219,7 +226,7 @@ impl<'a> Block<'a> {
 }
 
 /// `dst = LayerNorm(src)` row by row, the rows split over the executor.
-fn layer_norm_rows(par: &dyn Parallel, src: &[f32], dst: &mut [f32], nm: &Norm<'_>) -> Result<()> {
+pub(crate) fn layer_norm_rows(par: &dyn Parallel, src: &[f32], dst: &mut [f32], nm: &Norm<'_>) -> Result<()> {
     // An empty call checks the parameters; a bad length gets the full call for its exact
     // error. The chunks then only repeat checks that pass.
     norm::try_layer_norm_into(&src[..0], &mut dst[..0], nm)?;
@@ -228,5 +235,16 @@ fn layer_norm_rows(par: &dyn Parallel, src: &[f32], dst: &mut [f32], nm: &Norm<'
     }
     let dst = &mut dst[..src.len()];
     for_row_chunks(par, dst, nm.dim, &|rows, d| norm::layer_norm_into(&src[rows.start * nm.dim..rows.end * nm.dim], d, nm));
+    Ok(())
+}
+
+/// `x = LayerNorm(x)` row by row, the rows split over the executor.
+pub(crate) fn layer_norm_rows_in_place(par: &dyn Parallel, x: &mut [f32], nm: &Norm<'_>) -> Result<()> {
+    // As in `layer_norm_rows`: check once; a bad length gets the full call for its exact error.
+    norm::try_layer_norm(&mut [], nm)?;
+    if !x.len().is_multiple_of(nm.dim) {
+        return norm::try_layer_norm(x, nm);
+    }
+    for_row_chunks(par, x, nm.dim, &|_, rows| norm::layer_norm(rows, nm));
     Ok(())
 }

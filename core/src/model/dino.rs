@@ -12,7 +12,7 @@ use crate::config::{ModelConfig, MAX_DINO_DEPTH};
 use crate::error::{Error, Result};
 use crate::kernels::conv::{conv2d, ConvShape};
 use crate::kernels::gemm::gemm_scratch_len;
-use crate::kernels::{norm, resize};
+use crate::kernels::resize;
 use crate::parallel::Parallel;
 use crate::weights::{Linear, Loader, Norm};
 
@@ -115,7 +115,7 @@ impl<'a> Dino<'a> {
         for b in &self.blocks {
             b.forward(par, x, n, None, KvTarget::Own, &mut s)?;
         }
-        norm::try_layer_norm(&mut x[..n * c], &self.norm)?;
+        super::block::layer_norm_rows_in_place(par, &mut x[..n * c], &self.norm)?;
         Ok(())
     }
 }

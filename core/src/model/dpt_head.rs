@@ -15,7 +15,7 @@ use crate::config::ModelConfig;
 use crate::error::Result;
 use crate::kernels::conv::{conv2d, conv_transpose, conv_transpose_scratch_len, ConvShape};
 use crate::kernels::gemm::{gemm_scratch_len, matmul, Dense};
-use crate::kernels::{act, norm, resize};
+use crate::kernels::{act, resize};
 use crate::parallel::{for_row_chunks, Parallel};
 use crate::weights::{Linear, Loader, Norm};
 
@@ -183,7 +183,7 @@ impl<'a> DptHead<'a> {
 
         for i in 0..4 {
             let oc = self.out_ch[i];
-            norm::try_layer_norm_into(&layers[i][start..start + g * c2], toks, &self.norm)?;
+            super::block::layer_norm_rows(par, &layers[i][start..start + g * c2], toks, &self.norm)?;
             let proj = &mut proj[..g * oc];
             matmul(par, &Dense::new(toks, g, c2), &self.projects[i].w, self.projects[i].b, proj, oc, gemm)?;
             add_uv_pos_embed(par, proj, gh, gw, oc, w as f64 / h as f64);
