@@ -92,12 +92,13 @@ fn fused_epilogues_equal_product_then_pass_bit_for_bit() {
                         }
                         let mut y = vec![f32::NAN; (m - 1) * ldy + n];
                         let mut x = x0.clone();
-                        let ep = match kind {
-                            Kind::Gelu => Epilogue::Gelu,
-                            Kind::Residual => Epilogue::scaled_residual(&mut x, lx, &gamma),
-                        };
-                        matmul_fused_with(path, par.as_ref(), &src, &w, Some(&bias), &ep, &mut y, ldy, &mut scratch).unwrap();
-                        drop(ep);
+                        {
+                            let ep = match kind {
+                                Kind::Gelu => Epilogue::Gelu,
+                                Kind::Residual => Epilogue::scaled_residual(&mut x, lx, &gamma),
+                            };
+                            matmul_fused_with(path, par.as_ref(), &src, &w, Some(&bias), &ep, &mut y, ldy, &mut scratch).unwrap();
+                        }
                         let ctx = format!("{path:?} {kind:?} {name} m={m} k={k} n={n} ldy={ldy}");
                         for (i, (g, e)) in y.iter().zip(&want).enumerate() {
                             assert!(g.to_bits() == e.to_bits() || (g.is_nan() && e.is_nan()), "{ctx}: y[{i}] = {g}, want {e}");
