@@ -14,7 +14,7 @@ use crate::error::{Error, Result};
 use crate::kernels::rope::{rope_table_len, try_rope_table};
 use crate::kv::arena::KvArena;
 use crate::kv::evict::{evict_scratch_len, Update};
-use crate::parallel::Parallel;
+use crate::parallel::{for_row_chunks, Parallel};
 use crate::profile::{Profile, Stage};
 use crate::weights::Loader;
 
@@ -123,7 +123,8 @@ impl<'a> Aggregator<'a> {
         for layer in 0..cfg.depth {
             let m = prof.start();
             self.frame_blocks[layer].forward(par, x, p, Some(&rope), KvTarget::Own, &mut s)?;
-            saved.copy_from_slice(&x[..p * c]);
+            // The copies are split over the executor too: serial, they idled a core ~0.5%.
+            for_row_chunks(par, saved, c, &|rows, d| d.copy_from_slice(&x[rows.start * c..rows.end * c]));
             prof.stop(Stage::FrameBlocks, m);
             let target = usize::try_from(budgets[layer]).unwrap_or(usize::MAX);
             let kv = KvTarget::Cache { arena: &mut *arena, layer, anchor: p, target };
@@ -138,10 +139,13 @@ impl<'a> Aggregator<'a> {
             }
             if let Some(k) = slot(layer) {
                 let out = &mut kept[k * p * 2 * c..(k + 1) * p * 2 * c];
-                for t in 0..p {
-                    out[t * 2 * c..t * 2 * c + c].copy_from_slice(&saved[t * c..(t + 1) * c]);
-                    out[t * 2 * c + c..(t + 1) * 2 * c].copy_from_slice(&x[t * c..(t + 1) * c]);
-                }
+                let (saved, x) = (&*saved, &*x);
+                for_row_chunks(par, out, 2 * c, &|rows, o| {
+                    for (i, t) in rows.enumerate() {
+                        o[i * 2 * c..i * 2 * c + c].copy_from_slice(&saved[t * c..(t + 1) * c]);
+                        o[i * 2 * c + c..(i + 1) * 2 * c].copy_from_slice(&x[t * c..(t + 1) * c]);
+                    }
+                });
             }
             prof.stop_excluding(Stage::GlobalBlocks, m, &NESTED, nested);
             tap(layer, saved, &x[..p * c]);
