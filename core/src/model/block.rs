@@ -7,7 +7,8 @@ use super::workspace::{total, Bump};
 use crate::error::Result;
 use crate::kernels::attention::{attention, attention_scratch_len, Heads, KvBlock, KvData};
 use crate::kernels::linear::{linear, linear_scratch_len};
-use crate::kernels::{act, norm, rope};
+use crate::kernels::epilogue::{linear_then, Epilogue};
+use crate::kernels::{norm, rope};
 use crate::kv::arena::KvArena;
 use crate::kv::evict::{update_layer, NewTokens, Update};
 use crate::parallel::{for_row_chunks, Parallel};
@@ -167,9 +168,15 @@ impl<'a> Block<'a> {
                 norm::try_layer_norm(&mut qkv[..c], qk)?;
             }
         }
-        if self.q_norm.is_some() || self.k_norm.is_some() {
-            for_row_chunks(par, qkv, 3 * c, &|_, rows| {
-                for row in rows.chunks_exact_mut(3 * c) {
+        if let Some(r) = rope {
+            // Checked for all tokens here; the row chunks below then cannot fail.
+            rope::check_rope_2d(qkv.len(), n, 3 * c, heads, d, r.table, r.pos)?;
+            rope::check_rope_2d(qkv.len() - c, n, 3 * c, heads, d, r.table, r.pos)?;
+        }
+        if self.q_norm.is_some() || self.k_norm.is_some() || rope.is_some() {
+            // QK-norm and RoPE in one pass over the rows, split over the executor.
+            for_row_chunks(par, qkv, 3 * c, &|rows, chunk| {
+                for row in chunk.chunks_exact_mut(3 * c) {
                     if let Some(qn) = &self.q_norm {
                         norm::layer_norm(&mut row[..c], qn);
                     }
@@ -177,11 +184,12 @@ impl<'a> Block<'a> {
                         norm::layer_norm(&mut row[c..2 * c], kn);
                     }
                 }
+                if let Some(r) = rope {
+                    let pos = |t: usize| (r.pos)(rows.start + t);
+                    rope::apply_rope_2d(chunk, rows.len(), 3 * c, heads, d, r.table, &pos);
+                    rope::apply_rope_2d(&mut chunk[c..], rows.len(), 3 * c, heads, d, r.table, &pos);
+                }
             });
-        }
-        if let Some(r) = rope {
-            rope::try_apply_rope_2d(qkv, n, 3 * c, heads, d, r.table, r.pos)?;
-            rope::try_apply_rope_2d(&mut qkv[c..], n, 3 * c, heads, d, r.table, r.pos)?;
         }
         let shape = Heads { n, heads, head_dim: d };
         let update = match kv {
@@ -207,20 +215,18 @@ impl<'a> Block<'a> {
                 Some(u)
             }
         };
-        linear(par, att, n, &self.proj, h, c, s.gemm)?;
-        add_scaled(par, x, h, self.ls1, c);
+        // The LayerScaled residual adds and the GELU run inside the GEMMs (kernels::epilogue).
+        linear_then(par, att, n, &self.proj, &Epilogue::scaled_residual(x, c, self.ls1), h, c, s.gemm)?;
 
         layer_norm_rows(par, x, h, &self.norm2)?;
-        linear(par, h, n, &self.fc1, mlp, hidden, s.gemm)?;
-        for_row_chunks(par, mlp, hidden, &|_, rows| act::gelu(rows));
-        linear(par, mlp, n, &self.fc2, h, c, s.gemm)?;
-        add_scaled(par, x, h, self.ls2, c);
+        linear_then(par, h, n, &self.fc1, &Epilogue::Gelu, mlp, hidden, s.gemm)?;
+        linear_then(par, mlp, n, &self.fc2, &Epilogue::scaled_residual(x, c, self.ls2), h, c, s.gemm)?;
         Ok(update)
     }
 }
 
 /// `dst = LayerNorm(src)` row by row, the rows split over the executor.
-fn layer_norm_rows(par: &dyn Parallel, src: &[f32], dst: &mut [f32], nm: &Norm<'_>) -> Result<()> {
+pub(crate) fn layer_norm_rows(par: &dyn Parallel, src: &[f32], dst: &mut [f32], nm: &Norm<'_>) -> Result<()> {
     // An empty call checks the parameters; a bad length gets the full call for its exact
     // error. The chunks then only repeat checks that pass.
     norm::try_layer_norm_into(&src[..0], &mut dst[..0], nm)?;
@@ -232,13 +238,13 @@ fn layer_norm_rows(par: &dyn Parallel, src: &[f32], dst: &mut [f32], nm: &Norm<'
     Ok(())
 }
 
-/// `x += gamma ⊙ y`, row by row, the rows split over the executor.
-fn add_scaled(par: &dyn Parallel, x: &mut [f32], y: &[f32], gamma: &[f32], c: usize) {
-    for_row_chunks(par, x, c, &|rows, xs| {
-        for (xr, yr) in xs.chunks_exact_mut(c).zip(y[rows.start * c..].chunks_exact(c)) {
-            for ((xv, yv), g) in xr.iter_mut().zip(yr).zip(gamma) {
-                *xv += g * yv;
-            }
-        }
-    });
+/// `x = LayerNorm(x)` row by row, the rows split over the executor.
+pub(crate) fn layer_norm_rows_in_place(par: &dyn Parallel, x: &mut [f32], nm: &Norm<'_>) -> Result<()> {
+    // As in `layer_norm_rows`: check once; a bad length gets the full call for its exact error.
+    norm::try_layer_norm(&mut [], nm)?;
+    if !x.len().is_multiple_of(nm.dim) {
+        return norm::try_layer_norm(x, nm);
+    }
+    for_row_chunks(par, x, nm.dim, &|_, rows| norm::layer_norm(rows, nm));
+    Ok(())
 }
