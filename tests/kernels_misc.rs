@@ -150,10 +150,7 @@ fn conv2d_matches_direct_convolution() {
             let wt = W::new(&mut rng, cout, cin * k * k, kind);
             let bias = rng.vec(cout, 1.0);
             for b in [None, Some(&bias[..])] {
-                let lin = Linear {
-                    w: wt.matrix(cout, cin * k * k, false),
-                    b,
-                };
+                let lin = Linear::new(wt.matrix(cout, cin * k * k, false), b);
                 let want = conv_ref(&x, s, &lin.w, b);
                 for par in pars() {
                     let mut out = vec![f32::NAN; oh * ow * cout];
@@ -170,15 +167,15 @@ fn conv2d_matches_direct_convolution() {
 fn conv2d_rejects_bad_shapes() {
     let x = vec![0.0; 5 * 5 * 3];
     let w = vec![0.0f32; 4 * 3 * 9];
-    let lin = Linear {
-        w: Matrix {
+    let lin = Linear::new(
+        Matrix {
             data: WeightData::F32(&w),
             rows: 4,
             cols: 27,
             k_major: false,
         },
-        b: None,
-    };
+        None,
+    );
     let mut out = vec![0.0; 5 * 5 * 4];
     let mut scratch = vec![0.0; gemm_scratch_len(1)];
     let par = ivggt_core::Sequential;
@@ -234,7 +231,7 @@ fn conv_transpose_matches_direct_scatter() {
             let m = wt.matrix(n, cin, true);
             let bias = rng.vec(cout, 1.0);
             for b in [None, Some(&bias[..])] {
-                let lin = Linear { w: m, b };
+                let lin = Linear::new(m, b);
                 let ow = w * k;
                 let mut want = vec![0.0f64; h * k * ow * cout];
                 for iy in 0..h {

@@ -3,6 +3,8 @@
 //! `ModelFile`, and streamed; each output's max and mean relative error against the f32 run
 //! and the file-size ratios are measured, printed, and bounded.
 
+use ivggt_core::kernels::cpu::Cpu;
+use ivggt_core::kernels::dispatch::{Compute, ComputeContext};
 use ivggt_core::kv::KvDtype;
 use ivggt_core::model::{stream_sizes, FrameOutputs, Stream, StreamOptions, StreamVggt};
 use ivggt_core::Sequential;
@@ -14,9 +16,11 @@ struct Outputs {
     pose: Vec<f32>,
 }
 
-fn stream(file: &ModelFile, reference: &Tensors, total: u64) -> Outputs {
+fn stream(file: &ModelFile, reference: &Tensors, total: u64, compute: Compute) -> Outputs {
     let cfg = file.config();
-    let model = StreamVggt::load(cfg, &file).unwrap();
+    let ctx = ComputeContext::new(Cpu::detect(ivggt_cli::cpu::request_amx_tiles()));
+    let mut packed = vec![0u8; ivggt_core::model::packing::packed_weights_bytes(&cfg, compute)];
+    let model = StreamVggt::load(cfg, &file).unwrap().pack(compute, &ctx, &mut packed).unwrap();
     let im = reference.get("images");
     let (s, h, w) = (im.shape[0], im.shape[2], im.shape[3]);
     let im = im.f32();
@@ -64,16 +68,16 @@ fn f16_and_int8_files_stay_close_to_f32() {
     // error is that rounding carried through the network. With eviction it is larger: the kept
     // tokens are a discrete choice, and a perturbed score can swap a near-tie, which changes
     // later frames more than the rounding itself does.
-    // int8 runs twice: with int8 activations (the default where the CPU has AVX-512 VNNI;
-    // measured errors grow by ~15%) and with weights dequantised to f32 panels.
+    // int8 runs twice: with int8 compute (activations quantised per row; measured errors grow
+    // by ~15%) and with weights dequantised to f32 panels (f32 compute). f16 computes in f32
+    // (its bf16 compute is bounded in tests/compute_accuracy.rs).
     let bounds = [
-        ("f16", TargetDtype::F16, true, [(4e-3, 6e-4), (1e-1, 8e-3)]),
-        ("int8", TargetDtype::I8, true, [(1e-1, 1.5e-2), (2.5e-1, 2e-2)]),
-        ("int8", TargetDtype::I8, false, [(1e-1, 1.5e-2), (2.5e-1, 2e-2)]),
+        ("f16", TargetDtype::F16, Compute::F32, [(4e-3, 6e-4), (1e-1, 8e-3)]),
+        ("int8", TargetDtype::I8, Compute::Int8, [(1e-1, 1.5e-2), (2.5e-1, 2e-2)]),
+        ("int8", TargetDtype::I8, Compute::F32, [(1e-1, 1.5e-2), (2.5e-1, 2e-2)]),
     ];
-    for (label, dtype, int8_act, per_stream) in bounds {
-        ivggt_core::kernels::linear::set_int8_activations(int8_act);
-        let mode = if dtype == TargetDtype::I8 && int8_act && ivggt_core::kernels::linear::int8_compute_available() { " (int8 activations)" } else { "" };
+    for (label, dtype, compute, per_stream) in bounds {
+        let mode = if compute == Compute::Int8 { " (int8 compute)" } else { "" };
         let out = dir.join(format!("tiny_{label}.safetensors"));
         convert(&src, &out, dtype).unwrap();
         let ratio = std::fs::metadata(&out).unwrap().len() as f64 / src_bytes;
@@ -85,8 +89,8 @@ fn f16_and_int8_files_stay_close_to_f32() {
         let streams = [("tiny_stream_full.safetensors", 1_000_000_000u64), ("tiny_stream_evict.safetensors", 1680)];
         for ((stream_file, total), (max_bound, mean_bound)) in streams.into_iter().zip(per_stream) {
             let reference = Tensors::load(&golden(stream_file));
-            let a = stream(&f32_file, &reference, total);
-            let b = stream(&q, &reference, total);
+            let a = stream(&f32_file, &reference, total, Compute::F32);
+            let b = stream(&q, &reference, total, compute);
             for (i, name) in names.iter().enumerate() {
                 let (max, mean) = if i < 4 { rel(&b.maps[i], &a.maps[i]) } else { rel(&b.pose, &a.pose) };
                 eprintln!("{label}{mode} ({ratio:.3}x size) {stream_file} {name}: max {max:.2e} mean {mean:.2e}");
@@ -94,6 +98,5 @@ fn f16_and_int8_files_stay_close_to_f32() {
             }
         }
     }
-    ivggt_core::kernels::linear::set_int8_activations(true);
     std::fs::remove_dir_all(&dir).ok();
 }

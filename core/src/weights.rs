@@ -107,9 +107,16 @@ impl<'a> Matrix<'a> {
 pub struct Linear<'a> {
     pub w: Matrix<'a>,
     pub b: Option<&'a [f32]>,
+    /// The weights packed for a low-precision kernel (`model::packing`); `None`: the f32 GEMM
+    /// reads `w` as stored.
+    pub packed: Option<crate::kernels::lowp::PackedGemm<'a>>,
 }
 
-impl Linear<'_> {
+impl<'a> Linear<'a> {
+    /// An unpacked layer (computed by the f32 GEMM).
+    pub const fn new(w: Matrix<'a>, b: Option<&'a [f32]>) -> Self {
+        Linear { w, b, packed: None }
+    }
     pub fn out_dim(&self) -> usize {
         self.w.rows
     }
@@ -271,7 +278,7 @@ impl<'s, 'a> Loader<'s, 'a> {
         let l = self.pp(leaf);
         let w = l.matrix("weight", &[out_dim, in_dim], false)?;
         let b = if bias { Some(l.f32("bias", &[out_dim])?) } else { None };
-        Ok(Linear { w, b })
+        Ok(Linear::new(w, b))
     }
 
     /// `Conv2d(cin, cout, k)`: `weight [cout, cin, k, k]` seen as `[cout, cin*k*k]`.
@@ -279,7 +286,7 @@ impl<'s, 'a> Loader<'s, 'a> {
         let l = self.pp(leaf);
         let w = l.matrix("weight", &[cout, cin, k, k], false)?;
         let b = if bias { Some(l.f32("bias", &[cout])?) } else { None };
-        Ok(Linear { w, b })
+        Ok(Linear::new(w, b))
     }
 
     /// `ConvTranspose2d(cin, cout, k, stride=k)`: `weight [cin, cout, k, k]` seen as a k-major
@@ -288,7 +295,7 @@ impl<'s, 'a> Loader<'s, 'a> {
         let l = self.pp(leaf);
         let w = l.matrix("weight", &[cin, cout, k, k], true)?;
         let b = Some(l.f32("bias", &[cout])?);
-        Ok(Linear { w, b })
+        Ok(Linear::new(w, b))
     }
 
     /// `LayerNorm(dim, eps)` with affine parameters.

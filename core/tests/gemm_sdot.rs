@@ -166,32 +166,3 @@ fn bad_operands_are_errors() {
         assert!(matches!(matmul_i8(I8Path::Sdot, &Sequential, &a, m, k, &w, None, &mut y, n, &mut s), Err(Error::Config { .. })));
     }
 }
-
-/// The model's dense layers (`kernels::linear`) take the SDOT kernel for int8 weights in a
-/// `+dotprod` aarch64 build: their output is then the int8 one bit for bit. Elsewhere (no int8
-/// compute) they are the f32 GEMM on dequantised weights, which differs from it.
-#[test]
-fn dense_layers_use_sdot_exactly_when_available() {
-    use ivggt_core::kernels::linear::{int8_compute_available, linear, linear_scratch_len};
-    use ivggt_core::weights::Linear;
-    let mut rng = Rng(4242);
-    let (m, n, k) = (7, 13, 96);
-    let a: Vec<f32> = (0..m * k).map(|_| rng.next()).collect();
-    let q: Vec<i8> = (0..n * k).map(|_| (rng.next() * 127.0) as i8).collect();
-    let sw: Vec<f32> = (0..n).map(|_| 0.01 + 0.01 * rng.next().abs()).collect();
-    let b: Vec<f32> = (0..n).map(|_| rng.next()).collect();
-    let w = Matrix { data: WeightData::I8 { q: &q, scale: &sw }, rows: n, cols: k, k_major: false };
-    let int8 = reference(&a, m, k, &q, &sw, n, Some(&b));
-    let mut y = vec![0.0f32; m * n];
-    let mut s = vec![0.0f32; linear_scratch_len(m, k, 1)];
-    linear(&Sequential, &a, m, &Linear { w, b: Some(&b) }, &mut y, n, &mut s).unwrap();
-    let same = y.iter().zip(&int8).all(|(g, e)| g.to_bits() == e.to_bits());
-    if cfg!(target_arch = "aarch64") {
-        assert_eq!(int8_compute_available(), I8Path::Sdot.is_available());
-        assert_eq!(same, I8Path::Sdot.is_available(), "linear took the wrong int8 path");
-    }
-    // Either way the layer is close to the int8 product (activation rounding only).
-    for (g, e) in y.iter().zip(&int8) {
-        assert!((g - e).abs() < 0.05 * (1.0 + e.abs()), "{g} vs {e}");
-    }
-}

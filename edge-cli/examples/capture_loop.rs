@@ -132,7 +132,7 @@ fn capture_and_stream(out: &Path, frames: u64) -> Result<()> {
     let label = ModelLabel { name: "capture_loop (untrained demo model)".into(), bytes: model.weight_bytes() };
     let opts = Options::parse_from(["capture_loop", "--budget", "20000", "--force", "--no-progress-bar"]);
     let progress = ivggt_cli::progress::Progress::new(None, false);
-    let s = ivggt_cli::run::stream(&model, &label, &mut source, &opts.stream, out, &progress)?;
+    let s = ivggt_cli::run::stream(model, &label, &mut source, &opts.stream, out, &progress)?;
     let _ = camera.join();
     println!("{} frames of {}x{} written to {}", s.frames, s.height, s.width, out.display());
     Ok(())

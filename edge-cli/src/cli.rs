@@ -76,13 +76,19 @@ pub enum WeightsArg {
     I8,
 }
 
-/// How int8 weight matrices are computed.
+/// The arithmetic of the model's dense layers (`--compute`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum Int8Compute {
-    /// int8 arithmetic with activations quantised per row, where the CPU has AVX-512 VNNI.
-    Fast,
-    /// Weights dequantised to f32 while packing; f32 arithmetic.
-    Exact,
+pub enum ComputeArg {
+    /// The fastest this CPU has for the file's weights: int8 for int8 files and bf16 for f32/f16
+    /// files where the CPU has a kernel for it beyond the portable one, else f32.
+    Auto,
+    /// f32 arithmetic (int8 weights dequantised: the exact path).
+    F32,
+    /// bf16 operands, f32 sums (f32 and f16 files; weights rounded to bf16 once, at load).
+    Bf16,
+    /// int8 operands, i32 sums (int8 files; activations quantised per row).
+    #[value(name = "int8", alias = "i8")]
+    Int8,
 }
 
 /// The options `run` and `demo` share: memory, threads, outputs.
@@ -118,9 +124,9 @@ pub struct StreamArgs {
     /// Worker threads (0 = one per core).
     #[arg(long, value_name = "N", default_value_t = 0)]
     pub threads: usize,
-    /// For int8 model files: int8 activations (fast, where the CPU has AVX-512 VNNI) or f32 arithmetic (exact).
-    #[arg(long, value_enum, default_value_t = Int8Compute::Fast)]
-    pub int8_compute: Int8Compute,
+    /// Arithmetic of the transformer's dense layers: auto, f32, bf16 (f32/f16 files) or int8 (int8 files).
+    #[arg(long, value_enum, default_value_t = ComputeArg::Auto)]
+    pub compute: ComputeArg,
     /// Stop after N frames.
     #[arg(long, value_name = "N")]
     pub max_frames: Option<u64>,

@@ -11,6 +11,8 @@ pub enum Error {
     BadFrame { file: String, msg: String },
     /// Anything else: the run stops.
     Fatal(String),
+    /// Options that contradict each other or the input (exit 2, as for a command-line error).
+    Usage(String),
     /// Stopped by SIGINT / SIGTERM after finishing the frame in hand.
     Interrupted(String),
 }
@@ -39,6 +41,7 @@ impl Error {
                 msg: format!("{ctx}: {msg}"),
             },
             Error::Fatal(m) => Error::Fatal(format!("{ctx}: {m}")),
+            Error::Usage(m) => Error::Usage(format!("{ctx}: {m}")),
             Error::Interrupted(m) => Error::Interrupted(format!("{ctx}: {m}")),
         }
     }
@@ -48,7 +51,7 @@ impl fmt::Display for Error {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
             Error::BadFrame { file, msg } => write!(f, "frame {file}: {msg}"),
-            Error::Fatal(m) | Error::Interrupted(m) => f.write_str(m),
+            Error::Fatal(m) | Error::Usage(m) | Error::Interrupted(m) => f.write_str(m),
         }
     }
 }

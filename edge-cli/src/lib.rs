@@ -7,6 +7,7 @@
 //! through ffmpeg, stdin streams).
 pub mod atomic;
 pub mod cli;
+pub mod compute;
 pub mod cpu;
 pub mod demo;
 pub mod error;

@@ -11,6 +11,10 @@ fn main() -> ExitCode {
             eprintln!("ivggt: {e}");
             ExitCode::from(130)
         }
+        Err(e @ ivggt_cli::error::Error::Usage(_)) => {
+            eprintln!("ivggt: error: {e}");
+            ExitCode::from(2)
+        }
         Err(e) => {
             eprintln!("ivggt: error: {e}");
             ExitCode::from(1)

@@ -145,7 +145,7 @@ fn alloc_u8(n: u64, what: &str) -> Result<Vec<u8>> {
 /// Streams `source` through `model` into `out`, which is created (or, with `--force`, reused)
 /// only once the options are checked and the memory is allocated.
 pub fn stream(
-    model: &StreamVggt<'_>,
+    model: StreamVggt<'_>,
     label: &ModelLabel,
     source: &mut dyn FrameSource,
     a: &StreamArgs,
@@ -155,7 +155,9 @@ pub fn stream(
     let cfg = *model.config();
     let (h, w) = source.frame_size();
     let par = crate::exec::pool(a.threads).map_err(Error::new)?;
-    ivggt_core::kernels::linear::set_int8_activations(a.int8_compute == crate::cli::Int8Compute::Fast);
+    let ctx = crate::compute::context();
+    let compute = crate::compute::choose(a.compute, &ctx, &model, &label.name)?;
+    let packed_bytes = ivggt_core::model::packing::packed_weights_bytes(&cfg, compute);
     let threads = par.threads().max(1);
     let known = match (source.len_hint(), a.max_frames) {
         (Some(n), Some(m)) => Some(n.min(m)),
@@ -176,7 +178,7 @@ pub fn stream(
     );
 
     let forecast = crate::memory::Forecast::new(
-        label.bytes,
+        label.bytes.saturating_add(packed_bytes as u64),
         sizes.kv_arena_bytes,
         sizes.camera_arena_bytes,
         (sizes.workspace_f32 as u64).saturating_mul(4),
@@ -188,6 +190,11 @@ pub fn stream(
     }
 
     // Everything is allocated here, once.
+    let mut packed = alloc_u8(packed_bytes as u64, "packed weights")?;
+    let model = model
+        .pack(compute, &ctx, &mut packed)
+        .map_err(|e| Error::new(format!("model {}: cannot pack the weights for {} compute: {e}", label.name, compute.name())))?;
+    let kernels = crate::compute::Kernels::of(&model);
     let mut ws = alloc_f32(sizes.workspace_f32, "workspace")?;
     let mut kv = alloc_u8(sizes.kv_arena_bytes, "KV arena")?;
     let mut cam = alloc_u8(sizes.camera_arena_bytes, "camera KV arena")?;
@@ -246,6 +253,8 @@ pub fn stream(
         kv_memory_limit: a.kv_memory,
         camera_budget: opts.camera_budget,
         kv_dtype: a.kv.name(),
+        compute: compute.name(),
+        kernels: kernels.clone(),
         threads,
         latency: lat.summary(),
         arena: Arena {
@@ -463,7 +472,7 @@ pub fn run(args: &crate::cli::RunArgs) -> Result<Summary> {
         bytes: model.weight_bytes(),
     };
     let r = stream(
-        &model,
+        model,
         &label,
         &mut *src,
         &args.stream,

@@ -66,6 +66,9 @@ fn check_stream_kv(
         width.to_string().as_ref(),
         "--kv".as_ref(),
         kv.as_ref(),
+        // The f32 model is what upstream's reference is compared with at this tolerance.
+        "--compute".as_ref(),
+        "f32".as_ref(),
         "--budget".as_ref(),
         budget.to_string().as_ref(),
         "--config".as_ref(),

@@ -37,7 +37,7 @@ fn ivggt_cmd(input: &Path, out: &Path, extra: &[&str]) -> Command {
         .arg(input)
         .arg("--output")
         .arg(out)
-        .args(["--width", "84", "--kv", "f32", "--budget", BUDGET, "--threads", "2"])
+        .args(["--width", "84", "--kv", "f32", "--compute", "f32", "--budget", BUDGET, "--threads", "2"])
         .args(extra);
     c
 }

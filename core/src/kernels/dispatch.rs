@@ -1,7 +1,7 @@
 //! The compute context: filled once per CPU when a stream starts, it names the micro-kernel of
 //! each operation and precision (as BLIS's context does), so the drivers never ask which ISA
-//! they run on and there is no process-wide switch. Today it covers the low-precision GEMMs of
-//! [`super::lowp`]; the model does not use it yet.
+//! they run on and there is no process-wide switch; and [`Compute`], the precision a model's
+//! dense layers run in (chosen once, when its weights are packed: `model::packing`).
 
 use super::cpu::Cpu;
 use super::lowp::{Bf16Isa, Bf16Kernel, I8Isa, I8Kernel};
@@ -45,5 +45,40 @@ impl ComputeContext {
     /// GEMM with int8 operands (`lowp::matmul_i8`).
     pub fn gemm_i8(&self) -> &I8Kernel {
         &self.gemm_i8
+    }
+}
+
+/// The arithmetic of the model's dense layers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Compute {
+    /// f32 operands; int8 weights are dequantised while the f32 GEMM packs them (exact up to
+    /// the weights' own rounding).
+    F32,
+    /// bf16 operands (f32 and f16 weights rounded to bf16 once, at packing), f32 sums.
+    Bf16,
+    /// int8 operands (int8 weights as stored, activations quantised per row), i32 sums.
+    Int8,
+}
+
+impl Compute {
+    pub const fn name(self) -> &'static str {
+        match self {
+            Compute::F32 => "f32",
+            Compute::Bf16 => "bf16",
+            Compute::Int8 => "int8",
+        }
+    }
+
+    /// The fastest precision `ctx` offers for weights stored as int8 (`int8_weights`) or as
+    /// f32/f16: int8 or bf16 where the CPU has a kernel faster than the portable one, else f32.
+    pub fn auto(ctx: &ComputeContext, int8_weights: bool) -> Compute {
+        if int8_weights {
+            if ctx.gemm_i8().name() != I8Isa::Scalar.name() {
+                return Compute::Int8;
+            }
+        } else if ctx.gemm_bf16().name() != Bf16Isa::Scalar.name() {
+            return Compute::Bf16;
+        }
+        Compute::F32
     }
 }

@@ -62,6 +62,11 @@ pub struct LayerCaches<'k, 'w> {
 }
 
 impl<'a> Aggregator<'a> {
+    /// The frame blocks, then the global blocks, for packing (`model::packing`).
+    pub(crate) fn blocks_mut(&mut self) -> impl Iterator<Item = &mut Block<'a>> {
+        self.frame_blocks.iter_mut().chain(self.global_blocks.iter_mut())
+    }
+
     pub fn load(l: &Loader<'_, 'a>, cfg: &ModelConfig) -> Result<Self> {
         let c = cfg.embed_dim;
         let mut frame_blocks = heapless::Vec::new();

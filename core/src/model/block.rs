@@ -104,6 +104,14 @@ impl<'w> BlockScratch<'w> {
 }
 
 impl<'a> Block<'a> {
+    /// The four dense layers, for packing (`model::packing`).
+    pub(crate) fn linears_mut(&mut self) -> [&mut Linear<'a>; 4] {
+        [&mut self.qkv, &mut self.proj, &mut self.fc1, &mut self.fc2]
+    }
+    pub(crate) fn qkv(&self) -> &Linear<'a> {
+        &self.qkv
+    }
+
     pub fn load(l: &Loader<'_, 'a>, shape: BlockShape) -> Result<Self> {
         let (c, hid, hd) = (shape.dim, shape.hidden, shape.head_dim());
         let a = l.pp("attn");

@@ -61,6 +61,11 @@ pub const fn scratch_len(cfg: &ModelConfig, threads: usize, camera_budget: usize
 }
 
 impl<'a> CameraHead<'a> {
+    /// The trunk blocks, for packing (`model::packing`).
+    pub(crate) fn blocks_mut(&mut self) -> &mut [Block<'a>] {
+        &mut self.trunk
+    }
+
     pub fn load(l: &Loader<'_, 'a>, cfg: &ModelConfig) -> Result<Self> {
         let d = cfg.head_in_dim();
         let mut trunk = heapless::Vec::new();

@@ -51,6 +51,14 @@ pub const fn scratch_lens(cfg: &ModelConfig, h: usize, w: usize, threads: usize)
 }
 
 impl<'a> Dino<'a> {
+    /// The blocks, for packing (`model::packing`).
+    pub(crate) fn blocks_mut(&mut self) -> &mut [Block<'a>] {
+        &mut self.blocks
+    }
+    pub(crate) fn blocks(&self) -> &[Block<'a>] {
+        &self.blocks
+    }
+
     pub fn load(l: &Loader<'_, 'a>, cfg: &ModelConfig) -> Result<Self> {
         let c = cfg.embed_dim;
         let m = cfg.dino_grid();

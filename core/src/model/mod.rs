@@ -16,6 +16,7 @@ pub mod block;
 pub mod camera_head;
 pub mod dino;
 pub mod dpt_head;
+pub mod packing;
 pub mod pose;
 pub mod stream;
 pub mod workspace;

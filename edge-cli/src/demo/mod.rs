@@ -91,7 +91,7 @@ pub fn run(args: &DemoArgs) -> Result<Summary> {
         bytes: model.weight_bytes(),
     };
     let r = crate::run::stream(
-        &model,
+        model,
         &label,
         &mut src,
         &args.stream,

@@ -126,6 +126,10 @@ pub struct Summary {
     pub kv_memory_limit: Option<u64>,
     pub camera_budget: u64,
     pub kv_dtype: &'static str,
+    /// The dense layers' arithmetic (`--compute`, resolved): f32, bf16 or int8.
+    pub compute: &'static str,
+    /// The kernels that ran each operation.
+    pub kernels: crate::compute::Kernels,
     pub threads: usize,
     pub latency: Latency,
     pub arena: Arena,

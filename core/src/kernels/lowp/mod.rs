@@ -2,7 +2,8 @@
 //! and int8 operands with i32 accumulation and per-row / per-output scales. This module owns
 //! the packed layouts, the packing and the one driver loop per precision; the micro-kernels
 //! live one file per instruction set and are picked by [`super::dispatch::ComputeContext`].
-//! Not used by the model yet (see the kernels README, "Low-precision kernels").
+//! The model's dense layers reach them through [`PackedGemm`], the packed form a `Linear`
+//! carries once `model::packing` has packed it (see this folder's README).
 //!
 //! BLIS-style split: the driver (blocking, packing the activations, threading, the epilogue
 //! with bias and scales, ragged edges) never asks which ISA it runs on; a micro-kernel only
@@ -285,6 +286,41 @@ pub fn pack_i8<'a>(w: &Matrix<'a>, q: &'a mut [i8], sums: &'a mut [i32]) -> Resu
         }
     }
     Ok(PackedI8 { n, k, q, sums, scale })
+}
+
+/// A weight matrix packed for one precision, with the micro-kernel it runs on: what a packed
+/// `Linear` carries, so that a call site need not know the precision.
+#[derive(Debug, Clone, Copy)]
+pub enum PackedGemm<'a> {
+    Bf16(PackedBf16<'a>, Bf16Kernel),
+    I8(PackedI8<'a>, I8Kernel),
+}
+
+impl PackedGemm<'_> {
+    /// The micro-kernel's name (`"amx-bf16"`, ...).
+    pub fn kernel_name(&self) -> &'static str {
+        match self {
+            PackedGemm::Bf16(_, k) => k.name(),
+            PackedGemm::I8(_, k) => k.name(),
+        }
+    }
+
+    /// Outputs and inputs of the matrix.
+    pub fn shape(&self) -> (usize, usize) {
+        match self {
+            PackedGemm::Bf16(w, _) => (w.n, w.k),
+            PackedGemm::I8(w, _) => (w.n, w.k),
+        }
+    }
+
+    /// `y = x · Wᵀ + b` ([`matmul_bf16`] or [`matmul_i8`]).
+    #[allow(clippy::too_many_arguments)]
+    pub fn matmul(&self, par: &dyn Parallel, x: &[f32], m: usize, bias: Option<&[f32]>, y: &mut [f32], ldy: usize, scratch: &mut [f32]) -> Result<()> {
+        match self {
+            PackedGemm::Bf16(w, k) => matmul_bf16(par, k, x, m, w, bias, y, ldy, scratch),
+            PackedGemm::I8(w, k) => matmul_i8(par, k, x, m, w, bias, y, ldy, scratch),
+        }
+    }
 }
 
 // ---------------------------------------------------------------------------------------

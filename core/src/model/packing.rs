@@ -1,0 +1,151 @@
+//! Packing the model's dense layers once, at load, for a low-precision [`Compute`]: every
+//! transformer block's four matrices (DINOv2, the aggregator's frame and global blocks, the
+//! camera trunk) are rounded to bf16 or repacked as int8 into one caller-provided region whose
+//! size [`packed_weights_bytes`] gives as a `const fn` of the configuration (the std side
+//! allocates it once; bare metal can use a `static`). The packed model then runs every such
+//! layer on the context's micro-kernel; the precision is the model's, chosen once per stream.
+//!
+//! Not packed (they stay on the f32 GEMM): the patch embedding and the DPT convolutions (run by
+//! `kernels::conv`), and the camera head's small pose MLP and modulation (one row each).
+
+use super::block::{Block, BlockShape};
+use super::{aggregator, camera_head, dino, StreamVggt};
+use crate::config::ModelConfig;
+use crate::error::{Error, Result};
+use crate::kernels::dispatch::{Compute, ComputeContext};
+use crate::kernels::lowp::{self, PackedGemm};
+use crate::weights::{Linear, WeightData};
+
+/// Every packed piece starts on a cache line (and so is aligned for its u16 / i32 elements).
+const ALIGN: usize = 64;
+
+const fn round_up(x: usize) -> usize {
+    x.div_ceil(ALIGN) * ALIGN
+}
+
+/// Bytes one `n × k` layer takes packed for `compute`.
+const fn layer_bytes(n: usize, k: usize, compute: Compute) -> usize {
+    match compute {
+        Compute::F32 => 0,
+        Compute::Bf16 => round_up(2 * lowp::packed_bf16_len(n, k)),
+        Compute::Int8 => {
+            let (q, sums) = lowp::packed_i8_len(n, k);
+            round_up(q) + round_up(4 * sums)
+        }
+    }
+}
+
+/// Bytes a block's four layers take (the shapes of [`Block::load`]).
+const fn block_bytes(s: &BlockShape, compute: Compute) -> usize {
+    let (c, h) = (s.dim, s.hidden);
+    layer_bytes(3 * c, c, compute) + layer_bytes(c, c, compute) + layer_bytes(h, c, compute) + layer_bytes(c, h, compute)
+}
+
+/// Bytes of the region [`StreamVggt::pack`] needs for `compute` (0 for f32: nothing is
+/// packed), including the slack to align its start.
+pub const fn packed_weights_bytes(cfg: &ModelConfig, compute: Compute) -> usize {
+    if matches!(compute, Compute::F32) {
+        return 0;
+    }
+    ALIGN
+        + cfg.dino_depth * block_bytes(&dino::block_shape(cfg), compute)
+        + 2 * cfg.depth * block_bytes(&aggregator::block_shape(cfg), compute)
+        + cfg.camera_trunk_depth * block_bytes(&camera_head::block_shape(cfg), compute)
+}
+
+/// Hands out 64-byte aligned pieces of the region.
+struct Carver<'a> {
+    rest: &'a mut [u8],
+    used: usize,
+}
+
+impl<'a> Carver<'a> {
+    fn take(&mut self, bytes: usize) -> Result<&'a mut [u8]> {
+        let rest = core::mem::take(&mut self.rest);
+        let need = round_up(bytes);
+        if rest.len() < need {
+            return Err(Error::BufferTooSmall { what: "packed weights region", needed: (self.used + need) as u64, got: (self.used + rest.len()) as u64 });
+        }
+        let (piece, rest) = rest.split_at_mut(need);
+        self.rest = rest;
+        self.used += need;
+        Ok(&mut piece[..bytes])
+    }
+}
+
+fn cast<T: bytemuck::Pod>(b: &mut [u8]) -> Result<&mut [T]> {
+    bytemuck::try_cast_slice_mut(b).map_err(|_| Error::BadInput { what: "packed weights region: misaligned piece" })
+}
+
+/// Packs one layer into the carver's next pieces.
+fn pack_layer<'a>(lin: &mut Linear<'a>, compute: Compute, ctx: &ComputeContext, carver: &mut Carver<'a>) -> Result<()> {
+    let (n, k) = (lin.w.rows, lin.w.cols);
+    let int8 = matches!(lin.w.data, WeightData::I8 { .. });
+    lin.packed = match compute {
+        Compute::F32 => None,
+        Compute::Bf16 => {
+            if int8 {
+                return Err(Error::Config { what: "bf16 compute needs f32 or f16 weights (this model's are int8: use int8 or f32 compute)" });
+            }
+            let dst = cast::<u16>(carver.take(2 * lowp::packed_bf16_len(n, k))?)?;
+            Some(PackedGemm::Bf16(lowp::pack_bf16(&lin.w, dst)?, *ctx.gemm_bf16()))
+        }
+        Compute::Int8 => {
+            if !int8 {
+                return Err(Error::Config { what: "int8 compute needs int8 weights (this model's are f32 or f16: use bf16 or f32 compute)" });
+            }
+            let (q, sums) = lowp::packed_i8_len(n, k);
+            let q = cast::<i8>(carver.take(q)?)?;
+            let sums = cast::<i32>(carver.take(4 * sums)?)?;
+            Some(PackedGemm::I8(lowp::pack_i8(&lin.w, q, sums)?, *ctx.gemm_i8()))
+        }
+    };
+    Ok(())
+}
+
+impl<'a> StreamVggt<'a> {
+    /// The model with its transformer layers packed for `compute` on `ctx`'s kernels, into
+    /// `region` (at least [`packed_weights_bytes`]`(cfg, compute)` bytes, untouched for f32).
+    /// Errors: bf16 with int8 weights, int8 with f32/f16 weights, a short region.
+    pub fn pack(mut self, compute: Compute, ctx: &ComputeContext, region: &'a mut [u8]) -> Result<Self> {
+        let need = packed_weights_bytes(&self.cfg, compute);
+        if region.len() < need {
+            return Err(Error::BufferTooSmall { what: "packed weights region", needed: need as u64, got: region.len() as u64 });
+        }
+        let skip = region.as_ptr().align_offset(ALIGN).min(region.len());
+        let mut carver = Carver { rest: &mut region[skip..], used: skip };
+        let blocks = self.dino.blocks_mut().iter_mut().chain(self.aggregator.blocks_mut()).chain(self.camera.blocks_mut().iter_mut());
+        for block in blocks {
+            for lin in Block::linears_mut(block) {
+                pack_layer(lin, compute, ctx, &mut carver)?;
+            }
+        }
+        Ok(self)
+    }
+
+    /// The precision the transformer's dense layers run in.
+    pub fn compute(&self) -> Compute {
+        match self.first_block_layer().and_then(|l| l.packed) {
+            Some(PackedGemm::Bf16(..)) => Compute::Bf16,
+            Some(PackedGemm::I8(..)) => Compute::Int8,
+            None => Compute::F32,
+        }
+    }
+
+    /// The kernel the transformer's dense layers run on (`"amx-bf16"`, `"avx512"`, ...).
+    pub fn gemm_kernel(&self) -> &'static str {
+        match self.first_block_layer() {
+            Some(l) => crate::kernels::linear::kernel_name(l),
+            None => crate::kernels::gemm::GemmPath::best().name(),
+        }
+    }
+
+    /// True when the model's weight matrices are stored as int8 (an int8 model file).
+    pub fn int8_weights(&self) -> bool {
+        self.first_block_layer().is_some_and(|l| matches!(l.w.data, WeightData::I8 { .. }))
+    }
+
+    fn first_block_layer(&self) -> Option<&Linear<'a>> {
+        self.dino.blocks().first().map(Block::qkv)
+    }
+}

@@ -1,0 +1,94 @@
+//! `ivggt run --compute`: each precision runs on the file it fits and reports the kernels that
+//! ran in summary.json; a mismatch (int8 compute on f32 weights, bf16 on int8) is a usage error
+//! (exit 2) naming the file, before anything is written.
+
+mod common;
+use common::{assert_fails_with, golden, ivggt_p, scratch};
+use ivggt_core::kernels::dispatch::Compute;
+use std::path::{Path, PathBuf};
+
+fn int8_model(d: &Path) -> PathBuf {
+    let f = d.join("tiny_int8.safetensors");
+    let o = ivggt_p(&[
+        "convert".as_ref(),
+        "--input".as_ref(),
+        golden("tiny_model.safetensors").as_path(),
+        "--output".as_ref(),
+        f.as_path(),
+        "--dtype".as_ref(),
+        "int8".as_ref(),
+    ]);
+    assert!(o.status.success(), "{}", common::stderr(&o));
+    f
+}
+
+fn run(model: &Path, out: &Path, compute: &str) -> std::process::Output {
+    ivggt_p(&[
+        "run".as_ref(),
+        "--model".as_ref(),
+        model,
+        "--input".as_ref(),
+        golden("tiny_frames_56x84").as_path(),
+        "--output".as_ref(),
+        out,
+        "--width".as_ref(),
+        "84".as_ref(),
+        "--max-frames".as_ref(),
+        "2".as_ref(),
+        "--compute".as_ref(),
+        compute.as_ref(),
+        "--no-progress-bar".as_ref(),
+    ])
+}
+
+fn summary(out: &Path) -> serde_json::Value {
+    serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap()
+}
+
+#[test]
+fn a_mismatched_precision_is_a_usage_error_naming_the_file() {
+    let d = scratch("compute-mismatch");
+    let f32_file = golden("tiny_model.safetensors");
+    let int8_file = int8_model(&d);
+    for (model, compute) in [(&f32_file, "int8"), (&int8_file, "bf16")] {
+        let out = d.join(format!("out-{compute}"));
+        let o = run(model, &out, compute);
+        assert_fails_with(&o, &[&format!("--compute {compute}: model {}", model.display()), "weights"]);
+        assert_eq!(o.status.code(), Some(2), "{}", common::stderr(&o));
+        assert!(!out.exists(), "{} was created by a run that failed at start", out.display());
+    }
+}
+
+#[test]
+fn each_precision_runs_and_names_its_kernels() {
+    let d = scratch("compute-kernels");
+    let ctx = ivggt_cli::compute::context();
+    let f32_gemm = format!("{}-f32", ivggt_core::kernels::gemm::GemmPath::best().name());
+    let int8_file = int8_model(&d);
+    let f32_file = golden("tiny_model.safetensors");
+    let cases = [
+        (&f32_file, "f32", Compute::F32, f32_gemm.clone()),
+        (&f32_file, "bf16", Compute::Bf16, ctx.gemm_bf16().name().to_string()),
+        (&int8_file, "f32", Compute::F32, f32_gemm.clone()),
+        (&int8_file, "int8", Compute::Int8, ctx.gemm_i8().name().to_string()),
+    ];
+    for (model, arg, compute, gemm) in cases {
+        let out = d.join(format!("out-{arg}-{}", model.file_stem().unwrap().to_string_lossy()));
+        let o = run(model, &out, arg);
+        assert!(o.status.success(), "{}", common::stderr(&o));
+        let s = summary(&out);
+        assert_eq!(s["compute"], compute.name(), "{arg} on {}", model.display());
+        assert_eq!(s["kernels"]["gemm"], gemm.as_str(), "{arg} on {}", model.display());
+        assert_eq!(s["kernels"]["conv"], f32_gemm.as_str());
+        assert!(s["kernels"]["attention"].as_str().unwrap().ends_with("-f32"), "{s}");
+    }
+    // auto: the fastest precision this CPU has for the file's weights.
+    for (model, int8) in [(&f32_file, false), (&int8_file, true)] {
+        let out = d.join(format!("out-auto-{int8}"));
+        let o = run(model, &out, "auto");
+        assert!(o.status.success(), "{}", common::stderr(&o));
+        let want = Compute::auto(&ctx, int8);
+        assert_eq!(summary(&out)["compute"], want.name(), "auto on {}", model.display());
+        eprintln!("auto on {}: {}", model.display(), want.name());
+    }
+}
