@@ -50,10 +50,6 @@ fn bench(c: &mut Criterion) {
                 };
                 g.throughput(Throughput::Elements((2 * M * n * k) as u64));
                 let src = Dense::new(&a, M, k);
-                #[cfg(target_arch = "x86_64")]
-                if name == "i8" && ivggt_core::kernels::gemm::vnni_available() {
-                    bench_vnni(&mut g, par.as_ref(), threads, &a, M, k, &w, &bias, use_cpu);
-                }
                 let mut call = || {
                     matmul(par.as_ref(), &src, &w, Some(&bias), &mut y, n, &mut scratch).unwrap()
                 };
@@ -77,71 +73,6 @@ fn bench(c: &mut Criterion) {
         }
     }
     g.finish();
-}
-
-/// The experimental int8 x int8 VNNI GEMM on the same int8 weights; prints its error
-/// against the f32-activation GEMM once per shape.
-#[cfg(target_arch = "x86_64")]
-#[allow(clippy::too_many_arguments)]
-fn bench_vnni(
-    g: &mut criterion::BenchmarkGroup<'_, criterion::measurement::WallTime>,
-    par: &dyn ivggt_core::Parallel,
-    threads: usize,
-    a: &[f32],
-    m: usize,
-    k: usize,
-    w: &Matrix<'_>,
-    bias: &[f32],
-    use_cpu: bool,
-) {
-    use ivggt_core::kernels::gemm::{matmul_i8_vnni, vnni_scratch_len};
-    let n = w.rows;
-    let mut y = vec![0.0f32; m * n];
-    let mut scratch = vec![0.0f32; vnni_scratch_len(m, k, threads).max(gemm_scratch_len(threads))];
-    if threads == 1 {
-        let mut yf = vec![0.0f32; m * n];
-        matmul(
-            par,
-            &Dense::new(a, m, k),
-            w,
-            Some(bias),
-            &mut yf,
-            n,
-            &mut scratch,
-        )
-        .unwrap();
-        matmul_i8_vnni(par, a, m, k, w, Some(bias), &mut y, n, &mut scratch).unwrap();
-        let (mut e2, mut r2, mut emax, mut ymax) = (0.0f64, 0.0f64, 0.0f32, 0.0f32);
-        for (q, f) in y.iter().zip(&yf) {
-            e2 += ((q - f) as f64).powi(2);
-            r2 += (*f as f64).powi(2);
-            emax = emax.max((q - f).abs());
-            ymax = ymax.max(f.abs());
-        }
-        println!(
-            "vnni {m}x{k}x{n}: error vs f32 activations: relative RMS {:.2e}, max {:.2e} of max|y| {:.2e}",
-            (e2 / r2).sqrt(),
-            emax,
-            ymax
-        );
-    }
-    let mut call = || matmul_i8_vnni(par, a, m, k, w, Some(bias), &mut y, n, &mut scratch).unwrap();
-    g.bench_function(
-        BenchmarkId::new(format!("i8vnni/t{threads}"), format!("{m}x{k}x{n}")),
-        |b| {
-            if use_cpu {
-                b.iter_custom(|iters| {
-                    let t0 = cpu_time(threads);
-                    for _ in 0..iters {
-                        call();
-                    }
-                    cpu_time(threads) - t0
-                })
-            } else {
-                b.iter(&mut call)
-            }
-        },
-    );
 }
 
 criterion_group!(benches, bench);

@@ -1,6 +1,8 @@
 //! Test and benchmark support for the workspace's top-level `tests/` and `benches/`: where the
 //! golden vectors live, an owned tensor store to read them, and the parity comparison.
 
+pub mod accuracy;
+
 use ivggt_core::model::{StreamVggt, TensorRole};
 use ivggt_core::weights::{DType, TensorRef, WeightSource};
 use ivggt_core::ModelConfig;

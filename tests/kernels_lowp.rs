@@ -373,3 +373,143 @@ fn bad_buffers_and_weights_are_refused_with_clear_errors() {
     let e = matmul_i8(&Sequential, &ik, &x, 3, &pw, None, &mut y, 8, &mut scratch).unwrap_err();
     assert_eq!(e.to_string(), "lowp::matmul_i8: scratch too small: needs 515, got 514");
 }
+
+/// Convolutions on packed weights (`conv2d` / `conv_transpose` with `Linear::packed`, as the
+/// packed model's DPT heads and patch embedding run): the driver reads the im2col rows (tap-major
+/// for `cin ≥ k`, torch's order below) in row blocks as large as the scratch allows, and the
+/// weights' K is permuted to match at packing. int8: i32 sums and the row maximum do not depend
+/// on K's order, so the result is bit-identical to a reference on torch-order im2col rows; bf16:
+/// within the exact-sum bound of `bf16(x) · bf16(w)` (every kernel, any order).
+#[test]
+fn convolutions_on_packed_weights_match_the_reference() {
+    use ivggt_core::kernels::conv::{conv2d, conv_taps, conv_transpose, ConvShape};
+    use ivggt_core::kernels::lowp::{pack_bf16_taps, pack_i8_taps, PackedGemm};
+    use ivggt_core::weights::Linear;
+    let cpu = cpu();
+    let mut rng = Rng(0xc0de);
+    let rb = |v: f32| bf16::from_f32(v).to_f32() as f64;
+    // (h, w, cin, cout, k, stride, pad): tap-major 3x3 (stride 1 and 2), 1x1, a torch-order
+    // 14x14 patch embedding on 3 channels.
+    for &(h, w, cin, cout, k, stride, pad) in &[(9, 7, 5, 6, 3, 1, 1), (10, 11, 8, 33, 3, 2, 1), (6, 5, 40, 17, 1, 1, 0), (28, 42, 3, 20, 14, 14, 0)] {
+        let s = ConvShape { h, w, cin, k, stride, pad };
+        let (oh, ow) = s.out_hw();
+        let kk = cin * k * k;
+        let x = rng.vec(h * w * cin, 1.0);
+        let wf = rng.vec(cout * kk, 0.5);
+        let bias = rng.vec(cout, 1.0);
+        // torch-order im2col row of output pixel r: (ci, ky, kx).
+        let row = |r: usize| -> Vec<f32> {
+            let (oy, ox) = (r / ow, r % ow);
+            let mut v = vec![0f32; kk];
+            for ci in 0..cin {
+                for ky in 0..k {
+                    for kx in 0..k {
+                        let (iy, ix) = ((oy * stride + ky) as isize - pad as isize, (ox * stride + kx) as isize - pad as isize);
+                        if iy >= 0 && ix >= 0 && (iy as usize) < h && (ix as usize) < w {
+                            v[(ci * k + ky) * k + kx] = x[(iy as usize * w + ix as usize) * cin + ci];
+                        }
+                    }
+                }
+            }
+            v
+        };
+        let taps = conv_taps(cin, k);
+        // Scratch for a few 32-row blocks only, so the row blocking is exercised.
+        let scratch_len = |per: usize| per * 2 + 7;
+        // int8.
+        let sw: Vec<f32> = (0..cout).map(|c| wf[c * kk..(c + 1) * kk].iter().fold(0f32, |m, v| m.max(v.abs())) / 127.0).collect();
+        let q: Vec<i8> = wf.iter().enumerate().map(|(i, v)| (v / sw[i / kk]).round() as i8).collect();
+        let wq = Matrix { data: WeightData::I8 { q: &q, scale: &sw }, rows: cout, cols: kk, k_major: false };
+        let mut want = vec![0f32; oh * ow * cout];
+        for r in 0..oh * ow {
+            let v = row(r);
+            let amax = v.iter().fold(0f32, |m, x| m.max(x.abs()));
+            let (sa, inv) = if amax > 0.0 { (amax / 127.0, 127.0 / amax) } else { (0.0, 0.0) };
+            let qa: Vec<i32> = v.iter().map(|x| ((x * inv).round_ties_even() as i32).clamp(-127, 127)).collect();
+            for c in 0..cout {
+                let acc: i32 = qa.iter().zip(&q[c * kk..(c + 1) * kk]).map(|(a, w)| a * *w as i32).sum();
+                want[r * cout + c] = acc as f32 * (sa * sw[c]) + bias[c];
+            }
+        }
+        for kernel in i8_kernels(&cpu) {
+            let (ql, sl) = packed_i8_len(cout, kk);
+            let (mut qp, mut sums) = (vec![0i8; ql], vec![0i32; sl]);
+            let packed = pack_i8_taps(&wq, taps, &mut qp, &mut sums).unwrap();
+            let lin = Linear { w: wq, b: Some(&bias), packed: Some(PackedGemm::I8(packed, kernel)) };
+            for par in [&Threads(1) as &dyn Parallel, &Threads(2)] {
+                let mut out = vec![f32::NAN; oh * ow * cout];
+                let mut scratch = vec![0f32; scratch_len(i8_scratch_len(32, kk))];
+                conv2d(par, &x, s, &lin, &mut out, &mut scratch).unwrap();
+                for (i, (g, e)) in out.iter().zip(&want).enumerate() {
+                    assert_eq!(g.to_bits(), e.to_bits(), "int8 {} conv {h}x{w} cin {cin} k {k} s {stride} at {i}: {g} vs {e}", kernel.name());
+                }
+            }
+        }
+        // bf16.
+        let wm = Matrix { data: WeightData::F32(&wf), rows: cout, cols: kk, k_major: false };
+        for (_, kernel) in bf16_kernels(&cpu) {
+            let mut wp = vec![0u16; packed_bf16_len(cout, kk)];
+            let packed = pack_bf16_taps(&wm, taps, &mut wp).unwrap();
+            let lin = Linear { w: wm, b: Some(&bias), packed: Some(PackedGemm::Bf16(packed, kernel)) };
+            let mut out = vec![f32::NAN; oh * ow * cout];
+            let mut scratch = vec![0f32; scratch_len(bf16_scratch_len(32, kk))];
+            conv2d(&Threads(2), &x, s, &lin, &mut out, &mut scratch).unwrap();
+            let gamma = {
+                let nu = kk.div_ceil(32) as f64 * 32.0 * 2f64.powi(-24);
+                nu / (1.0 - nu)
+            };
+            for r in 0..oh * ow {
+                let v = row(r);
+                for c in 0..cout {
+                    let terms = v.iter().zip(&wf[c * kk..(c + 1) * kk]).map(|(a, w)| rb(*a) * rb(*w));
+                    let (exact, abs) = terms.fold((0f64, 0f64), |(e, a), t| (e + t, a + t.abs()));
+                    let got = (out[r * cout + c] - bias[c]) as f64;
+                    // The bias add rounds once more: half an ulp of the output.
+                    let tol = gamma * abs + (out[r * cout + c].abs() as f64) * 2f64.powi(-23);
+                    assert!((got - exact).abs() <= tol, "bf16 {} conv {h}x{w} cin {cin} k {k} at ({r},{c}): {got} vs {exact} (tol {tol:.2e})", kernel.name());
+                }
+            }
+        }
+    }
+    // A transposed convolution (k = 2, f16 weights as files store them) on bf16.
+    let (h, w, cin, cout, k) = (5, 6, 12, 7, 2);
+    let x = rng.vec(h * w * cin, 1.0);
+    let wt: Vec<half::f16> = rng.vec(cin * cout * k * k, 0.5).iter().map(|v| half::f16::from_f32(*v)).collect();
+    let bias = rng.vec(cout, 1.0);
+    let wm = Matrix { data: WeightData::F16(&wt), rows: cout * k * k, cols: cin, k_major: true };
+    let mut plain = vec![0f32; h * k * w * k * cout];
+    let lin = Linear::new(wm, Some(&bias));
+    let mut scratch = vec![0f32; ivggt_core::kernels::conv::conv_transpose_scratch_len(2, h, w, cout, k)];
+    conv_transpose(&Threads(2), &x, h, w, &lin, k, &mut plain, &mut scratch).unwrap();
+    for (_, kernel) in bf16_kernels(&cpu) {
+        let mut wp = vec![0u16; packed_bf16_len(cout * k * k, cin)];
+        let packed = pack_bf16_taps(&wm, 1, &mut wp).unwrap();
+        let lin = Linear { w: wm, b: Some(&bias), packed: Some(PackedGemm::Bf16(packed, kernel)) };
+        let mut out = vec![f32::NAN; plain.len()];
+        conv_transpose(&Threads(2), &x, h, w, &lin, k, &mut out, &mut scratch).unwrap();
+        // Every output is one input pixel's product with one weight column: within bf16's
+        // rounding of the f32 result (relative 2^-8 per operand, K = 12 terms).
+        for iy in 0..h * k {
+            for ix in 0..w * k {
+                for co in 0..cout {
+                    let i = (iy * w * k + ix) * cout + co;
+                    let (pix, a, b) = ((iy / k) * w + ix / k, iy % k, ix % k);
+                    let exact: f64 = (0..cin).map(|ci| rb(x[pix * cin + ci]) * rb(wt[((ci * cout + co) * k + a) * k + b].to_f32())).sum::<f64>() + bias[co] as f64;
+                    assert!((out[i] as f64 - exact).abs() <= 1e-5 * (1.0 + exact.abs()), "bf16 {} conv_transpose at {i}: {} vs {exact}", kernel.name(), out[i]);
+                    assert!((out[i] - plain[i]).abs() <= 2e-2 * (1.0 + plain[i].abs()), "bf16 conv_transpose far from f32 at {i}");
+                }
+            }
+        }
+    }
+    // Too little scratch for one block of rows is an error, not a panic.
+    let (ql, sl) = packed_i8_len(4, 27);
+    let (q, sw) = (vec![1i8; 4 * 27], vec![1f32; 4]);
+    let wq = Matrix { data: WeightData::I8 { q: &q, scale: &sw }, rows: 4, cols: 27, k_major: false };
+    let (mut qp, mut sums) = (vec![0i8; ql], vec![0i32; sl]);
+    let packed = pack_i8_taps(&wq, 9, &mut qp, &mut sums).unwrap();
+    let lin = Linear { w: wq, b: None, packed: Some(PackedGemm::I8(packed, I8Isa::Scalar.kernel(&Cpu::SCALAR).unwrap())) };
+    let s = ConvShape { h: 5, w: 5, cin: 3, k: 3, stride: 1, pad: 1 };
+    let mut out = vec![0f32; 25 * 4];
+    let err = conv2d(&Sequential, &vec![0f32; 75], s, &lin, &mut out, &mut [0f32; 3]).unwrap_err();
+    assert!(matches!(err, Error::BufferTooSmall { what: "lowp: row-block scratch", .. }), "{err:?}");
+}

@@ -8,6 +8,7 @@
 use ivggt_cli::demo::weights::SynthWeights;
 use ivggt_cli::preprocess::{self, Mode};
 use ivggt_core::kv::KvDtype;
+use ivggt_suite::accuracy::rel;
 use ivggt_core::model::{stream_sizes, FrameOutputs, Stream, StreamOptions, StreamVggt};
 use ivggt_core::{ModelConfig, Parallel};
 
@@ -53,16 +54,6 @@ fn stream(model: &StreamVggt<'_>, par: &dyn Parallel, h: usize, w: usize, imgs: 
         evicted |= (0..cfg.depth).any(|l| st.cache_len(l) < st.frames() as usize * sizes.frame_tokens);
     }
     (outs, evicted)
-}
-
-fn rel(a: &[f32], r: &[f32]) -> (f64, f64) {
-    let (mut max, mut sum) = (0f64, 0f64);
-    for (x, y) in a.iter().zip(r) {
-        let e = (*x as f64 - *y as f64).abs() / (1.0 + (*y as f64).abs());
-        max = max.max(if e.is_nan() { f64::INFINITY } else { e });
-        sum += e;
-    }
-    (max, sum / a.len() as f64)
 }
 
 #[test]

@@ -6,6 +6,7 @@
 use ivggt_core::kernels::cpu::Cpu;
 use ivggt_core::kernels::dispatch::{Compute, ComputeContext};
 use ivggt_core::kv::KvDtype;
+use ivggt_suite::accuracy::rel;
 use ivggt_core::model::{stream_sizes, FrameOutputs, Stream, StreamOptions, StreamVggt};
 use ivggt_core::Sequential;
 use ivggt_quant::{convert, ModelFile, TargetDtype};
@@ -40,18 +41,6 @@ fn stream(file: &ModelFile, reference: &Tensors, total: u64, compute: Compute) -
         o.pose.extend_from_slice(&info.pose_enc);
     }
     o
-}
-
-/// (max, mean) of |a − r| / (1 + |r|).
-fn rel(a: &[f32], r: &[f32]) -> (f64, f64) {
-    let mut max = 0f64;
-    let mut sum = 0f64;
-    for (x, y) in a.iter().zip(r) {
-        let e = (*x as f64 - *y as f64).abs() / (1.0 + (*y as f64).abs());
-        max = max.max(e);
-        sum += e;
-    }
-    (max, sum / a.len() as f64)
 }
 
 #[test]

@@ -234,6 +234,9 @@ pub struct InfoArgs {
     pub frames: Option<u64>,
     #[arg(long, value_name = "N", default_value_t = 0)]
     pub threads: usize,
+    /// The dense layers' arithmetic to plan for (as `run --compute`).
+    #[arg(long, value_enum, default_value_t = ComputeArg::Auto)]
+    pub compute: ComputeArg,
 }
 
 /// Target weight type of `convert`.

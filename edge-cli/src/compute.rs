@@ -15,9 +15,8 @@ pub fn context() -> ComputeContext {
     ComputeContext::new(Cpu::detect(crate::cpu::request_amx_tiles()))
 }
 
-/// The precision `arg` asks for on `model` (weights from the file `file`).
-pub fn choose(arg: ComputeArg, ctx: &ComputeContext, model: &StreamVggt<'_>, file: &str) -> Result<Compute> {
-    let int8 = model.int8_weights();
+/// The precision `arg` asks for on weights stored as int8 (`int8`) or f32/f16, from `file`.
+pub fn choose(arg: ComputeArg, ctx: &ComputeContext, int8: bool, file: &str) -> Result<Compute> {
     let stored = if int8 { "int8" } else { "f32/f16" };
     match arg {
         ComputeArg::Auto => Ok(Compute::auto(ctx, int8)),
@@ -42,18 +41,46 @@ pub struct Kernels {
     pub gemm: String,
     /// The DPT heads' convolutions and the patch embedding.
     pub conv: String,
+    /// The DPT heads' transposed convolutions (int8 files keep their weights in f16, so int8
+    /// compute runs them on the f32 GEMM).
+    pub conv_transpose: String,
     pub attention: String,
+}
+
+fn f32_gemm() -> String {
+    format!("{}-f32", ivggt_core::kernels::gemm::GemmPath::best().name())
 }
 
 impl Kernels {
     /// What `model` (packed or not) runs on this CPU.
     pub fn of(model: &StreamVggt<'_>) -> Kernels {
-        let f32_gemm = format!("{}-f32", ivggt_core::kernels::gemm::GemmPath::best().name());
-        let gemm = match model.compute() {
-            Compute::F32 => f32_gemm.clone(),
-            _ => model.gemm_kernel().to_string(),
+        let (gemm, conv) = match model.compute() {
+            Compute::F32 => (f32_gemm(), f32_gemm()),
+            _ => (model.gemm_kernel().to_string(), model.conv_kernel().to_string()),
         };
+        let conv_transpose = if model.compute() == Compute::Bf16 { conv.clone() } else { f32_gemm() };
+        Kernels { gemm, conv, conv_transpose, ..Kernels::f32_rest() }
+    }
+
+    /// What a model packed for `compute` on `ctx` will run (`ivggt info`).
+    pub fn planned(compute: Compute, ctx: &ComputeContext) -> Kernels {
+        let gemm = match compute {
+            Compute::F32 => f32_gemm(),
+            Compute::Bf16 => ctx.gemm_bf16().name().to_string(),
+            Compute::Int8 => ctx.gemm_i8().name().to_string(),
+        };
+        let conv_transpose = if compute == Compute::Bf16 { gemm.clone() } else { f32_gemm() };
+        Kernels { conv: gemm.clone(), gemm, conv_transpose, ..Kernels::f32_rest() }
+    }
+
+    /// The operations that stay f32 in every precision (so far).
+    fn f32_rest() -> Kernels {
         let attention = format!("{:?}-f32", ivggt_core::kernels::attention::Isa::best()).to_lowercase();
-        Kernels { gemm, conv: f32_gemm, attention }
+        Kernels { gemm: f32_gemm(), conv: f32_gemm(), conv_transpose: f32_gemm(), attention }
+    }
+
+    /// `gemm X, conv Y, attention Z`.
+    pub fn line(&self) -> String {
+        format!("gemm {}, conv {}, conv_transpose {}, attention {}", self.gemm, self.conv, self.conv_transpose, self.attention)
     }
 }

@@ -10,7 +10,7 @@ use std::fmt::Write;
 pub fn report(a: &InfoArgs) -> Result<String> {
     let program = crate::memory::program_bytes();
     let mut s = String::new();
-    let (cfg, weight_bytes, notes) = match &a.model {
+    let (cfg, weight_bytes, notes, int8, file) = match &a.model {
         Some(path) => {
             let opened = crate::model::open(path, a.config.as_deref())?;
             let model = crate::model::load(&opened)?;
@@ -46,7 +46,7 @@ pub fn report(a: &InfoArgs) -> Result<String> {
             for (d, (n, el, b)) in &by {
                 let _ = writeln!(s, "  {d:<5} {n:>6} tensors {el:>12} values {b:>13} bytes");
             }
-            (cfg, model.weight_bytes(), mf.notes().to_vec())
+            (cfg, model.weight_bytes(), mf.notes().to_vec(), model.int8_weights(), path.display().to_string())
         }
         None => {
             let (cfg, origin) = match &a.config {
@@ -88,7 +88,15 @@ pub fn report(a: &InfoArgs) -> Result<String> {
                 crate::cli::WeightsArg::F16 => f16b,
                 crate::cli::WeightsArg::I8 => i8b,
             };
-            (cfg, chosen, Vec::new())
+            let file = format!(
+                "(--weights {})",
+                match a.weights {
+                    crate::cli::WeightsArg::F32 => "f32",
+                    crate::cli::WeightsArg::F16 => "f16",
+                    crate::cli::WeightsArg::I8 => "int8",
+                }
+            );
+            (cfg, chosen, Vec::new(), a.weights == crate::cli::WeightsArg::I8, file)
         }
     };
     if a.height == 0
@@ -112,6 +120,16 @@ pub fn report(a: &InfoArgs) -> Result<String> {
         max_frames: a.frames,
     };
     let z = stream_sizes(&cfg, a.height, a.width, threads, &opts);
+    let ctx = crate::compute::context();
+    let compute = crate::compute::choose(a.compute, &ctx, int8, &file)?;
+    let packed = ivggt_core::model::packing::packed_weights_bytes(&cfg, compute) as u64;
+    let _ = writeln!(
+        s,
+        "compute: {} ({}); weights packed at load: {packed} bytes",
+        compute.name(),
+        crate::compute::Kernels::planned(compute, &ctx).line()
+    );
+
     let anchor = cfg.depth as u64 * z.frame_tokens as u64;
     let _ = writeln!(
         s,
@@ -149,7 +167,7 @@ pub fn report(a: &InfoArgs) -> Result<String> {
     let _ = writeln!(
         s,
         "  weights + all:   {:>14} bytes",
-        weight_bytes.saturating_add(z.kv_arena_bytes).saturating_add(z.camera_arena_bytes).saturating_add((z.workspace_f32 as u64).saturating_mul(4))
+        weight_bytes.saturating_add(packed).saturating_add(z.kv_arena_bytes).saturating_add(z.camera_arena_bytes).saturating_add((z.workspace_f32 as u64).saturating_mul(4))
     );
     let forecast = crate::memory::Forecast::new(
         weight_bytes,
@@ -158,7 +176,8 @@ pub fn report(a: &InfoArgs) -> Result<String> {
         (z.workspace_f32 as u64).saturating_mul(4),
         crate::memory::output_bytes(a.height, a.width, a.cloud_points),
         program,
-    );
+    )
+    .with_packed_weights(packed);
     s.push_str(&forecast.lines());
     if a.budget < anchor {
         let _ = writeln!(s, "  note: the budget is below the anchor frame ({anchor} tokens): a stream would refuse it");

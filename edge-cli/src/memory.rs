@@ -13,6 +13,8 @@ pub struct Forecast {
     /// The model's weight tensors (memory-mapped from the file: resident once frame 1 has read
     /// them all).
     pub weights: u64,
+    /// The transformer's weights packed at load for bf16 or int8 compute (0 for f32).
+    pub packed_weights: u64,
     pub kv_arena: u64,
     pub camera_arena: u64,
     pub workspace: u64,
@@ -27,13 +29,19 @@ pub struct Forecast {
 impl Forecast {
     pub fn new(weights: u64, kv_arena: u64, camera_arena: u64, workspace: u64, outputs: u64, program: u64) -> Self {
         let total = [weights, kv_arena, camera_arena, workspace, outputs, program].iter().fold(0u64, |a, b| a.saturating_add(*b));
-        Forecast { weights, kv_arena, camera_arena, workspace, outputs, program, total }
+        Forecast { weights, packed_weights: 0, kv_arena, camera_arena, workspace, outputs, program, total }
+    }
+
+    /// The same with `bytes` of packed weights besides.
+    pub fn with_packed_weights(self, bytes: u64) -> Self {
+        Forecast { packed_weights: bytes, total: self.total.saturating_add(bytes), ..self }
     }
 
     /// The lines `ivggt info` prints.
     pub fn lines(&self) -> String {
         let rows = [
             ("weights (mapped)", self.weights),
+            ("packed weights", self.packed_weights),
             ("KV arena", self.kv_arena),
             ("camera arena", self.camera_arena),
             ("workspace", self.workspace),

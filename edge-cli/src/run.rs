@@ -156,7 +156,7 @@ pub fn stream(
     let (h, w) = source.frame_size();
     let par = crate::exec::pool(a.threads).map_err(Error::new)?;
     let ctx = crate::compute::context();
-    let compute = crate::compute::choose(a.compute, &ctx, &model, &label.name)?;
+    let compute = crate::compute::choose(a.compute, &ctx, model.int8_weights(), &label.name)?;
     let packed_bytes = ivggt_core::model::packing::packed_weights_bytes(&cfg, compute);
     let threads = par.threads().max(1);
     let known = match (source.len_hint(), a.max_frames) {
@@ -178,13 +178,14 @@ pub fn stream(
     );
 
     let forecast = crate::memory::Forecast::new(
-        label.bytes.saturating_add(packed_bytes as u64),
+        label.bytes,
         sizes.kv_arena_bytes,
         sizes.camera_arena_bytes,
         (sizes.workspace_f32 as u64).saturating_mul(4),
         crate::memory::output_bytes(h, w, a.cloud_points),
         crate::memory::program_bytes(),
-    );
+    )
+    .with_packed_weights(packed_bytes as u64);
     if a.prefault {
         crate::memory::check_fits(&forecast)?;
     }

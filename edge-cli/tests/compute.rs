@@ -67,19 +67,21 @@ fn each_precision_runs_and_names_its_kernels() {
     let int8_file = int8_model(&d);
     let f32_file = golden("tiny_model.safetensors");
     let cases = [
-        (&f32_file, "f32", Compute::F32, f32_gemm.clone()),
-        (&f32_file, "bf16", Compute::Bf16, ctx.gemm_bf16().name().to_string()),
-        (&int8_file, "f32", Compute::F32, f32_gemm.clone()),
-        (&int8_file, "int8", Compute::Int8, ctx.gemm_i8().name().to_string()),
+        (&f32_file, "f32", Compute::F32, f32_gemm.clone(), f32_gemm.clone()),
+        (&f32_file, "bf16", Compute::Bf16, ctx.gemm_bf16().name().to_string(), ctx.gemm_bf16().name().to_string()),
+        (&int8_file, "f32", Compute::F32, f32_gemm.clone(), f32_gemm.clone()),
+        // int8 files keep the transposed convolutions' weights in f16.
+        (&int8_file, "int8", Compute::Int8, ctx.gemm_i8().name().to_string(), f32_gemm.clone()),
     ];
-    for (model, arg, compute, gemm) in cases {
+    for (model, arg, compute, gemm, conv_transpose) in cases {
         let out = d.join(format!("out-{arg}-{}", model.file_stem().unwrap().to_string_lossy()));
         let o = run(model, &out, arg);
         assert!(o.status.success(), "{}", common::stderr(&o));
         let s = summary(&out);
         assert_eq!(s["compute"], compute.name(), "{arg} on {}", model.display());
         assert_eq!(s["kernels"]["gemm"], gemm.as_str(), "{arg} on {}", model.display());
-        assert_eq!(s["kernels"]["conv"], f32_gemm.as_str());
+        assert_eq!(s["kernels"]["conv"], gemm.as_str());
+        assert_eq!(s["kernels"]["conv_transpose"], conv_transpose.as_str());
         assert!(s["kernels"]["attention"].as_str().unwrap().ends_with("-f32"), "{s}");
     }
     // auto: the fastest precision this CPU has for the file's weights.
@@ -88,7 +90,14 @@ fn each_precision_runs_and_names_its_kernels() {
         let o = run(model, &out, "auto");
         assert!(o.status.success(), "{}", common::stderr(&o));
         let want = Compute::auto(&ctx, int8);
-        assert_eq!(summary(&out)["compute"], want.name(), "auto on {}", model.display());
+        let s = summary(&out);
+        assert_eq!(s["compute"], want.name(), "auto on {}", model.display());
+        // `info` plans what `run` reports.
+        let info = ivggt_p(&["info".as_ref(), model.as_path(), "--height".as_ref(), "56".as_ref(), "--width".as_ref(), "84".as_ref()]);
+        assert!(info.status.success(), "{}", common::stderr(&info));
+        let k = &s["kernels"];
+        let line = format!("compute: {} (gemm {}, conv {}, conv_transpose {}, attention {})", want.name(), k["gemm"].as_str().unwrap(), k["conv"].as_str().unwrap(), k["conv_transpose"].as_str().unwrap(), k["attention"].as_str().unwrap());
+        assert!(String::from_utf8_lossy(&info.stdout).contains(&line), "info lacks `{line}`:\n{}", String::from_utf8_lossy(&info.stdout));
         eprintln!("auto on {}: {}", model.display(), want.name());
     }
 }

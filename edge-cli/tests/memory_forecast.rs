@@ -51,7 +51,7 @@ fn forecast_matches_the_peak_rss_with_prefault() {
         let o = ivggt(&["info", model.to_str().unwrap(), "--height", "56", "--width", "84", "--budget", "1200000", "--kv", kv, "--threads", "2"]);
         assert!(o.status.success(), "{}", stderr(&o));
         let info = String::from_utf8_lossy(&o.stdout).into_owned();
-        for (line, key) in [("weights (mapped)", "weights"), ("KV arena ", "kv_arena"), ("camera arena ", "camera_arena"), ("workspace ", "workspace"), ("output buffers", "outputs")] {
+        for (line, key) in [("weights (mapped)", "weights"), ("packed weights", "packed_weights"), ("KV arena ", "kv_arena"), ("camera arena ", "camera_arena"), ("workspace ", "workspace"), ("output buffers", "outputs")] {
             let got = info_figure(&info[info.find("memory forecast").unwrap()..], line);
             assert_eq!(got, f[key].as_u64().unwrap(), "--kv {kv}: info's `{line}` differs from run's forecast");
         }
@@ -104,17 +104,24 @@ fn lock_memory_needs_prefault_and_locks_or_says_why() {
 
 /// The headline plan: the published model with int8 weights and int8 KV at upstream's default
 /// budget, 518x392, forecasts under 4 GiB (measured 3.95 GiB peak, README), and its KV arena
-/// is at most 0.55x the f16 one.
+/// is at most 0.55x the f16 one. With `--compute f32`: int8 compute adds the packed weights
+/// (1.17 GB) beside the mapped file (checked below).
 #[test]
 fn published_int8_weights_and_int8_kv_plan_under_4_gib() {
-    let forecast = |kv: &str| {
-        let o = ivggt(&["info", "--published", "--weights", "int8", "--kv", kv, "--budget", "1200000", "--height", "392", "--width", "518", "--threads", "2"]);
+    let info = |kv: &str, compute: &str| {
+        let o = ivggt(&["info", "--published", "--weights", "int8", "--kv", kv, "--budget", "1200000", "--height", "392", "--width", "518", "--threads", "2", "--compute", compute]);
         assert!(o.status.success(), "{}", stderr(&o));
         let t = String::from_utf8_lossy(&o.stdout).into_owned();
-        let f = t[t.find("memory forecast").expect("a forecast")..].to_string();
+        t[t.find("memory forecast").expect("a forecast")..].to_string()
+    };
+    let forecast = |kv: &str| {
+        let f = info(kv, "f32");
         (info_figure(&f, "KV arena "), info_figure(&f, "total"), info_figure(&f, "program (now)"))
     };
     let (arena8, total8, program) = forecast("int8");
+    let int8_compute = info("int8", "int8");
+    assert_eq!(info_figure(&int8_compute, "packed weights"), ivggt_core::model::packing::packed_weights_bytes(&ivggt_core::ModelConfig::PUBLISHED, ivggt_core::kernels::dispatch::Compute::Int8) as u64);
+    assert_eq!(info_figure(&int8_compute, "weights (mapped)"), info_figure(&info("int8", "f32"), "weights (mapped)"));
     let (arena16, total16, _) = forecast("f16");
     assert_eq!(arena8, 2_618_788_988);
     assert!(arena8 * 100 <= arena16 * 55, "int8 arena {arena8} vs f16 {arena16}");

@@ -8,6 +8,9 @@
 //! slice of the HWC map, and the GEMM permutes the weights' K while it packs them. With fewer
 //! channels (the RGB patch embedding) the columns keep torch's `(ci, ky, kx)` order, whose runs
 //! are a kernel row of one channel.
+//!
+//! A layer whose weights were packed for bf16 or int8 compute (`Linear::packed`, in the order
+//! [`conv_taps`] names) runs on the low-precision driver instead, reading the same im2col rows.
 
 use super::gemm::{gemm_scratch_len, matmul, matmul_tap_major, RowSource};
 use crate::error::{Error, Result};
@@ -170,11 +173,30 @@ pub fn conv2d(
         ow,
         rows: oh * ow,
     };
-    if s.cin >= s.k && s.k > 1 && !conv.w.k_major {
-        let taps = s.k * s.k;
-        matmul_tap_major(par, &Im2colTapMajor(src), &conv.w, taps, conv.b, out, conv.out_dim(), scratch)
+    let tap_major = gathers_tap_major(s.cin, s.k) && !conv.w.k_major;
+    match (&conv.packed, tap_major) {
+        // Packed weights (bf16 / int8 compute) were packed in the order `conv_taps` names.
+        (Some(p), true) => p.matmul_rows(par, &Im2colTapMajor(src), conv.b, out, conv.out_dim(), scratch),
+        (Some(p), false) => p.matmul_rows(par, &src, conv.b, out, conv.out_dim(), scratch),
+        (None, true) => matmul_tap_major(par, &Im2colTapMajor(src), &conv.w, s.k * s.k, conv.b, out, conv.out_dim(), scratch),
+        (None, false) => matmul(par, &src, &conv.w, conv.b, out, conv.out_dim(), scratch),
+    }
+}
+
+/// Whether [`conv2d`] gathers a `k × k` convolution over `cin` channels tap-major, `(ky, kx,
+/// ci)`: then each run is a contiguous slice of the HWC map (for few channels, as the RGB patch
+/// embedding, torch's `(ci, ky, kx)` order gathers longer runs).
+pub const fn gathers_tap_major(cin: usize, k: usize) -> bool {
+    cin >= k && k > 1
+}
+
+/// The K permutation a `k × k` convolution's weights are packed with for [`conv2d`]: its taps
+/// when it gathers tap-major, else 1 (torch's order).
+pub const fn conv_taps(cin: usize, k: usize) -> usize {
+    if gathers_tap_major(cin, k) {
+        k * k
     } else {
-        matmul(par, &src, &conv.w, conv.b, out, conv.out_dim(), scratch)
+        1
     }
 }
 
@@ -230,7 +252,10 @@ pub fn conv_transpose(
     }
     let (prod, gs) = scratch.split_at_mut(h * w * n);
     let src = super::gemm::Dense::new(&x[..h * w * cin], h * w, cin);
-    matmul(par, &src, &ct.w, None, prod, n, gs)?;
+    match &ct.packed {
+        Some(p) => p.matmul_rows(par, &src, None, prod, n, gs)?,
+        None => matmul(par, &src, &ct.w, None, prod, n, gs)?,
+    }
     // Column n of the product is (co, a, b) = weight layout [cin][cout][kh][kw]. Output row
     // (iy*k + a) is written left to right, so the stores are sequential.
     let ow = w * k;

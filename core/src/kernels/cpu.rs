@@ -24,6 +24,8 @@ pub struct Cpu {
     /// The CPU and OS have AMX, whether or not the process was granted the tile state (so a
     /// caller can tell "no AMX here" from "AMX not requested").
     pub amx_hardware: bool,
+    /// aarch64 SDOT (FEAT_DotProd): a compile-time feature there (`+dotprod`), as NEON is.
+    pub dotprod: bool,
 }
 
 impl Cpu {
@@ -36,6 +38,7 @@ impl Cpu {
         amx_bf16: false,
         amx_int8: false,
         amx_hardware: false,
+        dotprod: false,
     };
 
     /// This CPU's features. `amx_granted`: whether the process holds the AMX tile permission
@@ -50,7 +53,7 @@ impl Cpu {
         #[cfg(not(target_arch = "x86_64"))]
         {
             let _ = amx_granted;
-            Cpu::SCALAR
+            Cpu { dotprod: cfg!(all(target_arch = "aarch64", target_feature = "dotprod")), ..Cpu::SCALAR }
         }
     }
 
@@ -64,6 +67,7 @@ impl Cpu {
             amx_bf16: self.amx_bf16 && other.amx_bf16,
             amx_int8: self.amx_int8 && other.amx_int8,
             amx_hardware: self.amx_hardware && other.amx_hardware,
+            dotprod: self.dotprod && other.dotprod,
         }
     }
 }
@@ -103,6 +107,7 @@ mod x86 {
             amx_bf16: amx_granted && amx_tile && bit(l7.edx, 22),
             amx_int8: amx_granted && amx_tile && bit(l7.edx, 25),
             amx_hardware: amx_tile && (bit(l7.edx, 22) || bit(l7.edx, 25)),
+            dotprod: false,
         }
     }
 

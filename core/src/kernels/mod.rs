@@ -9,7 +9,6 @@ pub mod dispatch;
 pub mod gemm;
 pub mod linear;
 pub mod lowp;
-pub mod gemm_sdot;
 pub mod kv_int8;
 pub mod norm;
 pub mod resize;

@@ -58,6 +58,13 @@ impl<'a> Dino<'a> {
     pub(crate) fn blocks(&self) -> &[Block<'a>] {
         &self.blocks
     }
+    /// The patch embedding (a `patch × patch` convolution), for packing.
+    pub(crate) fn patch_mut(&mut self) -> &mut Linear<'a> {
+        &mut self.patch
+    }
+    pub(crate) fn patch(&self) -> &Linear<'a> {
+        &self.patch
+    }
 
     pub fn load(l: &Loader<'_, 'a>, cfg: &ModelConfig) -> Result<Self> {
         let c = cfg.embed_dim;

@@ -20,7 +20,7 @@ use crate::parallel::{for_row_chunks, Parallel};
 use crate::weights::{Linear, Loader, Norm};
 
 /// Channels between the two output convolutions (upstream's `head_features_2`).
-const HEAD_FEATURES_2: usize = 32;
+pub(crate) const HEAD_FEATURES_2: usize = 32;
 
 /// How the head's main channels are activated.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -101,6 +101,20 @@ pub const fn scratch_len(cfg: &ModelConfig, h: usize, w: usize, threads: usize) 
 }
 
 impl<'a> DptHead<'a> {
+    /// Every convolution with its kernel size (1 for the transposed ones, whose K is not
+    /// permuted), for packing (`model::packing`).
+    pub(crate) fn convs_mut(&mut self) -> impl Iterator<Item = (&mut Linear<'a>, usize)> {
+        let fusion = self.fusion.iter_mut().flat_map(|f| {
+            let rcu = f.rcu1.iter_mut().chain([&mut f.rcu2]).flat_map(|r| [(&mut r.conv1, 3), (&mut r.conv2, 3)]);
+            rcu.chain([(&mut f.out_conv, 1)])
+        });
+        self.projects.iter_mut().map(|l| (l, 1))
+            .chain([(&mut self.up4, 1), (&mut self.up2, 1), (&mut self.down2, 3)])
+            .chain(self.rn.iter_mut().map(|l| (l, 3)))
+            .chain(fusion)
+            .chain([(&mut self.out_conv1, 3), (&mut self.out_conv2a, 3), (&mut self.out_conv2b, 1)])
+    }
+
     pub fn load(l: &Loader<'_, 'a>, cfg: &ModelConfig, main: usize, activation: Activation) -> Result<Self> {
         let c2 = cfg.head_in_dim();
         let oc = cfg.dpt_out_channels;

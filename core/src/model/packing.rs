@@ -5,11 +5,15 @@
 //! allocates it once; bare metal can use a `static`). The packed model then runs every such
 //! layer on the context's micro-kernel; the precision is the model's, chosen once per stream.
 //!
-//! Not packed (they stay on the f32 GEMM): the patch embedding and the DPT convolutions (run by
-//! `kernels::conv`), and the camera head's small pose MLP and modulation (one row each).
+//! The convolutions too — the patch embedding and both DPT heads' (`kernels::conv` reads them
+//! through the same im2col rows), their K permuted as `conv::conv_taps` says — except, for int8
+//! compute, the DPT transposed convolutions, whose weights int8 files keep in f16: they stay on
+//! the f32 GEMM. Not packed: the camera head's small pose MLP and modulation (one row each).
 
 use super::block::{Block, BlockShape};
+use super::dpt_head::HEAD_FEATURES_2;
 use super::{aggregator, camera_head, dino, StreamVggt};
+use crate::kernels::conv::conv_taps;
 use crate::config::ModelConfig;
 use crate::error::{Error, Result};
 use crate::kernels::dispatch::{Compute, ComputeContext};
@@ -41,6 +45,33 @@ const fn block_bytes(s: &BlockShape, compute: Compute) -> usize {
     layer_bytes(3 * c, c, compute) + layer_bytes(c, c, compute) + layer_bytes(h, c, compute) + layer_bytes(c, h, compute)
 }
 
+/// Bytes a `k × k` convolution from `cin` to `cout` channels takes packed.
+const fn conv_bytes(cin: usize, cout: usize, k: usize, compute: Compute) -> usize {
+    layer_bytes(cout, cin * k * k, compute)
+}
+
+/// Bytes of one DPT head's convolutions (the shapes of `DptHead::load`; `main`: its map's
+/// channels).
+const fn dpt_bytes(cfg: &ModelConfig, main: usize, compute: Compute) -> usize {
+    let (c2, oc, f) = (cfg.head_in_dim(), cfg.dpt_out_channels, cfg.dpt_features);
+    let mut b = 0;
+    let mut i = 0;
+    while i < 4 {
+        // projects, rn, and the fusion block's residual units (the last has one) and out_conv.
+        b += conv_bytes(c2, oc[i], 1, compute) + conv_bytes(oc[i], f, 3, compute);
+        b += (if i < 3 { 4 } else { 2 }) * conv_bytes(f, f, 3, compute) + conv_bytes(f, f, 1, compute);
+        i += 1;
+    }
+    // The transposed convolutions ([cin, cout, k, k], seen as cout·k·k outputs of cin): bf16 only.
+    if matches!(compute, Compute::Bf16) {
+        b += layer_bytes(oc[0] * 16, oc[0], compute) + layer_bytes(oc[1] * 4, oc[1], compute);
+    }
+    b + conv_bytes(oc[3], oc[3], 3, compute)
+        + conv_bytes(f, f / 2, 3, compute)
+        + conv_bytes(f / 2, HEAD_FEATURES_2, 3, compute)
+        + conv_bytes(HEAD_FEATURES_2, main + 1, 1, compute)
+}
+
 /// Bytes of the region [`StreamVggt::pack`] needs for `compute` (0 for f32: nothing is
 /// packed), including the slack to align its start.
 pub const fn packed_weights_bytes(cfg: &ModelConfig, compute: Compute) -> usize {
@@ -48,9 +79,12 @@ pub const fn packed_weights_bytes(cfg: &ModelConfig, compute: Compute) -> usize 
         return 0;
     }
     ALIGN
+        + conv_bytes(3, cfg.embed_dim, cfg.patch_size, compute)
         + cfg.dino_depth * block_bytes(&dino::block_shape(cfg), compute)
         + 2 * cfg.depth * block_bytes(&aggregator::block_shape(cfg), compute)
         + cfg.camera_trunk_depth * block_bytes(&camera_head::block_shape(cfg), compute)
+        + dpt_bytes(cfg, 1, compute)
+        + dpt_bytes(cfg, 3, compute)
 }
 
 /// Hands out 64-byte aligned pieces of the region.
@@ -77,18 +111,20 @@ fn cast<T: bytemuck::Pod>(b: &mut [u8]) -> Result<&mut [T]> {
     bytemuck::try_cast_slice_mut(b).map_err(|_| Error::BadInput { what: "packed weights region: misaligned piece" })
 }
 
-/// Packs one layer into the carver's next pieces.
-fn pack_layer<'a>(lin: &mut Linear<'a>, compute: Compute, ctx: &ComputeContext, carver: &mut Carver<'a>) -> Result<()> {
+/// Packs one layer into the carver's next pieces, K permuted over `taps` kernel taps (1: none).
+fn pack_layer<'a>(lin: &mut Linear<'a>, taps: usize, compute: Compute, ctx: &ComputeContext, carver: &mut Carver<'a>) -> Result<()> {
     let (n, k) = (lin.w.rows, lin.w.cols);
     let int8 = matches!(lin.w.data, WeightData::I8 { .. });
     lin.packed = match compute {
         Compute::F32 => None,
+        // int8 files keep the transposed convolutions in f16: those stay on the f32 GEMM.
+        Compute::Int8 if lin.w.k_major => None,
         Compute::Bf16 => {
             if int8 {
                 return Err(Error::Config { what: "bf16 compute needs f32 or f16 weights (this model's are int8: use int8 or f32 compute)" });
             }
             let dst = cast::<u16>(carver.take(2 * lowp::packed_bf16_len(n, k))?)?;
-            Some(PackedGemm::Bf16(lowp::pack_bf16(&lin.w, dst)?, *ctx.gemm_bf16()))
+            Some(PackedGemm::Bf16(lowp::pack_bf16_taps(&lin.w, taps, dst)?, *ctx.gemm_bf16()))
         }
         Compute::Int8 => {
             if !int8 {
@@ -97,7 +133,7 @@ fn pack_layer<'a>(lin: &mut Linear<'a>, compute: Compute, ctx: &ComputeContext, 
             let (q, sums) = lowp::packed_i8_len(n, k);
             let q = cast::<i8>(carver.take(q)?)?;
             let sums = cast::<i32>(carver.take(4 * sums)?)?;
-            Some(PackedGemm::I8(lowp::pack_i8(&lin.w, q, sums)?, *ctx.gemm_i8()))
+            Some(PackedGemm::I8(lowp::pack_i8_taps(&lin.w, taps, q, sums)?, *ctx.gemm_i8()))
         }
     };
     Ok(())
@@ -112,13 +148,25 @@ impl<'a> StreamVggt<'a> {
         if region.len() < need {
             return Err(Error::BufferTooSmall { what: "packed weights region", needed: need as u64, got: region.len() as u64 });
         }
+        let region_len = region.len();
         let skip = region.as_ptr().align_offset(ALIGN).min(region.len());
         let mut carver = Carver { rest: &mut region[skip..], used: skip };
+        let patch = self.cfg.patch_size;
+        pack_layer(self.dino.patch_mut(), conv_taps(3, patch), compute, ctx, &mut carver)?;
         let blocks = self.dino.blocks_mut().iter_mut().chain(self.aggregator.blocks_mut()).chain(self.camera.blocks_mut().iter_mut());
         for block in blocks {
             for lin in Block::linears_mut(block) {
-                pack_layer(lin, compute, ctx, &mut carver)?;
+                pack_layer(lin, 1, compute, ctx, &mut carver)?;
             }
+        }
+        for (lin, k) in self.depth.convs_mut().chain(self.points.convs_mut()) {
+            let taps = if lin.w.k_major { 1 } else { conv_taps(lin.w.cols / (k * k), k) };
+            pack_layer(lin, taps, compute, ctx, &mut carver)?;
+        }
+        // What is left is the alignment slack not needed; more means the size function and the
+        // layers packed here have drifted apart.
+        if compute != Compute::F32 && carver.rest.len() - (region_len - need) > ALIGN {
+            return Err(Error::Config { what: "packed_weights_bytes does not match the layers packed" });
         }
         Ok(self)
     }
@@ -143,6 +191,12 @@ impl<'a> StreamVggt<'a> {
     /// True when the model's weight matrices are stored as int8 (an int8 model file).
     pub fn int8_weights(&self) -> bool {
         self.first_block_layer().is_some_and(|l| matches!(l.w.data, WeightData::I8 { .. }))
+    }
+
+    /// The kernel the convolutions run on (the patch embedding's: all convolutions but, with
+    /// int8 compute, the transposed ones).
+    pub fn conv_kernel(&self) -> &'static str {
+        crate::kernels::linear::kernel_name(self.dino.patch())
     }
 
     fn first_block_layer(&self) -> Option<&Linear<'a>> {

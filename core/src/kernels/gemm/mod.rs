@@ -36,8 +36,7 @@
 //! micro-kernel alone reaches ~112. The rest goes to weight packing (~3%), streaming `y` and
 //! A panels from L3 (~8%, partly hidden by the prefetches in `drive`).
 //!
-//! x86_64 also has an experimental int8 x int8 GEMM ([`matmul_i8_vnni`], AVX-512 VNNI, per-row
-//! dynamic activation quantisation), ~3x the f32 path; the model does not use it.
+//! int8 x int8 and bf16 arithmetic are in [`super::lowp`] (one driver, a micro-kernel per ISA).
 
 use crate::error::{Error, Result};
 use crate::parallel::{Parallel, SharedMut};
@@ -48,12 +47,8 @@ use core::ops::Range;
 mod neon;
 mod scalar;
 #[cfg(target_arch = "x86_64")]
-mod vnni;
-#[cfg(target_arch = "x86_64")]
 mod x86;
 
-#[cfg(target_arch = "x86_64")]
-pub use vnni::{matmul_i8_vnni, vnni_available, vnni_scratch_len};
 
 /// Rows of the left operand, produced on demand.
 pub trait RowSource: Sync {

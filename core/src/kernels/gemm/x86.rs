@@ -10,7 +10,6 @@ use core::sync::atomic::{AtomicU8, Ordering};
 const DETECTED: u8 = 1;
 const AVX2: u8 = 2;
 const AVX512: u8 = 4;
-const VNNI: u8 = 8;
 
 /// Feature bits, 0 until first detection. Racing first calls compute the same value.
 static FEATURES: AtomicU8 = AtomicU8::new(0);
@@ -35,11 +34,6 @@ pub(super) fn has_avx512() -> bool {
     features() & AVX512 != 0
 }
 
-/// AVX-512 VNNI and BW (for the int8 x int8 path).
-pub(super) fn has_vnni() -> bool {
-    features() & VNNI != 0
-}
-
 fn detect() -> u8 {
     // SAFETY (all cpuid calls): `cpuid` exists on every x86_64 CPU; leaf 7 is only read when
     // leaf 0 reports it.
@@ -58,10 +52,7 @@ fn detect() -> u8 {
     let zmm_saved = xcr0 & 0xe6 == 0xe6;
     let avx2 = ymm_saved && bit(l1.ecx, 28) && bit(l1.ecx, 12) && bit(l1.ecx, 29) && bit(l7.ebx, 5);
     let avx512 = avx2 && zmm_saved && bit(l7.ebx, 16);
-    let vnni = avx512 && bit(l7.ebx, 30) && bit(l7.ecx, 11);
-    (if avx2 { AVX2 } else { 0 })
-        | (if avx512 { AVX512 } else { 0 })
-        | (if vnni { VNNI } else { 0 })
+    (if avx2 { AVX2 } else { 0 }) | (if avx512 { AVX512 } else { 0 })
 }
 
 /// # Safety

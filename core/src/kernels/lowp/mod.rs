@@ -33,9 +33,11 @@ mod amx_int8;
 mod avx512_bf16;
 #[cfg(target_arch = "x86_64")]
 mod avx512_vnni;
+#[cfg(all(target_arch = "aarch64", target_feature = "dotprod"))]
+mod neon_sdot;
 
 use super::cpu::Cpu;
-use super::gemm_sdot::{quantise_row, MAX_K};
+use super::gemm::{Dense, RowSource};
 use crate::error::{Error, Result};
 use crate::parallel::{split_range, Parallel, SharedMut};
 use crate::weights::{Matrix, WeightData};
@@ -57,6 +59,51 @@ const A_BLOCK_BYTES: usize = 512 * 1024;
 const KC_BYTES: usize = 512;
 /// Column blocks whose accumulators a task keeps across the K chunks (16 kB of f32 / i32).
 const GROUP: usize = 4;
+
+/// Largest K whose i32 sums cannot overflow: `K · 128 · 127 <= i32::MAX`.
+pub const MAX_K: usize = 131_072;
+
+/// The scale of a row whose largest magnitude is `amax`, and its inverse: `(amax / 127, 127 /
+/// amax)`, or zeros for a zero or non-finite maximum (a zero row rather than a division by 0).
+fn row_scale(amax: f32) -> (f32, f32) {
+    if amax > 0.0 && amax.is_finite() {
+        (amax / 127.0, 127.0 / amax)
+    } else {
+        (0.0, 0.0)
+    }
+}
+
+/// One value quantised: round half to even, saturating (NaN becomes 0).
+fn quantise(x: f32, inv: f32) -> i8 {
+    (libm::rintf(x * inv) as i32).clamp(-127, 127) as i8
+}
+
+/// Quantises one row into `dst` (at least `src.len()` bytes; the rest zero-filled), symmetric
+/// with `s = max|x| / 127`; returns `s`.
+pub(crate) fn quantise_row(src: &[f32], dst: &mut [i8]) -> f32 {
+    let (scale, inv) = row_scale(src.iter().fold(0.0f32, |m, x| m.max(x.abs())));
+    for (d, x) in dst.iter_mut().zip(src) {
+        *d = quantise(*x, inv);
+    }
+    dst[src.len()..].fill(0);
+    scale
+}
+
+/// [`quantise_row`] for a row of `k` values read in segments by `read(k0, out)`, its maximum
+/// `amax` known: the same values and scale as `quantise_row` on the whole row.
+fn quantise_segments(amax: f32, k: usize, dst: &mut [i8], read: &mut dyn FnMut(usize, &mut [f32]), seg: &mut [f32]) -> f32 {
+    let (scale, inv) = row_scale(amax);
+    let step = seg.len();
+    for k0 in (0..k).step_by(step) {
+        let seg = &mut seg[..step.min(k - k0)];
+        read(k0, seg);
+        for (d, x) in dst[k0..].iter_mut().zip(seg.iter()) {
+            *d = quantise(*x, inv);
+        }
+    }
+    dst[k..].fill(0);
+    scale
+}
 
 const fn round_up(x: usize, to: usize) -> usize {
     x.div_ceil(to) * to
@@ -172,16 +219,19 @@ pub enum I8Isa {
     Avx512Vnni,
     /// AMX-INT8 `tdpbssd` tiles.
     AmxInt8,
+    /// aarch64 `SDOT` (FEAT_DotProd), in builds with `dotprod` enabled.
+    NeonSdot,
 }
 
 impl I8Isa {
-    pub const ALL: [I8Isa; 3] = [I8Isa::Scalar, I8Isa::Avx512Vnni, I8Isa::AmxInt8];
+    pub const ALL: [I8Isa; 4] = [I8Isa::Scalar, I8Isa::Avx512Vnni, I8Isa::AmxInt8, I8Isa::NeonSdot];
 
     pub fn name(self) -> &'static str {
         match self {
             I8Isa::Scalar => "scalar",
             I8Isa::Avx512Vnni => "avx512-vnni",
             I8Isa::AmxInt8 => "amx-int8",
+            I8Isa::NeonSdot => "neon-sdot",
         }
     }
 
@@ -193,6 +243,9 @@ impl I8Isa {
             I8Isa::Avx512Vnni if cpu.avx512_vnni => Some(avx512_vnni::KERNEL),
             #[cfg(target_arch = "x86_64")]
             I8Isa::AmxInt8 if cpu.amx_int8 => Some(amx_int8::KERNEL),
+            // A compile-time feature: a `dotprod` build needs a CPU that has it.
+            #[cfg(all(target_arch = "aarch64", target_feature = "dotprod"))]
+            I8Isa::NeonSdot if cpu.dotprod => Some(neon_sdot::KERNEL),
             _ => {
                 let _ = cpu;
                 None
@@ -220,9 +273,34 @@ pub const fn packed_bf16_len(n: usize, k: usize) -> usize {
 
 /// Rounds `w` (f32 or f16; rows = outputs) to bf16 into `dst` ([`packed_bf16_len`] elements).
 pub fn pack_bf16<'a>(w: &Matrix<'_>, dst: &'a mut [u16]) -> Result<PackedBf16<'a>> {
+    pack_bf16_taps(w, 1, dst)
+}
+
+/// Torch's K index of element `kk` of a tap-major row (`kk = tap · cin + ci`, torch's
+/// `ci · taps + tap`), for convolutions whose im2col rows are gathered tap-major.
+const fn torch_k(kk: usize, taps: usize, k: usize) -> usize {
+    if taps <= 1 {
+        kk
+    } else {
+        let cin = k / taps;
+        (kk % cin) * taps + kk / cin
+    }
+}
+
+fn check_taps(w: &Matrix<'_>, taps: usize, what: &'static str) -> Result<()> {
+    if taps == 0 || (taps > 1 && (w.k_major || !w.cols.is_multiple_of(taps))) {
+        return Err(Error::BadInput { what });
+    }
+    Ok(())
+}
+
+/// [`pack_bf16`] with K permuted from torch's `(ci, tap)` order to `(tap, ci)` (`taps` kernel
+/// taps; 1: no permutation), for convolutions whose rows are gathered tap-major.
+pub fn pack_bf16_taps<'a>(w: &Matrix<'_>, taps: usize, dst: &'a mut [u16]) -> Result<PackedBf16<'a>> {
     if matches!(w.data, WeightData::I8 { .. }) {
         return Err(Error::BadInput { what: "lowp::pack_bf16: int8 weights run on the int8 path" });
     }
+    check_taps(w, taps, "lowp::pack_bf16: tap-major weights must be row-major with K a multiple of the taps")?;
     let (n, k) = (w.rows, w.cols);
     let len = packed_bf16_len(n, k);
     check_len("lowp::pack_bf16: destination", len, dst.len())?;
@@ -235,7 +313,7 @@ pub fn pack_bf16<'a>(w: &Matrix<'_>, dst: &'a mut [u16]) -> Result<PackedBf16<'a
             let (col, kk) = (p * PANEL + j % PANEL, 2 * (j / PANEL));
             for (i, v) in pair.iter_mut().enumerate() {
                 let inside = col < n && kk + i < k;
-                *v = if inside { bf16::from_f32(w.at(col, kk + i)).to_bits() } else { 0 };
+                *v = if inside { bf16::from_f32(w.at(col, torch_k(kk + i, taps, k))).to_bits() } else { 0 };
             }
         }
     }
@@ -259,9 +337,15 @@ pub const fn packed_i8_len(n: usize, k: usize) -> (usize, usize) {
 
 /// Repacks int8 weights (either orientation) into `q` and `sums` ([`packed_i8_len`]).
 pub fn pack_i8<'a>(w: &Matrix<'a>, q: &'a mut [i8], sums: &'a mut [i32]) -> Result<PackedI8<'a>> {
+    pack_i8_taps(w, 1, q, sums)
+}
+
+/// [`pack_i8`] with K permuted to tap-major order (see [`pack_bf16_taps`]).
+pub fn pack_i8_taps<'a>(w: &Matrix<'a>, taps: usize, q: &'a mut [i8], sums: &'a mut [i32]) -> Result<PackedI8<'a>> {
     let WeightData::I8 { q: src, scale } = w.data else {
         return Err(Error::BadInput { what: "lowp::pack_i8: weights must be int8" });
     };
+    check_taps(w, taps, "lowp::pack_i8: tap-major weights must be row-major with K a multiple of the taps")?;
     let (n, k) = (w.rows, w.cols);
     if k > MAX_K {
         return Err(Error::BadInput { what: "lowp::pack_i8: K above 131072 could overflow i32" });
@@ -279,7 +363,8 @@ pub fn pack_i8<'a>(w: &Matrix<'a>, q: &'a mut [i8], sums: &'a mut [i32]) -> Resu
             let (col, kk) = (p * PANEL + j % PANEL, 4 * (j / PANEL));
             for (i, v) in quad.iter_mut().enumerate() {
                 let inside = col < n && kk + i < k;
-                let at = if w.k_major { (kk + i) * n + col } else { col * k + kk + i };
+                let tk = torch_k(kk + i, taps, k);
+                let at = if w.k_major { tk * n + col } else { col * k + tk };
                 *v = if inside { src[at] } else { 0 };
                 sums[col] += *v as i32;
             }
@@ -321,7 +406,57 @@ impl PackedGemm<'_> {
             PackedGemm::I8(w, k) => matmul_i8(par, k, x, m, w, bias, y, ldy, scratch),
         }
     }
+
+    /// The same on rows from `src` (an im2col gather), in blocks of as many rows as `scratch`
+    /// holds converted (at least [`MR`]), so a convolution's large M needs no more scratch
+    /// than the f32 GEMM's.
+    pub fn matmul_rows(&self, par: &dyn Parallel, src: &dyn RowSource, bias: Option<&[f32]>, y: &mut [f32], ldy: usize, scratch: &mut [f32]) -> Result<()> {
+        let (m, k) = (src.rows(), src.cols());
+        let per_block = |rows| match self {
+            PackedGemm::Bf16(..) => bf16_scratch_len(rows, k),
+            PackedGemm::I8(..) => i8_scratch_len(rows, k),
+        };
+        // The scratch of a block grows linearly in its rows (a multiple of MR).
+        let per_mr = per_block(MR).max(1);
+        let block = (scratch.len() / per_mr).max(1) * MR;
+        check_len("lowp: row-block scratch", per_mr, scratch.len())?;
+        src.validate()?;
+        let mut r0 = 0;
+        while r0 < m {
+            let rows = block.min(m - r0);
+            let part = Offset { src, r0, rows };
+            let y = &mut y[r0 * ldy..];
+            match self {
+                PackedGemm::Bf16(w, kern) => matmul_bf16_rows(par, kern, &part, w, bias, y, ldy, scratch)?,
+                PackedGemm::I8(w, kern) => matmul_i8_rows(par, kern, &part, w, bias, y, ldy, scratch)?,
+            }
+            r0 += rows;
+        }
+        Ok(())
+    }
 }
+
+/// Rows `r0 .. r0 + rows` of another source.
+struct Offset<'s> {
+    src: &'s dyn RowSource,
+    r0: usize,
+    rows: usize,
+}
+
+impl RowSource for Offset<'_> {
+    fn rows(&self) -> usize {
+        self.rows
+    }
+    fn cols(&self) -> usize {
+        self.src.cols()
+    }
+    fn row_segment(&self, r: usize, k0: usize, dst: &mut [f32]) {
+        self.src.row_segment(self.r0 + r, k0, dst)
+    }
+}
+
+/// f32 values a row is read in: one segment per call of [`RowSource::row_segment`].
+const SEGMENT: usize = 64;
 
 // ---------------------------------------------------------------------------------------
 // Drivers
@@ -364,8 +499,24 @@ pub fn matmul_bf16(
     ldy: usize,
     scratch: &mut [f32],
 ) -> Result<()> {
-    let (n, k) = (w.n, w.k);
-    check_io(x, m, k, n, bias, y, ldy)?;
+    check_len("lowp: input rows", m * w.k, x.len())?;
+    matmul_bf16_rows(par, kernel, &Dense::new(x, m, w.k), w, bias, y, ldy, scratch)
+}
+
+/// [`matmul_bf16`] on the rows of `src` (all of them converted into `scratch` at once).
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_bf16_rows(
+    par: &dyn Parallel,
+    kernel: &Bf16Kernel,
+    src: &dyn RowSource,
+    w: &PackedBf16<'_>,
+    bias: Option<&[f32]>,
+    y: &mut [f32],
+    ldy: usize,
+    scratch: &mut [f32],
+) -> Result<()> {
+    let (n, k, m) = (w.n, w.k, src.rows());
+    check_io(src, k, n, bias, y, ldy)?;
     check_len("lowp::matmul_bf16: scratch", bf16_scratch_len(m, k), scratch.len())?;
     if m == 0 || n == 0 {
         return Ok(());
@@ -374,11 +525,16 @@ pub fn matmul_bf16(
     let mp = round_up(m, MR);
     let a: &mut [u16] = &mut bytemuck::cast_slice_mut(scratch)[..mp * kp];
     pack_rows(par, a, mp, kp, &|r, dst| {
-        let src = if r < m { &x[r * k..(r + 1) * k] } else { &[] };
-        for (d, s) in dst.iter_mut().zip(src) {
-            *d = bf16::from_f32(*s).to_bits();
+        let len = if r < m { k } else { 0 };
+        let mut seg = [0f32; SEGMENT];
+        for k0 in (0..len).step_by(SEGMENT) {
+            let seg = &mut seg[..SEGMENT.min(len - k0)];
+            src.row_segment(r, k0, seg);
+            for (d, s) in dst[k0..].iter_mut().zip(seg.iter()) {
+                *d = bf16::from_f32(*s).to_bits();
+            }
         }
-        dst[src.len()..].fill(0);
+        dst[len..].fill(0);
     });
     // Whole row segments, so that the loops vectorise (per element it cost a quarter of the
     // AMX call's time).
@@ -403,20 +559,17 @@ pub fn matmul_i8(
     ldy: usize,
     scratch: &mut [f32],
 ) -> Result<()> {
+    check_len("lowp: input rows", m * w.k, x.len())?;
     let (n, k) = (w.n, w.k);
-    check_io(x, m, k, n, bias, y, ldy)?;
+    check_io(&Dense::new(x, m, k), k, n, bias, y, ldy)?;
     check_len("lowp::matmul_i8: scratch", i8_scratch_len(m, k), scratch.len())?;
     if m == 0 || n == 0 {
         return Ok(());
     }
-    let kp = round_up(k, I8_KB);
-    let mp = round_up(m, MR);
-    let (qa, sa) = scratch.split_at_mut((mp * kp).div_ceil(4));
-    let a: &mut [i8] = &mut bytemuck::cast_slice_mut(qa)[..mp * kp];
-    let sa = &mut sa[..m];
+    let (a, sa) = i8_operands(scratch, m, k);
     {
         let scales = SharedMut::new(&mut *sa);
-        pack_rows(par, a, mp, kp, &|r, dst| {
+        pack_rows(par, a, round_up(m, MR), round_up(k, I8_KB), &|r, dst| {
             if r < m {
                 let s = quantise_row(&x[r * k..(r + 1) * k], dst);
                 // SAFETY: `pack_rows` hands each row `r` to exactly one call, so scale `r` too.
@@ -426,7 +579,63 @@ pub fn matmul_i8(
             }
         });
     }
-    let sa = &*sa;
+    i8_product(par, kernel, a, sa, m, w, bias, y, ldy);
+    Ok(())
+}
+
+/// [`matmul_i8`] on the rows of `src`: each row read twice in segments (its maximum, then its
+/// quantised values), so no f32 copy of a row is needed.
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_i8_rows(
+    par: &dyn Parallel,
+    kernel: &I8Kernel,
+    src: &dyn RowSource,
+    w: &PackedI8<'_>,
+    bias: Option<&[f32]>,
+    y: &mut [f32],
+    ldy: usize,
+    scratch: &mut [f32],
+) -> Result<()> {
+    let (n, k, m) = (w.n, w.k, src.rows());
+    check_io(src, k, n, bias, y, ldy)?;
+    check_len("lowp::matmul_i8: scratch", i8_scratch_len(m, k), scratch.len())?;
+    if m == 0 || n == 0 {
+        return Ok(());
+    }
+    let (a, sa) = i8_operands(scratch, m, k);
+    {
+        let scales = SharedMut::new(&mut *sa);
+        pack_rows(par, a, round_up(m, MR), round_up(k, I8_KB), &|r, dst| {
+            if r >= m {
+                dst.fill(0);
+                return;
+            }
+            let mut seg = [0f32; SEGMENT];
+            let mut amax = 0f32;
+            for k0 in (0..k).step_by(SEGMENT) {
+                let seg = &mut seg[..SEGMENT.min(k - k0)];
+                src.row_segment(r, k0, seg);
+                amax = seg.iter().fold(amax, |m, x| m.max(x.abs()));
+            }
+            let s = quantise_segments(amax, k, dst, &mut |k0, out| src.row_segment(r, k0, out), &mut seg);
+            // SAFETY: `pack_rows` hands each row `r` to exactly one call, so scale `r` too.
+            unsafe { scales.slice(r..r + 1)[0] = s };
+        });
+    }
+    i8_product(par, kernel, a, sa, m, w, bias, y, ldy);
+    Ok(())
+}
+
+/// The quantised rows and their scales, carved from the scratch.
+fn i8_operands(scratch: &mut [f32], m: usize, k: usize) -> (&mut [i8], &mut [f32]) {
+    let (kp, mp) = (round_up(k, I8_KB), round_up(m, MR));
+    let (qa, sa) = scratch.split_at_mut((mp * kp).div_ceil(4));
+    (&mut bytemuck::cast_slice_mut(qa)[..mp * kp], &mut sa[..m])
+}
+
+/// The int8 loop nest and its epilogue `y = acc · (s_r · s_w) + b`.
+#[allow(clippy::too_many_arguments)]
+fn i8_product(par: &dyn Parallel, kernel: &I8Kernel, a: &[i8], sa: &[f32], m: usize, w: &PackedI8<'_>, bias: Option<&[f32]>, y: &mut [f32], ldy: usize) {
     let sw = w.scale;
     let epilogue = |r: usize, c0: usize, acc: &[i32], dst: &mut [f32]| {
         let (s, sw) = (sa[r], &sw[c0..]);
@@ -439,8 +648,7 @@ pub fn matmul_i8(
             None => dst.iter_mut().zip(acc).zip(sw).for_each(|((d, a), w)| *d = *a as f32 * (s * w) + 0.0),
         }
     };
-    drive(par, kernel, a, m, kp, w.q, w.sums, n, epilogue, y, ldy);
-    Ok(())
+    drive(par, kernel, a, m, round_up(w.k, I8_KB), w.q, w.sums, w.n, epilogue, y, ldy);
 }
 
 /// The loop nest shared by both precisions: per task a range of 32-wide column blocks; per
@@ -531,16 +739,12 @@ fn check_len(what: &'static str, needed: usize, got: usize) -> Result<()> {
     Ok(())
 }
 
-fn check_io(
-    x: &[f32],
-    m: usize,
-    k: usize,
-    n: usize,
-    bias: Option<&[f32]>,
-    y: &[f32],
-    ldy: usize,
-) -> Result<()> {
-    check_len("lowp: input rows", m * k, x.len())?;
+fn check_io(src: &dyn RowSource, k: usize, n: usize, bias: Option<&[f32]>, y: &[f32], ldy: usize) -> Result<()> {
+    let m = src.rows();
+    if src.cols() != k {
+        return Err(Error::BadInput { what: "lowp: input width differs from the weights' K" });
+    }
+    src.validate()?;
     if let Some(b) = bias {
         check_len("lowp: bias", n, b.len())?;
     }

@@ -1,9 +1,11 @@
-//! The int8 GEMM (`matmul_i8`): every path this build has against an independent i64 reference
-//! of the documented quantisation, bit for bit, and the paths against each other. On aarch64
-//! CI builds these tests twice under qemu (`QEMU_CPU=max`): plain (the portable path) and with
-//! `-C target-feature=+dotprod` (the SDOT kernel too).
+//! The int8 GEMM (`lowp::matmul_i8`): every micro-kernel this build and CPU have against an
+//! independent i64 reference of the documented quantisation, bit for bit, and the kernels
+//! against each other. On aarch64 CI builds these tests twice under qemu (`QEMU_CPU=max`):
+//! plain (the scalar kernel) and with `-C target-feature=+dotprod` (the SDOT kernel too).
+//! (AMX is not requested here: tests/kernels_lowp.rs runs it.)
 
-use ivggt_core::kernels::gemm_sdot::{i8_scratch_len, matmul_i8, I8Path, MAX_K};
+use ivggt_core::kernels::cpu::Cpu;
+use ivggt_core::kernels::lowp::{i8_scratch_len, matmul_i8, pack_i8, packed_i8_len, I8Isa, I8Kernel, MAX_K};
 use ivggt_core::weights::{Matrix, WeightData};
 use ivggt_core::{Error, Parallel, Sequential};
 
@@ -46,23 +48,42 @@ impl Parallel for Reverse {
     }
 }
 
-fn paths() -> Vec<I8Path> {
-    I8Path::ALL.into_iter().filter(|p| p.is_available()).collect()
+fn paths() -> Vec<I8Kernel> {
+    let cpu = Cpu::detect(false);
+    I8Isa::ALL.into_iter().filter_map(|i| i.kernel(&cpu)).collect()
+}
+
+/// `y = quant(a) · Wᵀ + b` through packing, as the model's packed layers run it.
+#[allow(clippy::too_many_arguments, clippy::result_large_err)] // the core's own (large, no_std) error
+fn run(kernel: &I8Kernel, par: &dyn Parallel, a: &[f32], m: usize, w: &Matrix<'_>, b: Option<&[f32]>, y: &mut [f32], ldy: usize) -> ivggt_core::Result<()> {
+    let (ql, sl) = packed_i8_len(w.rows, w.cols);
+    let (mut q, mut sums) = (vec![0i8; ql], vec![0i32; sl]);
+    let packed = pack_i8(w, &mut q, &mut sums)?;
+    let mut s = vec![0.0f32; i8_scratch_len(m, w.cols)];
+    matmul_i8(par, kernel, a, m, &packed, b, y, ldy, &mut s)
 }
 
 #[test]
 fn sdot_is_there_exactly_when_built_with_dotprod() {
     let want = cfg!(all(target_arch = "aarch64", target_feature = "dotprod"));
-    assert_eq!(I8Path::Sdot.is_available(), want);
-    assert_eq!(I8Path::best(), if want { I8Path::Sdot } else { I8Path::Portable });
-    assert!(I8Path::Portable.is_available());
+    let cpu = Cpu::detect(false);
+    assert_eq!(cpu.dotprod, want);
+    assert_eq!(I8Isa::NeonSdot.kernel(&cpu).is_some(), want);
+    assert!(I8Isa::NeonSdot.kernel(&Cpu::SCALAR).is_none());
+    assert!(I8Isa::Scalar.kernel(&Cpu::SCALAR).is_some());
+    if want {
+        assert_eq!(ivggt_core::kernels::dispatch::ComputeContext::new(cpu).gemm_i8().name(), "neon-sdot");
+    }
+    let names: Vec<_> = paths().iter().map(|k| k.name()).collect();
+    eprintln!("int8 kernels run here: {names:?}");
 }
 
 #[test]
 fn every_path_matches_the_reference_bit_for_bit() {
     let mut rng = Rng(0x5d07);
-    // Tiles of 4x4 and their edges, k below, at and past one 16-byte SDOT operand, a model width.
-    for &(m, n, k) in &[(1, 1, 1), (4, 4, 16), (5, 7, 17), (8, 12, 33), (3, 9, 15), (9, 5, 64), (6, 10, 1024), (2, 3, 1030)] {
+    // Ragged rows and outputs around the 2/8/32-row blocks and 32-output calls; K below, at and
+    // past one 64-byte group and several 512-byte chunks; a model width.
+    for &(m, n, k) in &[(1, 1, 1), (4, 4, 16), (5, 7, 17), (8, 12, 33), (3, 9, 15), (9, 5, 64), (33, 40, 65), (6, 10, 1024), (2, 3, 1030), (35, 70, 1100)] {
         let a: Vec<f32> = (0..m * k).map(|_| rng.next() * 3.0).collect();
         // Full int8 range, -128 included (a quantiser never makes it, a model file may hold it).
         let q: Vec<i8> = (0..n * k).map(|_| (rng.next() * 128.0).clamp(-128.0, 127.0) as i8).collect();
@@ -74,8 +95,7 @@ fn every_path_matches_the_reference_bit_for_bit() {
         for (p, threads) in paths().into_iter().flat_map(|p| [(p, 1), (p, 3)]) {
             let ldy = n + 3;
             let mut y = vec![f32::NAN; (m - 1) * ldy + n];
-            let mut s = vec![0.0f32; i8_scratch_len(m, k)];
-            matmul_i8(p, &Reverse(threads), &a, m, k, &w, Some(&b), &mut y, ldy, &mut s).unwrap();
+            run(&p, &Reverse(threads), &a, m, &w, Some(&b), &mut y, ldy).unwrap();
             for r in 0..m {
                 for c in 0..n {
                     let (g, e) = (y[r * ldy + c], want[r * n + c]);
@@ -105,8 +125,7 @@ fn quantisation_error_is_small_against_f32() {
     let w = Matrix { data: WeightData::I8 { q: &q, scale: &sw }, rows: n, cols: k, k_major: false };
     for p in paths() {
         let mut y = vec![0.0f32; m * n];
-        let mut s = vec![0.0f32; i8_scratch_len(m, k)];
-        matmul_i8(p, &Sequential, &a, m, k, &w, None, &mut y, n, &mut s).unwrap();
+        run(&p, &Sequential, &a, m, &w, None, &mut y, n).unwrap();
         let mut err = 0.0f64;
         let mut mag = 0.0f64;
         for r in 0..m {
@@ -131,8 +150,7 @@ fn zero_and_non_finite_rows_do_not_panic() {
     let w = Matrix { data: WeightData::I8 { q: &q, scale: &sw }, rows: n, cols: k, k_major: false };
     for p in paths() {
         let mut y = vec![1.0f32; m * n];
-        let mut s = vec![0.0f32; i8_scratch_len(m, k)];
-        matmul_i8(p, &Sequential, &a, m, k, &w, None, &mut y, n, &mut s).unwrap();
+        run(&p, &Sequential, &a, m, &w, None, &mut y, n).unwrap();
         // An all-zero row gives exact zeros.
         assert!(y[..n].iter().all(|v| *v == 0.0));
     }
@@ -146,23 +164,18 @@ fn bad_operands_are_errors() {
     let sw = vec![1.0f32; n];
     let w = Matrix { data: WeightData::I8 { q: &q, scale: &sw }, rows: n, cols: k, k_major: false };
     let mut y = vec![0.0f32; m * n];
-    let mut s = vec![0.0f32; i8_scratch_len(m, k)];
-    let p = I8Path::Portable;
-    assert!(matches!(matmul_i8(p, &Sequential, &a, m, k + 1, &w, None, &mut y, n, &mut s), Err(Error::BadInput { .. })));
-    assert!(matches!(matmul_i8(p, &Sequential, &a, m, k, &w, Some(&[0.0; 2]), &mut y, n, &mut s), Err(Error::BadInput { .. })));
-    assert!(matches!(matmul_i8(p, &Sequential, &a, m, k, &w, None, &mut y[..5], n, &mut s), Err(Error::BufferTooSmall { .. })));
-    assert!(matches!(matmul_i8(p, &Sequential, &a, m, k, &w, None, &mut y, n, &mut s[..1]), Err(Error::BufferTooSmall { .. })));
+    let p = I8Isa::Scalar.kernel(&Cpu::SCALAR).unwrap();
+    assert!(matches!(run(&p, &Sequential, &a[..m * k - 1], m, &w, None, &mut y, n), Err(Error::BufferTooSmall { .. })));
+    assert!(matches!(run(&p, &Sequential, &a, m, &w, Some(&[0.0; 2]), &mut y, n), Err(Error::BufferTooSmall { .. })));
+    assert!(matches!(run(&p, &Sequential, &a, m, &w, None, &mut y[..5], n), Err(Error::BufferTooSmall { .. })));
     let wf = vec![0.0f32; n * k];
     let dense = Matrix { data: WeightData::F32(&wf), rows: n, cols: k, k_major: false };
-    assert!(matches!(matmul_i8(p, &Sequential, &a, m, k, &dense, None, &mut y, n, &mut s), Err(Error::BadInput { .. })));
+    assert!(matches!(run(&p, &Sequential, &a, m, &dense, None, &mut y, n), Err(Error::BadInput { .. })));
     // Sums that could overflow i32.
     let big = MAX_K + 1;
-    let (ab, qb, one) = (vec![1.0f32; big], vec![1i8; big], [1.0f32]);
+    let (qb, one) = (vec![1i8; big], [1.0f32]);
     let wb = Matrix { data: WeightData::I8 { q: &qb, scale: &one }, rows: 1, cols: big, k_major: false };
-    let mut sb = vec![0.0f32; i8_scratch_len(1, big)];
-    assert!(matches!(matmul_i8(p, &Sequential, &ab, 1, big, &wb, None, &mut [0.0], 1, &mut sb), Err(Error::BadInput { .. })));
-    // A path this build lacks is refused, not run.
-    if !I8Path::Sdot.is_available() {
-        assert!(matches!(matmul_i8(I8Path::Sdot, &Sequential, &a, m, k, &w, None, &mut y, n, &mut s), Err(Error::Config { .. })));
-    }
+    let (ql, sl) = packed_i8_len(1, big);
+    let (mut qp, mut sums) = (vec![0i8; ql], vec![0i32; sl]);
+    assert!(matches!(pack_i8(&wb, &mut qp, &mut sums), Err(Error::BadInput { .. })));
 }
