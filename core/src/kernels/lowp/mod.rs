@@ -73,9 +73,15 @@ fn row_scale(amax: f32) -> (f32, f32) {
     }
 }
 
-/// One value quantised: round half to even, saturating (NaN becomes 0).
+/// One value quantised: round half to even, saturating (NaN becomes 0). Rounded by adding and
+/// subtracting 1.5·2²³, which rounds to nearest even exactly as `rintf` does for |v| < 2²², and
+/// `|x · inv| ≤ 127` here (an infinite `x` has `inv = 0`, so NaN): unlike `libm::rintf` (a
+/// software routine in `no_std`) the loop vectorises.
+#[inline]
 fn quantise(x: f32, inv: f32) -> i8 {
-    (libm::rintf(x * inv) as i32).clamp(-127, 127) as i8
+    const MAGIC: f32 = 12_582_912.0;
+    let v = x * inv;
+    (((v + MAGIC) - MAGIC) as i32).clamp(-127, 127) as i8
 }
 
 /// Quantises one row into `dst` (at least `src.len()` bytes; the rest zero-filled), symmetric
