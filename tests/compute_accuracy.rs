@@ -8,7 +8,6 @@
 //! random: the figures bound the arithmetic, not the real model's quality.
 
 use ivggt_cli::demo::weights::SynthWeights;
-use ivggt_core::kernels::cpu::Cpu;
 use ivggt_core::kernels::dispatch::{Compute, ComputeContext};
 use ivggt_core::kv::KvDtype;
 use ivggt_core::model::packing::packed_weights_bytes;
@@ -30,7 +29,7 @@ struct Run {
 const NAMES: [&str; 5] = ["depth", "depth_conf", "world_points", "world_points_conf", "pose_enc"];
 
 fn ctx() -> ComputeContext {
-    ComputeContext::new(Cpu::detect(ivggt_cli::cpu::request_amx_tiles()))
+    ComputeContext::new(ivggt_cli::cpu::detect())
 }
 
 /// `src`'s model packed for `compute` on `ctx`, streamed over `imgs` (`h x w`) with budget `total`.

@@ -10,17 +10,30 @@
 //!   `u = 2⁻²⁴`: any order of `kp` rounded additions of exact products stays within it; an
 //!   indexing or tail bug is off by a whole product), and bit-identical on small integers,
 //!   whose sums are exact in any order.
-//! - int8, every kernel: i32 sums are exact, so bit-identical to the reference, including the
-//!   extreme ±127 values where `vpdpbusd`'s unsigned offset wraps.
+//! - bf16, aarch64 `bfmmla`: bit-identical to the Arm ARM's definition (round to odd, per K
+//!   pair; see `bf16_bfmmla_is_bit_identical_to_the_arm_definition`).
+//! - int8, every kernel (scalar, AVX-VNNI, AVX512-VNNI, AMX, SDOT, I8MM): i32 sums are exact,
+//!   so bit-identical to the reference, including the extreme ±127 values where `vpdpbusd`'s
+//!   unsigned offset wraps.
+//!
+//! - f16 (`lowp::f16`), scalar and aarch64 `fmlal`: bit-identical to f16 operands whose exact
+//!   products are added to an f32 sum in K order.
+//! - activation conversion (`lowp::convert`): the SIMD bf16 rounding and int8 quantisation
+//!   bit-identical to the scalar ones (`half::bf16::from_f32`, the SDOT quantiser).
+//!
+//! Each kernel's weights are packed in its own layout (`pack_*_for`). Under qemu-aarch64
+//! (`.ci/arm.sh`, `QEMU_CPU=max`) the aarch64 kernels run and must all be detected.
 //!
 //! The tests print the paths this CPU could not run (the CPUs of CI machines vary).
 
-use half::bf16;
+use half::{bf16, f16};
 use ivggt_core::kernels::cpu::Cpu;
+use ivggt_core::kernels::lowp::convert::RowConverter;
+use ivggt_core::kernels::lowp::f16::{f16_scratch_len, matmul_f16, pack_f16, packed_f16_len, F16Isa};
 use ivggt_core::kernels::dispatch::ComputeContext;
 use ivggt_core::kernels::lowp::{
-    bf16_scratch_len, i8_scratch_len, matmul_bf16, matmul_i8, pack_bf16, pack_i8, packed_bf16_len,
-    packed_i8_len, Bf16Isa, Bf16Kernel, I8Isa, I8Kernel,
+    bf16_scratch_len, i8_scratch_len, matmul_bf16, matmul_i8, pack_bf16, pack_bf16_for, pack_i8, pack_i8_for,
+    packed_bf16_len, packed_i8_len, Bf16Isa, Bf16Kernel, I8Isa, I8Kernel,
 };
 use ivggt_core::weights::{Matrix, WeightData};
 use ivggt_core::{Error, Parallel, Sequential};
@@ -57,9 +70,9 @@ impl Rng {
     }
 }
 
-/// The CPU with the AMX permission requested as `ivggt` does.
+/// The CPU as `ivggt` sees it: the AMX permission requested, aarch64 extensions detected.
 fn cpu() -> Cpu {
-    Cpu::detect(ivggt_cli::cpu::request_amx_tiles())
+    ivggt_cli::cpu::detect()
 }
 
 /// (M, K, N): ragged everywhere, plus whole blocks and K = 0; K above one 512-byte chunk, N
@@ -156,7 +169,7 @@ fn run_bf16(
 ) -> Vec<f32> {
     let mat = Matrix { data: WeightData::F32(w), rows: n, cols: k, k_major: false };
     let mut packed = vec![0u16; packed_bf16_len(n, k)];
-    let pw = pack_bf16(&mat, &mut packed).unwrap();
+    let pw = pack_bf16_for(kern, &mat, &mut packed).unwrap();
     let mut scratch = vec![f32::NAN; bf16_scratch_len(m, k)];
     // Stride above N: the columns past N must stay untouched.
     let ldy = n + 3;
@@ -178,7 +191,7 @@ fn bf16_scalar_and_avx512_are_bit_identical_to_the_reference() {
         for bias in [None, Some(&b[..])] {
             let want = bf16_reference(&x, &w, m, k, n, bias);
             for (isa, kern) in bf16_kernels(&cpu) {
-                if isa == Bf16Isa::AmxBf16 {
+                if matches!(isa, Bf16Isa::AmxBf16 | Bf16Isa::NeonBfmmla) {
                     continue;
                 }
                 for par in [&Sequential as &dyn Parallel, &Threads(2)] {
@@ -262,7 +275,7 @@ fn run_i8(
     let (n, k) = (mat.rows, mat.cols);
     let (ql, sl) = packed_i8_len(n, k);
     let (mut q, mut sums) = (vec![0i8; ql], vec![0i32; sl]);
-    let pw = pack_i8(mat, &mut q, &mut sums).unwrap();
+    let pw = pack_i8_for(kern, mat, &mut q, &mut sums).unwrap();
     let mut scratch = vec![f32::NAN; i8_scratch_len(m, k)];
     let mut y = vec![0.0f32; m * n];
     matmul_i8(par, kern, x, m, &pw, bias, &mut y, n, &mut scratch).unwrap();
@@ -309,6 +322,8 @@ fn the_context_names_the_fastest_kernel_this_cpu_runs() {
         "amx-bf16"
     } else if cpu.avx512_bf16 {
         "avx512-bf16"
+    } else if cpu.bf16 {
+        "neon-bfmmla"
     } else {
         "scalar"
     };
@@ -316,15 +331,40 @@ fn the_context_names_the_fastest_kernel_this_cpu_runs() {
         "amx-int8"
     } else if cpu.avx512_vnni {
         "avx512-vnni"
+    } else if cpu.avx_vnni {
+        "avx-vnni"
+    } else if cpu.i8mm {
+        "neon-i8mm"
+    } else if cpu.dotprod {
+        "neon-sdot"
     } else {
         "scalar"
     };
     assert_eq!((ctx.gemm_bf16().name(), ctx.gemm_i8().name()), (bf16, i8));
+    let f16 = if cpu.fhm { "neon-fhm" } else { "scalar" };
+    let convert = if cpu.avx512_bf16 {
+        "avx512-bf16"
+    } else if cpu.avx512f {
+        "avx512f"
+    } else {
+        "scalar"
+    };
+    assert_eq!((ctx.gemm_f16().name(), ctx.convert().name()), (f16, convert));
     let scalar = ComputeContext::scalar();
     assert_eq!((scalar.gemm_bf16().name(), scalar.gemm_i8().name()), ("scalar", "scalar"));
     // Without the tile permission, no AMX kernel is offered.
     let ungranted = ComputeContext::new(Cpu::detect(false));
     assert!(!ungranted.gemm_bf16().name().starts_with("amx") && !ungranted.gemm_i8().name().starts_with("amx"));
+    // A CPU with AVX-VNNI but no AVX-512 (Alder Lake) gets the ymm kernel; ARM without I8MM, SDOT.
+    let alder = ComputeContext::new(cpu.intersect(Cpu { avx_vnni: true, dotprod: true, ..Cpu::SCALAR }));
+    let want = if cpu.avx_vnni {
+        "avx-vnni"
+    } else if cpu.dotprod {
+        "neon-sdot"
+    } else {
+        "scalar"
+    };
+    assert_eq!(alder.gemm_i8().name(), want);
     eprintln!("lowp: this CPU: {cpu:?}; context: gemm bf16 `{bf16}`, gemm int8 `{i8}`");
 }
 
@@ -372,6 +412,321 @@ fn bad_buffers_and_weights_are_refused_with_clear_errors() {
     let mut scratch = vec![0.0f32; i8_scratch_len(3, 10) - 1];
     let e = matmul_i8(&Sequential, &ik, &x, 3, &pw, None, &mut y, 8, &mut scratch).unwrap_err();
     assert_eq!(e.to_string(), "lowp::matmul_i8: scratch too small: needs 515, got 514");
+}
+
+/// One rounding to odd of an exact value `hi + lo` (`hi` its nearest-even f32, `lo` the exact
+/// remainder): truncate toward zero, then set the last bit if anything was cut off.
+fn round_to_odd(hi: f32, lo: f32) -> f32 {
+    if lo == 0.0 || !hi.is_finite() {
+        return hi;
+    }
+    // `hi` was rounded away from zero when `lo` has the opposite sign: step back toward zero.
+    let bits = if (lo < 0.0) != (hi < 0.0) { hi.to_bits() - 1 } else { hi.to_bits() };
+    f32::from_bits(bits | 1)
+}
+
+/// `a + b` rounded to odd (Knuth's two-sum gives the exact remainder), flushed to zero when
+/// subnormal (exact sums below 2⁻¹²⁶ never round up to it, so flushing before or after rounding
+/// is the same).
+fn add_odd(a: f32, b: f32) -> f32 {
+    let s = a + b;
+    let bb = s - a;
+    let lo = (a - (s - bb)) + (b - bb);
+    ftz(round_to_odd(s, lo))
+}
+
+/// A product of two bf16 values: exact in f32 (8 + 8 significant bits) unless it underflows,
+/// when BFMul flushes it to zero.
+fn mul_bf16(a: f32, b: f32) -> f32 {
+    let p = a as f64 * b as f64;
+    if p != 0.0 && p.abs() < f32::MIN_POSITIVE as f64 {
+        0.0f32.copysign(p as f32)
+    } else {
+        p as f32
+    }
+}
+
+/// The Arm ARM's BFMMLA (FEAT_BF16, FPCR.EBF = 0; `BFMatMulAdd` calling `BFDotAdd`), per
+/// output: for each K pair in K order (K zero-padded to 32), `sum = R(sum + R(a₀b₀ + a₁b₁))`,
+/// products exact, `R` round-to-odd with results flushed to zero (`BFRound`), subnormal
+/// inputs flushed to zero (`BFUnpack`). FPCR is ignored.
+fn bfmmla_reference(x: &[f32], w: &[f32], m: usize, k: usize, n: usize, b: Option<&[f32]>) -> Vec<f32> {
+    let kp = k.div_ceil(32) * 32;
+    let at = |v: &[f32], row: usize, i: usize| if i < k { ftz(bf(v[row * k + i])) } else { 0.0 };
+    let mut y = vec![0.0; m * n];
+    for r in 0..m {
+        for c in 0..n {
+            let mut acc = 0.0f32;
+            for p in (0..kp).step_by(2) {
+                let prod = add_odd(mul_bf16(at(x, r, p), at(w, c, p)), mul_bf16(at(x, r, p + 1), at(w, c, p + 1)));
+                acc = add_odd(acc, prod);
+            }
+            y[r * n + c] = acc + b.map_or(0.0, |b| b[c]);
+        }
+    }
+    y
+}
+
+#[test]
+fn round_to_odd_reference_rounds_to_odd() {
+    let u = 2f32.powi(-23);
+    // 1 + 2⁻²⁴: nearest-even gives 1, round-to-odd the odd neighbour 1 + 2⁻²³.
+    assert_eq!(add_odd(1.0, u / 2.0), 1.0 + u);
+    assert_eq!(add_odd(-1.0, -u / 2.0), -1.0 - u);
+    // 1 − 2⁻²⁵: below 1, truncated to 1 − 2⁻²⁴ (already odd).
+    assert_eq!(add_odd(1.0, -u / 4.0), 1.0 - u / 2.0);
+    // (1 + 2⁻²³) + 2⁻²⁴: nearest-even rounds up to 1 + 2⁻²², round-to-odd keeps 1 + 2⁻²³.
+    assert_eq!(add_odd(1.0 + u, u / 2.0), 1.0 + u);
+    // Exact sums are unchanged; results below 2⁻¹²⁶ flush to zero.
+    assert_eq!(add_odd(1.5, 0.25), 1.75);
+    assert_eq!(add_odd(f32::MIN_POSITIVE, -f32::MIN_POSITIVE / 2.0).to_bits(), 0);
+    assert_eq!(mul_bf16(1e-20, 1e-20), 0.0);
+}
+
+#[test]
+fn bf16_bfmmla_is_bit_identical_to_the_arm_definition() {
+    let cpu = cpu();
+    let Some(kern) = Bf16Isa::NeonBfmmla.kernel(&cpu) else {
+        eprintln!("lowp: bf16 path `neon-bfmmla` not available on this CPU: not run");
+        return;
+    };
+    let mut rng = Rng(0x5851_f42d_4c95_7f2d);
+    let mut differs_from_nearest_even = 0usize;
+    for shape @ (m, k, n) in SHAPES {
+        let (mut x, w, b) = (rng.vec(m * k, 2.0), rng.vec(n * k, 0.5), rng.vec(n, 1.0));
+        // Some tiny activations: their products underflow and must be flushed.
+        for v in x.iter_mut().step_by(7) {
+            *v *= 1e-36;
+        }
+        for bias in [None, Some(&b[..])] {
+            let want = bfmmla_reference(&x, &w, m, k, n, bias);
+            let nearest = bf16_reference(&x, &w, m, k, n, bias);
+            for par in [&Sequential as &dyn Parallel, &Threads(2)] {
+                let got = run_bf16(par, &kern, &x, &w, shape, bias);
+                for (i, (g, e)) in got.iter().zip(&want).enumerate() {
+                    assert_eq!(g.to_bits(), e.to_bits(), "neon-bfmmla {shape:?} at {i}: {g} vs {e}");
+                }
+            }
+            differs_from_nearest_even += want.iter().zip(&nearest).filter(|(a, b)| a.to_bits() != b.to_bits()).count();
+        }
+    }
+    // The test tells the two roundings apart (else it could not catch a nearest-even kernel).
+    assert!(differs_from_nearest_even > 1000, "{differs_from_nearest_even}");
+    eprintln!("lowp: neon-bfmmla bit-identical to the Arm definition; {differs_from_nearest_even} outputs differ from vdpbf16ps's");
+}
+
+#[test]
+fn weights_packed_for_another_layout_are_refused() {
+    let cpu = cpu();
+    let w = vec![0.5f32; 8 * 10];
+    let mat = Matrix { data: WeightData::F32(&w), rows: 8, cols: 10, k_major: false };
+    let (x, mut y) = (vec![1.0f32; 3 * 10], vec![0.0f32; 3 * 8]);
+    let mut packed = vec![0u16; packed_bf16_len(8, 10)];
+    let mut scratch = vec![0.0f32; bf16_scratch_len(3, 10).max(i8_scratch_len(3, 10))];
+    let mut checked = 0;
+    for (_, kern) in bf16_kernels(&cpu) {
+        if kern.kgroup() != 2 {
+            let pw = pack_bf16(&mat, &mut packed).unwrap();
+            let e = matmul_bf16(&Sequential, &kern, &x, 3, &pw, None, &mut y, 8, &mut scratch).unwrap_err();
+            assert_eq!(e.to_string(), "bad input: lowp::matmul_bf16: weights packed for another kernel's layout");
+            checked += 1;
+        }
+    }
+    let (q, s) = (vec![1i8; 80], vec![1.0f32; 8]);
+    let qmat = Matrix { data: WeightData::I8 { q: &q, scale: &s }, rows: 8, cols: 10, k_major: false };
+    let (ql, sl) = packed_i8_len(8, 10);
+    let (mut pq, mut ps) = (vec![0i8; ql], vec![0i32; sl]);
+    for kern in i8_kernels(&cpu) {
+        if kern.kgroup() != 4 {
+            let pw = pack_i8(&qmat, &mut pq, &mut ps).unwrap();
+            let e = matmul_i8(&Sequential, &kern, &x, 3, &pw, None, &mut y, 8, &mut scratch).unwrap_err();
+            assert_eq!(e.to_string(), "bad input: lowp::matmul_i8: weights packed for another kernel's layout");
+            checked += 1;
+        }
+    }
+    eprintln!("lowp: {checked} kernels with their own layout refused the pair/quad layout");
+}
+
+/// `.ci/arm.sh` runs this binary under `QEMU_CPU=max`, whose CPU has every extension: a
+/// detection or registration bug must fail here rather than quietly skip the kernels.
+#[test]
+fn the_emulated_arm_cpu_runs_every_aarch64_kernel() {
+    if !cfg!(target_arch = "aarch64") || std::env::var("QEMU_CPU").as_deref() != Ok("max") {
+        eprintln!("lowp: not aarch64 under QEMU_CPU=max: not run");
+        return;
+    }
+    let cpu = cpu();
+    assert!(cpu.dotprod && cpu.i8mm && cpu.bf16 && cpu.fhm, "{cpu:?}");
+    assert!(I8Isa::NeonSdot.kernel(&cpu).is_some() && I8Isa::NeonI8mm.kernel(&cpu).is_some());
+    assert!(Bf16Isa::NeonBfmmla.kernel(&cpu).is_some());
+    assert_eq!(F16Isa::best(&cpu).name(), "neon-fhm");
+    let ctx = ComputeContext::new(cpu);
+    assert_eq!((ctx.gemm_bf16().name(), ctx.gemm_i8().name()), ("neon-bfmmla", "neon-i8mm"));
+    assert_eq!(ctx.gemm_f16().name(), "neon-fhm");
+}
+
+/// The converters this CPU runs, besides the scalar one (which is the definition).
+fn converters(cpu: &Cpu) -> Vec<RowConverter> {
+    let all = [Cpu { avx512f: true, ..Cpu::SCALAR }, Cpu { avx512f: true, avx512_bf16: true, ..Cpu::SCALAR }];
+    let mut out: Vec<RowConverter> = vec![];
+    for want in all {
+        let c = RowConverter::new(&cpu.intersect(want));
+        if c.name() == "scalar" {
+            eprintln!("lowp: converter for {want:?} not available on this CPU: not run");
+        } else if out.iter().all(|o| o.name() != c.name()) {
+            out.push(c);
+        }
+    }
+    out
+}
+
+/// Every f32 class: zeros, subnormals (which `vcvtneps2bf16` alone would flush), exact ties
+/// (odd and even), overflow to infinity, infinities, quiet and signalling NaNs with payloads,
+/// then random bit patterns.
+fn conversion_inputs() -> Vec<f32> {
+    let mut bits: Vec<u32> = vec![
+        0, 0x8000_0000, 1, 0x8000_0001, 0x0000_8000, 0x0000_8001, 0x0001_8000, 0x007f_ffff, 0x807f_ffff,
+        0x0080_0000, 0x3f80_8000, 0x3f81_8000, 0x3f80_7fff, 0x7f7f_ffff, 0xff7f_ffff, 0x7f7f_8000, 0x7f80_0000,
+        0xff80_0000, 0x7fc0_0000, 0x7f80_0001, 0xff81_2345, 0x7fff_ffff,
+    ];
+    let mut r = 0x853c_49e6_748f_ea9bu64;
+    for _ in 0..20_000 {
+        r ^= r << 13;
+        r ^= r >> 7;
+        r ^= r << 17;
+        bits.push((r >> 32) as u32);
+    }
+    bits.into_iter().map(f32::from_bits).collect()
+}
+
+#[test]
+fn simd_bf16_conversion_matches_half_bit_for_bit() {
+    let x = conversion_inputs();
+    let want: Vec<u16> = x.iter().map(|v| bf16::from_f32(*v).to_bits()).collect();
+    for conv in [RowConverter::scalar()].into_iter().chain(converters(&cpu())) {
+        // Every tail length of a 16-lane block, and the K padding zeroed.
+        for len in (x.len() - 17..=x.len()).chain([0, 1, 15, 16, 17]) {
+            let mut got = vec![0xdeadu16; len + 9];
+            conv.bf16_row(&x[..len], &mut got).unwrap();
+            assert!(got[len..].iter().all(|&v| v == 0), "{}: padding not zeroed", conv.name());
+            for (i, (g, e)) in got[..len].iter().zip(&want).enumerate() {
+                assert_eq!(g, e, "{}: bf16 of {:#010x} at {i}", conv.name(), x[i].to_bits());
+            }
+        }
+    }
+}
+
+#[test]
+fn simd_int8_quantisation_matches_the_scalar_quantiser() {
+    let scalar = RowConverter::scalar();
+    let mut rng = Rng(0x6a09_e667_f3bc_c908);
+    let mut rows: Vec<Vec<f32>> = vec![
+        // amax 127: the scale's inverse is 1, so the halves are exact ties (to even).
+        [127.0, -126.5, -125.5, 0.5, 1.5, 2.5, -0.5].into_iter().chain((-120..120).map(|i| i as f32 + 0.5)).collect(),
+        vec![0.0; 33],
+        vec![-0.0, 1e-40, -1e-40, 3.0],
+        vec![1.0, f32::NAN, -2.0, 0.5],
+        vec![1.0, f32::INFINITY, -2.0],
+        vec![f32::NAN; 5],
+        vec![],
+    ];
+    for len in [1, 15, 16, 17, 31, 1000, 1027] {
+        rows.push(rng.vec(len, 50.0));
+    }
+    for conv in converters(&cpu()) {
+        for row in &rows {
+            let (mut want, mut got) = (vec![99i8; row.len() + 5], vec![-99i8; row.len() + 5]);
+            let (sw, sg) = (scalar.i8_row(row, &mut want).unwrap(), conv.i8_row(row, &mut got).unwrap());
+            assert_eq!((sg.to_bits(), &got), (sw.to_bits(), &want), "{} on a row of {}", conv.name(), row.len());
+        }
+    }
+    // The scalar quantiser is the driver's definition (`i8_reference` above): ties to even.
+    let mut q = vec![0i8; rows[0].len()];
+    assert_eq!(scalar.i8_row(&rows[0], &mut q).unwrap(), 1.0);
+    assert_eq!(&q[..7], &[127, -126, -126, 0, 2, 2, 0]);
+    // A destination shorter than the row is refused, not overrun.
+    for conv in [scalar].into_iter().chain(converters(&cpu())) {
+        let e = conv.i8_row(&[1.0; 17], &mut q[..16]).unwrap_err();
+        assert_eq!(e.to_string(), "lowp::convert: int8 row too small: needs 17, got 16");
+        let e = conv.bf16_row(&[1.0; 17], &mut [0u16; 16]).unwrap_err();
+        assert_eq!(e.to_string(), "lowp::convert: bf16 row too small: needs 17, got 16");
+    }
+}
+
+/// The f16 precision's definition (`fmlal`): f16 operands, each exact product added to an f32
+/// sum in K order, one rounding per addition.
+fn f16_reference(x: &[f32], w: &[f32], m: usize, k: usize, n: usize, b: Option<&[f32]>) -> Vec<f32> {
+    let h = |v: f32| f16::from_f32(v).to_f32();
+    let mut y = vec![0.0; m * n];
+    for r in 0..m {
+        for c in 0..n {
+            let mut acc = 0.0f32;
+            for i in 0..k {
+                acc += h(x[r * k + i]) * h(w[c * k + i]);
+            }
+            y[r * n + c] = acc + b.map_or(0.0, |b| b[c]);
+        }
+    }
+    y
+}
+
+#[test]
+fn f16_paths_are_bit_identical_to_the_fmlal_definition() {
+    let cpu = cpu();
+    let mut kernels = vec![];
+    for isa in F16Isa::ALL {
+        match isa.kernel(&cpu) {
+            Some(k) => kernels.push(k),
+            None => eprintln!("lowp: f16 path `{}` not available on this CPU: not run", isa.name()),
+        }
+    }
+    assert_eq!(F16Isa::best(&cpu).name(), kernels.last().unwrap().name());
+    let mut rng = Rng(0xbb67_ae85_84ca_a73b);
+    for shape @ (m, k, n) in SHAPES {
+        // Weights from an f16 file (exact), activations rounded to f16 on the way in; some tiny
+        // values, whose f16 forms are subnormal.
+        let (mut x, b) = (rng.vec(m * k, 4.0), rng.vec(n, 1.0));
+        for v in x.iter_mut().step_by(11) {
+            *v *= 1e-5;
+        }
+        let wh: Vec<f16> = rng.vec(n * k, 0.5).iter().map(|v| f16::from_f32(*v)).collect();
+        let wf: Vec<f32> = wh.iter().map(|v| v.to_f32()).collect();
+        let mat = Matrix { data: WeightData::F16(&wh), rows: n, cols: k, k_major: false };
+        let mut packed = vec![f16::ZERO; packed_f16_len(n, k)];
+        let pw = pack_f16(&mat, &mut packed).unwrap();
+        for bias in [None, Some(&b[..])] {
+            let want = f16_reference(&x, &wf, m, k, n, bias);
+            for kern in &kernels {
+                for par in [&Sequential as &dyn Parallel, &Threads(2)] {
+                    let mut scratch = vec![f32::NAN; f16_scratch_len(m, k)];
+                    let ldy = n + 3;
+                    let mut y = vec![-7.0f32; m * ldy];
+                    matmul_f16(par, kern, &x, m, &pw, bias, &mut y, ldy, &mut scratch).unwrap();
+                    for r in 0..m {
+                        assert!(y[r * ldy + n..(r + 1) * ldy].iter().all(|&v| v == -7.0), "{}: wrote past N", kern.name());
+                        for c in 0..n {
+                            let (g, e) = (y[r * ldy + c], want[r * n + c]);
+                            assert_eq!(g.to_bits(), e.to_bits(), "{} {shape:?} at {r},{c}: {g} vs {e}", kern.name());
+                        }
+                    }
+                }
+            }
+        }
+    }
+    let (q, s) = (vec![1i8; 80], vec![1.0f32; 8]);
+    let qmat = Matrix { data: WeightData::I8 { q: &q, scale: &s }, rows: 8, cols: 10, k_major: false };
+    let mut packed = vec![f16::ZERO; packed_f16_len(8, 10)];
+    let e = pack_f16(&qmat, &mut packed).unwrap_err();
+    assert_eq!(e.to_string(), "bad input: lowp::pack_f16: int8 weights run on the int8 path");
+    let w = vec![0.5f32; 80];
+    let mat = Matrix { data: WeightData::F32(&w), rows: 8, cols: 10, k_major: false };
+    let e = pack_f16(&mat, &mut packed[..1023]).unwrap_err();
+    assert_eq!(e.to_string(), "lowp::pack_f16: destination too small: needs 1024, got 1023");
+    let pw = pack_f16(&mat, &mut packed).unwrap();
+    let (x, mut y) = (vec![1.0f32; 30], vec![0.0f32; 24]);
+    let mut scratch = vec![0.0f32; f16_scratch_len(3, 10) - 1];
+    let e = matmul_f16(&Sequential, &kernels[0], &x, 3, &pw, None, &mut y, 8, &mut scratch).unwrap_err();
+    assert_eq!(e.to_string(), "lowp::matmul_f16: scratch too small: needs 512, got 511");
 }
 
 /// Convolutions on packed weights (`conv2d` / `conv_transpose` with `Linear::packed`, as the
@@ -434,7 +789,7 @@ fn convolutions_on_packed_weights_match_the_reference() {
         for kernel in i8_kernels(&cpu) {
             let (ql, sl) = packed_i8_len(cout, kk);
             let (mut qp, mut sums) = (vec![0i8; ql], vec![0i32; sl]);
-            let packed = pack_i8_taps(&wq, taps, &mut qp, &mut sums).unwrap();
+            let packed = pack_i8_taps(&kernel, &wq, taps, &mut qp, &mut sums).unwrap();
             let lin = Linear { w: wq, b: Some(&bias), packed: Some(PackedGemm::I8(packed, kernel)) };
             for par in [&Threads(1) as &dyn Parallel, &Threads(2)] {
                 let mut out = vec![f32::NAN; oh * ow * cout];
@@ -449,7 +804,7 @@ fn convolutions_on_packed_weights_match_the_reference() {
         let wm = Matrix { data: WeightData::F32(&wf), rows: cout, cols: kk, k_major: false };
         for (_, kernel) in bf16_kernels(&cpu) {
             let mut wp = vec![0u16; packed_bf16_len(cout, kk)];
-            let packed = pack_bf16_taps(&wm, taps, &mut wp).unwrap();
+            let packed = pack_bf16_taps(&kernel, &wm, taps, &mut wp).unwrap();
             let lin = Linear { w: wm, b: Some(&bias), packed: Some(PackedGemm::Bf16(packed, kernel)) };
             let mut out = vec![f32::NAN; oh * ow * cout];
             let mut scratch = vec![0f32; scratch_len(bf16_scratch_len(32, kk))];
@@ -483,7 +838,7 @@ fn convolutions_on_packed_weights_match_the_reference() {
     conv_transpose(&Threads(2), &x, h, w, &lin, k, &mut plain, &mut scratch).unwrap();
     for (_, kernel) in bf16_kernels(&cpu) {
         let mut wp = vec![0u16; packed_bf16_len(cout * k * k, cin)];
-        let packed = pack_bf16_taps(&wm, 1, &mut wp).unwrap();
+        let packed = pack_bf16_taps(&kernel, &wm, 1, &mut wp).unwrap();
         let lin = Linear { w: wm, b: Some(&bias), packed: Some(PackedGemm::Bf16(packed, kernel)) };
         let mut out = vec![f32::NAN; plain.len()];
         conv_transpose(&Threads(2), &x, h, w, &lin, k, &mut out, &mut scratch).unwrap();
@@ -506,8 +861,9 @@ fn convolutions_on_packed_weights_match_the_reference() {
     let (q, sw) = (vec![1i8; 4 * 27], vec![1f32; 4]);
     let wq = Matrix { data: WeightData::I8 { q: &q, scale: &sw }, rows: 4, cols: 27, k_major: false };
     let (mut qp, mut sums) = (vec![0i8; ql], vec![0i32; sl]);
-    let packed = pack_i8_taps(&wq, 9, &mut qp, &mut sums).unwrap();
-    let lin = Linear { w: wq, b: None, packed: Some(PackedGemm::I8(packed, I8Isa::Scalar.kernel(&Cpu::SCALAR).unwrap())) };
+    let scalar = I8Isa::Scalar.kernel(&Cpu::SCALAR).unwrap();
+    let packed = pack_i8_taps(&scalar, &wq, 9, &mut qp, &mut sums).unwrap();
+    let lin = Linear { w: wq, b: None, packed: Some(PackedGemm::I8(packed, scalar)) };
     let s = ConvShape { h: 5, w: 5, cin: 3, k: 3, stride: 1, pad: 1 };
     let mut out = vec![0f32; 25 * 4];
     let err = conv2d(&Sequential, &vec![0f32; 75], s, &lin, &mut out, &mut [0f32; 3]).unwrap_err();

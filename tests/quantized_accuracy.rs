@@ -3,7 +3,6 @@
 //! `ModelFile`, and streamed; each output's max and mean relative error against the f32 run
 //! and the file-size ratios are measured, printed, and bounded.
 
-use ivggt_core::kernels::cpu::Cpu;
 use ivggt_core::kernels::dispatch::{Compute, ComputeContext};
 use ivggt_core::kv::KvDtype;
 use ivggt_suite::accuracy::rel;
@@ -19,7 +18,7 @@ struct Outputs {
 
 fn stream(file: &ModelFile, reference: &Tensors, total: u64, compute: Compute) -> Outputs {
     let cfg = file.config();
-    let ctx = ComputeContext::new(Cpu::detect(ivggt_cli::cpu::request_amx_tiles()));
+    let ctx = ComputeContext::new(ivggt_cli::cpu::detect());
     let mut packed = vec![0u8; ivggt_core::model::packing::packed_weights_bytes(&cfg, compute)];
     let model = StreamVggt::load(cfg, &file).unwrap().pack(compute, &ctx, &mut packed).unwrap();
     let im = reference.get("images");

@@ -5,7 +5,7 @@
 //! (AMX is not requested here: tests/kernels_lowp.rs runs it.)
 
 use ivggt_core::kernels::cpu::Cpu;
-use ivggt_core::kernels::lowp::{i8_scratch_len, matmul_i8, pack_i8, packed_i8_len, I8Isa, I8Kernel, MAX_K};
+use ivggt_core::kernels::lowp::{i8_scratch_len, matmul_i8, pack_i8, pack_i8_for, packed_i8_len, I8Isa, I8Kernel, MAX_K};
 use ivggt_core::weights::{Matrix, WeightData};
 use ivggt_core::{Error, Parallel, Sequential};
 
@@ -58,7 +58,7 @@ fn paths() -> Vec<I8Kernel> {
 fn run(kernel: &I8Kernel, par: &dyn Parallel, a: &[f32], m: usize, w: &Matrix<'_>, b: Option<&[f32]>, y: &mut [f32], ldy: usize) -> ivggt_core::Result<()> {
     let (ql, sl) = packed_i8_len(w.rows, w.cols);
     let (mut q, mut sums) = (vec![0i8; ql], vec![0i32; sl]);
-    let packed = pack_i8(w, &mut q, &mut sums)?;
+    let packed = pack_i8_for(kernel, w, &mut q, &mut sums)?;
     let mut s = vec![0.0f32; i8_scratch_len(m, w.cols)];
     matmul_i8(par, kernel, a, m, &packed, b, y, ldy, &mut s)
 }

@@ -5,14 +5,13 @@
 
 use crate::cli::ComputeArg;
 use crate::error::{Error, Result};
-use ivggt_core::kernels::cpu::Cpu;
 use ivggt_core::kernels::dispatch::{Compute, ComputeContext};
 use ivggt_core::model::StreamVggt;
 use serde::Serialize;
 
-/// The kernels of one CPU, for the model's weights (the std side asks for the AMX tiles, idempotently).
+/// The kernels of this CPU (`cpu::detect`: the AMX tiles requested, aarch64 extensions found at run time).
 pub fn context() -> ComputeContext {
-    ComputeContext::new(Cpu::detect(crate::cpu::request_amx_tiles()))
+    ComputeContext::new(crate::cpu::detect())
 }
 
 /// The precision `arg` asks for on weights stored as int8 (`int8`) or f32/f16, from `file`.

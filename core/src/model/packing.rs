@@ -124,7 +124,7 @@ fn pack_layer<'a>(lin: &mut Linear<'a>, taps: usize, compute: Compute, ctx: &Com
                 return Err(Error::Config { what: "bf16 compute needs f32 or f16 weights (this model's are int8: use int8 or f32 compute)" });
             }
             let dst = cast::<u16>(carver.take(2 * lowp::packed_bf16_len(n, k))?)?;
-            Some(PackedGemm::Bf16(lowp::pack_bf16_taps(&lin.w, taps, dst)?, *ctx.gemm_bf16()))
+            Some(PackedGemm::Bf16(lowp::pack_bf16_taps(ctx.gemm_bf16(), &lin.w, taps, dst)?, *ctx.gemm_bf16()))
         }
         Compute::Int8 => {
             if !int8 {
@@ -133,7 +133,7 @@ fn pack_layer<'a>(lin: &mut Linear<'a>, taps: usize, compute: Compute, ctx: &Com
             let (q, sums) = lowp::packed_i8_len(n, k);
             let q = cast::<i8>(carver.take(q)?)?;
             let sums = cast::<i32>(carver.take(4 * sums)?)?;
-            Some(PackedGemm::I8(lowp::pack_i8_taps(&lin.w, taps, q, sums)?, *ctx.gemm_i8()))
+            Some(PackedGemm::I8(lowp::pack_i8_taps(ctx.gemm_i8(), &lin.w, taps, q, sums)?, *ctx.gemm_i8()))
         }
     };
     Ok(())

@@ -17,10 +17,17 @@
 //! - int8: `[panel][k / 4][16 outputs][4]`, likewise for `vpdpbusd` and `tdpbssd`, with each
 //!   output's weight sum (for `vpdpbusd`'s unsigned-activation correction).
 //!
+//! The number of K values an output keeps together (2 and 4 above) is a property of the kernel
+//! ([`MicroKernel::kgroup`]): aarch64's `bfmmla` reads 4 bf16 per output (`[k / 4][16][4]`) and
+//! `smmla` 8 int8 (`[k / 8][16][8]`). Pack with [`pack_bf16_for`] / [`pack_i8_for`]; a kernel
+//! refuses weights packed for another group.
+//!
 //! Activations are converted into caller scratch, rows padded with zeros to [`MR`]:
 //! bf16 by round-to-nearest-even; int8 per row, symmetric (`s_r = max|x_r| / 127`, the same
 //! quantiser as the SDOT path). Results: bf16 `y = acc + b`; int8 `y = acc · (s_r · s_w) + b`.
 
+pub mod convert;
+pub mod f16;
 pub mod scalar;
 
 #[cfg(target_arch = "x86_64")]
@@ -33,7 +40,15 @@ mod amx_int8;
 mod avx512_bf16;
 #[cfg(target_arch = "x86_64")]
 mod avx512_vnni;
-#[cfg(all(target_arch = "aarch64", target_feature = "dotprod"))]
+#[cfg(target_arch = "x86_64")]
+mod avx_vnni;
+#[cfg(target_arch = "aarch64")]
+mod neon_bf16;
+#[cfg(target_arch = "aarch64")]
+mod neon_fhm;
+#[cfg(target_arch = "aarch64")]
+mod neon_i8mm;
+#[cfg(target_arch = "aarch64")]
 mod neon_sdot;
 
 use super::cpu::Cpu;
@@ -65,7 +80,7 @@ pub const MAX_K: usize = 131_072;
 
 /// The scale of a row whose largest magnitude is `amax`, and its inverse: `(amax / 127, 127 /
 /// amax)`, or zeros for a zero or non-finite maximum (a zero row rather than a division by 0).
-fn row_scale(amax: f32) -> (f32, f32) {
+pub(crate) fn row_scales(amax: f32) -> (f32, f32) {
     if amax > 0.0 && amax.is_finite() {
         (amax / 127.0, 127.0 / amax)
     } else {
@@ -87,7 +102,7 @@ fn quantise(x: f32, inv: f32) -> i8 {
 /// Quantises one row into `dst` (at least `src.len()` bytes; the rest zero-filled), symmetric
 /// with `s = max|x| / 127`; returns `s`.
 pub(crate) fn quantise_row(src: &[f32], dst: &mut [i8]) -> f32 {
-    let (scale, inv) = row_scale(src.iter().fold(0.0f32, |m, x| m.max(x.abs())));
+    let (scale, inv) = row_scales(src.iter().fold(0.0f32, |m, x| m.max(x.abs())));
     for (d, x) in dst.iter_mut().zip(src) {
         *d = quantise(*x, inv);
     }
@@ -98,7 +113,7 @@ pub(crate) fn quantise_row(src: &[f32], dst: &mut [i8]) -> f32 {
 /// [`quantise_row`] for a row of `k` values read in segments by `read(k0, out)`, its maximum
 /// `amax` known: the same values and scale as `quantise_row` on the whole row.
 fn quantise_segments(amax: f32, k: usize, dst: &mut [i8], read: &mut dyn FnMut(usize, &mut [f32]), seg: &mut [f32]) -> f32 {
-    let (scale, inv) = row_scale(amax);
+    let (scale, inv) = row_scales(amax);
     let step = seg.len();
     for k0 in (0..k).step_by(step) {
         let seg = &mut seg[..step.min(k - k0)];
@@ -140,6 +155,7 @@ pub(crate) struct Tile<T, C> {
 pub struct MicroKernel<T, C> {
     name: &'static str,
     mr: usize,
+    kgroup: usize,
     tile: unsafe fn(&Tile<T, C>),
     begin: unsafe fn(),
     end: unsafe fn(),
@@ -153,6 +169,10 @@ impl<T, C> MicroKernel<T, C> {
     /// Rows one call covers.
     pub fn mr(&self) -> usize {
         self.mr
+    }
+    /// K values of one output stored together in its packed panel (the packed layout it reads).
+    pub fn kgroup(&self) -> usize {
+        self.kgroup
     }
 }
 
@@ -187,16 +207,19 @@ pub enum Bf16Isa {
     Avx512Bf16,
     /// AMX-BF16 `tdpbf16ps` tiles.
     AmxBf16,
+    /// aarch64 FEAT_BF16 `bfmmla` (round-to-odd: its own definition, see `neon_bf16.rs`).
+    NeonBfmmla,
 }
 
 impl Bf16Isa {
-    pub const ALL: [Bf16Isa; 3] = [Bf16Isa::Scalar, Bf16Isa::Avx512Bf16, Bf16Isa::AmxBf16];
+    pub const ALL: [Bf16Isa; 4] = [Bf16Isa::Scalar, Bf16Isa::Avx512Bf16, Bf16Isa::AmxBf16, Bf16Isa::NeonBfmmla];
 
     pub fn name(self) -> &'static str {
         match self {
             Bf16Isa::Scalar => "scalar",
             Bf16Isa::Avx512Bf16 => "avx512-bf16",
             Bf16Isa::AmxBf16 => "amx-bf16",
+            Bf16Isa::NeonBfmmla => "neon-bfmmla",
         }
     }
 
@@ -208,6 +231,8 @@ impl Bf16Isa {
             Bf16Isa::Avx512Bf16 if cpu.avx512_bf16 => Some(avx512_bf16::KERNEL),
             #[cfg(target_arch = "x86_64")]
             Bf16Isa::AmxBf16 if cpu.amx_bf16 => Some(amx_bf16::KERNEL),
+            #[cfg(target_arch = "aarch64")]
+            Bf16Isa::NeonBfmmla if cpu.bf16 => Some(neon_bf16::KERNEL),
             _ => {
                 let _ = cpu;
                 None
@@ -225,19 +250,27 @@ pub enum I8Isa {
     Avx512Vnni,
     /// AMX-INT8 `tdpbssd` tiles.
     AmxInt8,
-    /// aarch64 `SDOT` (FEAT_DotProd), in builds with `dotprod` enabled.
+    /// AVX-VNNI `vpdpbusd` on ymm (VEX; Alder Lake and other CPUs without AVX-512).
+    AvxVnni,
+    /// aarch64 FEAT_DotProd `sdot`.
     NeonSdot,
+    /// aarch64 FEAT_I8MM `smmla`.
+    NeonI8mm,
 }
 
 impl I8Isa {
-    pub const ALL: [I8Isa; 4] = [I8Isa::Scalar, I8Isa::Avx512Vnni, I8Isa::AmxInt8, I8Isa::NeonSdot];
+    /// Fastest last within each architecture.
+    pub const ALL: [I8Isa; 6] =
+        [I8Isa::Scalar, I8Isa::AvxVnni, I8Isa::Avx512Vnni, I8Isa::AmxInt8, I8Isa::NeonSdot, I8Isa::NeonI8mm];
 
     pub fn name(self) -> &'static str {
         match self {
             I8Isa::Scalar => "scalar",
             I8Isa::Avx512Vnni => "avx512-vnni",
             I8Isa::AmxInt8 => "amx-int8",
+            I8Isa::AvxVnni => "avx-vnni",
             I8Isa::NeonSdot => "neon-sdot",
+            I8Isa::NeonI8mm => "neon-i8mm",
         }
     }
 
@@ -249,9 +282,12 @@ impl I8Isa {
             I8Isa::Avx512Vnni if cpu.avx512_vnni => Some(avx512_vnni::KERNEL),
             #[cfg(target_arch = "x86_64")]
             I8Isa::AmxInt8 if cpu.amx_int8 => Some(amx_int8::KERNEL),
-            // A compile-time feature: a `dotprod` build needs a CPU that has it.
-            #[cfg(all(target_arch = "aarch64", target_feature = "dotprod"))]
+            #[cfg(target_arch = "x86_64")]
+            I8Isa::AvxVnni if cpu.avx_vnni => Some(avx_vnni::KERNEL),
+            #[cfg(target_arch = "aarch64")]
             I8Isa::NeonSdot if cpu.dotprod => Some(neon_sdot::KERNEL),
+            #[cfg(target_arch = "aarch64")]
+            I8Isa::NeonI8mm if cpu.i8mm => Some(neon_i8mm::KERNEL),
             _ => {
                 let _ = cpu;
                 None
@@ -269,6 +305,7 @@ impl I8Isa {
 pub struct PackedBf16<'a> {
     pub n: usize,
     pub k: usize,
+    kgroup: usize,
     data: &'a [u16],
 }
 
@@ -277,9 +314,15 @@ pub const fn packed_bf16_len(n: usize, k: usize) -> usize {
     round_up(n, NR) * round_up(k, BF16_KB)
 }
 
-/// Rounds `w` (f32 or f16; rows = outputs) to bf16 into `dst` ([`packed_bf16_len`] elements).
+/// Rounds `w` (f32 or f16; rows = outputs) to bf16 into `dst` ([`packed_bf16_len`] elements),
+/// in the pair layout of the x86 kernels and the scalar one.
 pub fn pack_bf16<'a>(w: &Matrix<'_>, dst: &'a mut [u16]) -> Result<PackedBf16<'a>> {
-    pack_bf16_taps(w, 1, dst)
+    pack_bf16_grouped(w, 1, dst, 2)
+}
+
+/// [`pack_bf16`] in the layout `kernel` reads.
+pub fn pack_bf16_for<'a>(kernel: &Bf16Kernel, w: &Matrix<'_>, dst: &'a mut [u16]) -> Result<PackedBf16<'a>> {
+    pack_bf16_grouped(w, 1, dst, kernel.kgroup)
 }
 
 /// Torch's K index of element `kk` of a tap-major row (`kk = tap · cin + ci`, torch's
@@ -300,9 +343,14 @@ fn check_taps(w: &Matrix<'_>, taps: usize, what: &'static str) -> Result<()> {
     Ok(())
 }
 
-/// [`pack_bf16`] with K permuted from torch's `(ci, tap)` order to `(tap, ci)` (`taps` kernel
-/// taps; 1: no permutation), for convolutions whose rows are gathered tap-major.
-pub fn pack_bf16_taps<'a>(w: &Matrix<'_>, taps: usize, dst: &'a mut [u16]) -> Result<PackedBf16<'a>> {
+/// [`pack_bf16_for`] with K permuted from torch's `(ci, tap)` order to `(tap, ci)` (`taps`
+/// kernel taps; 1: no permutation), for convolutions whose rows are gathered tap-major.
+pub fn pack_bf16_taps<'a>(kernel: &Bf16Kernel, w: &Matrix<'_>, taps: usize, dst: &'a mut [u16]) -> Result<PackedBf16<'a>> {
+    pack_bf16_grouped(w, taps, dst, kernel.kgroup)
+}
+
+/// `[panel][k / g][16][g]`; `g` divides [`BF16_KB`]; K permuted over `taps` (1: none).
+fn pack_bf16_grouped<'a>(w: &Matrix<'_>, taps: usize, dst: &'a mut [u16], g: usize) -> Result<PackedBf16<'a>> {
     if matches!(w.data, WeightData::I8 { .. }) {
         return Err(Error::BadInput { what: "lowp::pack_bf16: int8 weights run on the int8 path" });
     }
@@ -314,16 +362,16 @@ pub fn pack_bf16_taps<'a>(w: &Matrix<'_>, taps: usize, dst: &'a mut [u16]) -> Re
     let dst = &mut dst[..len];
     // `max(1)`: with K = 0 there is nothing to pack (and a chunk size must not be 0).
     for (p, panel) in dst.chunks_exact_mut((kp * PANEL).max(1)).enumerate() {
-        for (j, pair) in panel.chunks_exact_mut(2).enumerate() {
-            // `pair` holds K values 2·(j / 16) and +1 of output 16·p + j % 16.
-            let (col, kk) = (p * PANEL + j % PANEL, 2 * (j / PANEL));
+        for (j, pair) in panel.chunks_exact_mut(g).enumerate() {
+            // `pair` holds K values g·(j / 16) .. +g of output 16·p + j % 16.
+            let (col, kk) = (p * PANEL + j % PANEL, g * (j / PANEL));
             for (i, v) in pair.iter_mut().enumerate() {
                 let inside = col < n && kk + i < k;
                 *v = if inside { bf16::from_f32(w.at(col, torch_k(kk + i, taps, k))).to_bits() } else { 0 };
             }
         }
     }
-    Ok(PackedBf16 { n, k, data: dst })
+    Ok(PackedBf16 { n, k, kgroup: g, data: dst })
 }
 
 /// int8 weights in the quad layout, their per-output sums and scales.
@@ -331,6 +379,7 @@ pub fn pack_bf16_taps<'a>(w: &Matrix<'_>, taps: usize, dst: &'a mut [u16]) -> Re
 pub struct PackedI8<'a> {
     pub n: usize,
     pub k: usize,
+    kgroup: usize,
     q: &'a [i8],
     sums: &'a [i32],
     scale: &'a [f32],
@@ -341,13 +390,24 @@ pub const fn packed_i8_len(n: usize, k: usize) -> (usize, usize) {
     (round_up(n, NR) * round_up(k, I8_KB), round_up(n, NR))
 }
 
-/// Repacks int8 weights (either orientation) into `q` and `sums` ([`packed_i8_len`]).
+/// Repacks int8 weights (either orientation) into `q` and `sums` ([`packed_i8_len`]), in the
+/// quad layout of the x86 kernels, the scalar one and SDOT.
 pub fn pack_i8<'a>(w: &Matrix<'a>, q: &'a mut [i8], sums: &'a mut [i32]) -> Result<PackedI8<'a>> {
-    pack_i8_taps(w, 1, q, sums)
+    pack_i8_grouped(w, 1, q, sums, 4)
 }
 
-/// [`pack_i8`] with K permuted to tap-major order (see [`pack_bf16_taps`]).
-pub fn pack_i8_taps<'a>(w: &Matrix<'a>, taps: usize, q: &'a mut [i8], sums: &'a mut [i32]) -> Result<PackedI8<'a>> {
+/// [`pack_i8`] in the layout `kernel` reads.
+pub fn pack_i8_for<'a>(kernel: &I8Kernel, w: &Matrix<'a>, q: &'a mut [i8], sums: &'a mut [i32]) -> Result<PackedI8<'a>> {
+    pack_i8_grouped(w, 1, q, sums, kernel.kgroup)
+}
+
+/// [`pack_i8_for`] with K permuted to tap-major order (see [`pack_bf16_taps`]).
+pub fn pack_i8_taps<'a>(kernel: &I8Kernel, w: &Matrix<'a>, taps: usize, q: &'a mut [i8], sums: &'a mut [i32]) -> Result<PackedI8<'a>> {
+    pack_i8_grouped(w, taps, q, sums, kernel.kgroup)
+}
+
+/// `[panel][k / g][16][g]`; `g` divides [`I8_KB`]; K permuted over `taps` (1: none).
+fn pack_i8_grouped<'a>(w: &Matrix<'a>, taps: usize, q: &'a mut [i8], sums: &'a mut [i32], g: usize) -> Result<PackedI8<'a>> {
     let WeightData::I8 { q: src, scale } = w.data else {
         return Err(Error::BadInput { what: "lowp::pack_i8: weights must be int8" });
     };
@@ -365,8 +425,8 @@ pub fn pack_i8_taps<'a>(w: &Matrix<'a>, taps: usize, q: &'a mut [i8], sums: &'a 
     let (q, sums) = (&mut q[..len], &mut sums[..nsum]);
     sums.fill(0);
     for (p, panel) in q.chunks_exact_mut((kp * PANEL).max(1)).enumerate() {
-        for (j, quad) in panel.chunks_exact_mut(4).enumerate() {
-            let (col, kk) = (p * PANEL + j % PANEL, 4 * (j / PANEL));
+        for (j, quad) in panel.chunks_exact_mut(g).enumerate() {
+            let (col, kk) = (p * PANEL + j % PANEL, g * (j / PANEL));
             for (i, v) in quad.iter_mut().enumerate() {
                 let inside = col < n && kk + i < k;
                 let tk = torch_k(kk + i, taps, k);
@@ -376,7 +436,7 @@ pub fn pack_i8_taps<'a>(w: &Matrix<'a>, taps: usize, q: &'a mut [i8], sums: &'a 
             }
         }
     }
-    Ok(PackedI8 { n, k, q, sums, scale })
+    Ok(PackedI8 { n, k, kgroup: g, q, sums, scale })
 }
 
 /// A weight matrix packed for one precision, with the micro-kernel it runs on: what a packed
@@ -524,6 +584,9 @@ pub fn matmul_bf16_rows(
     let (n, k, m) = (w.n, w.k, src.rows());
     check_io(src, k, n, bias, y, ldy)?;
     check_len("lowp::matmul_bf16: scratch", bf16_scratch_len(m, k), scratch.len())?;
+    if w.kgroup != kernel.kgroup {
+        return Err(Error::BadInput { what: "lowp::matmul_bf16: weights packed for another kernel's layout" });
+    }
     if m == 0 || n == 0 {
         return Ok(());
     }
@@ -569,6 +632,9 @@ pub fn matmul_i8(
     let (n, k) = (w.n, w.k);
     check_io(&Dense::new(x, m, k), k, n, bias, y, ldy)?;
     check_len("lowp::matmul_i8: scratch", i8_scratch_len(m, k), scratch.len())?;
+    if w.kgroup != kernel.kgroup {
+        return Err(Error::BadInput { what: "lowp::matmul_i8: weights packed for another kernel's layout" });
+    }
     if m == 0 || n == 0 {
         return Ok(());
     }
@@ -605,6 +671,9 @@ pub fn matmul_i8_rows(
     let (n, k, m) = (w.n, w.k, src.rows());
     check_io(src, k, n, bias, y, ldy)?;
     check_len("lowp::matmul_i8: scratch", i8_scratch_len(m, k), scratch.len())?;
+    if w.kgroup != kernel.kgroup {
+        return Err(Error::BadInput { what: "lowp::matmul_i8: weights packed for another kernel's layout" });
+    }
     if m == 0 || n == 0 {
         return Ok(());
     }
