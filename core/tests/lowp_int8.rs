@@ -72,7 +72,9 @@ fn sdot_is_there_exactly_when_built_with_dotprod() {
     assert!(I8Isa::NeonSdot.kernel(&Cpu::SCALAR).is_none());
     assert!(I8Isa::Scalar.kernel(&Cpu::SCALAR).is_some());
     if want {
-        assert_eq!(ivggt_core::kernels::dispatch::ComputeContext::new(cpu).gemm_i8().name(), "neon-sdot");
+        // The context names the fastest: I8MM's `smmla` where the build has it too.
+        let fastest = if cpu.i8mm { "neon-i8mm" } else { "neon-sdot" };
+        assert_eq!(ivggt_core::kernels::dispatch::ComputeContext::new(cpu).gemm_i8().name(), fastest);
     }
     let names: Vec<_> = paths().iter().map(|k| k.name()).collect();
     eprintln!("int8 kernels run here: {names:?}");
