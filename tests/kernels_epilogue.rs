@@ -4,6 +4,8 @@
 //! padding, and reject short buffers before writing anything.
 
 use ivggt_core::kernels::act;
+use ivggt_core::kernels::dispatch::ComputeContext;
+use ivggt_core::kernels::lowp::{self, PackedGemm};
 use ivggt_core::kernels::epilogue::{linear_then, Epilogue};
 use ivggt_core::kernels::gemm::{gemm_scratch_len, matmul_fused_with, matmul_with, Dense, GemmPath};
 use ivggt_core::kernels::linear::{linear, linear_scratch_len};
@@ -159,22 +161,30 @@ fn unfused_pass_and_k_zero_match_the_fused_result() {
 }
 
 #[test]
-fn int8_weights_take_linear_then_the_pass() {
+fn packed_layers_take_linear_then_the_pass() {
     let mut rng = Rng(5);
     let (m, k, n) = (20, 64, 48);
     let q: Vec<i8> = (0..n * k).map(|_| (rng.next() * 127.0) as i8).collect();
     let scale: Vec<f32> = (0..n).map(|_| 0.004).collect();
     let b = rng.vec(n, 0.2);
-    let lin = Linear { w: Matrix { data: WeightData::I8 { q: &q, scale: &scale }, rows: n, cols: k, k_major: false }, b: Some(&b) };
+    let w = Matrix { data: WeightData::I8 { q: &q, scale: &scale }, rows: n, cols: k, k_major: false };
+    let ctx = ComputeContext::scalar();
+    let (qn, sn) = lowp::packed_i8_len(n, k);
+    let (mut pq, mut ps) = (vec![0i8; qn], vec![0i32; sn]);
+    let packed = lowp::pack_i8_for(ctx.gemm_i8(), &w, &mut pq, &mut ps).unwrap();
     let x = rng.vec(m * k, 1.0);
     let par = ivggt_cli::exec::executor(2).unwrap();
-    let mut scratch = vec![0.0f32; linear_scratch_len(m, k, 2)];
-    let mut want = vec![0.0f32; m * n];
-    linear(par.as_ref(), &x, m, &lin, &mut want, n, &mut scratch).unwrap();
-    act::gelu(&mut want);
-    let mut got = vec![0.0f32; m * n];
-    linear_then(par.as_ref(), &x, m, &lin, &Epilogue::Gelu, &mut got, n, &mut scratch).unwrap();
-    assert_eq!(got, want);
+    let mut scratch = vec![0.0f32; linear_scratch_len(m, k, 2).max(lowp::i8_scratch_len(m, k))];
+    // Unpacked, GELU is fused into the f32 GEMM's tiles; packed, the int8 kernel runs and then
+    // the pass. Either way: that layer's own product, then GELU, bit for bit.
+    for lin in [Linear::new(w, Some(&b)), Linear { packed: Some(PackedGemm::I8(packed, *ctx.gemm_i8())), ..Linear::new(w, Some(&b)) }] {
+        let mut want = vec![0.0f32; m * n];
+        linear(par.as_ref(), &x, m, &lin, &mut want, n, &mut scratch).unwrap();
+        act::gelu(&mut want);
+        let mut got = vec![0.0f32; m * n];
+        linear_then(par.as_ref(), &x, m, &lin, &Epilogue::Gelu, &mut got, n, &mut scratch).unwrap();
+        assert_eq!(got, want, "packed: {}", lin.packed.is_some());
+    }
 }
 
 #[test]

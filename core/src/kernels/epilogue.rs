@@ -13,7 +13,7 @@ use super::gemm::{matmul_fused, Dense};
 use super::linear::linear;
 use crate::error::{Error, Result};
 use crate::parallel::{for_row_chunks, Parallel, SharedMut};
-use crate::weights::{Linear, WeightData};
+use crate::weights::Linear;
 
 /// What happens to each output element `y[r][j]` once it is complete.
 pub enum Epilogue<'a> {
@@ -115,9 +115,9 @@ impl<'a> Epilogue<'a> {
     }
 }
 
-/// A dense layer `y = x·Wᵀ + b` followed by `ep`: fused into the f32 GEMM for f32/f16 weights;
-/// int8 weights take [`linear`]'s route (int8 arithmetic where the CPU has it) and then the
-/// unfused pass.
+/// A dense layer `y = x·Wᵀ + b` followed by `ep`: fused into the f32 GEMM for layers it
+/// computes (f32, f16 and dequantised int8 weights); layers packed for a low-precision kernel
+/// take [`linear`]'s route and then the unfused pass.
 #[allow(clippy::too_many_arguments)]
 pub fn linear_then(
     par: &dyn Parallel,
@@ -129,7 +129,7 @@ pub fn linear_then(
     ldy: usize,
     scratch: &mut [f32],
 ) -> Result<()> {
-    if matches!(lin.w.data, WeightData::I8 { .. }) {
+    if lin.packed.is_some() {
         linear(par, x, rows, lin, y, ldy, scratch)?;
         return ep.apply_rows(par, y, rows, lin.w.rows, ldy);
     }

@@ -10,7 +10,6 @@ pub mod epilogue;
 pub mod gemm;
 pub mod linear;
 pub mod lowp;
-pub mod gemm_sdot;
 pub mod kv_int8;
 pub mod norm;
 pub mod resize;

@@ -2,7 +2,7 @@
 //! f32 → bf16 (round to nearest even) and the per-row symmetric int8 quantisation
 //! (`s = max|x| / 127`). A [`RowConverter`] is picked once per CPU, like a micro-kernel; every
 //! converter gives bit-identical results to the scalar one (`half::bf16::from_f32` and
-//! `gemm_sdot::quantise_row`, the driver's today), so swapping them changes no output.
+//! `lowp::quantise_row`, the drivers'), so swapping them changes no output.
 //!
 //! `vcvtneps2bf16` (AVX512-BF16) rounds to nearest even and quiets NaNs exactly as `half`
 //! does, but treats subnormal inputs as zero (Intel's pseudocode: DAZ, no MXCSR), where `half`
@@ -11,7 +11,7 @@
 //! exact for every non-NaN input), so it matches `half` bit for bit; plain AVX-512F CPUs use
 //! that integer rounding for every lane.
 
-use crate::kernels::gemm_sdot::quantise_row;
+use super::quantise_row;
 use super::check_len;
 use crate::error::Result;
 use crate::kernels::cpu::Cpu;
@@ -84,7 +84,7 @@ fn quantise_row_scalar(src: &[f32], dst: &mut [i8]) -> f32 {
 #[cfg(target_arch = "x86_64")]
 mod x86 {
     use super::RowConverter;
-    use crate::kernels::gemm_sdot::row_scales;
+    use crate::kernels::lowp::row_scales;
     use core::arch::x86_64::*;
 
     pub(super) const AVX512_BF16: RowConverter =

@@ -113,7 +113,8 @@ pub fn matmul_f16(
     scratch: &mut [f32],
 ) -> Result<()> {
     let (n, k) = (w.n, w.k);
-    check_io(x, m, k, n, bias, y, ldy)?;
+    check_len("lowp: input rows", m * k, x.len())?;
+    check_io(&crate::kernels::gemm::Dense::new(x, m, k), k, n, bias, y, ldy)?;
     check_len("lowp::matmul_f16: scratch", f16_scratch_len(m, k), scratch.len())?;
     if m == 0 || n == 0 {
         return Ok(());

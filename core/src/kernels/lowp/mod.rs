@@ -2,7 +2,8 @@
 //! and int8 operands with i32 accumulation and per-row / per-output scales. This module owns
 //! the packed layouts, the packing and the one driver loop per precision; the micro-kernels
 //! live one file per instruction set and are picked by [`super::dispatch::ComputeContext`].
-//! Not used by the model yet (see the kernels README, "Low-precision kernels").
+//! The model's dense layers reach them through [`PackedGemm`], the packed form a `Linear`
+//! carries once `model::packing` has packed it (see this folder's README).
 //!
 //! BLIS-style split: the driver (blocking, packing the activations, threading, the epilogue
 //! with bias and scales, ragged edges) never asks which ISA it runs on; a micro-kernel only
@@ -51,7 +52,7 @@ mod neon_i8mm;
 mod neon_sdot;
 
 use super::cpu::Cpu;
-use super::gemm_sdot::{quantise_row, MAX_K};
+use super::gemm::{Dense, RowSource};
 use crate::error::{Error, Result};
 use crate::parallel::{split_range, Parallel, SharedMut};
 use crate::weights::{Matrix, WeightData};
@@ -73,6 +74,57 @@ const A_BLOCK_BYTES: usize = 512 * 1024;
 const KC_BYTES: usize = 512;
 /// Column blocks whose accumulators a task keeps across the K chunks (16 kB of f32 / i32).
 const GROUP: usize = 4;
+
+/// Largest K whose i32 sums cannot overflow: `K · 128 · 127 <= i32::MAX`.
+pub const MAX_K: usize = 131_072;
+
+/// The scale of a row whose largest magnitude is `amax`, and its inverse: `(amax / 127, 127 /
+/// amax)`, or zeros for a zero or non-finite maximum (a zero row rather than a division by 0).
+pub(crate) fn row_scales(amax: f32) -> (f32, f32) {
+    if amax > 0.0 && amax.is_finite() {
+        (amax / 127.0, 127.0 / amax)
+    } else {
+        (0.0, 0.0)
+    }
+}
+
+/// One value quantised: round half to even, saturating (NaN becomes 0). Rounded by adding and
+/// subtracting 1.5·2²³, which rounds to nearest even exactly as `rintf` does for |v| < 2²², and
+/// `|x · inv| ≤ 127` here (an infinite `x` has `inv = 0`, so NaN): unlike `libm::rintf` (a
+/// software routine in `no_std`) the loop vectorises.
+#[inline]
+fn quantise(x: f32, inv: f32) -> i8 {
+    const MAGIC: f32 = 12_582_912.0;
+    let v = x * inv;
+    (((v + MAGIC) - MAGIC) as i32).clamp(-127, 127) as i8
+}
+
+/// Quantises one row into `dst` (at least `src.len()` bytes; the rest zero-filled), symmetric
+/// with `s = max|x| / 127`; returns `s`.
+pub(crate) fn quantise_row(src: &[f32], dst: &mut [i8]) -> f32 {
+    let (scale, inv) = row_scales(src.iter().fold(0.0f32, |m, x| m.max(x.abs())));
+    for (d, x) in dst.iter_mut().zip(src) {
+        *d = quantise(*x, inv);
+    }
+    dst[src.len()..].fill(0);
+    scale
+}
+
+/// [`quantise_row`] for a row of `k` values read in segments by `read(k0, out)`, its maximum
+/// `amax` known: the same values and scale as `quantise_row` on the whole row.
+fn quantise_segments(amax: f32, k: usize, dst: &mut [i8], read: &mut dyn FnMut(usize, &mut [f32]), seg: &mut [f32]) -> f32 {
+    let (scale, inv) = row_scales(amax);
+    let step = seg.len();
+    for k0 in (0..k).step_by(step) {
+        let seg = &mut seg[..step.min(k - k0)];
+        read(k0, seg);
+        for (d, x) in dst[k0..].iter_mut().zip(seg.iter()) {
+            *d = quantise(*x, inv);
+        }
+    }
+    dst[k..].fill(0);
+    scale
+}
 
 const fn round_up(x: usize, to: usize) -> usize {
     x.div_ceil(to) * to
@@ -265,19 +317,44 @@ pub const fn packed_bf16_len(n: usize, k: usize) -> usize {
 /// Rounds `w` (f32 or f16; rows = outputs) to bf16 into `dst` ([`packed_bf16_len`] elements),
 /// in the pair layout of the x86 kernels and the scalar one.
 pub fn pack_bf16<'a>(w: &Matrix<'_>, dst: &'a mut [u16]) -> Result<PackedBf16<'a>> {
-    pack_bf16_grouped(w, dst, 2)
+    pack_bf16_grouped(w, 1, dst, 2)
 }
 
 /// [`pack_bf16`] in the layout `kernel` reads.
 pub fn pack_bf16_for<'a>(kernel: &Bf16Kernel, w: &Matrix<'_>, dst: &'a mut [u16]) -> Result<PackedBf16<'a>> {
-    pack_bf16_grouped(w, dst, kernel.kgroup)
+    pack_bf16_grouped(w, 1, dst, kernel.kgroup)
 }
 
-/// `[panel][k / g][16][g]`; `g` divides [`BF16_KB`].
-fn pack_bf16_grouped<'a>(w: &Matrix<'_>, dst: &'a mut [u16], g: usize) -> Result<PackedBf16<'a>> {
+/// Torch's K index of element `kk` of a tap-major row (`kk = tap · cin + ci`, torch's
+/// `ci · taps + tap`), for convolutions whose im2col rows are gathered tap-major.
+const fn torch_k(kk: usize, taps: usize, k: usize) -> usize {
+    if taps <= 1 {
+        kk
+    } else {
+        let cin = k / taps;
+        (kk % cin) * taps + kk / cin
+    }
+}
+
+fn check_taps(w: &Matrix<'_>, taps: usize, what: &'static str) -> Result<()> {
+    if taps == 0 || (taps > 1 && (w.k_major || !w.cols.is_multiple_of(taps))) {
+        return Err(Error::BadInput { what });
+    }
+    Ok(())
+}
+
+/// [`pack_bf16_for`] with K permuted from torch's `(ci, tap)` order to `(tap, ci)` (`taps`
+/// kernel taps; 1: no permutation), for convolutions whose rows are gathered tap-major.
+pub fn pack_bf16_taps<'a>(kernel: &Bf16Kernel, w: &Matrix<'_>, taps: usize, dst: &'a mut [u16]) -> Result<PackedBf16<'a>> {
+    pack_bf16_grouped(w, taps, dst, kernel.kgroup)
+}
+
+/// `[panel][k / g][16][g]`; `g` divides [`BF16_KB`]; K permuted over `taps` (1: none).
+fn pack_bf16_grouped<'a>(w: &Matrix<'_>, taps: usize, dst: &'a mut [u16], g: usize) -> Result<PackedBf16<'a>> {
     if matches!(w.data, WeightData::I8 { .. }) {
         return Err(Error::BadInput { what: "lowp::pack_bf16: int8 weights run on the int8 path" });
     }
+    check_taps(w, taps, "lowp::pack_bf16: tap-major weights must be row-major with K a multiple of the taps")?;
     let (n, k) = (w.rows, w.cols);
     let len = packed_bf16_len(n, k);
     check_len("lowp::pack_bf16: destination", len, dst.len())?;
@@ -290,7 +367,7 @@ fn pack_bf16_grouped<'a>(w: &Matrix<'_>, dst: &'a mut [u16], g: usize) -> Result
             let (col, kk) = (p * PANEL + j % PANEL, g * (j / PANEL));
             for (i, v) in pair.iter_mut().enumerate() {
                 let inside = col < n && kk + i < k;
-                *v = if inside { bf16::from_f32(w.at(col, kk + i)).to_bits() } else { 0 };
+                *v = if inside { bf16::from_f32(w.at(col, torch_k(kk + i, taps, k))).to_bits() } else { 0 };
             }
         }
     }
@@ -316,19 +393,25 @@ pub const fn packed_i8_len(n: usize, k: usize) -> (usize, usize) {
 /// Repacks int8 weights (either orientation) into `q` and `sums` ([`packed_i8_len`]), in the
 /// quad layout of the x86 kernels, the scalar one and SDOT.
 pub fn pack_i8<'a>(w: &Matrix<'a>, q: &'a mut [i8], sums: &'a mut [i32]) -> Result<PackedI8<'a>> {
-    pack_i8_grouped(w, q, sums, 4)
+    pack_i8_grouped(w, 1, q, sums, 4)
 }
 
 /// [`pack_i8`] in the layout `kernel` reads.
 pub fn pack_i8_for<'a>(kernel: &I8Kernel, w: &Matrix<'a>, q: &'a mut [i8], sums: &'a mut [i32]) -> Result<PackedI8<'a>> {
-    pack_i8_grouped(w, q, sums, kernel.kgroup)
+    pack_i8_grouped(w, 1, q, sums, kernel.kgroup)
 }
 
-/// `[panel][k / g][16][g]`; `g` divides [`I8_KB`].
-fn pack_i8_grouped<'a>(w: &Matrix<'a>, q: &'a mut [i8], sums: &'a mut [i32], g: usize) -> Result<PackedI8<'a>> {
+/// [`pack_i8_for`] with K permuted to tap-major order (see [`pack_bf16_taps`]).
+pub fn pack_i8_taps<'a>(kernel: &I8Kernel, w: &Matrix<'a>, taps: usize, q: &'a mut [i8], sums: &'a mut [i32]) -> Result<PackedI8<'a>> {
+    pack_i8_grouped(w, taps, q, sums, kernel.kgroup)
+}
+
+/// `[panel][k / g][16][g]`; `g` divides [`I8_KB`]; K permuted over `taps` (1: none).
+fn pack_i8_grouped<'a>(w: &Matrix<'a>, taps: usize, q: &'a mut [i8], sums: &'a mut [i32], g: usize) -> Result<PackedI8<'a>> {
     let WeightData::I8 { q: src, scale } = w.data else {
         return Err(Error::BadInput { what: "lowp::pack_i8: weights must be int8" });
     };
+    check_taps(w, taps, "lowp::pack_i8: tap-major weights must be row-major with K a multiple of the taps")?;
     let (n, k) = (w.rows, w.cols);
     if k > MAX_K {
         return Err(Error::BadInput { what: "lowp::pack_i8: K above 131072 could overflow i32" });
@@ -346,7 +429,8 @@ fn pack_i8_grouped<'a>(w: &Matrix<'a>, q: &'a mut [i8], sums: &'a mut [i32], g: 
             let (col, kk) = (p * PANEL + j % PANEL, g * (j / PANEL));
             for (i, v) in quad.iter_mut().enumerate() {
                 let inside = col < n && kk + i < k;
-                let at = if w.k_major { (kk + i) * n + col } else { col * k + kk + i };
+                let tk = torch_k(kk + i, taps, k);
+                let at = if w.k_major { tk * n + col } else { col * k + tk };
                 *v = if inside { src[at] } else { 0 };
                 sums[col] += *v as i32;
             }
@@ -354,6 +438,91 @@ fn pack_i8_grouped<'a>(w: &Matrix<'a>, q: &'a mut [i8], sums: &'a mut [i32], g: 
     }
     Ok(PackedI8 { n, k, kgroup: g, q, sums, scale })
 }
+
+/// A weight matrix packed for one precision, with the micro-kernel it runs on: what a packed
+/// `Linear` carries, so that a call site need not know the precision.
+#[derive(Debug, Clone, Copy)]
+pub enum PackedGemm<'a> {
+    Bf16(PackedBf16<'a>, Bf16Kernel),
+    I8(PackedI8<'a>, I8Kernel),
+}
+
+impl PackedGemm<'_> {
+    /// The micro-kernel's name (`"amx-bf16"`, ...).
+    pub fn kernel_name(&self) -> &'static str {
+        match self {
+            PackedGemm::Bf16(_, k) => k.name(),
+            PackedGemm::I8(_, k) => k.name(),
+        }
+    }
+
+    /// Outputs and inputs of the matrix.
+    pub fn shape(&self) -> (usize, usize) {
+        match self {
+            PackedGemm::Bf16(w, _) => (w.n, w.k),
+            PackedGemm::I8(w, _) => (w.n, w.k),
+        }
+    }
+
+    /// `y = x · Wᵀ + b` ([`matmul_bf16`] or [`matmul_i8`]).
+    #[allow(clippy::too_many_arguments)]
+    pub fn matmul(&self, par: &dyn Parallel, x: &[f32], m: usize, bias: Option<&[f32]>, y: &mut [f32], ldy: usize, scratch: &mut [f32]) -> Result<()> {
+        match self {
+            PackedGemm::Bf16(w, k) => matmul_bf16(par, k, x, m, w, bias, y, ldy, scratch),
+            PackedGemm::I8(w, k) => matmul_i8(par, k, x, m, w, bias, y, ldy, scratch),
+        }
+    }
+
+    /// The same on rows from `src` (an im2col gather), in blocks of as many rows as `scratch`
+    /// holds converted (at least [`MR`]), so a convolution's large M needs no more scratch
+    /// than the f32 GEMM's.
+    pub fn matmul_rows(&self, par: &dyn Parallel, src: &dyn RowSource, bias: Option<&[f32]>, y: &mut [f32], ldy: usize, scratch: &mut [f32]) -> Result<()> {
+        let (m, k) = (src.rows(), src.cols());
+        let per_block = |rows| match self {
+            PackedGemm::Bf16(..) => bf16_scratch_len(rows, k),
+            PackedGemm::I8(..) => i8_scratch_len(rows, k),
+        };
+        // The scratch of a block grows linearly in its rows (a multiple of MR).
+        let per_mr = per_block(MR).max(1);
+        let block = (scratch.len() / per_mr).max(1) * MR;
+        check_len("lowp: row-block scratch", per_mr, scratch.len())?;
+        src.validate()?;
+        let mut r0 = 0;
+        while r0 < m {
+            let rows = block.min(m - r0);
+            let part = Offset { src, r0, rows };
+            let y = &mut y[r0 * ldy..];
+            match self {
+                PackedGemm::Bf16(w, kern) => matmul_bf16_rows(par, kern, &part, w, bias, y, ldy, scratch)?,
+                PackedGemm::I8(w, kern) => matmul_i8_rows(par, kern, &part, w, bias, y, ldy, scratch)?,
+            }
+            r0 += rows;
+        }
+        Ok(())
+    }
+}
+
+/// Rows `r0 .. r0 + rows` of another source.
+struct Offset<'s> {
+    src: &'s dyn RowSource,
+    r0: usize,
+    rows: usize,
+}
+
+impl RowSource for Offset<'_> {
+    fn rows(&self) -> usize {
+        self.rows
+    }
+    fn cols(&self) -> usize {
+        self.src.cols()
+    }
+    fn row_segment(&self, r: usize, k0: usize, dst: &mut [f32]) {
+        self.src.row_segment(self.r0 + r, k0, dst)
+    }
+}
+
+/// f32 values a row is read in: one segment per call of [`RowSource::row_segment`].
+const SEGMENT: usize = 64;
 
 // ---------------------------------------------------------------------------------------
 // Drivers
@@ -396,8 +565,24 @@ pub fn matmul_bf16(
     ldy: usize,
     scratch: &mut [f32],
 ) -> Result<()> {
-    let (n, k) = (w.n, w.k);
-    check_io(x, m, k, n, bias, y, ldy)?;
+    check_len("lowp: input rows", m * w.k, x.len())?;
+    matmul_bf16_rows(par, kernel, &Dense::new(x, m, w.k), w, bias, y, ldy, scratch)
+}
+
+/// [`matmul_bf16`] on the rows of `src` (all of them converted into `scratch` at once).
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_bf16_rows(
+    par: &dyn Parallel,
+    kernel: &Bf16Kernel,
+    src: &dyn RowSource,
+    w: &PackedBf16<'_>,
+    bias: Option<&[f32]>,
+    y: &mut [f32],
+    ldy: usize,
+    scratch: &mut [f32],
+) -> Result<()> {
+    let (n, k, m) = (w.n, w.k, src.rows());
+    check_io(src, k, n, bias, y, ldy)?;
     check_len("lowp::matmul_bf16: scratch", bf16_scratch_len(m, k), scratch.len())?;
     if w.kgroup != kernel.kgroup {
         return Err(Error::BadInput { what: "lowp::matmul_bf16: weights packed for another kernel's layout" });
@@ -409,11 +594,16 @@ pub fn matmul_bf16(
     let mp = round_up(m, MR);
     let a: &mut [u16] = &mut bytemuck::cast_slice_mut(scratch)[..mp * kp];
     pack_rows(par, a, mp, kp, &|r, dst| {
-        let src = if r < m { &x[r * k..(r + 1) * k] } else { &[] };
-        for (d, s) in dst.iter_mut().zip(src) {
-            *d = bf16::from_f32(*s).to_bits();
+        let len = if r < m { k } else { 0 };
+        let mut seg = [0f32; SEGMENT];
+        for k0 in (0..len).step_by(SEGMENT) {
+            let seg = &mut seg[..SEGMENT.min(len - k0)];
+            src.row_segment(r, k0, seg);
+            for (d, s) in dst[k0..].iter_mut().zip(seg.iter()) {
+                *d = bf16::from_f32(*s).to_bits();
+            }
         }
-        dst[src.len()..].fill(0);
+        dst[len..].fill(0);
     });
     // Whole row segments, so that the loops vectorise (per element it cost a quarter of the
     // AMX call's time).
@@ -438,8 +628,9 @@ pub fn matmul_i8(
     ldy: usize,
     scratch: &mut [f32],
 ) -> Result<()> {
+    check_len("lowp: input rows", m * w.k, x.len())?;
     let (n, k) = (w.n, w.k);
-    check_io(x, m, k, n, bias, y, ldy)?;
+    check_io(&Dense::new(x, m, k), k, n, bias, y, ldy)?;
     check_len("lowp::matmul_i8: scratch", i8_scratch_len(m, k), scratch.len())?;
     if w.kgroup != kernel.kgroup {
         return Err(Error::BadInput { what: "lowp::matmul_i8: weights packed for another kernel's layout" });
@@ -447,14 +638,10 @@ pub fn matmul_i8(
     if m == 0 || n == 0 {
         return Ok(());
     }
-    let kp = round_up(k, I8_KB);
-    let mp = round_up(m, MR);
-    let (qa, sa) = scratch.split_at_mut((mp * kp).div_ceil(4));
-    let a: &mut [i8] = &mut bytemuck::cast_slice_mut(qa)[..mp * kp];
-    let sa = &mut sa[..m];
+    let (a, sa) = i8_operands(scratch, m, k);
     {
         let scales = SharedMut::new(&mut *sa);
-        pack_rows(par, a, mp, kp, &|r, dst| {
+        pack_rows(par, a, round_up(m, MR), round_up(k, I8_KB), &|r, dst| {
             if r < m {
                 let s = quantise_row(&x[r * k..(r + 1) * k], dst);
                 // SAFETY: `pack_rows` hands each row `r` to exactly one call, so scale `r` too.
@@ -464,7 +651,66 @@ pub fn matmul_i8(
             }
         });
     }
-    let sa = &*sa;
+    i8_product(par, kernel, a, sa, m, w, bias, y, ldy);
+    Ok(())
+}
+
+/// [`matmul_i8`] on the rows of `src`: each row read twice in segments (its maximum, then its
+/// quantised values), so no f32 copy of a row is needed.
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_i8_rows(
+    par: &dyn Parallel,
+    kernel: &I8Kernel,
+    src: &dyn RowSource,
+    w: &PackedI8<'_>,
+    bias: Option<&[f32]>,
+    y: &mut [f32],
+    ldy: usize,
+    scratch: &mut [f32],
+) -> Result<()> {
+    let (n, k, m) = (w.n, w.k, src.rows());
+    check_io(src, k, n, bias, y, ldy)?;
+    check_len("lowp::matmul_i8: scratch", i8_scratch_len(m, k), scratch.len())?;
+    if w.kgroup != kernel.kgroup {
+        return Err(Error::BadInput { what: "lowp::matmul_i8: weights packed for another kernel's layout" });
+    }
+    if m == 0 || n == 0 {
+        return Ok(());
+    }
+    let (a, sa) = i8_operands(scratch, m, k);
+    {
+        let scales = SharedMut::new(&mut *sa);
+        pack_rows(par, a, round_up(m, MR), round_up(k, I8_KB), &|r, dst| {
+            if r >= m {
+                dst.fill(0);
+                return;
+            }
+            let mut seg = [0f32; SEGMENT];
+            let mut amax = 0f32;
+            for k0 in (0..k).step_by(SEGMENT) {
+                let seg = &mut seg[..SEGMENT.min(k - k0)];
+                src.row_segment(r, k0, seg);
+                amax = seg.iter().fold(amax, |m, x| m.max(x.abs()));
+            }
+            let s = quantise_segments(amax, k, dst, &mut |k0, out| src.row_segment(r, k0, out), &mut seg);
+            // SAFETY: `pack_rows` hands each row `r` to exactly one call, so scale `r` too.
+            unsafe { scales.slice(r..r + 1)[0] = s };
+        });
+    }
+    i8_product(par, kernel, a, sa, m, w, bias, y, ldy);
+    Ok(())
+}
+
+/// The quantised rows and their scales, carved from the scratch.
+fn i8_operands(scratch: &mut [f32], m: usize, k: usize) -> (&mut [i8], &mut [f32]) {
+    let (kp, mp) = (round_up(k, I8_KB), round_up(m, MR));
+    let (qa, sa) = scratch.split_at_mut((mp * kp).div_ceil(4));
+    (&mut bytemuck::cast_slice_mut(qa)[..mp * kp], &mut sa[..m])
+}
+
+/// The int8 loop nest and its epilogue `y = acc · (s_r · s_w) + b`.
+#[allow(clippy::too_many_arguments)]
+fn i8_product(par: &dyn Parallel, kernel: &I8Kernel, a: &[i8], sa: &[f32], m: usize, w: &PackedI8<'_>, bias: Option<&[f32]>, y: &mut [f32], ldy: usize) {
     let sw = w.scale;
     let epilogue = |r: usize, c0: usize, acc: &[i32], dst: &mut [f32]| {
         let (s, sw) = (sa[r], &sw[c0..]);
@@ -477,8 +723,7 @@ pub fn matmul_i8(
             None => dst.iter_mut().zip(acc).zip(sw).for_each(|((d, a), w)| *d = *a as f32 * (s * w) + 0.0),
         }
     };
-    drive(par, kernel, a, m, kp, w.q, w.sums, n, epilogue, y, ldy);
-    Ok(())
+    drive(par, kernel, a, m, round_up(w.k, I8_KB), w.q, w.sums, w.n, epilogue, y, ldy);
 }
 
 /// The loop nest shared by both precisions: per task a range of 32-wide column blocks; per
@@ -569,16 +814,12 @@ fn check_len(what: &'static str, needed: usize, got: usize) -> Result<()> {
     Ok(())
 }
 
-fn check_io(
-    x: &[f32],
-    m: usize,
-    k: usize,
-    n: usize,
-    bias: Option<&[f32]>,
-    y: &[f32],
-    ldy: usize,
-) -> Result<()> {
-    check_len("lowp: input rows", m * k, x.len())?;
+fn check_io(src: &dyn RowSource, k: usize, n: usize, bias: Option<&[f32]>, y: &[f32], ldy: usize) -> Result<()> {
+    let m = src.rows();
+    if src.cols() != k {
+        return Err(Error::BadInput { what: "lowp: input width differs from the weights' K" });
+    }
+    src.validate()?;
     if let Some(b) = bias {
         check_len("lowp: bias", n, b.len())?;
     }

@@ -1,7 +1,7 @@
 //! aarch64 FEAT_DotProd micro-kernel: `sdot` (by element), 4 rows × 32 outputs, in the quad
 //! layout the x86 int8 kernels read (`[k / 4][16][4]`: one 16-byte vector = 4 outputs × 4 K).
 //! Signed × signed bytes, so no offset correction; the i32 sums are exact, identical to the
-//! scalar reference. The SDOT algorithm of `kernels/gemm_sdot.rs` as a `lowp` kernel.
+//! scalar reference. The SDOT algorithm of the former `kernels/gemm_sdot.rs` as a `lowp` kernel.
 //!
 //! Inline asm: `vdotq_laneq_s32` is not stable Rust (`stdarch_neon_dotprod`).
 

@@ -1,0 +1,85 @@
+//! `--compute`: which arithmetic the model's dense layers run in, and which kernels run each
+//! operation on this CPU. Chosen once per stream, before anything is allocated or written, so
+//! a mismatch with the model file (int8 compute on f32 weights, bf16 on int8) stops the run at
+//! start with a usage error (exit 2) naming the file.
+
+use crate::cli::ComputeArg;
+use crate::error::{Error, Result};
+use ivggt_core::kernels::dispatch::{Compute, ComputeContext};
+use ivggt_core::model::StreamVggt;
+use serde::Serialize;
+
+/// The kernels of this CPU (`cpu::detect`: the AMX tiles requested, aarch64 extensions found at run time).
+pub fn context() -> ComputeContext {
+    ComputeContext::new(crate::cpu::detect())
+}
+
+/// The precision `arg` asks for on weights stored as int8 (`int8`) or f32/f16, from `file`.
+pub fn choose(arg: ComputeArg, ctx: &ComputeContext, int8: bool, file: &str) -> Result<Compute> {
+    let stored = if int8 { "int8" } else { "f32/f16" };
+    match arg {
+        ComputeArg::Auto => Ok(Compute::auto(ctx, int8)),
+        ComputeArg::F32 => Ok(Compute::F32),
+        ComputeArg::Bf16 if !int8 => Ok(Compute::Bf16),
+        ComputeArg::Int8 if int8 => Ok(Compute::Int8),
+        ComputeArg::Bf16 | ComputeArg::Int8 => {
+            let (want, fits) = if int8 { ("bf16", "int8 or f32") } else { ("int8", "bf16 or f32") };
+            Err(Error::Usage(format!(
+                "--compute {want}: model {file} has {stored} weights; {want} compute needs {} weights (use --compute {fits}, or convert the model with `ivggt convert --dtype {}`)",
+                if int8 { "f32 or f16" } else { "int8" },
+                if int8 { "f16" } else { "int8" },
+            )))
+        }
+    }
+}
+
+/// The kernels that ran each operation (`summary.json`'s `"kernels"`).
+#[derive(Debug, Clone, Serialize, PartialEq, Eq)]
+pub struct Kernels {
+    /// The transformer's dense layers.
+    pub gemm: String,
+    /// The DPT heads' convolutions and the patch embedding.
+    pub conv: String,
+    /// The DPT heads' transposed convolutions (int8 files keep their weights in f16, so int8
+    /// compute runs them on the f32 GEMM).
+    pub conv_transpose: String,
+    pub attention: String,
+}
+
+fn f32_gemm() -> String {
+    format!("{}-f32", ivggt_core::kernels::gemm::GemmPath::best().name())
+}
+
+impl Kernels {
+    /// What `model` (packed or not) runs on this CPU.
+    pub fn of(model: &StreamVggt<'_>) -> Kernels {
+        let (gemm, conv) = match model.compute() {
+            Compute::F32 => (f32_gemm(), f32_gemm()),
+            _ => (model.gemm_kernel().to_string(), model.conv_kernel().to_string()),
+        };
+        let conv_transpose = if model.compute() == Compute::Bf16 { conv.clone() } else { f32_gemm() };
+        Kernels { gemm, conv, conv_transpose, ..Kernels::f32_rest() }
+    }
+
+    /// What a model packed for `compute` on `ctx` will run (`ivggt info`).
+    pub fn planned(compute: Compute, ctx: &ComputeContext) -> Kernels {
+        let gemm = match compute {
+            Compute::F32 => f32_gemm(),
+            Compute::Bf16 => ctx.gemm_bf16().name().to_string(),
+            Compute::Int8 => ctx.gemm_i8().name().to_string(),
+        };
+        let conv_transpose = if compute == Compute::Bf16 { gemm.clone() } else { f32_gemm() };
+        Kernels { conv: gemm.clone(), gemm, conv_transpose, ..Kernels::f32_rest() }
+    }
+
+    /// The operations that stay f32 in every precision (so far).
+    fn f32_rest() -> Kernels {
+        let attention = format!("{:?}-f32", ivggt_core::kernels::attention::Isa::best()).to_lowercase();
+        Kernels { gemm: f32_gemm(), conv: f32_gemm(), conv_transpose: f32_gemm(), attention }
+    }
+
+    /// `gemm X, conv Y, attention Z`.
+    pub fn line(&self) -> String {
+        format!("gemm {}, conv {}, conv_transpose {}, attention {}", self.gemm, self.conv, self.conv_transpose, self.attention)
+    }
+}
