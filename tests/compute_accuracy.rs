@@ -189,3 +189,31 @@ fn each_compute_precision_on_the_published_configuration() {
         }
     });
 }
+
+/// The size function `ivggt info` forecasts with (`packed_source_bytes`) counts exactly the
+/// stored bytes packing repacked, whose mapped pages `ivggt run` then releases: f32, f16 and
+/// int8 files, on the tiny model and on the published configuration.
+#[test]
+fn the_released_bytes_forecast_is_what_packing_read() {
+    let ctx = ctx();
+    let dir = std::env::temp_dir().join(format!("ivggt-compute-src-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    for (dtype, compute) in [(TargetDtype::F32, Compute::Bf16), (TargetDtype::F16, Compute::Bf16), (TargetDtype::I8, Compute::Int8)] {
+        let path = dir.join(format!("tiny_{dtype:?}.safetensors"));
+        convert(&golden("tiny_model.safetensors"), &path, dtype).unwrap();
+        let file = ModelFile::open(&path).unwrap();
+        let cfg = file.config();
+        let mut packed = vec![0u8; packed_weights_bytes(&cfg, compute)];
+        let model = StreamVggt::load(cfg, &&file).unwrap().pack(compute, &ctx, &mut packed).unwrap();
+        let want = ivggt_core::model::packing::packed_source_bytes(&cfg, compute, model.matrix_elem_bytes()) as u64;
+        assert_eq!(model.packed_source_bytes(), want, "{dtype:?} file, {} compute", compute.name());
+        assert!(want > 0 && want < model.weight_bytes(), "{dtype:?}: {want} of {}", model.weight_bytes());
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    let cfg = ModelConfig::PUBLISHED;
+    let synth = SynthWeights::new(&cfg, 1);
+    let int8 = Converted::new(&cfg, &&synth, DType::I8);
+    let mut packed = vec![0u8; packed_weights_bytes(&cfg, Compute::Int8)];
+    let model = StreamVggt::load(cfg, &&int8).unwrap().pack(Compute::Int8, &ctx, &mut packed).unwrap();
+    assert_eq!(model.packed_source_bytes(), ivggt_core::model::packing::packed_source_bytes(&cfg, Compute::Int8, 1) as u64);
+}

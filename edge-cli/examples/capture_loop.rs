@@ -129,7 +129,7 @@ fn capture_and_stream(out: &Path, frames: u64) -> Result<()> {
     let w = &weights;
     let model = ivggt_core::model::StreamVggt::load(DEMO_CONFIG, &w)
         .map_err(|e| Error::new(format!("model: {e}")))?;
-    let label = ModelLabel { name: "capture_loop (untrained demo model)".into(), bytes: model.weight_bytes() };
+    let label = ModelLabel { name: "capture_loop (untrained demo model)".into(), bytes: model.weight_bytes(), file: None };
     let opts = Options::parse_from(["capture_loop", "--budget", "20000", "--force", "--no-progress-bar"]);
     let progress = ivggt_cli::progress::Progress::new(None, false);
     let s = ivggt_cli::run::stream(model, &label, &mut source, &opts.stream, out, &progress)?;

@@ -6,6 +6,7 @@
 use crate::cli::ComputeArg;
 use crate::error::{Error, Result};
 use ivggt_core::kernels::dispatch::{Compute, ComputeContext};
+use ivggt_core::kv::KvDtype;
 use ivggt_core::model::StreamVggt;
 use serde::Serialize;
 
@@ -52,29 +53,34 @@ fn f32_gemm() -> String {
 
 impl Kernels {
     /// What `model` (packed or not) runs on this CPU.
-    pub fn of(model: &StreamVggt<'_>) -> Kernels {
+    pub fn of(model: &StreamVggt<'_>, kv: KvDtype) -> Kernels {
         let (gemm, conv) = match model.compute() {
             Compute::F32 => (f32_gemm(), f32_gemm()),
             _ => (model.gemm_kernel().to_string(), model.conv_kernel().to_string()),
         };
         let conv_transpose = if model.compute() == Compute::Bf16 { conv.clone() } else { f32_gemm() };
-        Kernels { gemm, conv, conv_transpose, ..Kernels::f32_rest() }
+        Kernels { gemm, conv, conv_transpose, ..Kernels::f32_rest(kv) }
     }
 
     /// What a model packed for `compute` on `ctx` will run (`ivggt info`).
-    pub fn planned(compute: Compute, ctx: &ComputeContext) -> Kernels {
+    pub fn planned(compute: Compute, ctx: &ComputeContext, kv: KvDtype) -> Kernels {
         let gemm = match compute {
             Compute::F32 => f32_gemm(),
             Compute::Bf16 => ctx.gemm_bf16().name().to_string(),
             Compute::Int8 => ctx.gemm_i8().name().to_string(),
         };
         let conv_transpose = if compute == Compute::Bf16 { gemm.clone() } else { f32_gemm() };
-        Kernels { conv: gemm.clone(), gemm, conv_transpose, ..Kernels::f32_rest() }
+        Kernels { conv: gemm.clone(), gemm, conv_transpose, ..Kernels::f32_rest(kv) }
     }
 
-    /// The operations that stay f32 in every precision (so far).
-    fn f32_rest() -> Kernels {
-        let attention = format!("{:?}-f32", ivggt_core::kernels::attention::Isa::best()).to_lowercase();
+    /// The operations that stay f32 in every precision (so far); attention over int8 KV runs on
+    /// int8 dot products where the CPU has them.
+    fn f32_rest(kv: KvDtype) -> Kernels {
+        let dot = ivggt_core::kernels::attention::int8_dot::DotIsa::best().filter(|_| kv == KvDtype::I8);
+        let attention = match dot {
+            Some(isa) => isa.name().to_string(),
+            None => format!("{:?}-f32", ivggt_core::kernels::attention::Isa::best()).to_lowercase(),
+        };
         Kernels { gemm: f32_gemm(), conv: f32_gemm(), conv_transpose: f32_gemm(), attention }
     }
 

@@ -10,7 +10,7 @@ use std::fmt::Write;
 pub fn report(a: &InfoArgs) -> Result<String> {
     let program = crate::memory::program_bytes();
     let mut s = String::new();
-    let (cfg, weight_bytes, notes, int8, file) = match &a.model {
+    let (cfg, weight_bytes, notes, int8, elem, file) = match &a.model {
         Some(path) => {
             let opened = crate::model::open(path, a.config.as_deref())?;
             let model = crate::model::load(&opened)?;
@@ -46,7 +46,7 @@ pub fn report(a: &InfoArgs) -> Result<String> {
             for (d, (n, el, b)) in &by {
                 let _ = writeln!(s, "  {d:<5} {n:>6} tensors {el:>12} values {b:>13} bytes");
             }
-            (cfg, model.weight_bytes(), mf.notes().to_vec(), model.int8_weights(), path.display().to_string())
+            (cfg, model.weight_bytes(), mf.notes().to_vec(), model.int8_weights(), model.matrix_elem_bytes(), path.display().to_string())
         }
         None => {
             let (cfg, origin) = match &a.config {
@@ -96,7 +96,12 @@ pub fn report(a: &InfoArgs) -> Result<String> {
                     crate::cli::WeightsArg::I8 => "int8",
                 }
             );
-            (cfg, chosen, Vec::new(), a.weights == crate::cli::WeightsArg::I8, file)
+            let elem = match a.weights {
+                crate::cli::WeightsArg::F32 => 4,
+                crate::cli::WeightsArg::F16 => 2,
+                crate::cli::WeightsArg::I8 => 1,
+            };
+            (cfg, chosen, Vec::new(), a.weights == crate::cli::WeightsArg::I8, elem, file)
         }
     };
     if a.height == 0
@@ -123,11 +128,12 @@ pub fn report(a: &InfoArgs) -> Result<String> {
     let ctx = crate::compute::context();
     let compute = crate::compute::choose(a.compute, &ctx, int8, &file)?;
     let packed = ivggt_core::model::packing::packed_weights_bytes(&cfg, compute) as u64;
+    let released = ivggt_core::model::packing::packed_source_bytes(&cfg, compute, elem) as u64;
     let _ = writeln!(
         s,
         "compute: {} ({}); weights packed at load: {packed} bytes",
         compute.name(),
-        crate::compute::Kernels::planned(compute, &ctx).line()
+        crate::compute::Kernels::planned(compute, &ctx, a.kv.dtype()).line()
     );
 
     let anchor = cfg.depth as u64 * z.frame_tokens as u64;
@@ -167,7 +173,7 @@ pub fn report(a: &InfoArgs) -> Result<String> {
     let _ = writeln!(
         s,
         "  weights + all:   {:>14} bytes",
-        weight_bytes.saturating_add(packed).saturating_add(z.kv_arena_bytes).saturating_add(z.camera_arena_bytes).saturating_add((z.workspace_f32 as u64).saturating_mul(4))
+        weight_bytes.saturating_sub(released).saturating_add(packed).saturating_add(z.kv_arena_bytes).saturating_add(z.camera_arena_bytes).saturating_add((z.workspace_f32 as u64).saturating_mul(4))
     );
     let forecast = crate::memory::Forecast::new(
         weight_bytes,
@@ -177,7 +183,7 @@ pub fn report(a: &InfoArgs) -> Result<String> {
         crate::memory::output_bytes(a.height, a.width, a.cloud_points),
         program,
     )
-    .with_packed_weights(packed);
+    .with_packed_weights(packed, released);
     s.push_str(&forecast.lines());
     if a.budget < anchor {
         let _ = writeln!(s, "  note: the budget is below the anchor frame ({anchor} tokens): a stream would refuse it");

@@ -32,15 +32,22 @@ impl Forecast {
         Forecast { weights, packed_weights: 0, kv_arena, camera_arena, workspace, outputs, program, total }
     }
 
-    /// The same with `bytes` of packed weights besides.
-    pub fn with_packed_weights(self, bytes: u64) -> Self {
-        Forecast { packed_weights: bytes, total: self.total.saturating_add(bytes), ..self }
+    /// The same with `bytes` of packed weights, packed from `released` bytes of the mapped
+    /// weights, whose pages `run` releases after packing (`ModelFile::release_mapped_pages`).
+    /// The total is the larger of the steady state (packed copy, the rest of the file) and the
+    /// moment of packing (the whole file and the packed copy, before the release).
+    pub fn with_packed_weights(self, bytes: u64, released: u64) -> Self {
+        let released = released.min(self.weights);
+        let steady = (self.total - released).saturating_add(bytes);
+        let packing = self.weights.saturating_add(bytes).saturating_add(self.program);
+        Forecast { weights: self.weights - released, packed_weights: bytes, total: steady.max(packing), ..self }
     }
 
     /// The lines `ivggt info` prints.
     pub fn lines(&self) -> String {
         let rows = [
             ("weights (mapped)", self.weights),
+            // (without the repacked layers, whose mapped pages are released after packing)
             ("packed weights", self.packed_weights),
             ("KV arena", self.kv_arena),
             ("camera arena", self.camera_arena),

@@ -124,9 +124,12 @@ pub fn budget_for_memory(
 }
 
 /// What the pipeline needs to know about the model besides the model itself.
-pub struct ModelLabel {
+pub struct ModelLabel<'f> {
     pub name: String,
     pub bytes: u64,
+    /// The mapped file the weights come from, whose pages of repacked layers are released
+    /// once packing is done (`None`: weights in memory, e.g. the demo's).
+    pub file: Option<&'f ivggt_quant::ModelFile>,
 }
 
 fn alloc_f32(n: usize, what: &str) -> Result<Vec<f32>> {
@@ -146,7 +149,7 @@ fn alloc_u8(n: u64, what: &str) -> Result<Vec<u8>> {
 /// only once the options are checked and the memory is allocated.
 pub fn stream(
     model: StreamVggt<'_>,
-    label: &ModelLabel,
+    label: &ModelLabel<'_>,
     source: &mut dyn FrameSource,
     a: &StreamArgs,
     out: &Path,
@@ -177,6 +180,19 @@ pub fn stream(
         },
     );
 
+    // Everything is allocated here, once: the packed weights first, so their source pages can
+    // be released before the forecast is checked and the arenas are allocated.
+    let mut packed = alloc_u8(packed_bytes as u64, "packed weights")?;
+    let model = model
+        .pack(compute, &ctx, &mut packed)
+        .map_err(|e| Error::new(format!("model {}: cannot pack the weights for {} compute: {e}", label.name, compute.name())))?;
+    let released = match label.file {
+        Some(f) if model.packed_source_bytes() > 0 => {
+            f.release_mapped_pages().map_err(|e| Error::new(format!("model {}: cannot release the mapped weights after packing: {e}", label.name)))?;
+            model.packed_source_bytes()
+        }
+        _ => 0,
+    };
     let forecast = crate::memory::Forecast::new(
         label.bytes,
         sizes.kv_arena_bytes,
@@ -185,17 +201,12 @@ pub fn stream(
         crate::memory::output_bytes(h, w, a.cloud_points),
         crate::memory::program_bytes(),
     )
-    .with_packed_weights(packed_bytes as u64);
+    .with_packed_weights(packed_bytes as u64, released);
     if a.prefault {
         crate::memory::check_fits(&forecast)?;
     }
 
-    // Everything is allocated here, once.
-    let mut packed = alloc_u8(packed_bytes as u64, "packed weights")?;
-    let model = model
-        .pack(compute, &ctx, &mut packed)
-        .map_err(|e| Error::new(format!("model {}: cannot pack the weights for {} compute: {e}", label.name, compute.name())))?;
-    let kernels = crate::compute::Kernels::of(&model);
+    let kernels = crate::compute::Kernels::of(&model, opts.kv_dtype);
     let mut ws = alloc_f32(sizes.workspace_f32, "workspace")?;
     let mut kv = alloc_u8(sizes.kv_arena_bytes, "KV arena")?;
     let mut cam = alloc_u8(sizes.camera_arena_bytes, "camera KV arena")?;
@@ -471,6 +482,7 @@ pub fn run(args: &crate::cli::RunArgs) -> Result<Summary> {
     let label = ModelLabel {
         name: args.model.display().to_string(),
         bytes: model.weight_bytes(),
+        file: Some(&mf.file),
     };
     let r = stream(
         model,

@@ -23,6 +23,10 @@ fn int8_model(d: &Path) -> PathBuf {
 }
 
 fn run(model: &Path, out: &Path, compute: &str) -> std::process::Output {
+    run_kv(model, out, compute, "f16")
+}
+
+fn run_kv(model: &Path, out: &Path, compute: &str, kv: &str) -> std::process::Output {
     ivggt_p(&[
         "run".as_ref(),
         "--model".as_ref(),
@@ -37,6 +41,8 @@ fn run(model: &Path, out: &Path, compute: &str) -> std::process::Output {
         "2".as_ref(),
         "--compute".as_ref(),
         compute.as_ref(),
+        "--kv".as_ref(),
+        kv.as_ref(),
         "--no-progress-bar".as_ref(),
     ])
 }
@@ -84,6 +90,15 @@ fn each_precision_runs_and_names_its_kernels() {
         assert_eq!(s["kernels"]["conv_transpose"], conv_transpose.as_str());
         assert!(s["kernels"]["attention"].as_str().unwrap().ends_with("-f32"), "{s}");
     }
+    // int8 KV pages: attention on the int8 dot products where this CPU has them.
+    let out = d.join("out-kv-int8");
+    let o = run_kv(&f32_file, &out, "f32", "int8");
+    assert!(o.status.success(), "{}", common::stderr(&o));
+    let want = match ivggt_core::kernels::attention::int8_dot::DotIsa::best() {
+        Some(isa) => isa.name().to_string(),
+        None => format!("{:?}-f32", ivggt_core::kernels::attention::Isa::best()).to_lowercase(),
+    };
+    assert_eq!(summary(&out)["kernels"]["attention"], want.as_str());
     // auto: the fastest precision this CPU has for the file's weights.
     for (model, int8) in [(&f32_file, false), (&int8_file, true)] {
         let out = d.join(format!("out-auto-{int8}"));

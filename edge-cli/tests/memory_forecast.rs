@@ -104,8 +104,8 @@ fn lock_memory_needs_prefault_and_locks_or_says_why() {
 
 /// The headline plan: the published model with int8 weights and int8 KV at upstream's default
 /// budget, 518x392, forecasts under 4 GiB (measured 3.95 GiB peak, README), and its KV arena
-/// is at most 0.55x the f16 one. With `--compute f32`: int8 compute adds the packed weights
-/// (1.17 GB) beside the mapped file (checked below).
+/// is at most 0.55x the f16 one; with int8 compute (the default for an int8 file on a CPU with
+/// int8 kernels) too: the packed weights replace the repacked layers' mapped pages.
 #[test]
 fn published_int8_weights_and_int8_kv_plan_under_4_gib() {
     let info = |kv: &str, compute: &str| {
@@ -121,7 +121,9 @@ fn published_int8_weights_and_int8_kv_plan_under_4_gib() {
     let (arena8, total8, program) = forecast("int8");
     let int8_compute = info("int8", "int8");
     assert_eq!(info_figure(&int8_compute, "packed weights"), ivggt_core::model::packing::packed_weights_bytes(&ivggt_core::ModelConfig::PUBLISHED, ivggt_core::kernels::dispatch::Compute::Int8) as u64);
-    assert_eq!(info_figure(&int8_compute, "weights (mapped)"), info_figure(&info("int8", "f32"), "weights (mapped)"));
+    let released = ivggt_core::model::packing::packed_source_bytes(&ivggt_core::ModelConfig::PUBLISHED, ivggt_core::kernels::dispatch::Compute::Int8, 1) as u64;
+    assert_eq!(info_figure(&int8_compute, "weights (mapped)"), info_figure(&info("int8", "f32"), "weights (mapped)") - released);
+    assert!(info_figure(&int8_compute, "total") < 4 << 30, "int8 compute: {int8_compute}");
     let (arena16, total16, _) = forecast("f16");
     assert_eq!(arena8, 2_618_788_988);
     assert!(arena8 * 100 <= arena16 * 55, "int8 arena {arena8} vs f16 {arena16}");

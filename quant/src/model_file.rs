@@ -402,6 +402,20 @@ impl ModelFile {
     }
 
     /// Path as given to [`ModelFile::open`].
+    /// Drops this process's resident pages of the mapped file (`madvise(MADV_DONTNEED)`), for
+    /// when the weights have been repacked into memory of their own: the peak memory then holds
+    /// one copy of them, not two. Tensors still read afterwards fault back in from the file.
+    /// No-op for weights held in memory (a `.pth` with converted tensors keeps those).
+    pub fn release_mapped_pages(&self) -> std::io::Result<()> {
+        match &self.map {
+            // SAFETY: the map is a read-only shared mapping of a file we never write, so the
+            // pages DONTNEED drops are re-read unchanged from the file on the next access; every
+            // slice borrowed from the map stays valid.
+            Some(m) => unsafe { m.unchecked_advise(memmap2::UncheckedAdvice::DontNeed) },
+            None => Ok(()),
+        }
+    }
+
     pub fn path(&self) -> &Path {
         &self.path
     }

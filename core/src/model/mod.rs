@@ -51,6 +51,8 @@ pub struct StreamVggt<'a> {
     points: DptHead<'a>,
     params: u64,
     bytes: u64,
+    /// Bytes of the stored weights that `pack` repacked (no longer read once packed).
+    packed_from: u64,
 }
 
 /// Where one frame's maps go (row-major, `h x w` pixels).
@@ -98,6 +100,7 @@ impl<'a> StreamVggt<'a> {
             points: DptHead::load(&l.pp("point_head"), cfg, 3, Activation::InvLog)?,
             params: 0,
             bytes: 0,
+            packed_from: 0,
         })
     }
 

@@ -27,32 +27,51 @@ const fn round_up(x: usize) -> usize {
     x.div_ceil(ALIGN) * ALIGN
 }
 
-/// Bytes one `n × k` layer takes packed for `compute`.
-const fn layer_bytes(n: usize, k: usize, compute: Compute) -> usize {
-    match compute {
-        Compute::F32 => 0,
-        Compute::Bf16 => round_up(2 * lowp::packed_bf16_len(n, k)),
-        Compute::Int8 => {
-            let (q, sums) = lowp::packed_i8_len(n, k);
-            round_up(q) + round_up(4 * sums)
+/// What the size functions below count for the layers packed for a precision: the packed
+/// pieces, or the stored weights they are packed from (`elem`: bytes per stored value of an
+/// f32 or f16 file; int8 files store a byte per value and an f32 scale per row).
+#[derive(Clone, Copy)]
+enum Measure {
+    Packed(Compute),
+    Source(Compute, usize),
+}
+
+impl Measure {
+    const fn compute(self) -> Compute {
+        match self {
+            Measure::Packed(c) | Measure::Source(c, _) => c,
         }
     }
 }
 
+/// Bytes one `n × k` layer counts under `m`.
+const fn layer_bytes(n: usize, k: usize, m: Measure) -> usize {
+    match m {
+        Measure::Packed(Compute::F32) | Measure::Source(Compute::F32, _) => 0,
+        Measure::Packed(Compute::Bf16) => round_up(2 * lowp::packed_bf16_len(n, k)),
+        Measure::Packed(Compute::Int8) => {
+            let (q, sums) = lowp::packed_i8_len(n, k);
+            round_up(q) + round_up(4 * sums)
+        }
+        Measure::Source(Compute::Bf16, elem) => n * k * elem,
+        Measure::Source(Compute::Int8, _) => n * k + 4 * n,
+    }
+}
+
 /// Bytes a block's four layers take (the shapes of [`Block::load`]).
-const fn block_bytes(s: &BlockShape, compute: Compute) -> usize {
+const fn block_bytes(s: &BlockShape, compute: Measure) -> usize {
     let (c, h) = (s.dim, s.hidden);
     layer_bytes(3 * c, c, compute) + layer_bytes(c, c, compute) + layer_bytes(h, c, compute) + layer_bytes(c, h, compute)
 }
 
 /// Bytes a `k × k` convolution from `cin` to `cout` channels takes packed.
-const fn conv_bytes(cin: usize, cout: usize, k: usize, compute: Compute) -> usize {
+const fn conv_bytes(cin: usize, cout: usize, k: usize, compute: Measure) -> usize {
     layer_bytes(cout, cin * k * k, compute)
 }
 
 /// Bytes of one DPT head's convolutions (the shapes of `DptHead::load`; `main`: its map's
 /// channels).
-const fn dpt_bytes(cfg: &ModelConfig, main: usize, compute: Compute) -> usize {
+const fn dpt_bytes(cfg: &ModelConfig, main: usize, compute: Measure) -> usize {
     let (c2, oc, f) = (cfg.head_in_dim(), cfg.dpt_out_channels, cfg.dpt_features);
     let mut b = 0;
     let mut i = 0;
@@ -63,7 +82,7 @@ const fn dpt_bytes(cfg: &ModelConfig, main: usize, compute: Compute) -> usize {
         i += 1;
     }
     // The transposed convolutions ([cin, cout, k, k], seen as cout·k·k outputs of cin): bf16 only.
-    if matches!(compute, Compute::Bf16) {
+    if matches!(compute.compute(), Compute::Bf16) {
         b += layer_bytes(oc[0] * 16, oc[0], compute) + layer_bytes(oc[1] * 4, oc[1], compute);
     }
     b + conv_bytes(oc[3], oc[3], 3, compute)
@@ -78,13 +97,24 @@ pub const fn packed_weights_bytes(cfg: &ModelConfig, compute: Compute) -> usize 
     if matches!(compute, Compute::F32) {
         return 0;
     }
-    ALIGN
-        + conv_bytes(3, cfg.embed_dim, cfg.patch_size, compute)
-        + cfg.dino_depth * block_bytes(&dino::block_shape(cfg), compute)
-        + 2 * cfg.depth * block_bytes(&aggregator::block_shape(cfg), compute)
-        + cfg.camera_trunk_depth * block_bytes(&camera_head::block_shape(cfg), compute)
-        + dpt_bytes(cfg, 1, compute)
-        + dpt_bytes(cfg, 3, compute)
+    ALIGN + packable_bytes(cfg, Measure::Packed(compute))
+}
+
+/// Bytes of the stored weights [`StreamVggt::pack`] repacks for `compute` (what
+/// [`StreamVggt::packed_source_bytes`] reports after packing), for a file storing its matrices
+/// with `elem` bytes a value (4: f32, 2: f16; ignored for int8 compute).
+pub const fn packed_source_bytes(cfg: &ModelConfig, compute: Compute, elem: usize) -> usize {
+    packable_bytes(cfg, Measure::Source(compute, elem))
+}
+
+/// Every packed layer of the model under `m` (the layers [`StreamVggt::pack`] visits).
+const fn packable_bytes(cfg: &ModelConfig, m: Measure) -> usize {
+    conv_bytes(3, cfg.embed_dim, cfg.patch_size, m)
+        + cfg.dino_depth * block_bytes(&dino::block_shape(cfg), m)
+        + 2 * cfg.depth * block_bytes(&aggregator::block_shape(cfg), m)
+        + cfg.camera_trunk_depth * block_bytes(&camera_head::block_shape(cfg), m)
+        + dpt_bytes(cfg, 1, m)
+        + dpt_bytes(cfg, 3, m)
 }
 
 /// Hands out 64-byte aligned pieces of the region.
@@ -112,7 +142,8 @@ fn cast<T: bytemuck::Pod>(b: &mut [u8]) -> Result<&mut [T]> {
 }
 
 /// Packs one layer into the carver's next pieces, K permuted over `taps` kernel taps (1: none).
-fn pack_layer<'a>(lin: &mut Linear<'a>, taps: usize, compute: Compute, ctx: &ComputeContext, carver: &mut Carver<'a>) -> Result<()> {
+/// Returns the bytes of stored weights the layer was packed from (0 if it was not packed).
+fn pack_layer<'a>(lin: &mut Linear<'a>, taps: usize, compute: Compute, ctx: &ComputeContext, carver: &mut Carver<'a>) -> Result<u64> {
     let (n, k) = (lin.w.rows, lin.w.cols);
     let int8 = matches!(lin.w.data, WeightData::I8 { .. });
     lin.packed = match compute {
@@ -136,7 +167,7 @@ fn pack_layer<'a>(lin: &mut Linear<'a>, taps: usize, compute: Compute, ctx: &Com
             Some(PackedGemm::I8(lowp::pack_i8_taps(ctx.gemm_i8(), &lin.w, taps, q, sums)?, *ctx.gemm_i8()))
         }
     };
-    Ok(())
+    Ok(if lin.packed.is_some() { lin.w.bytes() as u64 } else { 0 })
 }
 
 impl<'a> StreamVggt<'a> {
@@ -152,23 +183,30 @@ impl<'a> StreamVggt<'a> {
         let skip = region.as_ptr().align_offset(ALIGN).min(region.len());
         let mut carver = Carver { rest: &mut region[skip..], used: skip };
         let patch = self.cfg.patch_size;
-        pack_layer(self.dino.patch_mut(), conv_taps(3, patch), compute, ctx, &mut carver)?;
+        let mut from = pack_layer(self.dino.patch_mut(), conv_taps(3, patch), compute, ctx, &mut carver)?;
         let blocks = self.dino.blocks_mut().iter_mut().chain(self.aggregator.blocks_mut()).chain(self.camera.blocks_mut().iter_mut());
         for block in blocks {
             for lin in Block::linears_mut(block) {
-                pack_layer(lin, 1, compute, ctx, &mut carver)?;
+                from += pack_layer(lin, 1, compute, ctx, &mut carver)?;
             }
         }
         for (lin, k) in self.depth.convs_mut().chain(self.points.convs_mut()) {
             let taps = if lin.w.k_major { 1 } else { conv_taps(lin.w.cols / (k * k), k) };
-            pack_layer(lin, taps, compute, ctx, &mut carver)?;
+            from += pack_layer(lin, taps, compute, ctx, &mut carver)?;
         }
         // What is left is the alignment slack not needed; more means the size function and the
         // layers packed here have drifted apart.
         if compute != Compute::F32 && carver.rest.len() - (region_len - need) > ALIGN {
             return Err(Error::Config { what: "packed_weights_bytes does not match the layers packed" });
         }
+        self.packed_from = from;
         Ok(self)
+    }
+
+    /// Bytes of the stored weights that [`Self::pack`] repacked: a caller that mapped the file
+    /// can release those pages, since the model no longer reads them.
+    pub fn packed_source_bytes(&self) -> u64 {
+        self.packed_from
     }
 
     /// The precision the transformer's dense layers run in.
@@ -185,6 +223,16 @@ impl<'a> StreamVggt<'a> {
         match self.first_block_layer() {
             Some(l) => crate::kernels::linear::kernel_name(l),
             None => crate::kernels::gemm::GemmPath::best().name(),
+        }
+    }
+
+    /// Bytes per stored value of the model's weight matrices (4 f32, 2 f16/bf16, 1 int8): the
+    /// `elem` of [`packed_source_bytes`].
+    pub fn matrix_elem_bytes(&self) -> usize {
+        match self.first_block_layer().map(|l| l.w.dtype()) {
+            Some(crate::weights::DType::F16 | crate::weights::DType::BF16) => 2,
+            Some(crate::weights::DType::I8) => 1,
+            _ => 4,
         }
     }
 

@@ -89,6 +89,7 @@ pub fn run(args: &DemoArgs) -> Result<Summary> {
     let label = ModelLabel {
         name: format!("demo (untrained, seed {})", args.seed),
         bytes: model.weight_bytes(),
+        file: None,
     };
     let r = crate::run::stream(
         model,
