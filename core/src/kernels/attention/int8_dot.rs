@@ -29,7 +29,7 @@
 //! CPU has a dot-product path and leaves everything else to the f32 kernel (which then also
 //! reports every error).
 
-use super::{exp2_lane, Heads, KvBlock, KvBlocks, KvData};
+use super::{exp2_lane, Heads, KvBlock, KvBlocks, KvData, RawOut};
 use crate::kernels::kv_int8::quantise_row;
 use crate::error::{Error, Result};
 use crate::parallel::{split_range, Parallel};
@@ -179,14 +179,7 @@ fn check(
     if !d.is_multiple_of(4) || d > MAX_HEAD_DIM {
         return bad("attention_i8: head_dim must be a multiple of 4, at most 65536");
     }
-    let Some(width) = heads.checked_mul(d) else { return bad("attention: shape overflows") };
-    let need = |stride: usize| (n - 1).checked_mul(stride).and_then(|v| v.checked_add(width));
-    if need(q_stride).is_none_or(|v| q.len() < v) || need(out_stride).is_none_or(|v| out.len() < v) {
-        return bad("attention: query or output buffer too short");
-    }
-    if n > 1 && out_stride < width {
-        return bad("attention: output rows overlap");
-    }
+    super::check_rows(shape, q.len(), q_stride, out.len(), out_stride)?;
     let mut ok = true;
     kv.for_each_block(&mut |b| ok &= block_ok(b, heads, d));
     if !ok {
@@ -257,7 +250,7 @@ pub fn attention_i8(
         d,
         q,
         q_stride,
-        out: Raw(out.as_mut_ptr()),
+        out: RawOut(out.as_mut_ptr()),
         out_stride,
         scale: core::f32::consts::LOG2_E / libm::sqrtf(d as f32),
         pv,
@@ -265,7 +258,7 @@ pub fn attention_i8(
         offsets: offsets(isa),
         failed: AtomicBool::new(false),
     };
-    let scr = Raw(scratch.as_mut_ptr());
+    let scr = RawOut(scratch.as_mut_ptr());
     par.run(tasks, &|t| {
         // SAFETY: task t alone uses elements [t*per, (t+1)*per) of scratch, which is at least
         // tasks*per long (checked); the borrow outlives `run`.
@@ -281,17 +274,6 @@ pub fn attention_i8(
     Ok(())
 }
 
-/// A raw pointer tasks write through at disjoint elements.
-#[derive(Clone, Copy)]
-struct Raw(*mut f32);
-impl Raw {
-    fn ptr(&self) -> *mut f32 {
-        self.0
-    }
-}
-// SAFETY: tasks write disjoint elements (see `attention_i8` and `Ctx::item`).
-unsafe impl Sync for Raw {}
-unsafe impl Send for Raw {}
 
 struct Ctx<'a> {
     n: usize,
@@ -299,7 +281,7 @@ struct Ctx<'a> {
     d: usize,
     q: &'a [f32],
     q_stride: usize,
-    out: Raw,
+    out: RawOut,
     out_stride: usize,
     scale: f32,
     pv: Pv,

@@ -226,25 +226,7 @@ pub fn attention_isa(
             what: "attention: instruction set not supported by this CPU",
         });
     }
-    let width = heads.checked_mul(d).ok_or(Error::BadInput {
-        what: "attention: shape overflows",
-    })?;
-    let q_need = (n - 1)
-        .checked_mul(q_stride)
-        .and_then(|v| v.checked_add(width));
-    let o_need = (n - 1)
-        .checked_mul(out_stride)
-        .and_then(|v| v.checked_add(width));
-    if q_need.is_none_or(|v| q.len() < v) || o_need.is_none_or(|v| out.len() < v) {
-        return Err(Error::BadInput {
-            what: "attention: query or output buffer too short",
-        });
-    }
-    if n > 1 && out_stride < width {
-        return Err(Error::BadInput {
-            what: "attention: output rows overlap",
-        });
-    }
+    check_rows(shape, q.len(), q_stride, out.len(), out_stride)?;
     let mut bad = false;
     kv.for_each_block(&mut |b| bad |= !block_ok(b, heads, d));
     if bad {
@@ -300,6 +282,22 @@ pub fn attention_isa(
         return Err(Error::BadInput {
             what: "attention: KV blocks changed during the call",
         });
+    }
+    Ok(())
+}
+
+/// Whether `n` query rows and output rows (of `heads * head_dim` values, `*_stride` apart) fit
+/// their buffers without overlapping one another: the checks every attention kernel makes.
+fn check_rows(shape: Heads, q_len: usize, q_stride: usize, out_len: usize, out_stride: usize) -> Result<()> {
+    let Heads { n, heads, head_dim: d } = shape;
+    let bad = |what| Err(Error::BadInput { what });
+    let Some(width) = heads.checked_mul(d) else { return bad("attention: shape overflows") };
+    let need = |stride: usize| (n - 1).checked_mul(stride).and_then(|v| v.checked_add(width));
+    if need(q_stride).is_none_or(|v| q_len < v) || need(out_stride).is_none_or(|v| out_len < v) {
+        return bad("attention: query or output buffer too short");
+    }
+    if n > 1 && out_stride < width {
+        return bad("attention: output rows overlap");
     }
     Ok(())
 }
