@@ -103,7 +103,7 @@ fn lock_memory_needs_prefault_and_locks_or_says_why() {
 }
 
 /// The headline plan: the published model with int8 weights and int8 KV at upstream's default
-/// budget, 518x392, forecasts under 4 GiB (measured 3.95 GiB peak, README), and its KV arena
+/// budget, 518x392, forecasts under 4 GiB (measured 3.95 GiB peak with f32 compute, 3.99 GiB with int8 compute: README), and its KV arena
 /// is at most 0.55x the f16 one; with int8 compute (the default for an int8 file on a CPU with
 /// int8 kernels) too: the packed weights replace the repacked layers' mapped pages.
 #[test]
