@@ -14,7 +14,7 @@
 //! `tests/data`, as for the host tests), and `IVGGT_BARE_METAL_MISMATCH=1`, which embeds the
 //! *next* frame's outputs as each frame's reference: an image that must fail its parity check
 //! (CI runs it, to show that the check and the exit status bite); `IVGGT_BARE_METAL_STACK_KIB`
-//! (default 1024; CI builds one with 256, too small, to see the overflow caught by the guard).
+//! (default 2048; CI builds one with 256, too small, to see the overflow caught by the guard).
 
 use ivggt_core::weights::DType;
 use ivggt_core::ModelConfig;
@@ -63,7 +63,7 @@ fn main() {
         Ok(s) => s.parse().ok().filter(|n| (16..=65536).contains(n)).unwrap_or_else(|| {
             fail(&format!("IVGGT_BARE_METAL_STACK_KIB={s}: expected KiB from 16 to 65536"))
         }),
-        Err(_) => 1024,
+        Err(_) => 2048,
     };
 
     let mut code = String::new();
