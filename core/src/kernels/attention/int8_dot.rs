@@ -454,18 +454,9 @@ impl Ctx<'_> {
             }
         });
 
-        for i in 0..nq {
-            let (t, lane) = (i / LANES, i % LANES);
-            let sum = l[t * LANES + lane];
-            let inv = if sum > 0.0 { 1.0 / sum } else { 0.0 };
-            let row = (q0 + i) * self.out_stride + h * d;
-            for e in 0..d {
-                let v = ot[t * LANES * d + e * LANES + lane] * inv;
-                // SAFETY: row + e < (n-1)*out_stride + width <= out.len() (checked); (query,
-                // head) pairs are split among tasks without overlap, and out_stride >= width.
-                unsafe { self.out.ptr().add(row + e).write(v) };
-            }
-        }
+        // SAFETY: the rows were checked against `out` (`check`), and (query, head) pairs are
+        // split among tasks without overlap.
+        unsafe { super::write_group(self.out, self.out_stride, q0, nq, h, d, ot, l) };
     }
 }
 

@@ -543,18 +543,29 @@ impl Ctx<'_> {
             }
         });
 
-        for i in 0..nq {
-            let (t, lane) = (i / LANES, i % LANES);
-            let sum = l[t * LANES + lane];
-            let inv = if sum > 0.0 { 1.0 / sum } else { 0.0 };
-            let row = (q0 + i) * self.out_stride + h * d;
-            for e in 0..d {
-                let v = ot[t * LANES * d + e * LANES + lane] * inv;
-                // SAFETY: row + e < (n-1)*out_stride + width <= out.len() (checked in
-                // attention_isa); (query, head) pairs are split among tasks without overlap, and
-                // out_stride >= width keeps different rows' heads apart.
-                unsafe { self.out.ptr().add(row + e).write(v) };
-            }
+        // SAFETY: the rows were checked against `out` in attention_isa, and (query, head) pairs
+        // are split among tasks without overlap.
+        unsafe { write_group(self.out, self.out_stride, q0, nq, h, d, ot, l) };
+    }
+}
+
+/// Writes one group's outputs: query `q0 + i`, head `h`, is the query-lane-major accumulator
+/// `ot` (tile, element, lane) divided by its softmax sum in `l` (zero where no key scored).
+///
+/// # Safety
+/// Every row `(q0 + i) * out_stride + h * d .. + d` for `i < nq` lies inside the output `out`
+/// points into ([`check_rows`]), and no other task writes those elements meanwhile.
+#[allow(clippy::too_many_arguments)]
+unsafe fn write_group(out: RawOut, out_stride: usize, q0: usize, nq: usize, h: usize, d: usize, ot: &[f32], l: &[f32]) {
+    for i in 0..nq {
+        let (t, lane) = (i / LANES, i % LANES);
+        let sum = l[t * LANES + lane];
+        let inv = if sum > 0.0 { 1.0 / sum } else { 0.0 };
+        let row = (q0 + i) * out_stride + h * d;
+        for e in 0..d {
+            let v = ot[t * LANES * d + e * LANES + lane] * inv;
+            // SAFETY: inside `out` and this task's alone (the caller's contract).
+            unsafe { out.ptr().add(row + e).write(v) };
         }
     }
 }
