@@ -2,6 +2,10 @@
 //! 1k, 10k and 50k tokens held in 64-token head-major pages (the KV arena's layout), f32 and
 //! f16, on 1 and 2 threads. Throughput is reported in FLOPs (4·Nq·Nk·heads·d per call).
 //!
+//! Each case runs the f32 kernel (`f32_…`, `f16_…`: the pages' storage) and, where this CPU has
+//! a bf16 attention path beyond the portable one, the kernel bf16 compute runs
+//! (`ComputeContext::attention(Compute::Bf16)`, ids `amx-bf16_f32_…`, `amx-bf16_f16_…`).
+//!
 //! `IVGGT_BENCH_KEYS=1000,10000` limits the cache sizes. With `IVGGT_BENCH_CPU=1` (Linux)
 //! each call is timed by CPU time, as in `benches/gemm.rs` (wall time on a shared machine
 //! mostly measures the other tenants).
@@ -14,7 +18,8 @@ use criterion::{
     criterion_group, criterion_main, BenchmarkId, Criterion, SamplingMode, Throughput,
 };
 use half::f16;
-use ivggt_core::kernels::attention::{attention, attention_scratch_len, Heads, KvBlock, KvData};
+use ivggt_core::kernels::attention::{attention_scratch_len, AttentionKernel, AttentionPath, Heads, KvBlock, KvData, KvStorage};
+use ivggt_core::kernels::dispatch::{Compute, ComputeContext};
 use std::time::Duration;
 use support::cpu_time;
 
@@ -86,6 +91,14 @@ fn bench(c: &mut Criterion) {
         .iter()
         .map(|&t| ivggt_cli::exec::executor(t).expect("thread pool"))
         .collect();
+    let ctx = ComputeContext::new(ivggt_core::kernels::cpu::Cpu::detect(ivggt_cli::cpu::request_amx_tiles()));
+    let mut kernels = vec![("", AttentionKernel::F32)];
+    let bf16 = ctx.attention(Compute::Bf16);
+    if let AttentionPath::Bf16(k) = bf16.path(KvStorage::Float) {
+        if k.isa() != ivggt_core::kernels::attention::bf16::Bf16AttnIsa::Portable {
+            kernels.push((k.name(), bf16));
+        }
+    }
     let mut g = c.benchmark_group("attention_1041q_16h_64d");
     // Each call at 50k keys takes seconds: one call per sample, ten samples.
     g.sample_size(10)
@@ -98,43 +111,29 @@ fn bench(c: &mut Criterion) {
             let blocks = pages.blocks(nk);
             g.throughput(Throughput::Elements((4 * NQ * nk * HEADS * D) as u64));
             for par in &pars {
-                let mut scratch = vec![0.0f32; attention_scratch_len(par.threads(), D)];
-                let id = BenchmarkId::new(
-                    format!("{}_{}t", if half { "f16" } else { "f32" }, par.threads()),
-                    nk,
-                );
-                let threads = par.threads();
-                let mut call = || {
-                    let shape = Heads {
-                        n: NQ,
-                        heads: HEADS,
-                        head_dim: D,
+                for (kname, kernel) in &kernels {
+                    let mut scratch = vec![0.0f32; attention_scratch_len(par.threads(), D)];
+                    let prefix = if kname.is_empty() { String::new() } else { format!("{kname}_") };
+                    let id = BenchmarkId::new(format!("{prefix}{}_{}t", if half { "f16" } else { "f32" }, par.threads()), nk);
+                    let threads = par.threads();
+                    let mut call = || {
+                        let shape = Heads { n: NQ, heads: HEADS, head_dim: D };
+                        kernel.run(par.as_ref(), shape, &q, HEADS * D, &&blocks[..], &mut out, HEADS * D, &mut scratch).unwrap();
                     };
-                    attention(
-                        par.as_ref(),
-                        shape,
-                        &q,
-                        HEADS * D,
-                        &&blocks[..],
-                        &mut out,
-                        HEADS * D,
-                        &mut scratch,
-                    )
-                    .unwrap();
-                };
-                g.bench_function(id, |b| {
-                    if use_cpu {
-                        b.iter_custom(|iters| {
-                            let t0 = cpu_time(threads);
-                            for _ in 0..iters {
-                                call();
-                            }
-                            cpu_time(threads) - t0
-                        })
-                    } else {
-                        b.iter(&mut call)
-                    }
-                });
+                    g.bench_function(id, |b| {
+                        if use_cpu {
+                            b.iter_custom(|iters| {
+                                let t0 = cpu_time(threads);
+                                for _ in 0..iters {
+                                    call();
+                                }
+                                cpu_time(threads) - t0
+                            })
+                        } else {
+                            b.iter(&mut call)
+                        }
+                    });
+                }
             }
         }
     }

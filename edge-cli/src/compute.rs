@@ -5,6 +5,7 @@
 
 use crate::cli::ComputeArg;
 use crate::error::{Error, Result};
+use ivggt_core::kernels::attention::{AttentionKernel, KvStorage};
 use ivggt_core::kernels::dispatch::{Compute, ComputeContext};
 use ivggt_core::kv::KvDtype;
 use ivggt_core::model::StreamVggt;
@@ -51,6 +52,13 @@ fn f32_gemm() -> String {
     format!("{}-f32", ivggt_core::kernels::gemm::GemmPath::best().name())
 }
 
+/// The path the global attention takes over the cache's pages (the kernel's own decision:
+/// int8 pages on int8 dot products where the CPU has them, f32/f16 pages in the precision's).
+fn attention_path(k: AttentionKernel, kv: KvDtype) -> String {
+    let storage = if kv == KvDtype::I8 { KvStorage::Int8 } else { KvStorage::Float };
+    k.path(storage).name().to_string()
+}
+
 impl Kernels {
     /// What `model` (packed or not) runs on this CPU.
     pub fn of(model: &StreamVggt<'_>, kv: KvDtype) -> Kernels {
@@ -59,7 +67,7 @@ impl Kernels {
             _ => (model.gemm_kernel().to_string(), model.conv_kernel().to_string()),
         };
         let conv_transpose = if model.compute() == Compute::Bf16 { conv.clone() } else { f32_gemm() };
-        Kernels { gemm, conv, conv_transpose, ..Kernels::f32_rest(kv) }
+        Kernels { gemm, conv, conv_transpose, attention: attention_path(model.attention_kernel(), kv) }
     }
 
     /// What a model packed for `compute` on `ctx` will run (`ivggt info`).
@@ -70,18 +78,7 @@ impl Kernels {
             Compute::Int8 => ctx.gemm_i8().name().to_string(),
         };
         let conv_transpose = if compute == Compute::Bf16 { gemm.clone() } else { f32_gemm() };
-        Kernels { conv: gemm.clone(), gemm, conv_transpose, ..Kernels::f32_rest(kv) }
-    }
-
-    /// The operations that stay f32 in every precision (so far); attention over int8 KV runs on
-    /// int8 dot products where the CPU has them.
-    fn f32_rest(kv: KvDtype) -> Kernels {
-        let dot = ivggt_core::kernels::attention::int8_dot::DotIsa::best().filter(|_| kv == KvDtype::I8);
-        let attention = match dot {
-            Some(isa) => isa.name().to_string(),
-            None => format!("{:?}-f32", ivggt_core::kernels::attention::Isa::best()).to_lowercase(),
-        };
-        Kernels { gemm: f32_gemm(), conv: f32_gemm(), conv_transpose: f32_gemm(), attention }
+        Kernels { conv: gemm.clone(), gemm, conv_transpose, attention: attention_path(ctx.attention(compute), kv) }
     }
 
     /// `gemm X, conv Y, attention Z`.

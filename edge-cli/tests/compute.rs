@@ -5,6 +5,7 @@
 mod common;
 use common::{assert_fails_with, golden, ivggt_p, scratch};
 use ivggt_core::kernels::dispatch::Compute;
+use ivggt_core::kernels::attention::KvStorage;
 use std::path::{Path, PathBuf};
 
 fn int8_model(d: &Path) -> PathBuf {
@@ -88,7 +89,13 @@ fn each_precision_runs_and_names_its_kernels() {
         assert_eq!(s["kernels"]["gemm"], gemm.as_str(), "{arg} on {}", model.display());
         assert_eq!(s["kernels"]["conv"], gemm.as_str());
         assert_eq!(s["kernels"]["conv_transpose"], conv_transpose.as_str());
-        assert!(s["kernels"]["attention"].as_str().unwrap().ends_with("-f32"), "{s}");
+        // f16 pages: the precision's attention, as the context names it (bf16 operands for
+        // bf16 and int8 compute where the CPU has a bf16 attention path, else f32).
+        let attention = ctx.attention(compute).path(KvStorage::Float).name();
+        assert_eq!(s["kernels"]["attention"], attention, "{arg} on {}", model.display());
+        if compute == Compute::F32 {
+            assert!(attention.ends_with("-f32"), "{s}");
+        }
     }
     // int8 KV pages: attention on the int8 dot products where this CPU has them.
     let out = d.join("out-kv-int8");
@@ -99,6 +106,7 @@ fn each_precision_runs_and_names_its_kernels() {
         None => format!("{:?}-f32", ivggt_core::kernels::attention::Isa::best()).to_lowercase(),
     };
     assert_eq!(summary(&out)["kernels"]["attention"], want.as_str());
+    assert_eq!(ctx.attention(Compute::F32).path(KvStorage::Int8).name(), want);
     // auto: the fastest precision this CPU has for the file's weights.
     for (model, int8) in [(&f32_file, false), (&int8_file, true)] {
         let out = d.join(format!("out-auto-{int8}"));

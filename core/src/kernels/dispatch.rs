@@ -3,6 +3,8 @@
 //! they run on and there is no process-wide switch; and [`Compute`], the precision a model's
 //! dense layers run in (chosen once, when its weights are packed: `model::packing`).
 
+use super::attention::bf16::{Bf16AttnIsa, Bf16Attention};
+use super::attention::AttentionKernel;
 use super::cpu::Cpu;
 use super::lowp::convert::RowConverter;
 use super::lowp::f16::{F16Isa, F16Kernel};
@@ -16,6 +18,7 @@ pub struct ComputeContext {
     gemm_i8: I8Kernel,
     gemm_f16: F16Kernel,
     convert: RowConverter,
+    attention_bf16: Option<Bf16Attention>,
 }
 
 impl ComputeContext {
@@ -30,6 +33,7 @@ impl ComputeContext {
             gemm_i8: gemm_i8.unwrap_or(super::lowp::scalar::i8_kernel()),
             gemm_f16: F16Isa::best(&cpu),
             convert: RowConverter::new(&cpu),
+            attention_bf16: Bf16AttnIsa::best(&cpu),
         }
     }
 
@@ -56,6 +60,25 @@ impl ComputeContext {
     /// GEMM with f16 operands and f32 sums (`lowp::f16::matmul_f16`).
     pub fn gemm_f16(&self) -> &F16Kernel {
         &self.gemm_f16
+    }
+
+    /// The attention of a stream computing in `compute`: f32 for f32; for bf16 and int8, bf16
+    /// operands (over f32 and f16 pages; int8 pages keep the int8 dot products) where this CPU
+    /// has a bf16 attention path beyond the portable one, else the f32 kernel (the portable
+    /// bf16 path would be slower than f32 SIMD and no more accurate) — except in a context
+    /// whose GEMM of that precision is the portable one too (`ComputeContext::scalar`, a CPU
+    /// without low-precision units), which runs the portable definition throughout.
+    pub fn attention(&self, compute: Compute) -> AttentionKernel {
+        let portable = match compute {
+            Compute::F32 => return AttentionKernel::F32,
+            Compute::Bf16 => self.gemm_bf16.name() == Bf16Isa::Scalar.name(),
+            Compute::Int8 => self.gemm_i8.name() == I8Isa::Scalar.name(),
+        };
+        match self.attention_bf16 {
+            Some(k) => AttentionKernel::Bf16(k),
+            None if portable => Bf16AttnIsa::Portable.kernel(&self.cpu).map_or(AttentionKernel::F32, AttentionKernel::Bf16),
+            None => AttentionKernel::F32,
+        }
     }
 
     /// The activation conversions (f32 → bf16, int8 rows) of `lowp::convert`.

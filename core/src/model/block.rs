@@ -5,7 +5,7 @@
 
 use super::workspace::{total, Bump};
 use crate::error::Result;
-use crate::kernels::attention::{attention, attention_scratch_len, Heads, KvBlock, KvData};
+use crate::kernels::attention::{attention_scratch_len, AttentionKernel, Heads, KvBlock, KvData};
 use crate::kernels::linear::{linear, linear_scratch_len};
 use crate::kernels::epilogue::{linear_then, Epilogue};
 use crate::kernels::{norm, rope};
@@ -44,6 +44,8 @@ pub struct Block<'a> {
     fc1: Linear<'a>,
     fc2: Linear<'a>,
     ls2: &'a [f32],
+    /// The attention of the block's precision (f32 until `model::packing` sets the stream's).
+    attention: AttentionKernel,
 }
 
 /// Where a block's attention reads its keys and values.
@@ -112,6 +114,13 @@ impl<'a> Block<'a> {
     pub(crate) fn qkv(&self) -> &Linear<'a> {
         &self.qkv
     }
+    /// The attention the block runs, and setting it (`model::packing`, with the layers).
+    pub(crate) fn attention_kernel(&self) -> AttentionKernel {
+        self.attention
+    }
+    pub(crate) fn set_attention_kernel(&mut self, k: AttentionKernel) {
+        self.attention = k;
+    }
 
     pub fn load(l: &Loader<'_, 'a>, shape: BlockShape) -> Result<Self> {
         let (c, hid, hd) = (shape.dim, shape.hidden, shape.head_dim());
@@ -133,6 +142,7 @@ impl<'a> Block<'a> {
             fc1: l.pp("mlp").linear("fc1", c, hid, true)?,
             fc2: l.pp("mlp").linear("fc2", hid, c, true)?,
             ls2: l.pp("ls2").f32("gamma", &[c])?,
+            attention: AttentionKernel::F32,
         })
     }
 
@@ -209,7 +219,7 @@ impl<'a> Block<'a> {
                     token_stride: 3 * c,
                     head_stride: d,
                 };
-                attention(par, shape, qkv, 3 * c, &own, att, c, s.attn)?;
+                self.attention.run(par, shape, qkv, 3 * c, &own, att, c, s.attn)?;
                 None
             }
             KvTarget::Cache { arena, layer, anchor, target } => {
@@ -218,7 +228,7 @@ impl<'a> Block<'a> {
                 let u = update_layer(arena, layer, anchor, &new, target, s.evict)?;
                 prof.stop(Stage::GlobalEviction, m);
                 let m = prof.start();
-                attention(par, shape, qkv, 3 * c, &arena.blocks(layer), att, c, s.attn)?;
+                self.attention.run(par, shape, qkv, 3 * c, &arena.blocks(layer), att, c, s.attn)?;
                 prof.stop(Stage::GlobalAttention, m);
                 Some(u)
             }

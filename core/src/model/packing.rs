@@ -189,6 +189,8 @@ impl<'a> StreamVggt<'a> {
             for lin in Block::linears_mut(block) {
                 from += pack_layer(lin, 1, compute, ctx, &mut carver)?;
             }
+            // Attention follows the precision too (the context says on which path).
+            block.set_attention_kernel(ctx.attention(compute));
         }
         for (lin, k) in self.depth.convs_mut().chain(self.points.convs_mut()) {
             let taps = if lin.w.k_major { 1 } else { conv_taps(lin.w.cols / (k * k), k) };
@@ -224,6 +226,12 @@ impl<'a> StreamVggt<'a> {
             Some(l) => crate::kernels::linear::kernel_name(l),
             None => crate::kernels::gemm::GemmPath::best().name(),
         }
+    }
+
+    /// The attention every transformer block runs ([`Self::pack`] sets the context's choice
+    /// for the precision; f32 when not packed).
+    pub fn attention_kernel(&self) -> crate::kernels::attention::AttentionKernel {
+        self.dino.blocks().first().map_or(crate::kernels::attention::AttentionKernel::F32, Block::attention_kernel)
     }
 
     /// Bytes per stored value of the model's weight matrices (4 f32, 2 f16/bf16, 1 int8): the

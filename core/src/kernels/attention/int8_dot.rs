@@ -132,11 +132,13 @@ pub const fn attention_i8_scratch_len(threads: usize, head_dim: usize) -> usize 
     }
 }
 
-/// The hook of [`super::attention`]: runs the call on the fastest dot-product path
-/// and returns its result when every block is int8, the CPU has the instructions and the call
-/// is well formed; `None` otherwise (the f32 kernel then runs it, or reports what is wrong).
+/// The hook of [`super::AttentionKernel::run`]: runs the call on `isa` (the path the kernel
+/// named, `None` where the CPU has none) and returns its result when every block is int8 and
+/// the call is well formed; `None` otherwise (the f32 kernel then runs it, or reports what is
+/// wrong).
 #[allow(clippy::too_many_arguments)]
 pub fn dispatch(
+    isa: Option<DotIsa>,
     par: &dyn Parallel,
     shape: Heads,
     q: &[f32],
@@ -146,7 +148,7 @@ pub fn dispatch(
     out_stride: usize,
     scratch: &mut [f32],
 ) -> Option<Result<()>> {
-    let isa = DotIsa::best()?;
+    let isa = isa?;
     if shape.n == 0 || shape.heads == 0 || shape.head_dim == 0 {
         return None;
     }
@@ -456,7 +458,7 @@ impl Ctx<'_> {
 
         // SAFETY: the rows were checked against `out` (`check`), and (query, head) pairs are
         // split among tasks without overlap.
-        unsafe { super::write_group(self.out, self.out_stride, q0, nq, h, d, ot, l) };
+        unsafe { super::write_group(self.out, self.out_stride, q0, nq, h, d, d, ot, l) };
     }
 }
 

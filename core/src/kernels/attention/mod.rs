@@ -107,10 +107,17 @@ const fn per_task(head_dim: usize) -> usize {
     2 * GROUP * head_dim + 2 * GROUP + BLOCK_TILES * LANES * KT + 2 * KT * head_dim + ALIGN
 }
 
-/// Scratch (f32 elements) for [`attention`] with `threads` tasks and heads of `head_dim`.
-/// Independent of the number of keys and queries.
+/// Scratch (f32 elements) for [`attention`] (and every [`AttentionKernel`]: the bf16 path's
+/// need is included) with `threads` tasks and heads of `head_dim`. Independent of the number
+/// of keys and queries.
 pub const fn attention_scratch_len(threads: usize, head_dim: usize) -> usize {
-    threads * per_task(head_dim)
+    let f32 = threads * per_task(head_dim);
+    let bf16 = bf16::attention_bf16_scratch_len(threads, head_dim);
+    if bf16 > f32 {
+        bf16
+    } else {
+        f32
+    }
 }
 
 /// The queries' shape: `n` tokens, `heads` heads of `head_dim`, query `i` head `h` at
@@ -168,7 +175,8 @@ impl Isa {
     }
 }
 
-/// `out = softmax(q · kᵀ / √d) · v` per head, over every block of `kv`.
+/// `out = softmax(q · kᵀ / √d) · v` per head, over every block of `kv`, in f32 (int8 pages on
+/// the int8 dot products where the CPU has them): [`AttentionKernel::F32`]'s path.
 ///
 /// With no keys at all the output is zero. `out_stride` must be at least `heads * head_dim`
 /// when `n > 1` (rows of different tasks must not overlap).
@@ -183,20 +191,93 @@ pub fn attention(
     out_stride: usize,
     scratch: &mut [f32],
 ) -> Result<()> {
-    if let Some(r) = int8_dot::dispatch(par, shape, q, q_stride, kv, out, out_stride, scratch) {
-        return r; // int8 pages on a CPU with int8 dot products
+    AttentionKernel::F32.run(par, shape, q, q_stride, kv, out, out_stride, scratch)
+}
+
+/// The attention a precision runs, as the compute context names it
+/// (`ComputeContext::attention`): the one place that decides the path of a call, used by the
+/// model's blocks and by the reports (`summary.json`'s `"kernels": {"attention": ..}`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum AttentionKernel {
+    /// f32 arithmetic on [`Isa::best`]; int8 pages on [`int8_dot::DotIsa::best`] where the CPU
+    /// has a dot-product path (else dequantised per chunk).
+    F32,
+    /// bf16 operands with f32 sums ([`bf16`]) over f32 and f16 pages; int8 pages as for `F32`.
+    Bf16(bf16::Bf16Attention),
+}
+
+/// What a call's KV pages are stored as (the part of a call that picks the path).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum KvStorage {
+    /// f32 or f16 pages (or the frame's own f32 tokens).
+    Float,
+    /// int8 pages ([`KvData::I8`]).
+    Int8,
+}
+
+/// The paths of one [`AttentionKernel`] call, decided by [`AttentionKernel::path`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum AttentionPath {
+    F32(Isa),
+    Int8Dot(int8_dot::DotIsa),
+    Bf16(bf16::Bf16Attention),
+}
+
+impl AttentionPath {
+    /// The name `info` and `summary.json` print (`"avx512-f32"`, `"avx512-vnni"`, `"amx-bf16"`).
+    pub fn name(&self) -> &'static str {
+        match self {
+            AttentionPath::F32(Isa::Portable) => "portable-f32",
+            AttentionPath::F32(Isa::Avx2) => "avx2-f32",
+            AttentionPath::F32(Isa::Avx512) => "avx512-f32",
+            AttentionPath::F32(Isa::Neon) => "neon-f32",
+            AttentionPath::Int8Dot(isa) => isa.name(),
+            AttentionPath::Bf16(k) => k.name(),
+        }
     }
-    attention_isa(
-        Isa::best(),
-        par,
-        shape,
-        q,
-        q_stride,
-        kv,
-        out,
-        out_stride,
-        scratch,
-    )
+}
+
+impl AttentionKernel {
+    /// The path a call over pages stored as `kv` takes on this CPU.
+    pub fn path(&self, kv: KvStorage) -> AttentionPath {
+        match (kv, self) {
+            (KvStorage::Int8, _) => match int8_dot::DotIsa::best() {
+                Some(isa) => AttentionPath::Int8Dot(isa),
+                None => AttentionPath::F32(Isa::best()),
+            },
+            (KvStorage::Float, AttentionKernel::Bf16(k)) => AttentionPath::Bf16(*k),
+            (KvStorage::Float, AttentionKernel::F32) => AttentionPath::F32(Isa::best()),
+        }
+    }
+
+    /// [`attention`]'s contract on the path [`Self::path`] names for `kv`'s pages (blocks of
+    /// mixed storage count as int8 if any is: the int8 and f32 paths read every storage).
+    #[allow(clippy::too_many_arguments)]
+    pub fn run(
+        &self,
+        par: &dyn Parallel,
+        shape: Heads,
+        q: &[f32],
+        q_stride: usize,
+        kv: &dyn KvBlocks,
+        out: &mut [f32],
+        out_stride: usize,
+        scratch: &mut [f32],
+    ) -> Result<()> {
+        let mut int8 = false;
+        kv.for_each_block(&mut |b| int8 |= matches!(b.k, KvData::I8 { .. }) || matches!(b.v, KvData::I8 { .. }));
+        let storage = if int8 { KvStorage::Int8 } else { KvStorage::Float };
+        match self.path(storage) {
+            AttentionPath::Bf16(k) => k.run(par, shape, q, q_stride, kv, out, out_stride, scratch),
+            AttentionPath::Int8Dot(isa) => {
+                if let Some(r) = int8_dot::dispatch(Some(isa), par, shape, q, q_stride, kv, out, out_stride, scratch) {
+                    return r;
+                }
+                attention_isa(Isa::best(), par, shape, q, q_stride, kv, out, out_stride, scratch)
+            }
+            AttentionPath::F32(isa) => attention_isa(isa, par, shape, q, q_stride, kv, out, out_stride, scratch),
+        }
+    }
 }
 
 /// [`attention`] on a chosen instruction set (for tests and benchmarks); fails if the CPU
@@ -545,25 +626,26 @@ impl Ctx<'_> {
 
         // SAFETY: the rows were checked against `out` in attention_isa, and (query, head) pairs
         // are split among tasks without overlap.
-        unsafe { write_group(self.out, self.out_stride, q0, nq, h, d, ot, l) };
+        unsafe { write_group(self.out, self.out_stride, q0, nq, h, d, d, ot, l) };
     }
 }
 
 /// Writes one group's outputs: query `q0 + i`, head `h`, is the query-lane-major accumulator
-/// `ot` (tile, element, lane) divided by its softmax sum in `l` (zero where no key scored).
+/// `ot` (tile of `dt` ≥ `d` rows, element, lane) divided by its softmax sum in `l` (zero where
+/// no key scored).
 ///
 /// # Safety
 /// Every row `(q0 + i) * out_stride + h * d .. + d` for `i < nq` lies inside the output `out`
 /// points into ([`check_rows`]), and no other task writes those elements meanwhile.
 #[allow(clippy::too_many_arguments)]
-unsafe fn write_group(out: RawOut, out_stride: usize, q0: usize, nq: usize, h: usize, d: usize, ot: &[f32], l: &[f32]) {
+unsafe fn write_group(out: RawOut, out_stride: usize, q0: usize, nq: usize, h: usize, d: usize, dt: usize, ot: &[f32], l: &[f32]) {
     for i in 0..nq {
         let (t, lane) = (i / LANES, i % LANES);
         let sum = l[t * LANES + lane];
         let inv = if sum > 0.0 { 1.0 / sum } else { 0.0 };
         let row = (q0 + i) * out_stride + h * d;
         for e in 0..d {
-            let v = ot[t * LANES * d + e * LANES + lane] * inv;
+            let v = ot[t * LANES * dt + e * LANES + lane] * inv;
             // SAFETY: inside `out` and this task's alone (the caller's contract).
             unsafe { out.ptr().add(row + e).write(v) };
         }
@@ -875,3 +957,8 @@ mod arm;
 mod x86;
 
 pub mod int8_dot;
+
+pub mod bf16;
+
+#[cfg(target_arch = "x86_64")]
+mod amx_bf16;

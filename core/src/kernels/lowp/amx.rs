@@ -1,4 +1,5 @@
-//! What the two AMX micro-kernels share: the tile configuration and the 2 × 2 tile loop.
+//! What the two AMX micro-kernels share: the tile configuration and the 2 × 2 tile loop (the
+//! configuration also serves the bf16 attention, `kernels::attention::amx_bf16`).
 //!
 //! Stable Rust (1.95) has no AMX intrinsics (`x86_amx_intrinsics` is nightly-only), so the
 //! instructions are written with `asm!`; the compiler never uses tile registers itself (AMX
@@ -29,7 +30,7 @@ static CONFIG: TileConfig = TileConfig {
 ///
 /// # Safety
 /// The CPU has AMX-TILE and the process was granted the tile state.
-pub(super) unsafe fn begin() {
+pub(crate) unsafe fn begin() {
     // SAFETY: the caller's contract; CONFIG is 64 valid bytes.
     unsafe { core::arch::asm!("ldtilecfg [{}]", in(reg) &CONFIG, options(nostack, readonly)) };
 }
@@ -38,7 +39,7 @@ pub(super) unsafe fn begin() {
 ///
 /// # Safety
 /// As for [`begin`].
-pub(super) unsafe fn end() {
+pub(crate) unsafe fn end() {
     // SAFETY: the caller's contract.
     unsafe { core::arch::asm!("tilerelease", options(nostack, nomem)) };
 }

@@ -1,0 +1,143 @@
+//! The bf16 attention's products on AMX-BF16 (`tdpbf16ps`), one tile of 16 queries at a time;
+//! the conversions and the softmax are the portable code of [`super::bf16`], compiled here with
+//! AVX-512F so they run on zmm. Tiles (the configuration of `lowp::amx`: eight 16 × 64-byte
+//! tiles): C = tmm0..3, B = tmm4, A = tmm5..7.
+//!
+//! - Scores `Sᵀ = K·Qᵀ`: C_kt = 16 keys × 16 queries (f32) for the chunk's four key tiles; per 32
+//!   elements of the head, B = the tile's queries `[16 pairs][16][2]`, A = 16 key rows.
+//! - `Oᵀ += Vᵀ·Pᵀ`: C = 16 output elements × 16 queries loaded from the accumulator, four at a
+//!   time; per 32 keys, B = the weights `[16 pairs][16][2]`, A = 16 rows of the transposed V.
+
+use super::bf16::{Bufs, Ctx, Products, KT};
+use super::{KvBlock, KvBlocks, LANES};
+use core::arch::asm;
+
+macro_rules! tload {
+    ($t:literal, $p:expr, $stride:expr) => {
+        asm!(concat!("tileloadd tmm", $t, ", [{p} + {s}*1]"), p = in(reg) $p, s = in(reg) $stride, options(nostack, readonly, preserves_flags))
+    };
+}
+macro_rules! tstore {
+    ($t:literal, $p:expr, $stride:expr) => {
+        asm!(concat!("tilestored [{p} + {s}*1], tmm", $t), p = in(reg) $p, s = in(reg) $stride, options(nostack, preserves_flags))
+    };
+}
+macro_rules! tzero {
+    ($t:literal) => {
+        asm!(concat!("tilezero tmm", $t), options(nostack, nomem, preserves_flags))
+    };
+}
+macro_rules! tdp {
+    ($c:literal, $a:literal, $b:literal) => {
+        asm!(concat!("tdpbf16ps tmm", $c, ", tmm", $a, ", tmm", $b), options(nostack, nomem, preserves_flags))
+    };
+}
+
+/// Row bytes of every tile operand but the K and V chunks'.
+const ROW: usize = 64;
+
+struct Amx;
+
+// SAFETY: only instantiated by `items`, whose caller checked AMX-BF16 (tiles configured there).
+unsafe impl Products for Amx {
+    #[inline(always)]
+    unsafe fn scores(qb: *const u16, kb: *const u16, s: *mut f32, dp: usize) {
+        let ks = dp * 2; // bytes per key row
+        // SAFETY: the trait's contract bounds every tile read (16 rows at the strides below
+        // inside qb / kb) and write (the 64 score rows); tiles configured by `items`.
+        unsafe {
+            tzero!(0);
+            tzero!(1);
+            tzero!(2);
+            tzero!(3);
+            for step in 0..dp / 32 {
+                let b = qb.add(step * 16 * 32);
+                let a = kb.add(step * 32);
+                tload!(4, b, ROW);
+                tload!(5, a, ks);
+                tdp!(0, 5, 4);
+                tload!(6, a.add(16 * dp), ks);
+                tdp!(1, 6, 4);
+                tload!(7, a.add(32 * dp), ks);
+                tdp!(2, 7, 4);
+                tload!(5, a.add(48 * dp), ks);
+                tdp!(3, 5, 4);
+            }
+            tstore!(0, s, ROW);
+            tstore!(1, s.add(16 * LANES), ROW);
+            tstore!(2, s.add(32 * LANES), ROW);
+            tstore!(3, s.add(48 * LANES), ROW);
+        }
+    }
+
+    #[inline(always)]
+    unsafe fn weighted_values(vt: *const u16, pb: *const u32, o: *mut f32, dp: usize) {
+        const VS: usize = KT * 2; // bytes per transposed V row
+        // SAFETY: as for `scores`: rows e < dp of vt and o, the KT/2 pair rows of pb.
+        unsafe {
+            let mut eb = 0;
+            while eb + 4 <= dp / 16 {
+                let (c, a) = (o.add(eb * 16 * LANES), vt.add(eb * 16 * KT));
+                tload!(0, c, ROW);
+                tload!(1, c.add(16 * LANES), ROW);
+                tload!(2, c.add(32 * LANES), ROW);
+                tload!(3, c.add(48 * LANES), ROW);
+                for step in 0..KT / 32 {
+                    let a = a.add(step * 32);
+                    tload!(4, pb.add(step * 16 * LANES), ROW);
+                    tload!(5, a, VS);
+                    tdp!(0, 5, 4);
+                    tload!(6, a.add(16 * KT), VS);
+                    tdp!(1, 6, 4);
+                    tload!(7, a.add(32 * KT), VS);
+                    tdp!(2, 7, 4);
+                    tload!(5, a.add(48 * KT), VS);
+                    tdp!(3, 5, 4);
+                }
+                tstore!(0, c, ROW);
+                tstore!(1, c.add(16 * LANES), ROW);
+                tstore!(2, c.add(32 * LANES), ROW);
+                tstore!(3, c.add(48 * LANES), ROW);
+                eb += 4;
+            }
+            while eb < dp / 16 {
+                let (c, a) = (o.add(eb * 16 * LANES), vt.add(eb * 16 * KT));
+                tload!(0, c, ROW);
+                for step in 0..KT / 32 {
+                    tload!(4, pb.add(step * 16 * LANES), ROW);
+                    tload!(5, a.add(step * 32), VS);
+                    tdp!(0, 5, 4);
+                }
+                tstore!(0, c, ROW);
+                eb += 1;
+            }
+        }
+    }
+
+    unsafe fn chunk(ctx: &Ctx<'_>, b: &mut Bufs<'_>, blk: &KvBlock<'_>, first: usize, len: usize, tiles: usize) -> bool {
+        // SAFETY: forwarded contract (AMX and AVX-512F present).
+        unsafe { chunk(ctx, b, blk, first, len, tiles) }
+    }
+}
+
+/// # Safety
+/// As for `Products::chunk` on [`Amx`].
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma")]
+unsafe fn chunk(ctx: &Ctx<'_>, b: &mut Bufs<'_>, blk: &KvBlock<'_>, first: usize, len: usize, tiles: usize) -> bool {
+    // SAFETY: the caller's contract.
+    unsafe { ctx.chunk::<Amx>(b, blk, first, len, tiles) }
+}
+
+/// Runs work items `range` of one task on AMX, configuring the tiles for this thread first and
+/// releasing them after.
+///
+/// # Safety
+/// The CPU has AMX-BF16 with the tile state granted to the process, and AVX-512F.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma")]
+pub(super) unsafe fn items(ctx: &Ctx<'_>, range: core::ops::Range<usize>, kv: &dyn KvBlocks, scratch: &mut [f32]) {
+    // SAFETY: the caller's contract.
+    unsafe { crate::kernels::lowp::amx::begin() };
+    ctx.items::<Amx>(range, kv, scratch);
+    // SAFETY: as above.
+    unsafe { crate::kernels::lowp::amx::end() };
+}

@@ -1,0 +1,537 @@
+//! Attention with bf16 operands and f32 sums (issue 12): `S = Q·Kᵀ` and `O += P·V` with the
+//! pre-scaled queries, the keys, the softmax weights P and the values rounded to bf16 (nearest
+//! even), every product summed in f32; the online softmax (running max and sum, the base-2
+//! exponential, the rescale) is the f32 kernel's, in f32. Reads f32 and f16 KV pages; int8
+//! pages stay with `int8_dot` (the dispatch in [`super::AttentionKernel`] sends them there).
+//!
+//! The definition every path computes (the portable one in plain Rust, the tests' reference):
+//! - `q̃ = bf16(q · log2(e)/√d)`, `k̃ = bf16(k)`, `ṽ = bf16(v)` (f16 pages widened exactly first),
+//! - `s_j = Σ_e q̃_e · k̃_je` in f32 (each product exact; the AMX unit's order is its own),
+//! - per chunk of [`KT`] keys: `m' = max(m, max_j s_j)`, `p_j = exp2(s_j − m')`, `l' = l·exp2(m −
+//!   m') + Σ_j p_j` (f32, the unrounded `p_j`; even and odd keys summed apart, then added), `o' = o·exp2(m − m') + Σ_j bf16(p_j) · ṽ_j`,
+//! - `out = o / l`.
+//!
+//! Orientation: both products are computed transposed, `Sᵀ = K·Qᵀ` and `Oᵀ += Vᵀ·Pᵀ`, so the
+//! scores and the accumulator come out query-lane major (one row = [`LANES`] queries), as in the
+//! f32 kernel: the softmax is plain vector code with no horizontal reductions. Buffers (the AMX
+//! tile operands; the portable path reads the same ones), `dp` = `head_dim` rounded up to 32
+//! (one tile row of bf16), padding zero:
+//! - queries `[tile][dp/2][LANES][2]` (the B operand of `Sᵀ`), once per group of 256,
+//! - a K chunk `[KT][dp]` (A of `Sᵀ`) and a V chunk transposed `[dp][KT]` (A of `Oᵀ`), converted
+//!   once per chunk and read by all 16 tiles of the group,
+//! - the weights of one tile and chunk `[KT/2][LANES][2]` (B of `Oᵀ`),
+//! - the accumulator `[tile][dp][LANES]` f32 (C of `Oᵀ`) and one tile's scores `[KT][LANES]`.
+
+use super::{block_ok, check_rows, exp2_lane, f16_bits_to_f32, write_group, Heads, KvBlock, KvBlocks, KvData, RawOut, LANES, TILES};
+use crate::error::{Error, Result};
+use crate::kernels::cpu::Cpu;
+use crate::parallel::{split_range, Parallel};
+use core::sync::atomic::{AtomicBool, Ordering};
+
+/// Queries per work item (one head).
+const GROUP: usize = LANES * TILES;
+/// Keys per step of the recurrence: four AMX tiles of 16 keys, two K steps of 32 for P·V.
+pub const KT: usize = 64;
+/// Head dimensions are padded to this (bf16 values in one 64-byte tile row).
+const DPAD: usize = 32;
+
+/// The bf16 attention paths.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Bf16AttnIsa {
+    /// Plain Rust on the same buffers: the definition the others are tested against.
+    Portable,
+    /// x86-64 AMX-BF16 `tdpbf16ps` for both products, the softmax in AVX-512F.
+    Amx,
+}
+
+impl Bf16AttnIsa {
+    /// Every path, the reference first.
+    pub const ALL: [Bf16AttnIsa; 2] = [Bf16AttnIsa::Portable, Bf16AttnIsa::Amx];
+
+    /// The kernel's name, as `info` and `summary.json` print it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Bf16AttnIsa::Portable => "bf16-portable",
+            Bf16AttnIsa::Amx => "amx-bf16",
+        }
+    }
+
+    /// The kernel, if `cpu` runs it (AMX: the tile state granted, and AVX-512F for the softmax).
+    pub fn kernel(self, cpu: &Cpu) -> Option<Bf16Attention> {
+        match self {
+            Bf16AttnIsa::Portable => Some(Bf16Attention { isa: self }),
+            #[cfg(target_arch = "x86_64")]
+            Bf16AttnIsa::Amx if cpu.amx_bf16 && cpu.avx512f => Some(Bf16Attention { isa: self }),
+            _ => {
+                let _ = cpu;
+                None
+            }
+        }
+    }
+
+    /// The fastest path `cpu` runs beyond the portable one, if any.
+    pub fn best(cpu: &Cpu) -> Option<Bf16Attention> {
+        Bf16AttnIsa::ALL[1..].iter().rev().find_map(|i| i.kernel(cpu))
+    }
+}
+
+/// A bf16 attention path this CPU was checked to run (only [`Bf16AttnIsa::kernel`] makes one).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Bf16Attention {
+    isa: Bf16AttnIsa,
+}
+
+impl Bf16Attention {
+    pub fn isa(&self) -> Bf16AttnIsa {
+        self.isa
+    }
+    pub fn name(&self) -> &'static str {
+        self.isa.name()
+    }
+
+    /// [`super::attention`]'s contract in bf16 (see the module docs), over f32 and f16 blocks.
+    #[allow(clippy::too_many_arguments)]
+    pub fn run(
+        &self,
+        par: &dyn Parallel,
+        shape: Heads,
+        q: &[f32],
+        q_stride: usize,
+        kv: &dyn KvBlocks,
+        out: &mut [f32],
+        out_stride: usize,
+        scratch: &mut [f32],
+    ) -> Result<()> {
+        attention_bf16(self.isa, par, shape, q, q_stride, kv, out, out_stride, scratch)
+    }
+}
+
+const fn pad(d: usize) -> usize {
+    d.div_ceil(DPAD) * DPAD
+}
+
+/// Scratch (f32 elements) of one task for heads of `d` (padded to `dp`), `None` on overflow:
+/// queries (bf16), accumulators, max and sum, two tiles' scores, one's weights (bf16), a K, a
+/// transposed V and a row-major V chunk (bf16), 64-byte alignment slack.
+const fn per_task(d: usize) -> Option<usize> {
+    let Some(dp) = d.checked_add(DPAD - 1) else { return None };
+    let dp = dp / DPAD * DPAD;
+    let Some(gd) = GROUP.checked_mul(dp) else { return None };
+    let Some(v) = (gd / 2).checked_add(gd) else { return None };
+    // kb, vt, vrow: KT·dp/2 f32 elements each.
+    let Some(kd) = KT.checked_mul(dp) else { return None };
+    let Some(v) = v.checked_add(kd / 2 * 3) else { return None };
+    v.checked_add(2 * GROUP + 2 * KT * LANES + KT * LANES / 2 + 16)
+}
+
+/// Scratch (f32 elements) the bf16 kernel needs for `threads` tasks (saturating).
+pub const fn attention_bf16_scratch_len(threads: usize, head_dim: usize) -> usize {
+    match per_task(head_dim) {
+        Some(p) => threads.saturating_mul(p),
+        None => usize::MAX,
+    }
+}
+
+/// Rounds to bf16, nearest even (NaNs quieted, as `half::bf16::from_f32`), branch-free so that
+/// loops over it vectorise.
+#[inline(always)]
+pub fn bf16_bits(x: f32) -> u16 {
+    let b = x.to_bits();
+    let rounded = (b.wrapping_add(0x7fff + ((b >> 16) & 1)) >> 16) as u16;
+    let nan = ((b >> 16) | 0x40) as u16;
+    if b & 0x7fff_ffff > 0x7f80_0000 {
+        nan
+    } else {
+        rounded
+    }
+}
+
+#[inline(always)]
+fn widen(h: u16) -> f32 {
+    f32::from_bits((h as u32) << 16)
+}
+
+/// [`Bf16Attention::run`] on a path (checked by the caller: [`Bf16AttnIsa::kernel`]).
+#[allow(clippy::too_many_arguments)]
+fn attention_bf16(
+    isa: Bf16AttnIsa,
+    par: &dyn Parallel,
+    shape: Heads,
+    q: &[f32],
+    q_stride: usize,
+    kv: &dyn KvBlocks,
+    out: &mut [f32],
+    out_stride: usize,
+    scratch: &mut [f32],
+) -> Result<()> {
+    let Heads { n, heads, head_dim: d } = shape;
+    if n == 0 || heads == 0 || d == 0 {
+        return Ok(());
+    }
+    check_rows(shape, q.len(), q_stride, out.len(), out_stride)?;
+    let mut bad = false;
+    kv.for_each_block(&mut |b| bad |= !block_ok(b, heads, d) || matches!(b.k, KvData::I8 { .. }));
+    if bad {
+        return Err(Error::BadInput { what: "attention_bf16: KV block is int8 or shorter than its strides imply" });
+    }
+    let groups = n.div_ceil(GROUP);
+    let items = groups.checked_mul(heads).ok_or(Error::BadInput { what: "attention: shape overflows" })?;
+    let tasks = par.threads().max(1).min(items);
+    let per = per_task(d).ok_or(Error::BadInput { what: "attention: shape overflows" })?;
+    let need = attention_bf16_scratch_len(tasks, d);
+    if scratch.len() < need {
+        return Err(Error::BufferTooSmall { what: "attention scratch", needed: need as u64, got: scratch.len() as u64 });
+    }
+    let ctx = Ctx {
+        n,
+        heads,
+        d,
+        dp: pad(d),
+        q,
+        q_stride,
+        out: RawOut(out.as_mut_ptr()),
+        out_stride,
+        scale: core::f32::consts::LOG2_E / libm::sqrtf(d as f32),
+        failed: AtomicBool::new(false),
+    };
+    let scr = RawOut(scratch.as_mut_ptr());
+    par.run(tasks, &|t| {
+        // SAFETY: task t alone uses elements [t*per, (t+1)*per) of scratch, which is at least
+        // tasks*per long (checked above); the scratch borrow outlives `run`.
+        let s = unsafe { core::slice::from_raw_parts_mut(scr.ptr().add(t * per), per) };
+        let range = split_range(items, tasks, t);
+        match isa {
+            // SAFETY: `Bf16AttnIsa::kernel` offered AMX only where the CPU has it, the tile
+            // state granted, and AVX-512F.
+            #[cfg(target_arch = "x86_64")]
+            Bf16AttnIsa::Amx => unsafe { super::amx_bf16::items(&ctx, range, kv, s) },
+            _ => ctx.items::<Portable>(range, kv, s),
+        }
+    });
+    if ctx.failed.load(Ordering::Relaxed) {
+        return Err(Error::BadInput { what: "attention: KV blocks changed during the call" });
+    }
+    Ok(())
+}
+
+pub(super) struct Ctx<'a> {
+    n: usize,
+    heads: usize,
+    d: usize,
+    dp: usize,
+    q: &'a [f32],
+    q_stride: usize,
+    out: RawOut,
+    out_stride: usize,
+    scale: f32,
+    failed: AtomicBool,
+}
+
+/// The two products of one tile, per instruction set. Buffers as in the module docs.
+///
+/// # Safety
+/// Implementations may use CPU extensions: only run them where [`Bf16AttnIsa::kernel`] said so.
+pub(super) unsafe trait Products {
+    /// `s[j][lane] = Σ_e q̃[lane][e] · k̃[j][e]` for all `KT` keys.
+    ///
+    /// # Safety
+    /// `qb`: `dp·LANES` bf16 (`[dp/2][LANES][2]`), `kb`: `KT·dp`, `s`: `KT·LANES` f32.
+    unsafe fn scores(qb: *const u16, kb: *const u16, s: *mut f32, dp: usize);
+    /// `o[e][lane] += Σ_j p[j][lane] · ṽ[j][e]` for all `KT` keys.
+    ///
+    /// # Safety
+    /// `vt`: `dp·KT` bf16 (`[dp][KT]`), `pb`: `KT/2·LANES` pairs (`[KT/2][LANES]`, the even
+    /// key in the low half), `o`: `dp·LANES` f32.
+    unsafe fn weighted_values(vt: *const u16, pb: *const u32, o: *mut f32, dp: usize);
+
+    /// [`Ctx::chunk`] on these products, compiled with the instruction set's features (the
+    /// chunk loop runs inside a closure over the blocks, which would not inherit them).
+    ///
+    /// # Safety
+    /// As for the products; `b` carved by `Ctx::item`.
+    unsafe fn chunk(ctx: &Ctx<'_>, b: &mut Bufs<'_>, blk: &KvBlock<'_>, first: usize, len: usize, tiles: usize) -> bool;
+}
+
+/// The plain-Rust products: f32 sums in key (element) order.
+pub(super) struct Portable;
+
+// SAFETY: plain Rust.
+unsafe impl Products for Portable {
+    #[inline(always)]
+    unsafe fn scores(qb: *const u16, kb: *const u16, s: *mut f32, dp: usize) {
+        // SAFETY: the trait's contract.
+        let (qb, kb, s) = unsafe {
+            (core::slice::from_raw_parts(qb, dp * LANES), core::slice::from_raw_parts(kb, KT * dp), core::slice::from_raw_parts_mut(s, KT * LANES))
+        };
+        for (j, sj) in s.chunks_exact_mut(LANES).enumerate() {
+            let mut acc = [0.0f32; LANES];
+            let krow = &kb[j * dp..(j + 1) * dp];
+            for (e, &k) in krow.iter().enumerate() {
+                let k = widen(k);
+                let qe = &qb[(e / 2) * 2 * LANES..][..2 * LANES];
+                for (i, a) in acc.iter_mut().enumerate() {
+                    *a += widen(qe[2 * i + e % 2]) * k;
+                }
+            }
+            sj.copy_from_slice(&acc);
+        }
+    }
+
+    #[inline(always)]
+    unsafe fn weighted_values(vt: *const u16, pb: *const u32, o: *mut f32, dp: usize) {
+        // SAFETY: the trait's contract.
+        let (vt, pb, o) = unsafe {
+            (core::slice::from_raw_parts(vt, dp * KT), core::slice::from_raw_parts(pb, KT / 2 * LANES), core::slice::from_raw_parts_mut(o, dp * LANES))
+        };
+        for (e, oe) in o.chunks_exact_mut(LANES).enumerate() {
+            let mut acc = [0.0f32; LANES];
+            acc.copy_from_slice(oe);
+            for (j, &v) in vt[e * KT..(e + 1) * KT].iter().enumerate() {
+                let v = widen(v);
+                let pj = &pb[(j / 2) * LANES..][..LANES];
+                for (a, &w) in acc.iter_mut().zip(pj) {
+                    *a += widen((w >> (16 * (j % 2))) as u16) * v;
+                }
+            }
+            oe.copy_from_slice(&acc);
+        }
+    }
+
+    unsafe fn chunk(ctx: &Ctx<'_>, b: &mut Bufs<'_>, blk: &KvBlock<'_>, first: usize, len: usize, tiles: usize) -> bool {
+        // SAFETY: forwarded contract.
+        unsafe { ctx.chunk::<Portable>(b, blk, first, len, tiles) }
+    }
+}
+
+/// One task's scratch, carved (64-byte aligned pieces).
+pub(super) struct Bufs<'s> {
+    qb: &'s mut [u16],
+    ot: &'s mut [f32],
+    m: &'s mut [f32],
+    l: &'s mut [f32],
+    s: &'s mut [f32],
+    pb: &'s mut [u32],
+    kb: &'s mut [u16],
+    vt: &'s mut [u16],
+    vrow: &'s mut [u16],
+}
+
+fn as_u16(x: &mut [f32]) -> &mut [u16] {
+    bytemuck::cast_slice_mut(x)
+}
+
+impl Ctx<'_> {
+    /// Work items `range` (head-major: consecutive items share one head's keys and values).
+    #[inline(always)]
+    pub(super) fn items<P: Products>(&self, range: core::ops::Range<usize>, kv: &dyn KvBlocks, scratch: &mut [f32]) {
+        let groups = self.n.div_ceil(GROUP);
+        for item in range {
+            self.item::<P>(item % groups, item / groups, kv, scratch);
+        }
+    }
+
+    /// Queries `[g*GROUP, ...)` of head `h` against every key, products on `P`.
+    #[inline(always)]
+    pub(super) fn item<P: Products>(&self, g: usize, h: usize, kv: &dyn KvBlocks, scratch: &mut [f32]) {
+        let (d, dp) = (self.d, self.dp);
+        let q0 = g * GROUP;
+        let nq = GROUP.min(self.n - q0);
+        let tiles = nq.div_ceil(LANES);
+        let off = scratch.as_ptr().align_offset(64).min(16);
+        let (qb, rest) = scratch[off..].split_at_mut(GROUP * dp / 2);
+        let (ot, rest) = rest.split_at_mut(GROUP * dp);
+        let (m, rest) = rest.split_at_mut(GROUP);
+        let (l, rest) = rest.split_at_mut(GROUP);
+        let (s, rest) = rest.split_at_mut(2 * KT * LANES);
+        let (pb, rest) = rest.split_at_mut(KT * LANES / 2);
+        let (kb, rest) = rest.split_at_mut(KT * dp / 2);
+        let (vt, rest) = rest.split_at_mut(KT * dp / 2);
+        let b = Bufs {
+            qb: as_u16(qb),
+            ot,
+            m,
+            l,
+            s,
+            pb: bytemuck::cast_slice_mut(pb),
+            kb: as_u16(kb),
+            vt: as_u16(vt),
+            vrow: as_u16(&mut rest[..KT * dp / 2]),
+        };
+        // Scaled queries, rounded: tile t, element pair e/2, lane i, element parity. Padding
+        // (lanes past nq, elements past d) is zero, so it scores 0 and is never written out.
+        b.qb.fill(0);
+        for i in 0..nq {
+            let src = &self.q[(q0 + i) * self.q_stride + h * d..][..d];
+            let dst = &mut b.qb[(i / LANES) * LANES * dp..][..LANES * dp];
+            for (e, x) in src.iter().enumerate() {
+                dst[(e / 2) * 2 * LANES + 2 * (i % LANES) + e % 2] = bf16_bits(x * self.scale);
+            }
+        }
+        b.ot.fill(0.0);
+        b.m.fill(f32::NEG_INFINITY);
+        b.l.fill(0.0);
+        b.kb.fill(0);
+        b.vt.fill(0);
+        let mut b = b;
+        kv.for_each_block(&mut |blk| {
+            if !block_ok(blk, self.heads, d) {
+                self.failed.store(true, Ordering::Relaxed);
+                return;
+            }
+            let mut t0 = 0;
+            while t0 < blk.len {
+                let len = KT.min(blk.len - t0);
+                let first = h * blk.head_stride + t0 * blk.token_stride;
+                // SAFETY: `P` was chosen for this CPU (the caller's contract); b as carved.
+                if !unsafe { P::chunk(self, &mut b, blk, first, len, tiles) } {
+                    self.failed.store(true, Ordering::Relaxed);
+                    return;
+                }
+                t0 += len;
+            }
+        });
+        // SAFETY: the rows were checked against `out` (check_rows), and (query, head) pairs are
+        // split among tasks without overlap.
+        unsafe { write_group(self.out, self.out_stride, q0, nq, h, d, dp, b.ot, b.l) };
+    }
+}
+
+impl Ctx<'_> {
+    /// One chunk of `len` keys starting at element `first` of `blk`, for the group's `tiles`
+    /// tiles: convert K and V once, then per tile scores, softmax step, P·V. False if the
+    /// block is not f32 or f16.
+    ///
+    /// # Safety
+    /// `P`'s products run on this CPU; `b` carved by `Ctx::item`.
+    #[inline(always)]
+    pub(super) unsafe fn chunk<P: Products>(&self, b: &mut Bufs<'_>, blk: &KvBlock<'_>, first: usize, len: usize, tiles: usize) -> bool {
+        let dp = self.dp;
+        if !convert_chunk(blk, first, len, self.d, dp, b.kb, b.vt, b.vrow) {
+            return false;
+        }
+        // Scores of the next tile are issued before this tile's softmax, into the other
+        // buffer: the AMX unit computes them while the vector units take the exponentials.
+        let (s0, s1) = b.s.split_at_mut(KT * LANES);
+        let bufs = [s0, s1];
+        // SAFETY (all products): the buffers have the sizes the contract names (`item`).
+        unsafe { P::scores(b.qb.as_ptr(), b.kb.as_ptr(), bufs[0].as_mut_ptr(), dp) };
+        for t in 0..tiles {
+            if t + 1 < tiles {
+                // SAFETY: as above.
+                unsafe { P::scores(b.qb[(t + 1) * LANES * dp..].as_ptr(), b.kb.as_ptr(), bufs[(t + 1) % 2].as_mut_ptr(), dp) };
+            }
+            let ot = &mut b.ot[t * LANES * dp..(t + 1) * LANES * dp];
+            softmax(bufs[t % 2], len, &mut b.m[t * LANES..][..LANES], &mut b.l[t * LANES..][..LANES], b.pb, ot);
+            // SAFETY: as above.
+            unsafe { P::weighted_values(b.vt.as_ptr(), b.pb.as_ptr(), ot.as_mut_ptr(), dp) };
+        }
+        true
+    }
+}
+
+/// The online-softmax step of one tile over the first `len` keys of its scores `s`: new
+/// running max `m` and sum `l`, the accumulator `ot` rescaled (skipped when no lane's max
+/// moved: the factor is then exactly 1), the weights rounded into `pb` (pairs of keys; keys
+/// past `len` zero).
+#[inline(always)]
+fn softmax(s: &[f32], len: usize, m: &mut [f32], l: &mut [f32], pb: &mut [u32], ot: &mut [f32]) {
+    let mut mx = [f32::NEG_INFINITY; LANES];
+    for sj in s[..len * LANES].chunks_exact(LANES) {
+        for (x, &v) in mx.iter_mut().zip(sj) {
+            *x = if v > *x { v } else { *x };
+        }
+    }
+    let mut corr = [0.0f32; LANES];
+    let mut m_new = [0.0f32; LANES];
+    let mut moved = false;
+    for i in 0..LANES {
+        m_new[i] = if mx[i] > m[i] { mx[i] } else { m[i] };
+        corr[i] = exp2_lane(m[i] - m_new[i]);
+        moved |= corr[i] != 1.0;
+    }
+    // Two partial sums (even and odd keys) keep the additions off one dependency chain.
+    let (mut even, mut odd) = ([0.0f32; LANES], [0.0f32; LANES]);
+    let full = len / 2;
+    let (done, rest) = pb.split_at_mut(full * LANES);
+    for (pair, s2) in done.chunks_exact_mut(LANES).zip(s.chunks_exact(2 * LANES)) {
+        let (s0, s1) = s2.split_at(LANES);
+        for i in 0..LANES {
+            let p0 = exp2_lane(s0[i] - m_new[i]);
+            let p1 = exp2_lane(s1[i] - m_new[i]);
+            even[i] += p0;
+            odd[i] += p1;
+            pair[i] = bf16_bits(p0) as u32 | (bf16_bits(p1) as u32) << 16;
+        }
+    }
+    rest.fill(0);
+    if len % 2 == 1 {
+        let s0 = &s[(len - 1) * LANES..][..LANES];
+        for i in 0..LANES {
+            let p0 = exp2_lane(s0[i] - m_new[i]);
+            even[i] += p0;
+            rest[i] = bf16_bits(p0) as u32;
+        }
+    }
+    for i in 0..LANES {
+        l[i] = l[i] * corr[i] + (even[i] + odd[i]);
+        m[i] = m_new[i];
+    }
+    if moved {
+        for oe in ot.chunks_exact_mut(LANES) {
+            for (o, c) in oe.iter_mut().zip(&corr) {
+                *o *= c;
+            }
+        }
+    }
+}
+
+/// Converts rows `j < len` of one head's chunk starting at element `first`: K into `kb[j][e]`,
+/// V transposed into `vt[e][j]` (through `vrow`, `KT·dp` values of scratch: the rows are
+/// converted contiguously, which vectorises, then moved as key pairs, a 32-bit transpose);
+/// rows (columns) past `len` are zeroed. False if the block is not f32 or f16 (the caller's
+/// check makes that "changed during the call").
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn convert_chunk(b: &KvBlock<'_>, first: usize, len: usize, d: usize, dp: usize, kb: &mut [u16], vt: &mut [u16], vrow: &mut [u16]) -> bool {
+    let ts = b.token_stride;
+    match (b.k, b.v) {
+        (KvData::F32(k), KvData::F32(v)) => {
+            for j in 0..len {
+                let o = first + j * ts;
+                for (dst, &x) in kb[j * dp..j * dp + d].iter_mut().zip(&k[o..o + d]) {
+                    *dst = bf16_bits(x);
+                }
+                for (dst, &x) in vrow[j * dp..j * dp + d].iter_mut().zip(&v[o..o + d]) {
+                    *dst = bf16_bits(x);
+                }
+            }
+        }
+        (KvData::F16(k), KvData::F16(v)) => {
+            for j in 0..len {
+                let o = first + j * ts;
+                for (dst, x) in kb[j * dp..j * dp + d].iter_mut().zip(&k[o..o + d]) {
+                    *dst = bf16_bits(f16_bits_to_f32(x.to_bits()));
+                }
+                for (dst, x) in vrow[j * dp..j * dp + d].iter_mut().zip(&v[o..o + d]) {
+                    *dst = bf16_bits(f16_bits_to_f32(x.to_bits()));
+                }
+            }
+        }
+        _ => return false,
+    }
+    if len < KT {
+        kb[len * dp..KT * dp].fill(0);
+        vrow[len * dp..KT * dp].fill(0);
+    }
+    // vt[e][2jp + i] = vrow[2jp + i][e]: one u32 move per key pair and element.
+    let pairs = len.div_ceil(2);
+    for e in 0..d {
+        let dst = &mut vt[e * KT..(e + 1) * KT];
+        for jp in 0..pairs {
+            dst[2 * jp] = vrow[2 * jp * dp + e];
+            dst[2 * jp + 1] = vrow[(2 * jp + 1) * dp + e];
+        }
+        dst[2 * pairs..].fill(0);
+    }
+    true
+}
