@@ -398,7 +398,7 @@ fn dispatch_names_one_path_and_keeps_f32_bit_identical() {
     }
     // Which path: AMX where the CPU has it; the portable definition in the scalar context;
     // int8 pages on the int8 dot products whatever the precision.
-    let want_bf16 = if cpu().amx_bf16 && cpu().avx512f { "amx-bf16" } else { "avx512-f32" };
+    let want_bf16 = if cpu().amx_bf16 && cpu().avx512f && cpu().avx512_bf16 { "amx-bf16" } else { "avx512-f32" };
     if Isa::best() == Isa::Avx512 {
         assert_eq!(ctx.attention(Compute::Bf16).path(KvStorage::Float).name(), want_bf16);
     }

@@ -8,9 +8,10 @@
 //! - `Oᵀ += Vᵀ·Pᵀ`: C = 16 output elements × 16 queries loaded from the accumulator, four at a
 //!   time; per 32 keys, B = the weights `[16 pairs][16][2]`, A = 16 rows of the transposed V.
 
-use super::bf16::{Bufs, Ctx, Products, KT};
-use super::{KvBlock, KvBlocks, LANES};
+use super::bf16::{convert_rows, transpose_v, Bufs, Ctx, Products, KT};
+use super::{KvBlock, KvBlocks, KvData, LANES};
 use core::arch::asm;
+use core::arch::x86_64::*;
 
 macro_rules! tload {
     ($t:literal, $p:expr, $stride:expr) => {
@@ -118,11 +119,109 @@ unsafe impl Products for Amx {
         // SAFETY: forwarded contract (AMX and AVX-512F present).
         unsafe { chunk(ctx, b, blk, first, len, tiles) }
     }
+
+    /// The definition's conversion, with f16 pages widened and rounded by `vcvtph2ps` /
+    /// `vcvtneps2bf16` (identical: widened f16 values are never f32 subnormals, the one input
+    /// the instruction rounds differently) and V transposed in registers, where the head is a
+    /// multiple of 16 wide; the portable code otherwise.
+    #[inline(always)]
+    unsafe fn convert(blk: &KvBlock<'_>, first: usize, len: usize, d: usize, dp: usize, kb: &mut [u16], vt: &mut [u16], vrow: &mut [u16]) -> bool {
+        let ok = match (blk.k, blk.v) {
+            (KvData::F16(k), KvData::F16(v)) if d % 16 == 0 => {
+                for j in 0..len {
+                    let o = first + j * blk.token_stride;
+                    let (kr, vr) = (&k[o..o + d], &v[o..o + d]);
+                    let (kd, vd) = (&mut kb[j * dp..j * dp + d], &mut vrow[j * dp..j * dp + d]);
+                    for e in (0..d).step_by(16) {
+                        // SAFETY: 16 values at e < d of each row and destination (sliced above);
+                        // AVX-512F/BF16 present (the kernel's contract).
+                        unsafe {
+                            let kx = _mm512_cvtph_ps(_mm256_loadu_si256(kr.as_ptr().add(e).cast()));
+                            let vx = _mm512_cvtph_ps(_mm256_loadu_si256(vr.as_ptr().add(e).cast()));
+                            _mm256_storeu_si256(kd.as_mut_ptr().add(e).cast(), core::mem::transmute::<__m256bh, __m256i>(_mm512_cvtneps_pbh(kx)));
+                            _mm256_storeu_si256(vd.as_mut_ptr().add(e).cast(), core::mem::transmute::<__m256bh, __m256i>(_mm512_cvtneps_pbh(vx)));
+                        }
+                    }
+                }
+                if len < KT {
+                    kb[len * dp..KT * dp].fill(0);
+                    vrow[len * dp..KT * dp].fill(0);
+                }
+                true
+            }
+            _ => convert_rows(blk, first, len, d, dp, kb, vrow),
+        };
+        if !ok {
+            return false;
+        }
+        if d % 16 == 0 {
+            // SAFETY: vrow holds KT rows of dp >= d values, vt dp rows of KT; AVX-512F present.
+            unsafe { transpose_v16(vrow, vt, d, dp) };
+        } else {
+            transpose_v(vrow, vt, d, dp);
+        }
+        true
+    }
+}
+
+/// [`transpose_v`] for `d` a multiple of 16: per 16 elements and 16 key pairs, the pairs are
+/// packed into 32-bit lanes (`vrow[2p][e] | vrow[2p+1][e] << 16`) and the 16 × 16 block of
+/// lanes transposed (unpack 32, unpack 64, two 128-bit shuffles: 64 shuffles).
+///
+/// # Safety
+/// `vrow`: `KT·dp`, `vt`: at least `d·KT` values, `d % 16 == 0`; AVX-512F.
+#[inline(always)]
+unsafe fn transpose_v16(vrow: &[u16], vt: &mut [u16], d: usize, dp: usize) {
+    debug_assert!(vrow.len() >= KT * dp && vt.len() >= d * KT && d <= dp);
+    // SAFETY: every load is 16 u16 at a row start + e < d of vrow, every store 16 u32 inside
+    // row e < d of vt (asserted sizes); AVX-512F (the caller's contract).
+    unsafe {
+        for eb in (0..d).step_by(16) {
+            for jb in 0..KT / 32 {
+                let mut r = [_mm512_setzero_si512(); 16];
+                for (p, rp) in r.iter_mut().enumerate() {
+                    let j = 2 * (jb * 16 + p);
+                    let a = _mm512_cvtepu16_epi32(_mm256_loadu_si256(vrow.as_ptr().add(j * dp + eb).cast()));
+                    let b = _mm512_cvtepu16_epi32(_mm256_loadu_si256(vrow.as_ptr().add((j + 1) * dp + eb).cast()));
+                    *rp = _mm512_or_si512(a, _mm512_slli_epi32::<16>(b));
+                }
+                let mut t = [_mm512_setzero_si512(); 16];
+                for i in 0..8 {
+                    t[2 * i] = _mm512_unpacklo_epi32(r[2 * i], r[2 * i + 1]);
+                    t[2 * i + 1] = _mm512_unpackhi_epi32(r[2 * i], r[2 * i + 1]);
+                }
+                let mut u = [_mm512_setzero_si512(); 16];
+                for i in 0..4 {
+                    u[4 * i] = _mm512_unpacklo_epi64(t[4 * i], t[4 * i + 2]);
+                    u[4 * i + 1] = _mm512_unpackhi_epi64(t[4 * i], t[4 * i + 2]);
+                    u[4 * i + 2] = _mm512_unpacklo_epi64(t[4 * i + 1], t[4 * i + 3]);
+                    u[4 * i + 3] = _mm512_unpackhi_epi64(t[4 * i + 1], t[4 * i + 3]);
+                }
+                // u[4i + k], 128-bit lane L: rows 4i..4i+3 at column 4L + k.
+                for k in 0..4 {
+                    let v0 = _mm512_shuffle_i32x4::<0x44>(u[k], u[4 + k]);
+                    let v1 = _mm512_shuffle_i32x4::<0xEE>(u[k], u[4 + k]);
+                    let w0 = _mm512_shuffle_i32x4::<0x44>(u[8 + k], u[12 + k]);
+                    let w1 = _mm512_shuffle_i32x4::<0xEE>(u[8 + k], u[12 + k]);
+                    let out = [
+                        _mm512_shuffle_i32x4::<0x88>(v0, w0),
+                        _mm512_shuffle_i32x4::<0xDD>(v0, w0),
+                        _mm512_shuffle_i32x4::<0x88>(v1, w1),
+                        _mm512_shuffle_i32x4::<0xDD>(v1, w1),
+                    ];
+                    for (l, o) in out.iter().enumerate() {
+                        let e = eb + 4 * l + k;
+                        _mm512_storeu_si512(vt.as_mut_ptr().add(e * KT + jb * 32).cast(), *o);
+                    }
+                }
+            }
+        }
+    }
 }
 
 /// # Safety
 /// As for `Products::chunk` on [`Amx`].
-#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma")]
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512bf16,avx2,fma,f16c")]
 unsafe fn chunk(ctx: &Ctx<'_>, b: &mut Bufs<'_>, blk: &KvBlock<'_>, first: usize, len: usize, tiles: usize) -> bool {
     // SAFETY: the caller's contract.
     unsafe { ctx.chunk::<Amx>(b, blk, first, len, tiles) }
@@ -132,8 +231,8 @@ unsafe fn chunk(ctx: &Ctx<'_>, b: &mut Bufs<'_>, blk: &KvBlock<'_>, first: usize
 /// releasing them after.
 ///
 /// # Safety
-/// The CPU has AMX-BF16 with the tile state granted to the process, and AVX-512F.
-#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma")]
+/// The CPU has AMX-BF16 with the tile state granted to the process, AVX-512F and AVX512-BF16.
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512bf16,avx2,fma,f16c")]
 pub(super) unsafe fn items(ctx: &Ctx<'_>, range: core::ops::Range<usize>, kv: &dyn KvBlocks, scratch: &mut [f32]) {
     // SAFETY: the caller's contract.
     unsafe { crate::kernels::lowp::amx::begin() };

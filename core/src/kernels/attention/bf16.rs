@@ -40,7 +40,8 @@ const DPAD: usize = 32;
 pub enum Bf16AttnIsa {
     /// Plain Rust on the same buffers: the definition the others are tested against.
     Portable,
-    /// x86-64 AMX-BF16 `tdpbf16ps` for both products, the softmax in AVX-512F.
+    /// x86-64 AMX-BF16 `tdpbf16ps` for both products, the softmax in AVX-512F, f16 pages
+    /// converted by AVX512-BF16.
     Amx,
 }
 
@@ -56,12 +57,13 @@ impl Bf16AttnIsa {
         }
     }
 
-    /// The kernel, if `cpu` runs it (AMX: the tile state granted, and AVX-512F for the softmax).
+    /// The kernel, if `cpu` runs it (AMX: the tile state granted, AVX-512F for the softmax and
+    /// AVX512-BF16 for the conversions).
     pub fn kernel(self, cpu: &Cpu) -> Option<Bf16Attention> {
         match self {
             Bf16AttnIsa::Portable => Some(Bf16Attention { isa: self }),
             #[cfg(target_arch = "x86_64")]
-            Bf16AttnIsa::Amx if cpu.amx_bf16 && cpu.avx512f => Some(Bf16Attention { isa: self }),
+            Bf16AttnIsa::Amx if cpu.amx_bf16 && cpu.avx512f && cpu.avx512_bf16 => Some(Bf16Attention { isa: self }),
             _ => {
                 let _ = cpu;
                 None
@@ -250,6 +252,21 @@ pub(super) unsafe trait Products {
     /// # Safety
     /// As for the products; `b` carved by `Ctx::item`.
     unsafe fn chunk(ctx: &Ctx<'_>, b: &mut Bufs<'_>, blk: &KvBlock<'_>, first: usize, len: usize, tiles: usize) -> bool;
+
+    /// One chunk's K rows into `kb` and V transposed into `vt` (through `vrow`), as
+    /// [`convert_rows`] and [`transpose_v`] define them; false for a block that is not f32/f16.
+    ///
+    /// # Safety
+    /// As for the products.
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    unsafe fn convert(blk: &KvBlock<'_>, first: usize, len: usize, d: usize, dp: usize, kb: &mut [u16], vt: &mut [u16], vrow: &mut [u16]) -> bool {
+        if !convert_rows(blk, first, len, d, dp, kb, vrow) {
+            return false;
+        }
+        transpose_v(vrow, vt, d, dp);
+        true
+    }
 }
 
 /// The plain-Rust products: f32 sums in key (element) order.
@@ -406,7 +423,8 @@ impl Ctx<'_> {
     #[inline(always)]
     pub(super) unsafe fn chunk<P: Products>(&self, b: &mut Bufs<'_>, blk: &KvBlock<'_>, first: usize, len: usize, tiles: usize) -> bool {
         let dp = self.dp;
-        if !convert_chunk(blk, first, len, self.d, dp, b.kb, b.vt, b.vrow) {
+        // SAFETY: `P` runs on this CPU (the caller's contract).
+        if !unsafe { P::convert(blk, first, len, self.d, dp, b.kb, b.vt, b.vrow) } {
             return false;
         }
         // Scores of the next tile are issued before this tile's softmax, into the other
@@ -486,13 +504,10 @@ fn softmax(s: &[f32], len: usize, m: &mut [f32], l: &mut [f32], pb: &mut [u32], 
 }
 
 /// Converts rows `j < len` of one head's chunk starting at element `first`: K into `kb[j][e]`,
-/// V transposed into `vt[e][j]` (through `vrow`, `KT·dp` values of scratch: the rows are
-/// converted contiguously, which vectorises, then moved as key pairs, a 32-bit transpose);
-/// rows (columns) past `len` are zeroed. False if the block is not f32 or f16 (the caller's
-/// check makes that "changed during the call").
+/// V into `vrow[j][e]` (row-major, for [`transpose_v`]); rows past `len` are zeroed. False if
+/// the block is not f32 or f16 (the caller's check makes that "changed during the call").
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn convert_chunk(b: &KvBlock<'_>, first: usize, len: usize, d: usize, dp: usize, kb: &mut [u16], vt: &mut [u16], vrow: &mut [u16]) -> bool {
+pub(super) fn convert_rows(b: &KvBlock<'_>, first: usize, len: usize, d: usize, dp: usize, kb: &mut [u16], vrow: &mut [u16]) -> bool {
     let ts = b.token_stride;
     match (b.k, b.v) {
         (KvData::F32(k), KvData::F32(v)) => {
@@ -523,15 +538,18 @@ fn convert_chunk(b: &KvBlock<'_>, first: usize, len: usize, d: usize, dp: usize,
         kb[len * dp..KT * dp].fill(0);
         vrow[len * dp..KT * dp].fill(0);
     }
-    // vt[e][2jp + i] = vrow[2jp + i][e]: one u32 move per key pair and element.
-    let pairs = len.div_ceil(2);
+    true
+}
+
+/// `vt[e][j] = vrow[j][e]` for `e < d` and all `KT` keys (rows past the chunk are zero in
+/// `vrow`): one move per key pair and element.
+#[inline(always)]
+pub(super) fn transpose_v(vrow: &[u16], vt: &mut [u16], d: usize, dp: usize) {
     for e in 0..d {
         let dst = &mut vt[e * KT..(e + 1) * KT];
-        for jp in 0..pairs {
+        for jp in 0..KT / 2 {
             dst[2 * jp] = vrow[2 * jp * dp + e];
             dst[2 * jp + 1] = vrow[(2 * jp + 1) * dp + e];
         }
-        dst[2 * pairs..].fill(0);
     }
-    true
 }
