@@ -127,7 +127,7 @@ unsafe impl Products for Amx {
     #[inline(always)]
     unsafe fn convert(blk: &KvBlock<'_>, first: usize, len: usize, d: usize, dp: usize, kb: &mut [u16], vt: &mut [u16], vrow: &mut [u16]) -> bool {
         let ok = match (blk.k, blk.v) {
-            (KvData::F16(k), KvData::F16(v)) if d % 16 == 0 => {
+            (KvData::F16(k), KvData::F16(v)) if d.is_multiple_of(16) => {
                 for j in 0..len {
                     let o = first + j * blk.token_stride;
                     let (kr, vr) = (&k[o..o + d], &v[o..o + d]);
@@ -154,7 +154,7 @@ unsafe impl Products for Amx {
         if !ok {
             return false;
         }
-        if d % 16 == 0 {
+        if d.is_multiple_of(16) {
             // SAFETY: vrow holds KT rows of dp >= d values, vt dp rows of KT; AVX-512F present.
             unsafe { transpose_v16(vrow, vt, d, dp) };
         } else {
