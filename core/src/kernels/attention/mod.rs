@@ -325,12 +325,16 @@ pub fn attention_isa(
         .checked_mul(2 * GROUP + 2 * KT)
         .and_then(|v| v.checked_add(per_task(0)))
         .and_then(|per| per.checked_mul(tasks));
-    if need.is_none_or(|n| scratch.len() < n) {
+    // Every kernel asks for the one size callers allocate, `attention_scratch_len` (for small
+    // heads the bf16 kernel's need, above this kernel's own), so a buffer sized for one kernel
+    // is refused or accepted alike by all.
+    let shared = bf16::attention_bf16_scratch_len(tasks, d);
+    if need.is_none_or(|n| scratch.len() < n.max(shared)) {
         return Err(Error::BufferTooSmall {
             what: "attention scratch",
-            needed: (tasks as u64).saturating_mul(
-                (d as u64).saturating_mul((2 * GROUP + 2 * KT) as u64) + per_task(0) as u64,
-            ),
+            needed: (tasks as u64)
+                .saturating_mul((d as u64).saturating_mul((2 * GROUP + 2 * KT) as u64) + per_task(0) as u64)
+                .max(shared as u64),
             got: scratch.len() as u64,
         });
     }
