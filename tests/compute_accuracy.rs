@@ -105,7 +105,9 @@ fn each_compute_precision_stays_close_to_the_f32_model() {
     // (stream, budget, [bf16, int8] bounds on the worst relative error of any output, least
     // share of kept entries on any frame, most tokens a budget or length may differ by).
     // Measured on Sapphire Rapids (amx-bf16 / amx-int8; the scalar kernels within 10%), worst
-    // output: bf16 2.0e-2 / 6.6e-2 / 9.4e-2, int8 8.4e-2 / 1.4e-1 / 1.5e-1; least shared
+    // output: bf16 2.4e-2 / 6.7e-2 / 1.0e-1, int8 9.6e-2 / 1.5e-1 / 1.4e-1 (since the DPT 1x1 and
+    // transposed convolutions run in the compute precision too; before: bf16 2.0e-2 / 6.6e-2 /
+    // 9.4e-2, int8 8.4e-2 / 1.4e-1 / 1.5e-1); least shared
     // bf16 93.8% / 88.0%, int8 82.8% / 81.8%; budgets and lengths at most 1 token apart.
     // Bounds: about 3x the worst error, shares about 5 points below the measured.
     let cases = [

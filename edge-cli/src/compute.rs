@@ -41,8 +41,8 @@ pub struct Kernels {
     pub gemm: String,
     /// The DPT heads' convolutions and the patch embedding.
     pub conv: String,
-    /// The DPT heads' transposed convolutions (int8 files keep their weights in f16, so int8
-    /// compute runs them on the f32 GEMM).
+    /// The DPT heads' transposed convolutions (for int8 compute their f32/f16 weights are
+    /// quantised at packing, so they run where the other convolutions do).
     pub conv_transpose: String,
     pub attention: String,
 }
@@ -58,7 +58,10 @@ impl Kernels {
             Compute::F32 => (f32_gemm(), f32_gemm()),
             _ => (model.gemm_kernel().to_string(), model.conv_kernel().to_string()),
         };
-        let conv_transpose = if model.compute() == Compute::Bf16 { conv.clone() } else { f32_gemm() };
+        let conv_transpose = match model.compute() {
+            Compute::F32 => f32_gemm(),
+            _ => model.conv_transpose_kernel().to_string(),
+        };
         Kernels { gemm, conv, conv_transpose, ..Kernels::f32_rest(kv) }
     }
 
@@ -69,8 +72,7 @@ impl Kernels {
             Compute::Bf16 => ctx.gemm_bf16().name().to_string(),
             Compute::Int8 => ctx.gemm_i8().name().to_string(),
         };
-        let conv_transpose = if compute == Compute::Bf16 { gemm.clone() } else { f32_gemm() };
-        Kernels { conv: gemm.clone(), gemm, conv_transpose, ..Kernels::f32_rest(kv) }
+        Kernels { conv: gemm.clone(), conv_transpose: gemm.clone(), gemm, ..Kernels::f32_rest(kv) }
     }
 
     /// The operations that stay f32 in every precision (so far); attention over int8 KV runs on

@@ -76,8 +76,8 @@ fn each_precision_runs_and_names_its_kernels() {
         (&f32_file, "f32", Compute::F32, f32_gemm.clone(), f32_gemm.clone()),
         (&f32_file, "bf16", Compute::Bf16, ctx.gemm_bf16().name().to_string(), ctx.gemm_bf16().name().to_string()),
         (&int8_file, "f32", Compute::F32, f32_gemm.clone(), f32_gemm.clone()),
-        // int8 files keep the transposed convolutions' weights in f16.
-        (&int8_file, "int8", Compute::Int8, ctx.gemm_i8().name().to_string(), f32_gemm.clone()),
+        // int8 files keep the transposed convolutions' weights in f32: quantised at packing.
+        (&int8_file, "int8", Compute::Int8, ctx.gemm_i8().name().to_string(), ctx.gemm_i8().name().to_string()),
     ];
     for (model, arg, compute, gemm, conv_transpose) in cases {
         let out = d.join(format!("out-{arg}-{}", model.file_stem().unwrap().to_string_lossy()));

@@ -9,10 +9,13 @@
 //! channels (the RGB patch embedding) the columns keep torch's `(ci, ky, kx)` order, whose runs
 //! are a kernel row of one channel.
 //!
+//! The `*_relu_in` forms convolve `relu(x)`, applying the ReLU as rows are gathered, so the DPT
+//! residual units need no pass over their maps to activate them.
+//!
 //! A layer whose weights were packed for bf16 or int8 compute (`Linear::packed`, in the order
 //! [`conv_taps`] names) runs on the low-precision driver instead, reading the same im2col rows.
 
-use super::gemm::{gemm_scratch_len, matmul, matmul_tap_major, RowSource};
+use super::gemm::{gemm_scratch_len, matmul, matmul_tap_major, Dense, RowSource};
 use crate::error::{Error, Result};
 use crate::parallel::Parallel;
 use crate::weights::Linear;
@@ -47,6 +50,32 @@ struct Im2col<'a> {
 
 /// The im2col view with columns `(ky, kx, ci)`: runs are contiguous channel slices.
 struct Im2colTapMajor<'a>(Im2col<'a>);
+
+/// Another source's rows with ReLU applied as they are gathered: a convolution of `relu(x)`
+/// without a pass over the map to write it (the DPT residual units' activations).
+struct Relu<S>(S);
+
+impl<S: RowSource> RowSource for Relu<S> {
+    fn rows(&self) -> usize {
+        self.0.rows()
+    }
+    fn cols(&self) -> usize {
+        self.0.cols()
+    }
+    fn row_segment(&self, r: usize, k0: usize, dst: &mut [f32]) {
+        self.0.row_segment(r, k0, dst);
+        super::act::relu(dst);
+    }
+    fn pack_rows(&self, r0: usize, rows: usize, k0: usize, kc: usize, dst: &mut [f32], ld: usize) {
+        self.0.pack_rows(r0, rows, k0, kc, dst, ld);
+        for i in 0..rows {
+            super::act::relu(&mut dst[i * ld..i * ld + kc]);
+        }
+    }
+    fn validate(&self) -> Result<()> {
+        self.0.validate()
+    }
+}
 
 impl RowSource for Im2colTapMajor<'_> {
     fn rows(&self) -> usize {
@@ -154,6 +183,36 @@ pub fn conv2d(
     out: &mut [f32],
     scratch: &mut [f32],
 ) -> Result<()> {
+    conv2d_impl(par, x, s, conv, out, scratch, false)
+}
+
+/// [`conv2d`] of `relu(x)`, the ReLU applied while the rows are gathered (`x` is not written):
+/// bit-identical to a ReLU pass followed by [`conv2d`].
+pub fn conv2d_relu_in(par: &dyn Parallel, x: &[f32], s: ConvShape, conv: &Linear<'_>, out: &mut [f32], scratch: &mut [f32]) -> Result<()> {
+    conv2d_impl(par, x, s, conv, out, scratch, true)
+}
+
+/// Sends `src` (ReLU'd as gathered if `relu`) to the packed driver or the f32 GEMM; `taps` is
+/// the f32 GEMM's K permutation (0: none, torch's order).
+#[allow(clippy::too_many_arguments)] // the convolution's operands plus its two gather choices
+fn run_rows<S: RowSource>(par: &dyn Parallel, src: S, conv: &Linear<'_>, taps: usize, out: &mut [f32], scratch: &mut [f32], relu: bool) -> Result<()> {
+    if relu {
+        run_src(par, &Relu(src), conv, taps, out, scratch)
+    } else {
+        run_src(par, &src, conv, taps, out, scratch)
+    }
+}
+
+fn run_src(par: &dyn Parallel, src: &dyn RowSource, conv: &Linear<'_>, taps: usize, out: &mut [f32], scratch: &mut [f32]) -> Result<()> {
+    match (&conv.packed, taps) {
+        // Packed weights (bf16 / int8 compute) were packed in the order `conv_taps` names.
+        (Some(p), _) => p.matmul_rows(par, src, conv.b, out, conv.out_dim(), scratch),
+        (None, 0) => matmul(par, src, &conv.w, conv.b, out, conv.out_dim(), scratch),
+        (None, t) => matmul_tap_major(par, src, &conv.w, t, conv.b, out, conv.out_dim(), scratch),
+    }
+}
+
+fn conv2d_impl(par: &dyn Parallel, x: &[f32], s: ConvShape, conv: &Linear<'_>, out: &mut [f32], scratch: &mut [f32], relu: bool) -> Result<()> {
     if x.len() < s.h * s.w * s.cin
         || s.k == 0
         || s.cin == 0
@@ -173,14 +232,31 @@ pub fn conv2d(
         ow,
         rows: oh * ow,
     };
-    let tap_major = gathers_tap_major(s.cin, s.k) && !conv.w.k_major;
-    match (&conv.packed, tap_major) {
-        // Packed weights (bf16 / int8 compute) were packed in the order `conv_taps` names.
-        (Some(p), true) => p.matmul_rows(par, &Im2colTapMajor(src), conv.b, out, conv.out_dim(), scratch),
-        (Some(p), false) => p.matmul_rows(par, &src, conv.b, out, conv.out_dim(), scratch),
-        (None, true) => matmul_tap_major(par, &Im2colTapMajor(src), &conv.w, s.k * s.k, conv.b, out, conv.out_dim(), scratch),
-        (None, false) => matmul(par, &src, &conv.w, conv.b, out, conv.out_dim(), scratch),
+    if gathers_tap_major(s.cin, s.k) && !conv.w.k_major {
+        run_rows(par, Im2colTapMajor(src), conv, s.k * s.k, out, scratch, relu)
+    } else {
+        run_rows(par, src, conv, 0, out, scratch, relu)
     }
+}
+
+/// A 1×1 convolution on `pixels` HWC pixels (`conv.in_dim()` channels each): a plain product
+/// of the map's rows, on the packed weights when the layer has them (bf16 / int8 compute), in
+/// row blocks of `scratch`'s size, so the full-resolution maps need no larger scratch.
+pub fn conv1x1(par: &dyn Parallel, x: &[f32], pixels: usize, conv: &Linear<'_>, out: &mut [f32], scratch: &mut [f32]) -> Result<()> {
+    conv1x1_impl(par, x, pixels, conv, out, scratch, false)
+}
+
+/// [`conv1x1`] of `relu(x)`, the ReLU applied while the rows are read (`x` is not written).
+pub fn conv1x1_relu_in(par: &dyn Parallel, x: &[f32], pixels: usize, conv: &Linear<'_>, out: &mut [f32], scratch: &mut [f32]) -> Result<()> {
+    conv1x1_impl(par, x, pixels, conv, out, scratch, true)
+}
+
+fn conv1x1_impl(par: &dyn Parallel, x: &[f32], pixels: usize, conv: &Linear<'_>, out: &mut [f32], scratch: &mut [f32], relu: bool) -> Result<()> {
+    if x.len() < pixels * conv.in_dim() {
+        return Err(Error::BadInput { what: "conv1x1: input shorter than pixels*cin" });
+    }
+    let src = Dense::new(&x[..pixels * conv.in_dim()], pixels, conv.in_dim());
+    run_rows(par, src, conv, 0, out, scratch, relu)
 }
 
 /// Whether [`conv2d`] gathers a `k × k` convolution over `cin` channels tap-major, `(ky, kx,
@@ -251,7 +327,7 @@ pub fn conv_transpose(
         });
     }
     let (prod, gs) = scratch.split_at_mut(h * w * n);
-    let src = super::gemm::Dense::new(&x[..h * w * cin], h * w, cin);
+    let src = Dense::new(&x[..h * w * cin], h * w, cin);
     match &ct.packed {
         Some(p) => p.matmul_rows(par, &src, None, prod, n, gs)?,
         None => matmul(par, &src, &ct.w, None, prod, n, gs)?,

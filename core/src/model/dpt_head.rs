@@ -4,7 +4,8 @@
 //! Per level: LayerNorm the patch tokens, project (1x1) to the level's width, add the UV
 //! sin/cos positional embedding, resize (transposed conv x4, x2, identity, 3x3 stride-2 conv),
 //! then a 3x3 conv to `features` channels. Fusion blocks merge the levels coarse to fine,
-//! upsampling bilinearly (corners aligned); the output convolutions run at full resolution
+//! upsampling bilinearly (corners aligned; each block's 1×1 out_conv runs before its upsampling,
+//! which it commutes with); the output convolutions run at full resolution
 //! after a last bilinear resize and positional embedding. Maps are HWC throughout.
 //!
 //! Upstream's residual units apply an in-place ReLU to their input before the convolutions, so
@@ -13,9 +14,9 @@
 use super::workspace::{max, total, Bump};
 use crate::config::ModelConfig;
 use crate::error::Result;
-use crate::kernels::conv::{conv2d, conv_transpose, conv_transpose_scratch_len, ConvShape};
-use crate::kernels::gemm::{gemm_scratch_len, matmul, Dense};
-use crate::kernels::{act, resize};
+use crate::kernels::conv::{conv1x1, conv1x1_relu_in, conv2d, conv2d_relu_in, conv_transpose, conv_transpose_scratch_len, ConvShape};
+use crate::kernels::gemm::gemm_scratch_len;
+use crate::kernels::resize;
 use crate::parallel::{for_row_chunks, Parallel};
 use crate::weights::{Linear, Loader, Norm};
 
@@ -101,6 +102,11 @@ pub const fn scratch_len(cfg: &ModelConfig, h: usize, w: usize, threads: usize) 
 }
 
 impl<'a> DptHead<'a> {
+    /// The ×4 transposed convolution (what `StreamVggt::conv_transpose_kernel` names).
+    pub(crate) fn up4(&self) -> &Linear<'a> {
+        &self.up4
+    }
+
     /// Every convolution with its kernel size (1 for the transposed ones, whose K is not
     /// permuted), for packing (`model::packing`).
     pub(crate) fn convs_mut(&mut self) -> impl Iterator<Item = (&mut Linear<'a>, usize)> {
@@ -199,7 +205,7 @@ impl<'a> DptHead<'a> {
             let oc = self.out_ch[i];
             super::block::layer_norm_rows(par, &layers[i][start..start + g * c2], toks, &self.norm)?;
             let proj = &mut proj[..g * oc];
-            matmul(par, &Dense::new(toks, g, c2), &self.projects[i].w, self.projects[i].b, proj, oc, gemm)?;
+            conv1x1(par, toks, g, &self.projects[i], proj, gemm)?;
             add_uv_pos_embed(par, proj, gh, gw, oc, w as f64 / h as f64);
             let (lh, lw) = lv[i];
             let src: &[f32] = match i {
@@ -237,16 +243,20 @@ impl<'a> DptHead<'a> {
             let n = hh * ww * f;
             if let Some(r1) = &fu.rcu1 {
                 // `cur` (the coarser result, already at this size) + rcu1(rn level)
-                let lvl = &mut *rn[level_idx];
+                let lvl = &*rn[level_idx];
                 rcu(par, r1, lvl, hh, ww, f, &mut t_a[..n], &mut t_b[..n], gemm)?;
                 add_into(par, &mut t_sum[..n], &t_b[..n], f);
             }
-            rcu(par, &fu.rcu2, &mut t_sum[..n], hh, ww, f, &mut t_a[..n], &mut t_b[..n], gemm)?;
+            rcu(par, &fu.rcu2, &t_sum[..n], hh, ww, f, &mut t_a[..n], &mut t_b[..n], gemm)?;
             let next = if step < 3 { lv[level_idx - 1] } else { (2 * hh, 2 * ww) };
             let m = next.0 * next.1 * f;
-            resize::try_bilinear_align_corners_par(par, &t_b[..n], hh, ww, f, &mut big_a[..m], next.0, next.1)?;
+            // Upstream upsamples, then applies the 1×1 out_conv; both are linear maps acting on
+            // different axes (pixels, channels) and the bilinear weights sum to 1 (so the bias
+            // passes through), hence they commute: the conv runs at the coarse size, on a
+            // quarter of the pixels.
+            conv1x1(par, &t_b[..n], hh * ww, &fu.out_conv, &mut big_a[..n], gemm)?;
             let dst: &mut [f32] = if step < 3 { &mut t_sum[..m] } else { &mut big_b[..m] };
-            matmul(par, &Dense::new(&big_a[..m], next.0 * next.1, f), &fu.out_conv.w, fu.out_conv.b, dst, f, gemm)?;
+            resize::try_bilinear_align_corners_par(par, &big_a[..n], hh, ww, f, dst, next.0, next.1)?;
             cur_hw = next;
         }
 
@@ -259,10 +269,9 @@ impl<'a> DptHead<'a> {
         add_uv_pos_embed(par, &mut big_b[..h * w * half], h, w, half, w as f64 / h as f64);
         let s = ConvShape { h, w, cin: half, k: 3, stride: 1, pad: 1 };
         conv2d(par, &big_b[..h * w * half], s, &self.out_conv2a, &mut big_a[..h * w * HEAD_FEATURES_2], gemm)?;
-        relu(par, &mut big_a[..h * w * HEAD_FEATURES_2], HEAD_FEATURES_2);
         let oc = self.main + 1;
         let res = &mut big_b[..h * w * oc];
-        matmul(par, &Dense::new(&big_a[..h * w * HEAD_FEATURES_2], h * w, HEAD_FEATURES_2), &self.out_conv2b.w, self.out_conv2b.b, res, oc, gemm)?;
+        conv1x1_relu_in(par, &big_a[..h * w * HEAD_FEATURES_2], h * w, &self.out_conv2b, res, gemm)?;
         let (main, activation) = (self.main, self.activation);
         let res: &[f32] = res;
         let conf = &mut conf[..h * w];
@@ -286,22 +295,26 @@ impl<'a> DptHead<'a> {
     }
 }
 
-/// Residual conv unit on `x` (`h x w x f`): `out = conv2(relu(conv1(relu(x)))) + relu(x)`,
-/// leaving `relu(x)` in `x` as upstream's in-place ReLU does. The result goes to `out`.
+/// Residual conv unit on `x` (`h x w x f`): `out = conv2(relu(conv1(relu(x)))) + relu(x)`.
+/// Upstream's ReLU is in place, but nothing reads `x` after the unit, so here both ReLUs are
+/// applied as the convolutions gather their rows and in the residual add (`x` is left as it
+/// was): bit-identical, two passes over the map fewer.
 #[allow(clippy::too_many_arguments)]
-fn rcu(par: &dyn Parallel, u: &Rcu<'_>, x: &mut [f32], h: usize, w: usize, f: usize, mid: &mut [f32], out: &mut [f32], gemm: &mut [f32]) -> Result<()> {
-    relu(par, x, f);
+fn rcu(par: &dyn Parallel, u: &Rcu<'_>, x: &[f32], h: usize, w: usize, f: usize, mid: &mut [f32], out: &mut [f32], gemm: &mut [f32]) -> Result<()> {
     let s = ConvShape { h, w, cin: f, k: 3, stride: 1, pad: 1 };
-    conv2d(par, x, s, &u.conv1, mid, gemm)?;
-    relu(par, mid, f);
-    conv2d(par, mid, s, &u.conv2, out, gemm)?;
-    add_into(par, out, x, f);
+    conv2d_relu_in(par, x, s, &u.conv1, mid, gemm)?;
+    conv2d_relu_in(par, mid, s, &u.conv2, out, gemm)?;
+    add_relu_into(par, out, x, f);
     Ok(())
 }
 
-/// In-place ReLU of a map with `c` channels, pixels split over the executor.
-fn relu(par: &dyn Parallel, x: &mut [f32], c: usize) {
-    for_row_chunks(par, x, c, &|_, px| act::relu(px));
+/// `dst += relu(src)` on maps with `c` channels, pixels split over the executor.
+fn add_relu_into(par: &dyn Parallel, dst: &mut [f32], src: &[f32], c: usize) {
+    for_row_chunks(par, dst, c, &|px, d| {
+        for (d, s) in d.iter_mut().zip(&src[px.start * c..]) {
+            *d += s.max(0.0);
+        }
+    });
 }
 
 /// `dst += src` on maps with `c` channels, pixels split over the executor.

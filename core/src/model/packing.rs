@@ -6,9 +6,9 @@
 //! layer on the context's micro-kernel; the precision is the model's, chosen once per stream.
 //!
 //! The convolutions too — the patch embedding and both DPT heads' (`kernels::conv` reads them
-//! through the same im2col rows), their K permuted as `conv::conv_taps` says — except, for int8
-//! compute, the DPT transposed convolutions, whose weights int8 files keep in f16: they stay on
-//! the f32 GEMM. Not packed: the camera head's small pose MLP and modulation (one row each).
+//! through the same im2col rows), their K permuted as `conv::conv_taps` says; for int8 compute
+//! the DPT transposed convolutions, whose weights int8 files keep in f32 or f16, are quantised
+//! per output here first ([`quantise_per_output`]). Not packed: the camera head's small pose MLP and modulation (one row each).
 
 use super::block::{Block, BlockShape};
 use super::dpt_head::HEAD_FEATURES_2;
@@ -18,7 +18,7 @@ use crate::config::ModelConfig;
 use crate::error::{Error, Result};
 use crate::kernels::dispatch::{Compute, ComputeContext};
 use crate::kernels::lowp::{self, PackedGemm};
-use crate::weights::{Linear, WeightData};
+use crate::weights::{Linear, Matrix, WeightData};
 
 /// Every packed piece starts on a cache line (and so is aligned for its u16 / i32 elements).
 const ALIGN: usize = 64;
@@ -34,14 +34,6 @@ const fn round_up(x: usize) -> usize {
 enum Measure {
     Packed(Compute),
     Source(Compute, usize),
-}
-
-impl Measure {
-    const fn compute(self) -> Compute {
-        match self {
-            Measure::Packed(c) | Measure::Source(c, _) => c,
-        }
-    }
 }
 
 /// Bytes one `n × k` layer counts under `m`.
@@ -69,6 +61,19 @@ const fn conv_bytes(cin: usize, cout: usize, k: usize, compute: Measure) -> usiz
     layer_bytes(cout, cin * k * k, compute)
 }
 
+/// Bytes a transposed convolution (`n = cout·k·k` outputs of `k = cin`) counts under `m`. Files
+/// keep these weights f32 or f16 (per-row int8 scales would run along K), so for int8 compute
+/// they are quantised at packing, per output, into an int8 copy (`n·k` bytes and `n` scales)
+/// that is then packed; their source bytes are not counted (f32 or f16, the size function
+/// cannot know which), so the forecast keeps their mapped pages: an over-estimate of a few MB.
+const fn transposed_bytes(n: usize, k: usize, m: Measure) -> usize {
+    match m {
+        Measure::Packed(Compute::Int8) => layer_bytes(n, k, m) + round_up(n * k) + round_up(4 * n),
+        Measure::Source(Compute::Int8, _) => 0,
+        _ => layer_bytes(n, k, m),
+    }
+}
+
 /// Bytes of one DPT head's convolutions (the shapes of `DptHead::load`; `main`: its map's
 /// channels).
 const fn dpt_bytes(cfg: &ModelConfig, main: usize, compute: Measure) -> usize {
@@ -81,10 +86,8 @@ const fn dpt_bytes(cfg: &ModelConfig, main: usize, compute: Measure) -> usize {
         b += (if i < 3 { 4 } else { 2 }) * conv_bytes(f, f, 3, compute) + conv_bytes(f, f, 1, compute);
         i += 1;
     }
-    // The transposed convolutions ([cin, cout, k, k], seen as cout·k·k outputs of cin): bf16 only.
-    if matches!(compute.compute(), Compute::Bf16) {
-        b += layer_bytes(oc[0] * 16, oc[0], compute) + layer_bytes(oc[1] * 4, oc[1], compute);
-    }
+    // The transposed convolutions ([cin, cout, k, k], seen as cout·k·k outputs of cin).
+    b += transposed_bytes(oc[0] * 16, oc[0], compute) + transposed_bytes(oc[1] * 4, oc[1], compute);
     b + conv_bytes(oc[3], oc[3], 3, compute)
         + conv_bytes(f, f / 2, 3, compute)
         + conv_bytes(f / 2, HEAD_FEATURES_2, 3, compute)
@@ -148,8 +151,18 @@ fn pack_layer<'a>(lin: &mut Linear<'a>, taps: usize, compute: Compute, ctx: &Com
     let int8 = matches!(lin.w.data, WeightData::I8 { .. });
     lin.packed = match compute {
         Compute::F32 => None,
-        // int8 files keep the transposed convolutions in f16: those stay on the f32 GEMM.
-        Compute::Int8 if lin.w.k_major => None,
+        // int8 files keep the transposed convolutions f32 or f16 (K-major): quantised here.
+        Compute::Int8 if lin.w.k_major && !int8 => {
+            let q = cast::<i8>(carver.take(n * k)?)?;
+            let scale = cast::<f32>(carver.take(4 * n)?)?;
+            let w = quantise_per_output(&lin.w, q, scale);
+            let (pq, sums) = lowp::packed_i8_len(n, k);
+            let pq = cast::<i8>(carver.take(pq)?)?;
+            let sums = cast::<i32>(carver.take(4 * sums)?)?;
+            let packed = lowp::pack_i8_taps(ctx.gemm_i8(), &w, taps, pq, sums)?;
+            lin.packed = Some(PackedGemm::I8(packed, *ctx.gemm_i8()));
+            return Ok(0);
+        }
         Compute::Bf16 => {
             if int8 {
                 return Err(Error::Config { what: "bf16 compute needs f32 or f16 weights (this model's are int8: use int8 or f32 compute)" });
@@ -168,6 +181,21 @@ fn pack_layer<'a>(lin: &mut Linear<'a>, taps: usize, compute: Compute, ctx: &Com
         }
     };
     Ok(if lin.packed.is_some() { lin.w.bytes() as u64 } else { 0 })
+}
+
+/// `w` (any orientation, f32 or f16) quantised as `ivggt convert` quantises int8 matrices:
+/// per output `n`, `scale = max|w_n| / 127` (1 for an all-zero output), `q = round(w / scale)`
+/// (half away from zero) clamped to ±127, into the row-major `q` (`n·k`) and `scale` (`n`).
+pub fn quantise_per_output<'a>(w: &Matrix<'_>, q: &'a mut [i8], scale: &'a mut [f32]) -> Matrix<'a> {
+    let (n, k) = (w.rows, w.cols);
+    for (r, (qr, s)) in q.chunks_exact_mut(k.max(1)).zip(scale.iter_mut()).take(n).enumerate() {
+        let amax = (0..k).fold(0f32, |m, c| m.max(w.at(r, c).abs()));
+        *s = if amax > 0.0 { amax / 127.0 } else { 1.0 };
+        for (c, v) in qr.iter_mut().enumerate() {
+            *v = libm::roundf(w.at(r, c) / *s).clamp(-127.0, 127.0) as i8;
+        }
+    }
+    Matrix { data: WeightData::I8 { q, scale }, rows: n, cols: k, k_major: false }
 }
 
 impl<'a> StreamVggt<'a> {
@@ -241,10 +269,14 @@ impl<'a> StreamVggt<'a> {
         self.first_block_layer().is_some_and(|l| matches!(l.w.data, WeightData::I8 { .. }))
     }
 
-    /// The kernel the convolutions run on (the patch embedding's: all convolutions but, with
-    /// int8 compute, the transposed ones).
+    /// The kernel the convolutions run on (the patch embedding's).
     pub fn conv_kernel(&self) -> &'static str {
         crate::kernels::linear::kernel_name(self.dino.patch())
+    }
+
+    /// The kernel the DPT heads' transposed convolutions run on (the depth head's ×4).
+    pub fn conv_transpose_kernel(&self) -> &'static str {
+        crate::kernels::linear::kernel_name(self.depth.up4())
     }
 
     fn first_block_layer(&self) -> Option<&Linear<'a>> {

@@ -1,0 +1,242 @@
+//! The DPT heads' convolutions on packed weights beyond `kernels_lowp.rs`'s: the 1×1
+//! convolutions (`conv1x1`: the projections, the fusion blocks' `out_conv`, the last output
+//! conv), and the transposed convolutions for int8 compute, whose f32/f16 weights packing
+//! quantises per output (`packing::quantise_per_output`). Every ISA this CPU runs, 1 and 2
+//! threads, ragged shapes, scratch for a few row blocks only.
+
+use half::bf16;
+use ivggt_core::kernels::conv::{conv1x1, conv_transpose, conv_transpose_scratch_len};
+use ivggt_core::kernels::cpu::Cpu;
+use ivggt_core::kernels::gemm::{gemm_scratch_len, matmul, Dense};
+use ivggt_core::kernels::lowp::{
+    bf16_scratch_len, i8_scratch_len, pack_bf16_taps, pack_i8_taps, packed_bf16_len, packed_i8_len, Bf16Isa, Bf16Kernel, I8Isa, I8Kernel, PackedGemm,
+};
+use ivggt_core::model::packing::quantise_per_output;
+use ivggt_core::weights::{Linear, Matrix, WeightData};
+use ivggt_core::{Error, Parallel, Sequential};
+
+/// Each task on its own OS thread (the AMX tile configuration is per thread).
+struct Threads(usize);
+impl Parallel for Threads {
+    fn threads(&self) -> usize {
+        self.0
+    }
+    fn run(&self, tasks: usize, job: &(dyn Fn(usize) + Sync)) {
+        std::thread::scope(|s| {
+            for t in 0..tasks {
+                s.spawn(move || job(t));
+            }
+        });
+    }
+}
+
+struct Rng(u64);
+impl Rng {
+    fn next(&mut self) -> f32 {
+        self.0 ^= self.0 << 13;
+        self.0 ^= self.0 >> 7;
+        self.0 ^= self.0 << 17;
+        ((self.0 >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+    }
+    fn vec(&mut self, n: usize, amp: f32) -> Vec<f32> {
+        (0..n).map(|_| self.next() * amp).collect()
+    }
+}
+
+fn bf16_kernels(cpu: &Cpu) -> Vec<Bf16Kernel> {
+    Bf16Isa::ALL.iter().filter_map(|isa| isa.kernel(cpu)).collect()
+}
+
+fn i8_kernels(cpu: &Cpu) -> Vec<I8Kernel> {
+    I8Isa::ALL.iter().filter_map(|isa| isa.kernel(cpu)).collect()
+}
+
+/// The int8 definition of one output: the row quantised symmetric per row (round half to
+/// even), exact i32 sums, `acc · (s_row · s_w) + b` in f32.
+fn int8_row(v: &[f32], q: &[i8], sw: &[f32], bias: Option<&[f32]>, out: &mut [f32]) {
+    let k = v.len();
+    let amax = v.iter().fold(0f32, |m, x| m.max(x.abs()));
+    let (sa, inv) = if amax > 0.0 { (amax / 127.0, 127.0 / amax) } else { (0.0, 0.0) };
+    let qa: Vec<i32> = v.iter().map(|x| ((x * inv).round_ties_even() as i32).clamp(-127, 127)).collect();
+    for (c, o) in out.iter_mut().enumerate() {
+        let acc: i32 = qa.iter().zip(&q[c * k..(c + 1) * k]).map(|(a, w)| a * *w as i32).sum();
+        *o = acc as f32 * (sa * sw[c]) + bias.map_or(0.0, |b| b[c]);
+    }
+}
+
+#[test]
+fn pointwise_convolutions_run_their_packed_weights() {
+    let cpu = ivggt_cli::cpu::detect();
+    let mut rng = Rng(0x1f1);
+    let rb = |v: f32| bf16::from_f32(v).to_f32() as f64;
+    // (pixels, cin, cout): ragged, one pixel, more rows than the scratch's blocks.
+    for &(px, cin, cout) in &[(37, 40, 17), (1, 5, 3), (300, 64, 33), (129, 32, 4)] {
+        let x = rng.vec(px * cin, 1.0);
+        let wf = rng.vec(cout * cin, 0.5);
+        let bias = rng.vec(cout, 1.0);
+        let wm = Matrix { data: WeightData::F32(&wf), rows: cout, cols: cin, k_major: false };
+        // f32 (no packed form): the f32 GEMM on the map's rows, bit for bit.
+        let mut want = vec![0f32; px * cout];
+        let mut gs = vec![0f32; gemm_scratch_len(2)];
+        matmul(&Sequential, &Dense::new(&x, px, cin), &wm, Some(&bias), &mut want, cout, &mut gs).unwrap();
+        let plain = Linear::new(wm, Some(&bias));
+        for par in [&Threads(1) as &dyn Parallel, &Threads(2)] {
+            let mut out = vec![f32::NAN; px * cout];
+            conv1x1(par, &x, px, &plain, &mut out, &mut gs).unwrap();
+            assert!(out.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits()), "f32 conv1x1 {px}x{cin}->{cout}");
+        }
+        // int8: bit for bit against the definition.
+        let sw: Vec<f32> = (0..cout).map(|c| wf[c * cin..(c + 1) * cin].iter().fold(0f32, |m, v| m.max(v.abs())) / 127.0).collect();
+        let q: Vec<i8> = wf.iter().enumerate().map(|(i, v)| (v / sw[i / cin]).round() as i8).collect();
+        let wq = Matrix { data: WeightData::I8 { q: &q, scale: &sw }, rows: cout, cols: cin, k_major: false };
+        let mut want = vec![0f32; px * cout];
+        for r in 0..px {
+            int8_row(&x[r * cin..(r + 1) * cin], &q, &sw, Some(&bias), &mut want[r * cout..(r + 1) * cout]);
+        }
+        for kernel in i8_kernels(&cpu) {
+            let (ql, sl) = packed_i8_len(cout, cin);
+            let (mut qp, mut sums) = (vec![0i8; ql], vec![0i32; sl]);
+            let lin = Linear { w: wq, b: Some(&bias), packed: Some(PackedGemm::I8(pack_i8_taps(&kernel, &wq, 1, &mut qp, &mut sums).unwrap(), kernel)) };
+            for par in [&Threads(1) as &dyn Parallel, &Threads(2)] {
+                let mut out = vec![f32::NAN; px * cout];
+                let mut scratch = vec![0f32; 2 * i8_scratch_len(32, cin) + 5];
+                conv1x1(par, &x, px, &lin, &mut out, &mut scratch).unwrap();
+                for (i, (g, e)) in out.iter().zip(&want).enumerate() {
+                    assert_eq!(g.to_bits(), e.to_bits(), "int8 {} conv1x1 {px}x{cin}->{cout} at {i}: {g} vs {e}", kernel.name());
+                }
+            }
+        }
+        // bf16: within the exact-sum bound of bf16(x) · bf16(w), K rounded up to the kernel's 32.
+        let gamma = {
+            let nu = cin.div_ceil(32) as f64 * 32.0 * 2f64.powi(-24);
+            nu / (1.0 - nu)
+        };
+        for kernel in bf16_kernels(&cpu) {
+            let mut wp = vec![0u16; packed_bf16_len(cout, cin)];
+            let lin = Linear { w: wm, b: Some(&bias), packed: Some(PackedGemm::Bf16(pack_bf16_taps(&kernel, &wm, 1, &mut wp).unwrap(), kernel)) };
+            for par in [&Threads(1) as &dyn Parallel, &Threads(2)] {
+                let mut out = vec![f32::NAN; px * cout];
+                let mut scratch = vec![0f32; 2 * bf16_scratch_len(32, cin) + 5];
+                conv1x1(par, &x, px, &lin, &mut out, &mut scratch).unwrap();
+                for r in 0..px {
+                    for c in 0..cout {
+                        let terms = x[r * cin..(r + 1) * cin].iter().zip(&wf[c * cin..(c + 1) * cin]).map(|(a, w)| rb(*a) * rb(*w));
+                        let (exact, abs) = terms.fold((0f64, 0f64), |(e, a), t| (e + t, a + t.abs()));
+                        let got = out[r * cout + c];
+                        let tol = gamma * abs + (got.abs() as f64) * 2f64.powi(-23);
+                        assert!(((got - bias[c]) as f64 - exact).abs() <= tol, "bf16 {} conv1x1 at ({r},{c}): {got} vs {exact}", kernel.name());
+                    }
+                }
+            }
+        }
+    }
+    // A short input is an error naming the operation.
+    let (wf, b) = (vec![0f32; 12], vec![0f32; 3]);
+    let lin = Linear::new(Matrix { data: WeightData::F32(&wf), rows: 3, cols: 4, k_major: false }, Some(&b));
+    let e = conv1x1(&Sequential, &[0f32; 11], 3, &lin, &mut [0f32; 9], &mut vec![0f32; gemm_scratch_len(1)]).unwrap_err();
+    assert!(matches!(e, Error::BadInput { .. }), "{e:?}");
+    assert_eq!(e.to_string(), "bad input: conv1x1: input shorter than pixels*cin");
+}
+
+#[test]
+fn transposed_convolutions_quantised_at_packing_run_on_int8() {
+    let cpu = ivggt_cli::cpu::detect();
+    let mut rng = Rng(0x7c0);
+    // (h, w, cin, cout, k): the heads' x4 and x2 at small sizes, ragged.
+    for &(h, w, cin, cout, k) in &[(5, 6, 12, 7, 2), (3, 4, 20, 5, 4), (1, 1, 3, 2, 2)] {
+        let n = cout * k * k;
+        let x = rng.vec(h * w * cin, 1.0);
+        let mut wt: Vec<half::f16> = rng.vec(cin * n, 0.5).iter().map(|v| half::f16::from_f32(*v)).collect();
+        // One output column all zero: its scale is 1, as `ivggt convert` writes it.
+        for ci in 0..cin {
+            wt[ci * n + 1] = half::f16::ZERO;
+        }
+        let bias = rng.vec(cout, 1.0);
+        let wm = Matrix { data: WeightData::F16(&wt), rows: n, cols: cin, k_major: true };
+        // Quantised as `ivggt convert` quantises an int8 matrix (row-major, per output).
+        let rows: Vec<f32> = (0..n).flat_map(|o| (0..cin).map(move |ci| (o, ci))).map(|(o, ci)| wt[ci * n + o].to_f32()).collect();
+        let want_s = ivggt_quant::int8_scales(&rows, n);
+        let want_q = ivggt_quant::int8_quantize(&rows, &want_s);
+        let (mut q, mut s) = (vec![0i8; n * cin], vec![0f32; n]);
+        let wq = quantise_per_output(&wm, &mut q, &mut s);
+        let WeightData::I8 { q: gq, scale: gs } = wq.data else { panic!("not int8") };
+        assert_eq!(gq, &want_q[..]);
+        assert!(gs.iter().zip(&want_s).all(|(a, b)| a.to_bits() == b.to_bits()));
+        assert_eq!((wq.rows, wq.cols, wq.k_major), (n, cin, false));
+        assert_eq!(gs[1], 1.0);
+        // The transposed convolution on them: each input pixel's int8 product, scattered.
+        let mut prod = vec![0f32; h * w * n];
+        for p in 0..h * w {
+            int8_row(&x[p * cin..(p + 1) * cin], gq, gs, None, &mut prod[p * n..(p + 1) * n]);
+        }
+        for kernel in i8_kernels(&cpu) {
+            let (ql, sl) = packed_i8_len(n, cin);
+            let (mut qp, mut sums) = (vec![0i8; ql], vec![0i32; sl]);
+            let lin = Linear { w: wm, b: Some(&bias), packed: Some(PackedGemm::I8(pack_i8_taps(&kernel, &wq, 1, &mut qp, &mut sums).unwrap(), kernel)) };
+            for par in [&Threads(1) as &dyn Parallel, &Threads(2)] {
+                let mut out = vec![f32::NAN; h * k * w * k * cout];
+                let mut scratch = vec![0f32; conv_transpose_scratch_len(2, h, w, cout, k)];
+                conv_transpose(par, &x, h, w, &lin, k, &mut out, &mut scratch).unwrap();
+                for iy in 0..h * k {
+                    for ix in 0..w * k {
+                        for co in 0..cout {
+                            let (pix, a, b) = ((iy / k) * w + ix / k, iy % k, ix % k);
+                            let e = prod[pix * n + (co * k + a) * k + b] + bias[co];
+                            let g = out[(iy * w * k + ix) * cout + co];
+                            assert_eq!(g.to_bits(), e.to_bits(), "int8 {} conv_transpose {h}x{w} k {k} at ({iy},{ix},{co}): {g} vs {e}", kernel.name());
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// `conv2d_relu_in` / `conv1x1_relu_in` (the residual units' activations applied as rows are
+/// gathered) are bit-identical to a ReLU pass followed by the plain convolution, on the f32
+/// GEMM (tap-major and torch-order gathers) and on packed bf16 / int8 weights.
+#[test]
+fn relu_while_gathering_is_a_relu_pass_then_the_convolution() {
+    use ivggt_core::kernels::conv::{conv1x1_relu_in, conv2d, conv2d_relu_in, conv_taps, ConvShape};
+    let cpu = ivggt_cli::cpu::detect();
+    let mut rng = Rng(0x3e1);
+    // (h, w, cin, cout, k, stride, pad): tap-major 3x3, stride 2, torch order (cin < k), 1x1.
+    for &(h, w, cin, cout, k, stride, pad) in &[(9, 7, 5, 6, 3, 1, 1), (10, 11, 8, 33, 3, 2, 1), (8, 8, 2, 5, 3, 1, 1), (6, 5, 40, 17, 1, 1, 0)] {
+        let s = ConvShape { h, w, cin, k, stride, pad };
+        let (oh, ow) = s.out_hw();
+        let kk = cin * k * k;
+        let x = rng.vec(h * w * cin, 1.0);
+        let xr: Vec<f32> = x.iter().map(|v| v.max(0.0)).collect();
+        let wf = rng.vec(cout * kk, 0.5);
+        let bias = rng.vec(cout, 1.0);
+        let wm = Matrix { data: WeightData::F32(&wf), rows: cout, cols: kk, k_major: false };
+        let taps = conv_taps(cin, k);
+        let mut wp = vec![0u16; packed_bf16_len(cout, kk)];
+        let sw: Vec<f32> = (0..cout).map(|c| wf[c * kk..(c + 1) * kk].iter().fold(0f32, |m, v| m.max(v.abs())) / 127.0).collect();
+        let q: Vec<i8> = wf.iter().enumerate().map(|(i, v)| (v / sw[i / kk]).round() as i8).collect();
+        let wq = Matrix { data: WeightData::I8 { q: &q, scale: &sw }, rows: cout, cols: kk, k_major: false };
+        let (ql, sl) = packed_i8_len(cout, kk);
+        let (mut qp, mut sums) = (vec![0i8; ql], vec![0i32; sl]);
+        let mut lins = vec![Linear::new(wm, Some(&bias))];
+        if let Some(kernel) = bf16_kernels(&cpu).pop() {
+            lins.push(Linear { w: wm, b: Some(&bias), packed: Some(PackedGemm::Bf16(pack_bf16_taps(&kernel, &wm, taps, &mut wp).unwrap(), kernel)) });
+        }
+        if let Some(kernel) = i8_kernels(&cpu).pop() {
+            lins.push(Linear { w: wq, b: Some(&bias), packed: Some(PackedGemm::I8(pack_i8_taps(&kernel, &wq, taps, &mut qp, &mut sums).unwrap(), kernel)) });
+        }
+        for lin in &lins {
+            for par in [&Threads(1) as &dyn Parallel, &Threads(2)] {
+                let mut scratch = vec![0f32; gemm_scratch_len(2)];
+                let (mut want, mut got) = (vec![0f32; oh * ow * cout], vec![f32::NAN; oh * ow * cout]);
+                conv2d(par, &xr, s, lin, &mut want, &mut scratch).unwrap();
+                conv2d_relu_in(par, &x, s, lin, &mut got, &mut scratch).unwrap();
+                assert!(got.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits()), "conv2d_relu_in {h}x{w} cin {cin} k {k} ({})", ivggt_core::kernels::linear::kernel_name(lin));
+                if k == 1 {
+                    got.fill(f32::NAN);
+                    conv1x1_relu_in(par, &x, h * w, lin, &mut got, &mut scratch).unwrap();
+                    assert!(got.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits()), "conv1x1_relu_in {h}x{w} cin {cin}");
+                }
+            }
+        }
+    }
+}
