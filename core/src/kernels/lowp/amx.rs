@@ -4,7 +4,7 @@
 //! instructions are written with `asm!`; the compiler never uses tile registers itself (AMX
 //! is no target feature of ours), so the configuration set by `ldtilecfg` in [`begin`]
 //! survives until [`end`] on the same thread. Tiles: C = tmm0..3 (32 rows × 32 outputs of
-//! f32/i32), A = tmm4/5 (16 rows × 64 bytes each), B = tmm6/7 (one packed panel each: 16 K
+//! f32/i32), A = tmm4/5 (16 rows × 64 bytes each, contiguous: the driver's tile layout), B = tmm6/7 (one packed panel each: 16 K
 //! groups × 16 outputs). Every tile is 16 rows × 64 bytes.
 
 /// Palette 1, tiles 0..7 of 16 rows × 64 bytes (the `ldtilecfg` memory format).
@@ -43,28 +43,30 @@ pub(super) unsafe fn end() {
     unsafe { core::arch::asm!("tilerelease", options(nostack, nomem)) };
 }
 
-/// The whole-K loop of one 32 × 32 block with the dot-product instruction `$insn`
-/// (`tdpbf16ps` or `tdpbssd`): each step loads two A tiles and two B tiles (64 bytes of K per
-/// row) and issues four tile products, then the four C tiles are stored into `t.c`.
+/// Bytes of K per call: a 32-row chunk of the tile-layout activations is 16 kB, which stays
+/// in L1 (with the 16 kB of C tiles of the driver's group) while the group's B panels stream.
+pub(super) const KC_BYTES: usize = 512;
+
+/// One K chunk of one 32 × 32 block with the dot-product instruction `$insn` (`tdpbf16ps` or
+/// `tdpbssd`): C = tmm0..3 loaded from `t.c` (or zeroed on the first chunk), then per 64 bytes
+/// of K two A tiles (contiguous 1 kB each: the tile layout) and two B tiles, four products,
+/// and the four C tiles stored back. The loads are interleaved with the products that need
+/// them, so a product can start while the next tile loads.
 macro_rules! amx_block {
     ($insn:literal, $t:expr, $elem:ty) => {{
         let t = $t;
-        let lda_bytes = t.lda * core::mem::size_of::<$elem>();
         let steps = t.kc * core::mem::size_of::<$elem>() / 64;
-        // SAFETY: the Tile contract (32 rows of A, two panel chunks, 32 × 32 C) and
-        // `steps >= 1` (the driver never calls with an empty chunk); `begin` configured the
-        // tiles on this thread.
+        // SAFETY: the Tile contract in the tile layout (a 32-row block, two panel chunks,
+        // 32 × 32 C) and `steps >= 1` (the driver never calls with an empty chunk); `begin`
+        // configured the tiles on this thread.
         unsafe {
             core::arch::asm!(
                 "test {acc}, {acc}",
                 "jz 3f",
                 "tileloadd tmm0, [{cl} + {sc}*1]",
-                "add {cl}, 64",
-                "tileloadd tmm1, [{cl} + {sc}*1]",
-                "add {cl}, 1984",
-                "tileloadd tmm2, [{cl} + {sc}*1]",
-                "add {cl}, 64",
-                "tileloadd tmm3, [{cl} + {sc}*1]",
+                "tileloadd tmm1, [{cl} + {sc}*1 + 64]",
+                "tileloadd tmm2, [{cl} + {sc}*1 + 2048]",
+                "tileloadd tmm3, [{cl} + {sc}*1 + 2112]",
                 "jmp 2f",
                 "3:",
                 "tilezero tmm0",
@@ -72,37 +74,30 @@ macro_rules! amx_block {
                 "tilezero tmm2",
                 "tilezero tmm3",
                 "2:",
-                "tileloadd tmm4, [{a0} + {sa}*1]",
-                "tileloadd tmm5, [{a1} + {sa}*1]",
-                "tileloadd tmm6, [{b0} + {sb}*1]",
-                "tileloadd tmm7, [{b1} + {sb}*1]",
+                "tileloadd tmm4, [{a} + {s64}*1]",
+                "tileloadd tmm6, [{b0} + {s64}*1]",
                 concat!($insn, " tmm0, tmm4, tmm6"),
+                "tileloadd tmm7, [{b1} + {s64}*1]",
                 concat!($insn, " tmm1, tmm4, tmm7"),
+                "tileloadd tmm5, [{a} + {s64}*1 + 1024]",
                 concat!($insn, " tmm2, tmm5, tmm6"),
                 concat!($insn, " tmm3, tmm5, tmm7"),
-                "add {a0}, 64",
-                "add {a1}, 64",
+                "add {a}, 2048",
                 "add {b0}, 1024",
                 "add {b1}, 1024",
                 "dec {n}",
                 "jnz 2b",
-                "tilestored [{c} + {sc}*1], tmm0",
-                "add {c}, 64",
-                "tilestored [{c} + {sc}*1], tmm1",
-                "add {c}, 1984",
-                "tilestored [{c} + {sc}*1], tmm2",
-                "add {c}, 64",
-                "tilestored [{c} + {sc}*1], tmm3",
-                a0 = inout(reg) t.a => _,
-                a1 = inout(reg) t.a.add(16 * t.lda) => _,
+                "tilestored [{cl} + {sc}*1], tmm0",
+                "tilestored [{cl} + {sc}*1 + 64], tmm1",
+                "tilestored [{cl} + {sc}*1 + 2048], tmm2",
+                "tilestored [{cl} + {sc}*1 + 2112], tmm3",
+                a = inout(reg) t.a => _,
                 b0 = inout(reg) t.w => _,
                 b1 = inout(reg) t.w.add(t.wpanel) => _,
                 n = inout(reg) steps => _,
-                c = inout(reg) t.c => _,
-                cl = inout(reg) t.c => _,
+                cl = in(reg) t.c,
                 acc = in(reg) t.accumulate as usize,
-                sa = in(reg) lda_bytes,
-                sb = in(reg) 64usize,
+                s64 = in(reg) 64usize,
                 sc = in(reg) super::NR * 4,
                 options(nostack),
             );

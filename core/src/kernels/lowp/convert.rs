@@ -23,6 +23,9 @@ pub struct RowConverter {
     name: &'static str,
     bf16: fn(&[f32], &mut [u16]),
     i8: fn(&[f32], &mut [i8]) -> f32,
+    // The two halves of `i8`, for drivers that quantise a row in segments.
+    amax: fn(&[f32]) -> f32,
+    quantise: fn(&[f32], f32, &mut [i8]),
 }
 
 impl RowConverter {
@@ -42,8 +45,14 @@ impl RowConverter {
     }
 
     /// Plain Rust, any target: the definition the others are tested against.
-    pub fn scalar() -> RowConverter {
-        RowConverter { name: "scalar", bf16: bf16_row_scalar, i8: quantise_row_scalar }
+    pub const fn scalar() -> RowConverter {
+        RowConverter {
+            name: "scalar",
+            bf16: bf16_row_scalar,
+            i8: quantise_row_scalar,
+            amax: amax_scalar,
+            quantise: quantise_with_scalar,
+        }
     }
 
     /// `"avx512-bf16"`, `"avx512f"` or `"scalar"`.
@@ -71,6 +80,35 @@ impl RowConverter {
     }
 }
 
+impl RowConverter {
+    /// `dst[i] = bf16(src[i])` for `i < src.len()`, unchecked length (`dst.len() >= src.len()`
+    /// is the caller's, a driver's segment buffer).
+    pub(crate) fn bf16_segment(&self, src: &[f32], dst: &mut [u16]) {
+        (self.bf16)(src, &mut dst[..src.len()])
+    }
+
+    /// `max |x|` of a row segment, NaNs skipped (as [`Self::i8_row`] takes it).
+    pub(crate) fn amax(&self, src: &[f32]) -> f32 {
+        (self.amax)(src)
+    }
+
+    /// The values of [`Self::i8_row`] for a segment of a row whose inverse scale is `inv`
+    /// (`row_scales(amax).1`); `dst.len() >= src.len()`.
+    pub(crate) fn quantise_segment(&self, src: &[f32], inv: f32, dst: &mut [i8]) {
+        (self.quantise)(src, inv, &mut dst[..src.len()])
+    }
+}
+
+fn amax_scalar(src: &[f32]) -> f32 {
+    src.iter().fold(0.0f32, |m, x| m.max(x.abs()))
+}
+
+fn quantise_with_scalar(src: &[f32], inv: f32, dst: &mut [i8]) {
+    for (d, x) in dst.iter_mut().zip(src) {
+        *d = super::quantise(*x, inv);
+    }
+}
+
 fn bf16_row_scalar(src: &[f32], dst: &mut [u16]) {
     for (d, s) in dst.iter_mut().zip(src) {
         *d = bf16::from_f32(*s).to_bits();
@@ -87,10 +125,21 @@ mod x86 {
     use crate::kernels::lowp::row_scales;
     use core::arch::x86_64::*;
 
-    pub(super) const AVX512_BF16: RowConverter =
-        RowConverter { name: "avx512-bf16", bf16: |s, d| unsafe { bf16_cvtne(s, d) }, i8: |s, d| unsafe { quantise(s, d) } };
-    pub(super) const AVX512F: RowConverter =
-        RowConverter { name: "avx512f", bf16: |s, d| unsafe { bf16_integer(s, d) }, i8: |s, d| unsafe { quantise(s, d) } };
+    // SAFETY (every closure): these converters are picked only for CPUs with the features.
+    pub(super) const AVX512_BF16: RowConverter = RowConverter {
+        name: "avx512-bf16",
+        bf16: |s, d| unsafe { bf16_cvtne(s, d) },
+        i8: |s, d| unsafe { quantise(s, d) },
+        amax: |s| unsafe { amax(s) },
+        quantise: |s, inv, d| unsafe { quantise_with(s, inv, d) },
+    };
+    pub(super) const AVX512F: RowConverter = RowConverter {
+        name: "avx512f",
+        bf16: |s, d| unsafe { bf16_integer(s, d) },
+        i8: |s, d| unsafe { quantise(s, d) },
+        amax: |s| unsafe { amax(s) },
+        quantise: |s, inv, d| unsafe { quantise_with(s, inv, d) },
+    };
 
     /// Lanes `0..len` of a 16-lane block (the row's tail is a partial block).
     fn lanes(len: usize) -> __mmask16 {
@@ -146,9 +195,9 @@ mod x86 {
     }
 
     /// # Safety
-    /// The CPU has AVX-512F; `dst.len() == src.len()`.
+    /// The CPU has AVX-512F.
     #[target_feature(enable = "avx512f")]
-    unsafe fn quantise(src: &[f32], dst: &mut [i8]) -> f32 {
+    unsafe fn amax(src: &[f32]) -> f32 {
         // max(|x|, m): `vmaxps` returns its second operand when the first is NaN, so NaNs are
         // skipped as `f32::max` skips them.
         let mut mx = _mm512_setzero_ps();
@@ -157,7 +206,13 @@ mod x86 {
             let x = unsafe { _mm512_maskz_loadu_ps(lanes(s.len()), s.as_ptr()) };
             mx = _mm512_max_ps(_mm512_abs_ps(x), mx);
         }
-        let (scale, inv) = row_scales(_mm512_reduce_max_ps(mx));
+        _mm512_reduce_max_ps(mx)
+    }
+
+    /// # Safety
+    /// The CPU has AVX-512F; `dst.len() == src.len()`.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn quantise_with(src: &[f32], inv: f32, dst: &mut [i8]) {
         let (inv, lo, hi) = (_mm512_set1_ps(inv), _mm512_set1_ps(-127.0), _mm512_set1_ps(127.0));
         for (i, s) in src.chunks(16).enumerate() {
             let m = lanes(s.len());
@@ -171,6 +226,16 @@ mod x86 {
                 _mm512_mask_cvtepi32_storeu_epi8(dst.as_mut_ptr().add(16 * i) as *mut _, m, q);
             }
         }
+    }
+
+    /// # Safety
+    /// The CPU has AVX-512F; `dst.len() == src.len()`.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn quantise(src: &[f32], dst: &mut [i8]) -> f32 {
+        // SAFETY: the caller's contract.
+        let (scale, inv) = row_scales(unsafe { amax(src) });
+        // SAFETY: the caller's contract.
+        unsafe { quantise_with(src, inv, dst) };
         scale
     }
 }

@@ -71,7 +71,7 @@ pub const I8_KB: usize = 64;
 /// Bytes of packed activations a row block keeps (in L2) while a group of weight panels passes.
 const A_BLOCK_BYTES: usize = 512 * 1024;
 /// Bytes of K per chunk: 32 rows of it (16 kB) stay in L1 while [`GROUP`] column blocks use them.
-const KC_BYTES: usize = 512;
+pub(crate) const KC_BYTES: usize = 512;
 /// Column blocks whose accumulators a task keeps across the K chunks (16 kB of f32 / i32).
 const GROUP: usize = 4;
 
@@ -110,22 +110,6 @@ pub(crate) fn quantise_row(src: &[f32], dst: &mut [i8]) -> f32 {
     scale
 }
 
-/// [`quantise_row`] for a row of `k` values read in segments by `read(k0, out)`, its maximum
-/// `amax` known: the same values and scale as `quantise_row` on the whole row.
-fn quantise_segments(amax: f32, k: usize, dst: &mut [i8], read: &mut dyn FnMut(usize, &mut [f32]), seg: &mut [f32]) -> f32 {
-    let (scale, inv) = row_scales(amax);
-    let step = seg.len();
-    for k0 in (0..k).step_by(step) {
-        let seg = &mut seg[..step.min(k - k0)];
-        read(k0, seg);
-        for (d, x) in dst[k0..].iter_mut().zip(seg.iter()) {
-            *d = quantise(*x, inv);
-        }
-    }
-    dst[k..].fill(0);
-    scale
-}
-
 const fn round_up(x: usize, to: usize) -> usize {
     x.div_ceil(to) * to
 }
@@ -133,7 +117,10 @@ const fn round_up(x: usize, to: usize) -> usize {
 /// One micro-kernel call: `c[mr × NR] (+)= A[mr × kc] · B[kc × NR]` (row stride of `c`: [`NR`])
 /// over one K chunk; `accumulate`: add to `c` (later chunks) rather than overwrite it (first).
 ///
-/// `a`: the chunk's first of `mr` packed rows, `lda` elements apart; `w`: the chunk's start in
+/// `a`: the chunk's first of `mr` packed rows, `lda` elements apart — or, for a kernel that
+/// reads the tile layout ([`MicroKernel::tiled`], `mr` = [`MR`]), the chunk's start in its block
+/// of `MR` rows stored `[kp / g][MR][g]` (`g` values = 64 bytes of K), so each 64 bytes of K
+/// of 16 rows is one contiguous 1 kB tile (rows 0..16 at `a`, 16..32 at `a + 16·g`); `w`: the chunk's start in
 /// the first of two packed panels, the second `wpanel` elements further; `kc`: K values in the
 /// chunk, a multiple of 64 bytes; `wsum`: the 32 outputs' weight sums (int8 only, else null).
 /// All pointers are valid for the whole block.
@@ -159,6 +146,12 @@ pub struct MicroKernel<T, C> {
     tile: unsafe fn(&Tile<T, C>),
     begin: unsafe fn(),
     end: unsafe fn(),
+    /// Reads the activations in the tile layout (see [`Tile`]) rather than row-major.
+    tiled: bool,
+    /// Bytes of K per call (a multiple of 64): the chunk whose `MR` rows stay in L1.
+    kc_bytes: usize,
+    /// Converts the activations (the fastest the CPU runs; bit-identical to the scalar one).
+    convert: convert::RowConverter,
 }
 
 impl<T, C> MicroKernel<T, C> {
@@ -173,6 +166,10 @@ impl<T, C> MicroKernel<T, C> {
     /// K values of one output stored together in its packed panel (the packed layout it reads).
     pub fn kgroup(&self) -> usize {
         self.kgroup
+    }
+    /// The same kernel converting activations with the fastest converter `cpu` runs.
+    fn converting_on(self, cpu: &Cpu) -> Self {
+        MicroKernel { convert: convert::RowConverter::new(cpu), ..self }
     }
 }
 
@@ -225,7 +222,7 @@ impl Bf16Isa {
 
     /// The kernel, if `cpu` can run it.
     pub fn kernel(self, cpu: &Cpu) -> Option<Bf16Kernel> {
-        match self {
+        let kernel = match self {
             Bf16Isa::Scalar => Some(scalar::BF16),
             #[cfg(target_arch = "x86_64")]
             Bf16Isa::Avx512Bf16 if cpu.avx512_bf16 => Some(avx512_bf16::KERNEL),
@@ -233,11 +230,9 @@ impl Bf16Isa {
             Bf16Isa::AmxBf16 if cpu.amx_bf16 => Some(amx_bf16::KERNEL),
             #[cfg(target_arch = "aarch64")]
             Bf16Isa::NeonBfmmla if cpu.bf16 => Some(neon_bf16::KERNEL),
-            _ => {
-                let _ = cpu;
-                None
-            }
-        }
+            _ => None,
+        };
+        kernel.map(|k| k.converting_on(cpu))
     }
 }
 
@@ -276,7 +271,7 @@ impl I8Isa {
 
     /// The kernel, if `cpu` can run it.
     pub fn kernel(self, cpu: &Cpu) -> Option<I8Kernel> {
-        match self {
+        let kernel = match self {
             I8Isa::Scalar => Some(scalar::I8),
             #[cfg(target_arch = "x86_64")]
             I8Isa::Avx512Vnni if cpu.avx512_vnni => Some(avx512_vnni::KERNEL),
@@ -288,11 +283,9 @@ impl I8Isa {
             I8Isa::NeonSdot if cpu.dotprod => Some(neon_sdot::KERNEL),
             #[cfg(target_arch = "aarch64")]
             I8Isa::NeonI8mm if cpu.i8mm => Some(neon_i8mm::KERNEL),
-            _ => {
-                let _ = cpu;
-                None
-            }
-        }
+            _ => None,
+        };
+        kernel.map(|k| k.converting_on(cpu))
     }
 }
 
@@ -551,6 +544,54 @@ fn pack_rows<T: Send>(par: &dyn Parallel, a: &mut [T], mp: usize, kp: usize, row
     });
 }
 
+/// A driver's conversion of one row: `row(r, emit)` (see [`pack_segments`]).
+type RowWriter<'a, T> = dyn Fn(usize, &mut dyn FnMut(usize, &[T])) + Sync + 'a;
+
+/// Fills the `mp` operand rows of `a` (`kp` elements each; row-major, or the tile layout of
+/// [`Tile`] if `tiled`) in parallel over blocks of [`MR`] rows (contiguous in both layouts):
+/// `row(r, emit)` hands row `r`'s values by `emit(k0, values)` in consecutive segments from
+/// `k0 = 0`, each a multiple of 64 bytes long except the row's last; the rest up to `kp` is
+/// zeroed (all of it for a row that emits nothing: the padding rows).
+fn pack_segments<T: Copy + Default + Send>(
+    par: &dyn Parallel,
+    a: &mut [T],
+    mp: usize,
+    kp: usize,
+    tiled: bool,
+    row: &RowWriter<'_, T>,
+) {
+    let g = 64 / core::mem::size_of::<T>();
+    // Where 64 bytes of K of row `rr` of a block start, from K index `kk` (a multiple of `g`).
+    let at = |rr: usize, kk: usize| if tiled { kk * MR + rr * g } else { rr * kp + kk };
+    let nb = mp / MR;
+    let blocks = SharedMut::new(a);
+    let tasks = par.threads().clamp(1, nb);
+    par.run(tasks, &|t| {
+        for b in split_range(nb, tasks, t) {
+            // SAFETY: task `t` owns blocks `split_range(.., t)`, disjoint across tasks.
+            let blk = unsafe { blocks.slice(b * MR * kp..(b + 1) * MR * kp) };
+            for rr in 0..MR {
+                let mut done = 0;
+                row(b * MR + rr, &mut |k0: usize, vals: &[T]| {
+                    for (j, part) in vals.chunks(g).enumerate() {
+                        let kk = k0 + j * g;
+                        if kk >= kp {
+                            break;
+                        }
+                        let dst = &mut blk[at(rr, kk)..][..g];
+                        dst[..part.len()].copy_from_slice(part);
+                        dst[part.len()..].fill(T::default());
+                        done = kk + g;
+                    }
+                });
+                for kk in (done..kp).step_by(g) {
+                    blk[at(rr, kk)..][..g].fill(T::default());
+                }
+            }
+        }
+    });
+}
+
 /// `y = bf16(x) · Wᵀ + b` on `kernel`: `x` is `m` dense f32 rows of `w.k`, `y` rows at stride
 /// `ldy`. Rows are converted in parallel, then the column blocks are split over `par`.
 #[allow(clippy::too_many_arguments)]
@@ -593,17 +634,15 @@ pub fn matmul_bf16_rows(
     let kp = round_up(k, BF16_KB);
     let mp = round_up(m, MR);
     let a: &mut [u16] = &mut bytemuck::cast_slice_mut(scratch)[..mp * kp];
-    pack_rows(par, a, mp, kp, &|r, dst| {
-        let len = if r < m { k } else { 0 };
-        let mut seg = [0f32; SEGMENT];
-        for k0 in (0..len).step_by(SEGMENT) {
-            let seg = &mut seg[..SEGMENT.min(len - k0)];
-            src.row_segment(r, k0, seg);
-            for (d, s) in dst[k0..].iter_mut().zip(seg.iter()) {
-                *d = bf16::from_f32(*s).to_bits();
-            }
+    let conv = kernel.convert;
+    pack_segments(par, a, mp, kp, kernel.tiled, &|r, emit| {
+        let (mut seg, mut out) = ([0f32; SEGMENT], [0u16; SEGMENT]);
+        for k0 in (0..if r < m { k } else { 0 }).step_by(SEGMENT) {
+            let len = SEGMENT.min(k - k0);
+            src.row_segment(r, k0, &mut seg[..len]);
+            conv.bf16_segment(&seg[..len], &mut out);
+            emit(k0, &out[..len]);
         }
-        dst[len..].fill(0);
     });
     // Whole row segments, so that the loops vectorise (per element it cost a quarter of the
     // AMX call's time).
@@ -641,14 +680,20 @@ pub fn matmul_i8(
     let (a, sa) = i8_operands(scratch, m, k);
     {
         let scales = SharedMut::new(&mut *sa);
-        pack_rows(par, a, round_up(m, MR), round_up(k, I8_KB), &|r, dst| {
-            if r < m {
-                let s = quantise_row(&x[r * k..(r + 1) * k], dst);
-                // SAFETY: `pack_rows` hands each row `r` to exactly one call, so scale `r` too.
-                unsafe { scales.slice(r..r + 1)[0] = s };
-            } else {
-                dst.fill(0);
+        let conv = kernel.convert;
+        pack_segments(par, a, round_up(m, MR), round_up(k, I8_KB), kernel.tiled, &|r, emit| {
+            if r >= m {
+                return;
             }
+            let row = &x[r * k..(r + 1) * k];
+            let (s, inv) = row_scales(conv.amax(row));
+            let mut out = [0i8; SEGMENT];
+            for (j, seg) in row.chunks(SEGMENT).enumerate() {
+                conv.quantise_segment(seg, inv, &mut out);
+                emit(j * SEGMENT, &out[..seg.len()]);
+            }
+            // SAFETY: `pack_segments` hands each row `r` to exactly one call, so scale `r` too.
+            unsafe { scales.slice(r..r + 1)[0] = s };
         });
     }
     i8_product(par, kernel, a, sa, m, w, bias, y, ldy);
@@ -680,20 +725,27 @@ pub fn matmul_i8_rows(
     let (a, sa) = i8_operands(scratch, m, k);
     {
         let scales = SharedMut::new(&mut *sa);
-        pack_rows(par, a, round_up(m, MR), round_up(k, I8_KB), &|r, dst| {
+        let conv = kernel.convert;
+        pack_segments(par, a, round_up(m, MR), round_up(k, I8_KB), kernel.tiled, &|r, emit| {
             if r >= m {
-                dst.fill(0);
                 return;
             }
-            let mut seg = [0f32; SEGMENT];
+            let (mut seg, mut out) = ([0f32; SEGMENT], [0i8; SEGMENT]);
+            // The maximum of the partial maxima (NaN-free) is the row's, exactly.
             let mut amax = 0f32;
             for k0 in (0..k).step_by(SEGMENT) {
                 let seg = &mut seg[..SEGMENT.min(k - k0)];
                 src.row_segment(r, k0, seg);
-                amax = seg.iter().fold(amax, |m, x| m.max(x.abs()));
+                amax = amax.max(conv.amax(seg));
             }
-            let s = quantise_segments(amax, k, dst, &mut |k0, out| src.row_segment(r, k0, out), &mut seg);
-            // SAFETY: `pack_rows` hands each row `r` to exactly one call, so scale `r` too.
+            let (s, inv) = row_scales(amax);
+            for k0 in (0..k).step_by(SEGMENT) {
+                let seg = &mut seg[..SEGMENT.min(k - k0)];
+                src.row_segment(r, k0, seg);
+                conv.quantise_segment(seg, inv, &mut out);
+                emit(k0, &out[..seg.len()]);
+            }
+            // SAFETY: `pack_segments` hands each row `r` to exactly one call, so scale `r` too.
             unsafe { scales.slice(r..r + 1)[0] = s };
         });
     }
@@ -750,7 +802,7 @@ fn drive<T: Sync, C: Copy + Default>(
     let blocks = n.div_ceil(NR);
     let elem = core::mem::size_of::<T>();
     let rows_per_block = (A_BLOCK_BYTES / (kp * elem).max(1) / MR * MR).max(MR);
-    let kc = KC_BYTES / elem;
+    let kc = kernel.kc_bytes / elem;
     let tasks = par.threads().clamp(1, blocks);
     let out = SharedMut::new(y);
     let kernel = *kernel;
@@ -769,7 +821,11 @@ fn drive<T: Sync, C: Copy + Default>(
                         for (j, cb) in group.clone().enumerate() {
                             for rr in (0..MR).step_by(kernel.mr) {
                                 let tile = Tile {
-                                    a: a[(r0 + rr) * kp + k0..].as_ptr(),
+                                    a: if kernel.tiled {
+                                        a[r0 * kp + k0 * MR..].as_ptr()
+                                    } else {
+                                        a[(r0 + rr) * kp + k0..].as_ptr()
+                                    },
                                     lda: kp,
                                     w: w[cb * NR * kp + k0 * PANEL..].as_ptr(),
                                     wpanel: kp * PANEL,
