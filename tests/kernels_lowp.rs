@@ -31,9 +31,10 @@ use ivggt_core::kernels::cpu::Cpu;
 use ivggt_core::kernels::lowp::convert::RowConverter;
 use ivggt_core::kernels::lowp::f16::{f16_scratch_len, matmul_f16, pack_f16, packed_f16_len, F16Isa};
 use ivggt_core::kernels::dispatch::ComputeContext;
+use ivggt_core::kernels::epilogue::Epilogue;
 use ivggt_core::kernels::lowp::{
-    bf16_scratch_len, i8_scratch_len, matmul_bf16, matmul_i8, pack_bf16, pack_bf16_for, pack_i8, pack_i8_for,
-    packed_bf16_len, packed_i8_len, Bf16Isa, Bf16Kernel, I8Isa, I8Kernel,
+    bf16_scratch_len, i8_scratch_len, matmul_bf16, matmul_bf16_then, matmul_i8, matmul_i8_then, pack_bf16,
+    pack_bf16_for, pack_i8, pack_i8_for, packed_bf16_len, packed_i8_len, Bf16Isa, Bf16Kernel, I8Isa, I8Kernel,
 };
 use ivggt_core::weights::{Matrix, WeightData};
 use ivggt_core::{Error, Parallel, Sequential};
@@ -76,8 +77,10 @@ fn cpu() -> Cpu {
 }
 
 /// (M, K, N): ragged everywhere, plus whole blocks and K = 0; K above one 512-byte chunk, N
-/// above one group of 4 column blocks per task, and (K = 4100) M above one row block.
-const SHAPES: [(usize, usize, usize); 11] = [
+/// above one group of 4 column blocks per task, and (K = 4100) M above one row block. For the
+/// AMX tile layout: M = 17 (the second 16-row tile of a block half padding), bf16 K = 96 (a
+/// multiple of the 32-value K group but not of the 64-value conversion segment), N = 161.
+const SHAPES: [(usize, usize, usize); 13] = [
     (1, 1, 1),
     (3, 5, 7),
     (7, 33, 17),
@@ -89,6 +92,8 @@ const SHAPES: [(usize, usize, usize); 11] = [
     (100, 257, 40),
     (37, 600, 300),
     (100, 4100, 40),
+    (17, 96, 47),
+    (65, 160, 161),
 ];
 
 fn bf16_kernels(cpu: &Cpu) -> Vec<(Bf16Isa, Bf16Kernel)> {
@@ -868,4 +873,110 @@ fn convolutions_on_packed_weights_match_the_reference() {
     let mut out = vec![0f32; 25 * 4];
     let err = conv2d(&Sequential, &vec![0f32; 75], s, &lin, &mut out, &mut [0f32; 3]).unwrap_err();
     assert!(matches!(err, Error::BufferTooSmall { what: "lowp: row-block scratch", .. }), "{err:?}");
+}
+
+/// The epilogues a packed layer fuses, built fresh for each run (a residual is written to).
+#[derive(Clone, Copy, Debug)]
+enum Ep {
+    Gelu,
+    Residual,
+}
+
+/// Runs `product(ep, y)` with the epilogue `which` over an `m × n` output at stride `ldy`,
+/// returning `y` and the residual stream (stride `n + 5`, started from `x0`).
+fn with_epilogue(
+    which: Ep,
+    m: usize,
+    n: usize,
+    ldy: usize,
+    gamma: &[f32],
+    x0: &[f32],
+    product: &mut dyn FnMut(&Epilogue<'_>, &mut [f32]),
+) -> (Vec<f32>, Vec<f32>) {
+    let mut y = vec![-7.0f32; m * ldy];
+    let mut x = x0.to_vec();
+    match which {
+        Ep::Gelu => product(&Epilogue::Gelu, &mut y),
+        Ep::Residual => product(&Epilogue::scaled_residual(&mut x, n + 5, gamma), &mut y),
+    }
+    (y, x)
+}
+
+#[test]
+fn fused_epilogues_are_bit_identical_to_the_separate_pass() {
+    let cpu = cpu();
+    let mut rng = Rng(0x0dd_ba11_5eed_cafe);
+    let mut runs = 0;
+    for shape @ (m, k, n) in [(1, 1, 1), (17, 96, 47), (45, 31, 100), (70, 130, 33), (65, 600, 161)] {
+        let x = rng.vec(m * k, 2.0);
+        let wf = rng.vec(n * k, 0.5);
+        let b = rng.vec(n, 1.0);
+        let gamma = rng.vec(n, 0.3);
+        let x0 = rng.vec(m * (n + 5), 1.0);
+        let ldy = n + 3;
+        let q: Vec<i8> = (0..n * k).map(|_| (rng.next() * 127.4).round() as i8).collect();
+        let sw = rng.vec(n, 0.01);
+        let fmat = Matrix { data: WeightData::F32(&wf), rows: n, cols: k, k_major: false };
+        let qmat = Matrix { data: WeightData::I8 { q: &q, scale: &sw }, rows: n, cols: k, k_major: false };
+        for which in [Ep::Gelu, Ep::Residual] {
+            for par in [&Sequential as &dyn Parallel, &Threads(2)] {
+                for (_, kern) in bf16_kernels(&cpu) {
+                    if kern.kgroup() != 2 {
+                        continue; // neon-bfmmla: its own layout, same driver
+                    }
+                    let mut packed = vec![0u16; packed_bf16_len(n, k)];
+                    let pw = pack_bf16_for(&kern, &fmat, &mut packed).unwrap();
+                    let mut scratch = vec![f32::NAN; bf16_scratch_len(m, k)];
+                    let fused = with_epilogue(which, m, n, ldy, &gamma, &x0, &mut |ep, y| {
+                        matmul_bf16_then(par, &kern, &x, m, &pw, Some(&b), ep, y, ldy, &mut scratch).unwrap()
+                    });
+                    let separate = with_epilogue(which, m, n, ldy, &gamma, &x0, &mut |ep, y| {
+                        matmul_bf16(par, &kern, &x, m, &pw, Some(&b), y, ldy, &mut scratch).unwrap();
+                        ep.apply_rows(par, y, m, n, ldy).unwrap();
+                    });
+                    assert_same(&fused, &separate, kern.name(), which, shape);
+                    runs += 1;
+                }
+                for kern in i8_kernels(&cpu) {
+                    let (ql, sl) = packed_i8_len(n, k);
+                    let (mut pq, mut sums) = (vec![0i8; ql], vec![0i32; sl]);
+                    let pw = pack_i8_for(&kern, &qmat, &mut pq, &mut sums).unwrap();
+                    let mut scratch = vec![f32::NAN; i8_scratch_len(m, k)];
+                    let fused = with_epilogue(which, m, n, ldy, &gamma, &x0, &mut |ep, y| {
+                        matmul_i8_then(par, &kern, &x, m, &pw, Some(&b), ep, y, ldy, &mut scratch).unwrap()
+                    });
+                    let separate = with_epilogue(which, m, n, ldy, &gamma, &x0, &mut |ep, y| {
+                        matmul_i8(par, &kern, &x, m, &pw, Some(&b), y, ldy, &mut scratch).unwrap();
+                        ep.apply_rows(par, y, m, n, ldy).unwrap();
+                    });
+                    assert_same(&fused, &separate, kern.name(), which, shape);
+                    runs += 1;
+                }
+            }
+        }
+    }
+    assert!(runs >= 5 * 2 * 2 * 2, "the scalar kernels must always run");
+}
+
+fn assert_same(got: &(Vec<f32>, Vec<f32>), want: &(Vec<f32>, Vec<f32>), name: &str, which: Ep, shape: (usize, usize, usize)) {
+    for (what, g, w) in [("y", &got.0, &want.0), ("residual", &got.1, &want.1)] {
+        for (i, (g, w)) in g.iter().zip(w).enumerate() {
+            assert_eq!(g.to_bits(), w.to_bits(), "{name} {which:?} {shape:?}: {what}[{i}] {g} vs {w}");
+        }
+    }
+}
+
+#[test]
+fn a_fused_epilogue_of_the_wrong_width_is_refused() {
+    let kern = Bf16Isa::Scalar.kernel(&cpu()).unwrap();
+    let (m, k, n) = (2, 8, 6);
+    let w = vec![0.5f32; n * k];
+    let mut packed = vec![0u16; packed_bf16_len(n, k)];
+    let pw = pack_bf16_for(&kern, &Matrix { data: WeightData::F32(&w), rows: n, cols: k, k_major: false }, &mut packed).unwrap();
+    let mut scratch = vec![0f32; bf16_scratch_len(m, k)];
+    let (mut y, mut res) = (vec![0f32; m * n], vec![0f32; m * n]);
+    let gamma = [1.0f32; 5];
+    let ep = Epilogue::scaled_residual(&mut res, n, &gamma);
+    let e = matmul_bf16_then(&Sequential, &kern, &[1.0; 16], m, &pw, None, &ep, &mut y, n, &mut scratch).unwrap_err();
+    assert_eq!(e, Error::BadInput { what: "epilogue: LayerScale gamma shorter than the output width" });
 }

@@ -10,7 +10,6 @@
 
 use super::act;
 use super::gemm::{matmul_fused, Dense};
-use super::linear::linear;
 use crate::error::{Error, Result};
 use crate::parallel::{for_row_chunks, Parallel, SharedMut};
 use crate::weights::Linear;
@@ -115,9 +114,9 @@ impl<'a> Epilogue<'a> {
     }
 }
 
-/// A dense layer `y = x·Wᵀ + b` followed by `ep`: fused into the f32 GEMM for layers it
-/// computes (f32, f16 and dequantised int8 weights); layers packed for a low-precision kernel
-/// take [`linear`]'s route and then the unfused pass.
+/// A dense layer `y = x·Wᵀ + b` followed by `ep`, fused into the driver that computes it: the
+/// f32 GEMM (f32, f16 and dequantised int8 weights) or, for layers packed for a low-precision
+/// kernel, the `lowp` driver's write-out.
 #[allow(clippy::too_many_arguments)]
 pub fn linear_then(
     par: &dyn Parallel,
@@ -129,9 +128,8 @@ pub fn linear_then(
     ldy: usize,
     scratch: &mut [f32],
 ) -> Result<()> {
-    if lin.packed.is_some() {
-        linear(par, x, rows, lin, y, ldy, scratch)?;
-        return ep.apply_rows(par, y, rows, lin.w.rows, ldy);
+    if let Some(p) = &lin.packed {
+        return p.matmul_then(par, x, rows, lin.b, ep, y, ldy, scratch);
     }
     matmul_fused(par, &Dense::new(x, rows, lin.in_dim()), &lin.w, lin.b, ep, y, ldy, scratch)
 }

@@ -43,9 +43,14 @@ pub(super) unsafe fn end() {
     unsafe { core::arch::asm!("tilerelease", options(nostack, nomem)) };
 }
 
-/// Bytes of K per call: a 32-row chunk of the tile-layout activations is 16 kB, which stays
-/// in L1 (with the 16 kB of C tiles of the driver's group) while the group's B panels stream.
-pub(super) const KC_BYTES: usize = 512;
+/// Bytes of K per call: 0, the whole K, so C stays in its tiles from the first product to the
+/// last (no store and reload per K chunk); A and B stream from L2, B prefetched into L1.
+/// Measured against 512- and 1024-byte chunks (A chunk resident in L1, C reloaded): equal at
+/// K = 1024, up to a quarter faster at K = 4096.
+pub(super) const KC_BYTES: usize = 0;
+
+/// How far ahead in each B panel the kernel prefetches into L1 (the B tiles come from L2).
+pub(super) const PREFETCH_BYTES: usize = 2048;
 
 /// One K chunk of one 32 × 32 block with the dot-product instruction `$insn` (`tdpbf16ps` or
 /// `tdpbssd`): C = tmm0..3 loaded from `t.c` (or zeroed on the first chunk), then per 64 bytes
@@ -78,8 +83,40 @@ macro_rules! amx_block {
                 "tileloadd tmm6, [{b0} + {s64}*1]",
                 concat!($insn, " tmm0, tmm4, tmm6"),
                 "tileloadd tmm7, [{b1} + {s64}*1]",
+                "prefetcht0 [{b0} + {pd} + 0]",
+                "prefetcht0 [{b0} + {pd} + 64]",
+                "prefetcht0 [{b0} + {pd} + 128]",
+                "prefetcht0 [{b0} + {pd} + 192]",
+                "prefetcht0 [{b0} + {pd} + 256]",
+                "prefetcht0 [{b0} + {pd} + 320]",
+                "prefetcht0 [{b0} + {pd} + 384]",
+                "prefetcht0 [{b0} + {pd} + 448]",
+                "prefetcht0 [{b0} + {pd} + 512]",
+                "prefetcht0 [{b0} + {pd} + 576]",
+                "prefetcht0 [{b0} + {pd} + 640]",
+                "prefetcht0 [{b0} + {pd} + 704]",
+                "prefetcht0 [{b0} + {pd} + 768]",
+                "prefetcht0 [{b0} + {pd} + 832]",
+                "prefetcht0 [{b0} + {pd} + 896]",
+                "prefetcht0 [{b0} + {pd} + 960]",
                 concat!($insn, " tmm1, tmm4, tmm7"),
                 "tileloadd tmm5, [{a} + {s64}*1 + 1024]",
+                "prefetcht0 [{b1} + {pd} + 0]",
+                "prefetcht0 [{b1} + {pd} + 64]",
+                "prefetcht0 [{b1} + {pd} + 128]",
+                "prefetcht0 [{b1} + {pd} + 192]",
+                "prefetcht0 [{b1} + {pd} + 256]",
+                "prefetcht0 [{b1} + {pd} + 320]",
+                "prefetcht0 [{b1} + {pd} + 384]",
+                "prefetcht0 [{b1} + {pd} + 448]",
+                "prefetcht0 [{b1} + {pd} + 512]",
+                "prefetcht0 [{b1} + {pd} + 576]",
+                "prefetcht0 [{b1} + {pd} + 640]",
+                "prefetcht0 [{b1} + {pd} + 704]",
+                "prefetcht0 [{b1} + {pd} + 768]",
+                "prefetcht0 [{b1} + {pd} + 832]",
+                "prefetcht0 [{b1} + {pd} + 896]",
+                "prefetcht0 [{b1} + {pd} + 960]",
                 concat!($insn, " tmm2, tmm5, tmm6"),
                 concat!($insn, " tmm3, tmm5, tmm7"),
                 "add {a}, 2048",
@@ -98,6 +135,7 @@ macro_rules! amx_block {
                 cl = in(reg) t.c,
                 acc = in(reg) t.accumulate as usize,
                 s64 = in(reg) 64usize,
+                pd = in(reg) PREFETCH_BYTES,
                 sc = in(reg) super::NR * 4,
                 options(nostack),
             );
@@ -105,3 +143,4 @@ macro_rules! amx_block {
     }};
 }
 pub(super) use amx_block;
+

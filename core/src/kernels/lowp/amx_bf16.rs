@@ -3,7 +3,7 @@
 //! but not how the hardware orders its internal sums, so it is tested against an exact-sum
 //! error bound and exactly on inputs where the order cannot matter (see `tests/kernels_lowp.rs`).
 
-use super::amx::{amx_block, begin, end, KC_BYTES};
+use super::amx::{amx_block, begin, end, KC_BYTES, PREFETCH_BYTES};
 use super::{Bf16Kernel, Tile};
 
 pub(super) const KERNEL: Bf16Kernel = Bf16Kernel { name: "amx-bf16", mr: 32, kgroup: 2, tile, begin, end, tiled: true, kc_bytes: KC_BYTES, convert: super::convert::RowConverter::scalar() };

@@ -1,7 +1,7 @@
 //! AMX-INT8 micro-kernel: `tdpbssd` (signed × signed bytes, i32 sums) on 2 × 2 tiles, 32 rows
 //! × 32 outputs per call. The sums are exact, so it agrees with the scalar reference bit for bit.
 
-use super::amx::{amx_block, begin, end, KC_BYTES};
+use super::amx::{amx_block, begin, end, KC_BYTES, PREFETCH_BYTES};
 use super::{I8Kernel, Tile};
 
 pub(super) const KERNEL: I8Kernel = I8Kernel { name: "amx-int8", mr: 32, kgroup: 4, tile, begin, end, tiled: true, kc_bytes: KC_BYTES, convert: super::convert::RowConverter::scalar() };

@@ -52,6 +52,7 @@ mod neon_i8mm;
 mod neon_sdot;
 
 use super::cpu::Cpu;
+use super::epilogue::Epilogue;
 use super::gemm::{Dense, RowSource};
 use crate::error::{Error, Result};
 use crate::parallel::{split_range, Parallel, SharedMut};
@@ -148,7 +149,8 @@ pub struct MicroKernel<T, C> {
     end: unsafe fn(),
     /// Reads the activations in the tile layout (see [`Tile`]) rather than row-major.
     tiled: bool,
-    /// Bytes of K per call (a multiple of 64): the chunk whose `MR` rows stay in L1.
+    /// Bytes of K per call (a multiple of 64: the chunk whose `MR` rows stay in L1), or 0 for
+    /// the whole K in one call.
     kc_bytes: usize,
     /// Converts the activations (the fastest the CPU runs; bit-identical to the scalar one).
     convert: convert::RowConverter,
@@ -466,6 +468,26 @@ impl PackedGemm<'_> {
         }
     }
 
+    /// `y = x · Wᵀ + b`, each finished row segment then finished by `ep` while it is in L1
+    /// (bit-identical to [`Self::matmul`] followed by [`Epilogue::apply_rows`]).
+    #[allow(clippy::too_many_arguments)]
+    pub fn matmul_then(
+        &self,
+        par: &dyn Parallel,
+        x: &[f32],
+        m: usize,
+        bias: Option<&[f32]>,
+        ep: &Epilogue<'_>,
+        y: &mut [f32],
+        ldy: usize,
+        scratch: &mut [f32],
+    ) -> Result<()> {
+        match self {
+            PackedGemm::Bf16(w, k) => matmul_bf16_then(par, k, x, m, w, bias, ep, y, ldy, scratch),
+            PackedGemm::I8(w, k) => matmul_i8_then(par, k, x, m, w, bias, ep, y, ldy, scratch),
+        }
+    }
+
     /// The same on rows from `src` (an im2col gather), in blocks of as many rows as `scratch`
     /// holds converted (at least [`MR`]), so a convolution's large M needs no more scratch
     /// than the f32 GEMM's.
@@ -606,8 +628,26 @@ pub fn matmul_bf16(
     ldy: usize,
     scratch: &mut [f32],
 ) -> Result<()> {
+    matmul_bf16_then(par, kernel, x, m, w, bias, &Epilogue::None, y, ldy, scratch)
+}
+
+/// [`matmul_bf16`] with `ep` applied to each finished row segment in the driver's write-out
+/// (bias first, then `ep`: the same arithmetic as `ep.apply_rows` after the product).
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_bf16_then(
+    par: &dyn Parallel,
+    kernel: &Bf16Kernel,
+    x: &[f32],
+    m: usize,
+    w: &PackedBf16<'_>,
+    bias: Option<&[f32]>,
+    ep: &Epilogue<'_>,
+    y: &mut [f32],
+    ldy: usize,
+    scratch: &mut [f32],
+) -> Result<()> {
     check_len("lowp: input rows", m * w.k, x.len())?;
-    matmul_bf16_rows(par, kernel, &Dense::new(x, m, w.k), w, bias, y, ldy, scratch)
+    bf16_rows(par, kernel, &Dense::new(x, m, w.k), w, bias, ep, y, ldy, scratch)
 }
 
 /// [`matmul_bf16`] on the rows of `src` (all of them converted into `scratch` at once).
@@ -622,8 +662,24 @@ pub fn matmul_bf16_rows(
     ldy: usize,
     scratch: &mut [f32],
 ) -> Result<()> {
+    bf16_rows(par, kernel, src, w, bias, &Epilogue::None, y, ldy, scratch)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn bf16_rows(
+    par: &dyn Parallel,
+    kernel: &Bf16Kernel,
+    src: &dyn RowSource,
+    w: &PackedBf16<'_>,
+    bias: Option<&[f32]>,
+    ep: &Epilogue<'_>,
+    y: &mut [f32],
+    ldy: usize,
+    scratch: &mut [f32],
+) -> Result<()> {
     let (n, k, m) = (w.n, w.k, src.rows());
     check_io(src, k, n, bias, y, ldy)?;
+    ep.validate(m, n)?;
     check_len("lowp::matmul_bf16: scratch", bf16_scratch_len(m, k), scratch.len())?;
     if w.kgroup != kernel.kgroup {
         return Err(Error::BadInput { what: "lowp::matmul_bf16: weights packed for another kernel's layout" });
@@ -646,9 +702,13 @@ pub fn matmul_bf16_rows(
     });
     // Whole row segments, so that the loops vectorise (per element it cost a quarter of the
     // AMX call's time).
-    let epilogue = |_r: usize, c0: usize, acc: &[f32], dst: &mut [f32]| match bias {
-        Some(b) => dst.iter_mut().zip(acc).zip(&b[c0..]).for_each(|((d, a), b)| *d = a + b),
-        None => dst.iter_mut().zip(acc).for_each(|(d, a)| *d = a + 0.0),
+    let epilogue = |r: usize, c0: usize, acc: &[f32], dst: &mut [f32]| {
+        match bias {
+            Some(b) => dst.iter_mut().zip(acc).zip(&b[c0..]).for_each(|((d, a), b)| *d = a + b),
+            None => dst.iter_mut().zip(acc).for_each(|(d, a)| *d = a + 0.0),
+        }
+        // SAFETY: validated above; `drive` hands each row segment to one task only.
+        unsafe { ep.apply_segment(r, c0, dst) };
     };
     drive(par, kernel, a, m, kp, w.data, &[], n, epilogue, y, ldy);
     Ok(())
@@ -667,9 +727,27 @@ pub fn matmul_i8(
     ldy: usize,
     scratch: &mut [f32],
 ) -> Result<()> {
+    matmul_i8_then(par, kernel, x, m, w, bias, &Epilogue::None, y, ldy, scratch)
+}
+
+/// [`matmul_i8`] with `ep` applied to each finished row segment (as [`matmul_bf16_then`]).
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_i8_then(
+    par: &dyn Parallel,
+    kernel: &I8Kernel,
+    x: &[f32],
+    m: usize,
+    w: &PackedI8<'_>,
+    bias: Option<&[f32]>,
+    ep: &Epilogue<'_>,
+    y: &mut [f32],
+    ldy: usize,
+    scratch: &mut [f32],
+) -> Result<()> {
     check_len("lowp: input rows", m * w.k, x.len())?;
     let (n, k) = (w.n, w.k);
     check_io(&Dense::new(x, m, k), k, n, bias, y, ldy)?;
+    ep.validate(m, n)?;
     check_len("lowp::matmul_i8: scratch", i8_scratch_len(m, k), scratch.len())?;
     if w.kgroup != kernel.kgroup {
         return Err(Error::BadInput { what: "lowp::matmul_i8: weights packed for another kernel's layout" });
@@ -696,7 +774,7 @@ pub fn matmul_i8(
             unsafe { scales.slice(r..r + 1)[0] = s };
         });
     }
-    i8_product(par, kernel, a, sa, m, w, bias, y, ldy);
+    i8_product(par, kernel, a, sa, m, w, bias, ep, y, ldy);
     Ok(())
 }
 
@@ -749,7 +827,7 @@ pub fn matmul_i8_rows(
             unsafe { scales.slice(r..r + 1)[0] = s };
         });
     }
-    i8_product(par, kernel, a, sa, m, w, bias, y, ldy);
+    i8_product(par, kernel, a, sa, m, w, bias, &Epilogue::None, y, ldy);
     Ok(())
 }
 
@@ -760,9 +838,21 @@ fn i8_operands(scratch: &mut [f32], m: usize, k: usize) -> (&mut [i8], &mut [f32
     (&mut bytemuck::cast_slice_mut(qa)[..mp * kp], &mut sa[..m])
 }
 
-/// The int8 loop nest and its epilogue `y = acc · (s_r · s_w) + b`.
+/// The int8 loop nest and its epilogue `y = acc · (s_r · s_w) + b`, then `ep` (validated by
+/// the caller).
 #[allow(clippy::too_many_arguments)]
-fn i8_product(par: &dyn Parallel, kernel: &I8Kernel, a: &[i8], sa: &[f32], m: usize, w: &PackedI8<'_>, bias: Option<&[f32]>, y: &mut [f32], ldy: usize) {
+fn i8_product(
+    par: &dyn Parallel,
+    kernel: &I8Kernel,
+    a: &[i8],
+    sa: &[f32],
+    m: usize,
+    w: &PackedI8<'_>,
+    bias: Option<&[f32]>,
+    ep: &Epilogue<'_>,
+    y: &mut [f32],
+    ldy: usize,
+) {
     let sw = w.scale;
     let epilogue = |r: usize, c0: usize, acc: &[i32], dst: &mut [f32]| {
         let (s, sw) = (sa[r], &sw[c0..]);
@@ -774,6 +864,9 @@ fn i8_product(par: &dyn Parallel, kernel: &I8Kernel, a: &[i8], sa: &[f32], m: us
                 .for_each(|((d, a), (w, b))| *d = *a as f32 * (s * w) + b),
             None => dst.iter_mut().zip(acc).zip(sw).for_each(|((d, a), w)| *d = *a as f32 * (s * w) + 0.0),
         }
+        // SAFETY: the caller validated `ep` for this shape; `drive` hands each row segment to
+        // one task only.
+        unsafe { ep.apply_segment(r, c0, dst) };
     };
     drive(par, kernel, a, m, round_up(w.k, I8_KB), w.q, w.sums, w.n, epilogue, y, ldy);
 }
@@ -802,7 +895,8 @@ fn drive<T: Sync, C: Copy + Default>(
     let blocks = n.div_ceil(NR);
     let elem = core::mem::size_of::<T>();
     let rows_per_block = (A_BLOCK_BYTES / (kp * elem).max(1) / MR * MR).max(MR);
-    let kc = kernel.kc_bytes / elem;
+    // `max(1)`: `step_by` refuses 0 (with K = 0 no chunk runs and `c` stays zero).
+    let kc = if kernel.kc_bytes == 0 { kp.max(1) } else { kernel.kc_bytes / elem };
     let tasks = par.threads().clamp(1, blocks);
     let out = SharedMut::new(y);
     let kernel = *kernel;
