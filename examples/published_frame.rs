@@ -3,13 +3,17 @@
 //! README's speed table when the machine is shared (criterion's `published_frame` bench in
 //! `benches/stream.rs` is the same measurement on an idle machine).
 //!
-//! With `profile` as a fourth argument, each frame's per-stage wall times follow its line.
+//! With `profile` as a fourth argument, each frame's per-stage wall times follow its line; a
+//! fifth, `bf16` or `int8`, packs the transformer for that compute precision on this CPU's
+//! fastest kernels (as `ivggt run --compute`; int8 compute needs int8 weights).
 //!
-//! `cargo run --release --example published_frame -- [f32|f16|int8] [threads] [frames] [profile]`
+//! `cargo run --release --example published_frame -- [f32|f16|int8] [threads] [frames] [profile|-] [f32|bf16|int8]`
 
 use ivggt_cli::demo::weights::SynthWeights;
 use ivggt_cli::exec::pool;
+use ivggt_core::kernels::dispatch::{Compute, ComputeContext};
 use ivggt_core::kv::KvDtype;
+use ivggt_core::model::packing::packed_weights_bytes;
 use ivggt_core::model::{stream_sizes, FrameOutputs, Stream, StreamOptions, StreamVggt};
 use ivggt_core::weights::DType;
 use ivggt_suite::Converted;
@@ -34,6 +38,11 @@ fn main() {
     let threads: usize = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(2);
     let frames: usize = args.get(3).and_then(|s| s.parse().ok()).unwrap_or(3);
     let profile = args.get(4).is_some_and(|s| s == "profile");
+    let compute = match args.get(5).map(String::as_str) {
+        Some("bf16") => Compute::Bf16,
+        Some("int8") => Compute::Int8,
+        _ => Compute::F32,
+    };
     let clock = ivggt_cli::profile::StdClock::new();
     let cfg = ModelConfig::PUBLISHED;
     let (h, w) = (392, 518);
@@ -45,6 +54,14 @@ fn main() {
         conv = Converted::new(&cfg, &&synth, dtype);
         StreamVggt::load(cfg, &&conv).unwrap()
     };
+    let ctx = ComputeContext::new(ivggt_cli::cpu::detect());
+    let mut region = vec![0u8; packed_weights_bytes(&cfg, compute)];
+    let model = model.pack(compute, &ctx, &mut region).unwrap();
+    let kernel = match compute {
+        Compute::Bf16 => ctx.gemm_bf16().name(),
+        Compute::Int8 => ctx.gemm_i8().name(),
+        Compute::F32 => "f32 GEMM",
+    };
     let par = pool(threads).unwrap();
     let opts = StreamOptions { max_frames: Some(frames as u64), kv_dtype: KvDtype::F16, ..StreamOptions::DEFAULT };
     let sizes = stream_sizes(&cfg, h, w, par.threads(), &opts);
@@ -53,7 +70,7 @@ fn main() {
     let n = h * w;
     let (mut d, mut dc, mut p, mut pc) = (vec![0f32; n], vec![0f32; n], vec![0f32; 3 * n], vec![0f32; n]);
     let img: Vec<f32> = (0..3 * n).map(|j| ((j * 31 % 255) as f32) / 255.0).collect();
-    println!("published model, {} weights ({} MB), {threads} thread(s), workspace {} MB", dtype.as_str(), model.weight_bytes() >> 20, sizes.workspace_f32 >> 18);
+    println!("published model, {} weights ({} MB), {} compute ({}), {threads} thread(s), workspace {} MB", dtype.as_str(), model.weight_bytes() >> 20, compute.name(), kernel, sizes.workspace_f32 >> 18);
     par.install(|| {
         for f in 0..frames {
             let (t, c) = (Instant::now(), cpu_seconds());

@@ -69,6 +69,7 @@ impl<'a> Epilogue<'a> {
     /// # Safety
     /// [`validate`](Self::validate) passed for a shape containing the segment, and no other
     /// thread finishes an overlapping segment (same row, overlapping columns) at the same time.
+    #[inline]
     pub(crate) unsafe fn apply_segment(&self, row: usize, col0: usize, seg: &mut [f32]) {
         match self {
             Epilogue::None => {}

@@ -601,8 +601,13 @@ fn pack_segments<T: Copy + Default + Send>(
                             break;
                         }
                         let dst = &mut blk[at(rr, kk)..][..g];
-                        dst[..part.len()].copy_from_slice(part);
-                        dst[part.len()..].fill(T::default());
+                        if part.len() == g {
+                            // Both lengths the constant `g`: inlined moves, not a `memmove` call.
+                            dst.copy_from_slice(part);
+                        } else {
+                            dst[..part.len()].copy_from_slice(part);
+                            dst[part.len()..].fill(T::default());
+                        }
                         done = kk + g;
                     }
                 });
@@ -647,7 +652,7 @@ pub fn matmul_bf16_then(
     scratch: &mut [f32],
 ) -> Result<()> {
     check_len("lowp: input rows", m * w.k, x.len())?;
-    bf16_rows(par, kernel, &Dense::new(x, m, w.k), w, bias, ep, y, ldy, scratch)
+    bf16_rows(par, kernel, &Dense::new(x, m, w.k), Some(x), w, bias, ep, y, ldy, scratch)
 }
 
 /// [`matmul_bf16`] on the rows of `src` (all of them converted into `scratch` at once).
@@ -662,14 +667,17 @@ pub fn matmul_bf16_rows(
     ldy: usize,
     scratch: &mut [f32],
 ) -> Result<()> {
-    bf16_rows(par, kernel, src, w, bias, &Epilogue::None, y, ldy, scratch)
+    bf16_rows(par, kernel, src, None, w, bias, &Epilogue::None, y, ldy, scratch)
 }
 
 #[allow(clippy::too_many_arguments)]
+/// `dense`: `src`'s rows as one slice when they are, converted from there (a `row_segment`
+/// copy cost 5% of the GEMM's time).
 fn bf16_rows(
     par: &dyn Parallel,
     kernel: &Bf16Kernel,
     src: &dyn RowSource,
+    dense: Option<&[f32]>,
     w: &PackedBf16<'_>,
     bias: Option<&[f32]>,
     ep: &Epilogue<'_>,
@@ -695,8 +703,14 @@ fn bf16_rows(
         let (mut seg, mut out) = ([0f32; SEGMENT], [0u16; SEGMENT]);
         for k0 in (0..if r < m { k } else { 0 }).step_by(SEGMENT) {
             let len = SEGMENT.min(k - k0);
-            src.row_segment(r, k0, &mut seg[..len]);
-            conv.bf16_segment(&seg[..len], &mut out);
+            let vals = match dense {
+                Some(x) => &x[r * k + k0..][..len],
+                None => {
+                    src.row_segment(r, k0, &mut seg[..len]);
+                    &seg[..len]
+                }
+            };
+            conv.bf16_segment(vals, &mut out);
             emit(k0, &out[..len]);
         }
     });
@@ -909,8 +923,8 @@ fn drive<T: Sync, C: Copy + Default>(
             for g0 in mine.clone().step_by(GROUP) {
                 let group = g0..(g0 + GROUP).min(mine.end);
                 for r0 in (mb..(mb + rows_per_block).min(mp)).step_by(MR) {
-                    // K = 0: empty sums (the AMX loop needs at least one chunk).
-                    c.fill(C::default());
+                    // No clearing of `c`: the first chunk of each block overwrites it, and with
+                    // K = 0 (no chunk) it keeps its initial zeros.
                     for k0 in (0..kp).step_by(kc) {
                         for (j, cb) in group.clone().enumerate() {
                             for rr in (0..MR).step_by(kernel.mr) {
