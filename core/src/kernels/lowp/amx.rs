@@ -1,11 +1,13 @@
-//! What the two AMX micro-kernels share: the tile configuration and the 2 × 2 tile loop.
+//! What the two AMX micro-kernels share: the tile configuration and the 2 × 2 tile loop over
+//! the whole K.
 //!
 //! Stable Rust (1.95) has no AMX intrinsics (`x86_amx_intrinsics` is nightly-only), so the
 //! instructions are written with `asm!`; the compiler never uses tile registers itself (AMX
 //! is no target feature of ours), so the configuration set by `ldtilecfg` in [`begin`]
 //! survives until [`end`] on the same thread. Tiles: C = tmm0..3 (32 rows × 32 outputs of
-//! f32/i32), A = tmm4/5 (16 rows × 64 bytes each, contiguous: the driver's tile layout), B = tmm6/7 (one packed panel each: 16 K
-//! groups × 16 outputs). Every tile is 16 rows × 64 bytes.
+//! f32/i32), A = tmm4/5 (16 rows × 64 bytes each, one contiguous kB: the driver's tile
+//! layout), B = tmm6/7 (one packed panel each: 16 K groups × 16 outputs). Every tile is 16
+//! rows × 64 bytes.
 
 /// Palette 1, tiles 0..7 of 16 rows × 64 bytes (the `ldtilecfg` memory format).
 #[repr(C, align(64))]

@@ -22,9 +22,12 @@
 //! `smmla` 8 int8 (`[k / 8][16][8]`). Pack with [`pack_bf16_for`] / [`pack_i8_for`]; a kernel
 //! refuses weights packed for another group.
 //!
-//! Activations are converted into caller scratch, rows padded with zeros to [`MR`]:
+//! Activations are converted into caller scratch (by the kernel's [`convert::RowConverter`],
+//! bit-identical to the scalar rounding), rows padded with zeros to [`MR`], row-major or, for
+//! AMX, in the tile layout (each 16 rows × 64 bytes of K one contiguous kB, see [`Tile`]):
 //! bf16 by round-to-nearest-even; int8 per row, symmetric (`s_r = max|x_r| / 127`, the same
-//! quantiser as the SDOT path). Results: bf16 `y = acc + b`; int8 `y = acc · (s_r · s_w) + b`.
+//! quantiser as the SDOT path). Results: bf16 `y = acc + b`; int8 `y = acc · (s_r · s_w) + b`,
+//! then an optional [`Epilogue`] (GELU, LayerScale residual) on each finished row segment.
 
 pub mod convert;
 pub mod f16;
@@ -887,8 +890,9 @@ fn i8_product(
 
 /// The loop nest shared by both precisions: per task a range of 32-wide column blocks; per
 /// row block of ~512 kB of packed activations (kept in L2), per group of [`GROUP`] column
-/// blocks (their weights also in L2), per 32 rows, per K chunk of [`KC_BYTES`] (those rows'
-/// chunk in L1, read by every block of the group), every block, every `mr` rows. The
+/// blocks (their weights also in L2), per 32 rows, per K chunk of the kernel's `kc_bytes`
+/// ([`KC_BYTES`]: those rows' chunk in L1, read by every block of the group; AMX: the whole
+/// K, its C tiles never leave the tile registers), every block, every `mr` rows. The
 /// accumulators of a group live in a 16 kB buffer across the chunks, so the order of each
 /// output's additions is still K order (what makes the scalar and AVX-512 paths exact).
 #[allow(clippy::too_many_arguments)]
