@@ -96,8 +96,10 @@ const SHAPES: [(usize, usize, usize); 13] = [
     (65, 160, 161),
 ];
 
+/// Every kernel this CPU runs (each converting with the fastest converter it has), and the
+/// scalar kernel once more with the scalar converter, which CPUs without AVX-512 use.
 fn bf16_kernels(cpu: &Cpu) -> Vec<(Bf16Isa, Bf16Kernel)> {
-    let mut out = vec![];
+    let mut out = vec![(Bf16Isa::Scalar, Bf16Isa::Scalar.kernel(&Cpu::SCALAR).unwrap())];
     for isa in Bf16Isa::ALL {
         match isa.kernel(cpu) {
             Some(k) => out.push((isa, k)),
@@ -107,8 +109,9 @@ fn bf16_kernels(cpu: &Cpu) -> Vec<(Bf16Isa, Bf16Kernel)> {
     out
 }
 
+/// As [`bf16_kernels`].
 fn i8_kernels(cpu: &Cpu) -> Vec<I8Kernel> {
-    let mut out = vec![];
+    let mut out = vec![I8Isa::Scalar.kernel(&Cpu::SCALAR).unwrap()];
     for isa in I8Isa::ALL {
         match isa.kernel(cpu) {
             Some(k) => out.push(k),
