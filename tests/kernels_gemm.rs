@@ -287,6 +287,65 @@ fn default_pack_rows_and_task_order_independence() {
     }
 }
 
+/// Records how many `run` calls a product made (one per fan-out), running tasks in reverse.
+struct Runs {
+    threads: usize,
+    runs: AtomicUsize,
+}
+impl Parallel for Runs {
+    fn threads(&self) -> usize {
+        self.threads
+    }
+    fn run(&self, tasks: usize, job: &(dyn Fn(usize) + Sync)) {
+        self.runs.fetch_add(1, Ordering::Relaxed);
+        for t in (0..tasks).rev() {
+            job(t);
+        }
+    }
+}
+
+/// Column-split products large enough that the column tasks share one packed copy of each A
+/// block (packed by all tasks, a row range each, then read by all): every path and weight
+/// dtype, K tails, bit-identical to one thread (whose one task packs its own blocks) and
+/// within the reference's tolerance. The run count shows the shared path ran on 2 threads:
+/// two fan-outs (pack, then compute) per A block. (With 3 threads the plan may split rows.)
+#[test]
+fn column_tasks_sharing_a_packed_a_block_match_one_thread_bit_for_bit() {
+    let mut rng = Rng(0x5eed);
+    for (m, k, n) in [(1000, 1030, 1536), (200, 1030, 1024)] {
+        let lda = k + 1;
+        let a = rng.vec(m * lda, 1.0);
+        let bias = rng.vec(n, 1.0);
+        for dt in [Dt::F32, Dt::F16, Dt::I8] {
+            let w = W::new(&mut rng, dt, n, k, false);
+            let wm = w.m();
+            let src = Dense { data: &a, rows: m, cols: k, stride: lda };
+            let want = reference(&a, lda, m, &wm, Some(&bias));
+            let wmax = max_abs((0..n).flat_map(|j| (0..k).map(move |q| (j, q))).map(|(j, q)| wm.at(j, q)));
+            let tol = 1e-5 * (k as f32).sqrt() * max_abs(a.iter().copied()) * wmax + 1e-6;
+            for path in paths() {
+                let mut one = vec![f32::NAN; m * n];
+                let mut scratch = vec![0.0f32; gemm_scratch_len(3)];
+                matmul_with(path, &Sequential, &src, &wm, Some(&bias), &mut one, n, &mut scratch).unwrap();
+                for (i, (g, e)) in one.iter().zip(&want).enumerate() {
+                    assert!((*g as f64 - e).abs() <= tol as f64, "{path:?} {dt:?} m={m} y[{i}] = {g}, want {e}");
+                }
+                for threads in [2, 3] {
+                    let par = Runs { threads, runs: AtomicUsize::new(0) };
+                    let mut y = vec![f32::NAN; m * n];
+                    matmul_with(path, &par, &src, &wm, Some(&bias), &mut y, n, &mut scratch).unwrap();
+                    if threads == 2 {
+                        let blocks = m.div_ceil(1056) * k.div_ceil(512);
+                        assert_eq!(par.runs.load(Ordering::Relaxed), 2 * blocks, "{path:?} m={m}: not the shared-A plan");
+                    }
+                    let diff = y.iter().zip(&one).position(|(g, e)| g.to_bits() != e.to_bits());
+                    assert_eq!(diff, None, "{path:?} {dt:?} m={m} k={k} n={n} threads={threads}: differs from one thread");
+                }
+            }
+        }
+    }
+}
+
 #[test]
 fn matmul_uses_an_available_path_and_k_zero_gives_bias() {
     let b = [1.0f32, -2.0, 3.0];

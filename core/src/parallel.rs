@@ -55,6 +55,20 @@ impl<'a, T> SharedMut<'a, T> {
     pub(crate) fn new(s: &'a mut [T]) -> Self {
         SharedMut { ptr: s.as_mut_ptr(), len: s.len(), _life: core::marker::PhantomData }
     }
+    /// The start of the slice (for address arithmetic such as alignment; never dereferenced
+    /// through this).
+    pub(crate) fn ptr(&self) -> *const T {
+        self.ptr
+    }
+    /// A shared view of `range`.
+    ///
+    /// # Safety
+    /// No mutable slice obtained from this value may overlap it while it lives.
+    pub(crate) unsafe fn slice_ref(&self, range: core::ops::Range<usize>) -> &'a [T] {
+        assert!(range.start <= range.end && range.end <= self.len);
+        // SAFETY: in bounds (checked above); no overlapping writer is the caller's contract.
+        unsafe { core::slice::from_raw_parts(self.ptr.add(range.start), range.end - range.start) }
+    }
     /// # Safety
     /// No two live slices obtained from this value may overlap.
     #[allow(clippy::mut_from_ref)]

@@ -209,7 +209,7 @@ impl GemmPath {
     }
 
     /// Micro-tile (MR rows, NR outputs).
-    const fn tile(self) -> (usize, usize) {
+    pub(crate) const fn tile(self) -> (usize, usize) {
         match self {
             GemmPath::Scalar => (scalar::MR, scalar::NR),
             GemmPath::Avx2 => (6, 16),
@@ -373,7 +373,12 @@ fn matmul_impl(
         path,
         taps,
     };
-    let scr = SharedMut::new(&mut scratch[..need]);
+    let scratch = &mut scratch[..need];
+    if p.tm == 1 && p.tn > 1 && m.saturating_mul(k) >= SHARED_PACK_MIN {
+        shared_a(par, &job, m, n, k, tasks, scratch);
+        return Ok(());
+    }
+    let scr = SharedMut::new(scratch);
     par.run(tasks, &|t| {
         // SAFETY: task t alone uses [t * TASK_SCRATCH, (t + 1) * TASK_SCRATCH) of the scratch,
         // which holds `tasks` such parts (checked above).
@@ -382,10 +387,72 @@ fn matmul_impl(
         let rows = chunk(m, mr, p.tm, ti);
         let cols = chunk(n, nr, p.tn, tj);
         if !rows.is_empty() && !cols.is_empty() {
-            job.run(rows, cols, s);
+            job.run(Step::Tile { rows, cols, s });
         }
     });
     Ok(())
+}
+
+/// Elements of A (`m x k`) from which column tasks share one packed copy of each A block
+/// instead of each packing its own: below it, the second fan-out per block costs more than
+/// the copy it saves.
+const SHARED_PACK_MIN: usize = 1 << 16;
+
+/// The column-split plan (`tasks` column tiles over all `m` rows) with each A block packed
+/// once, its rows split over the tasks, into task 0's A area, then read by every column task;
+/// without this every task packed the whole block (3.5% of a frame's samples). Each task
+/// computes exactly what [`drive`] would, so results are bit-identical to it.
+fn shared_a(
+    par: &dyn Parallel,
+    job: &Job<'_, '_, '_>,
+    m: usize,
+    n: usize,
+    k: usize,
+    tasks: usize,
+    scratch: &mut [f32],
+) {
+    let (mr, nr) = job.path.tile();
+    let (a_off, _) = scratch_offsets(scratch.as_ptr());
+    let scr = SharedMut::new(scratch);
+    let mc = row_block(m, mr);
+    let mut m0 = 0;
+    while m0 < m {
+        let mb = mc.min(m - m0);
+        let mut k0 = 0;
+        while k0 < k {
+            let kc = KC.min(k - k0);
+            par.run(tasks, &|t| {
+                let r = crate::parallel::split_range(mb, tasks, t);
+                if r.is_empty() {
+                    return;
+                }
+                // SAFETY: the tasks' row ranges are disjoint, inside task 0's A area
+                // (mb <= MC rows of ASTRIDE), and nothing reads the area during this run.
+                let dst = unsafe { scr.slice(a_off + r.start * ASTRIDE..a_off + r.end * ASTRIDE) };
+                job.a.pack_rows(m0 + r.start, r.len(), k0, kc, dst, ASTRIDE);
+            });
+            par.run(tasks, &|t| {
+                let cols = chunk(n, nr, tasks, t);
+                if cols.is_empty() {
+                    return;
+                }
+                // SAFETY: during this run the A area is only read; task t's W area lies in
+                // its own part [t * TASK_SCRATCH, (t + 1) * TASK_SCRATCH), after task 0's A
+                // area for t = 0, and no other task touches it.
+                let (ap, wp) = unsafe {
+                    let base = t * TASK_SCRATCH;
+                    let (_, w_off) = scratch_offsets(scr.ptr().wrapping_add(base));
+                    (
+                        scr.slice_ref(a_off..a_off + MC * ASTRIDE),
+                        scr.slice(base + w_off..base + w_off + NC * KC),
+                    )
+                };
+                job.run(Step::Block { m0, mb, k0, kc, cols, ap, wp });
+            });
+            k0 += kc;
+        }
+        m0 += mb;
+    }
 }
 
 /// Rejects every shape the kernels could not handle without indexing out of bounds.
@@ -507,20 +574,39 @@ struct Job<'j, 'w, 'e> {
     taps: usize,
 }
 
+/// One step of a task's work, for [`Job::run`]'s dispatch on the path.
+enum Step<'s> {
+    /// A whole `rows x cols` tile, packing its own A blocks into the task's scratch.
+    Tile { rows: Range<usize>, cols: Range<usize>, s: &'s mut [f32] },
+    /// Columns `cols` of one already packed A block (rows `m0 .. m0 + mb`, inputs
+    /// `k0 .. k0 + kc`), shared read-only with the other column tasks; `wp` is this task's
+    /// weight block.
+    Block { m0: usize, mb: usize, k0: usize, kc: usize, cols: Range<usize>, ap: &'s [f32], wp: &'s mut [f32] },
+}
+
 impl Job<'_, '_, '_> {
-    fn run(&self, rows: Range<usize>, cols: Range<usize>, s: &mut [f32]) {
+    fn run(&self, step: Step<'_>) {
+        macro_rules! go {
+            ($k:ty) => {
+                match step {
+                    // SAFETY: `matmul_impl` checked that the CPU has the path's features and
+                    // gives every task a disjoint output tile.
+                    Step::Tile { rows, cols, s } => unsafe { drive::<$k>(self, rows, cols, s) },
+                    // SAFETY: as above; `ap` holds the packed rows `matmul_impl` describes.
+                    Step::Block { m0, mb, k0, kc, cols, ap, wp } => unsafe {
+                        block::<$k>(self, m0, mb, k0, kc, cols, ap, wp)
+                    },
+                }
+            };
+        }
         match self.path {
             #[cfg(target_arch = "x86_64")]
-            // SAFETY: `matmul_with` checked that the CPU has the path's features.
-            GemmPath::Avx2 => unsafe { drive::<x86::Avx2>(self, rows, cols, s) },
+            GemmPath::Avx2 => go!(x86::Avx2),
             #[cfg(target_arch = "x86_64")]
-            // SAFETY: as above.
-            GemmPath::Avx512 => unsafe { drive::<x86::Avx512>(self, rows, cols, s) },
+            GemmPath::Avx512 => go!(x86::Avx512),
             #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
-            // SAFETY: the target enables NEON.
-            GemmPath::Neon => unsafe { drive::<neon::Neon>(self, rows, cols, s) },
-            // SAFETY: the scalar kernels need no CPU feature.
-            _ => unsafe { drive::<scalar::Scalar>(self, rows, cols, s) },
+            GemmPath::Neon => go!(neon::Neon),
+            _ => go!(scalar::Scalar),
         }
     }
 }
@@ -564,13 +650,28 @@ pub(crate) trait Kernels {
     fn prefetch_l2(_p: *const f32) {}
 }
 
+/// Offsets (in elements, from the start of a task's scratch part at `base`) of its A block
+/// and W block, each 64-byte aligned.
+fn scratch_offsets(base: *const f32) -> (usize, usize) {
+    let a = base.align_offset(64).min(16);
+    let w_end_of_a = a + MC * ASTRIDE;
+    let w = w_end_of_a + base.wrapping_add(w_end_of_a).align_offset(64).min(16);
+    (a, w)
+}
+
 /// Splits a task's scratch into its A block and W block, each 64-byte aligned.
 fn split_scratch(s: &mut [f32]) -> (&mut [f32], &mut [f32]) {
-    let skip = s.as_ptr().align_offset(64).min(16);
-    let s = &mut s[skip..];
-    let (ap, rest) = s.split_at_mut(MC * ASTRIDE);
-    let skip = rest.as_ptr().align_offset(64).min(16);
-    (ap, &mut rest[skip..skip + NC * KC])
+    let (a, w) = scratch_offsets(s.as_ptr());
+    let (ap, rest) = s.split_at_mut(w);
+    (&mut ap[a..a + MC * ASTRIDE], &mut rest[..NC * KC])
+}
+
+/// Rows per A block for a tile of `rows` rows: equal blocks (rounded to MR) so that a
+/// 1100-row tile is not cut 1056 + 44.
+fn row_block(rows: usize, mr: usize) -> usize {
+    let mc_max = MC / mr * mr;
+    let blocks = rows.div_ceil(mc_max).max(1);
+    rows.div_ceil(blocks).next_multiple_of(mr).min(mc_max)
 }
 
 /// One task's tile: the loop nest of the module docs.
@@ -586,16 +687,7 @@ unsafe fn drive<K: Kernels>(
 ) {
     let (ap, wp) = split_scratch(s);
     let k = job.a.cols();
-    let (mr, nr) = (K::MR, K::NR);
-    let mc_max = MC / mr * mr;
-    let nc = NC / nr * nr;
-    // Equal row blocks (rounded to MR) so that a 1100-row tile is not cut 1056 + 44.
-    let mblocks = rows.len().div_ceil(mc_max);
-    let mc = rows
-        .len()
-        .div_ceil(mblocks)
-        .next_multiple_of(mr)
-        .min(mc_max);
+    let mc = row_block(rows.len(), K::MR);
     let mut m0 = rows.start;
     while m0 < rows.end {
         let mb = mc.min(rows.end - m0);
@@ -603,78 +695,102 @@ unsafe fn drive<K: Kernels>(
         while k0 < k {
             let kc = KC.min(k - k0);
             job.a.pack_rows(m0, mb, k0, kc, ap, ASTRIDE);
-            let mut n0 = cols.start;
-            while n0 < cols.end {
-                let nb = nc.min(cols.end - n0);
-                let panels = nb.div_ceil(nr);
-                for p in 0..panels {
-                    let pn = nr.min(nb - p * nr);
-                    let panel = &mut wp[p * kc * nr..(p + 1) * kc * nr];
-                    if job.taps > 1 {
-                        pack_w_taps(job.w, job.taps, nr, n0 + p * nr, pn, k0, kc, panel);
-                    } else {
-                        // SAFETY: n0 + p*nr + pn <= n and k0 + kc <= k, checked in `matmul`.
-                        unsafe { K::pack_w(job.w, n0 + p * nr, pn, k0, kc, panel) };
-                    }
-                }
-                let mut i0 = 0;
-                while i0 < mb {
-                    let im = mr.min(mb - i0);
-                    let a_ptr = ap[i0 * ASTRIDE..].as_ptr();
-                    // The next row panel's A (from L3: the A block exceeds L2) and output rows
-                    // (L3 or DRAM) are fetched to L2 while this panel computes; without this
-                    // the kernel stalls ~10% on them. Addresses past the end are harmless.
-                    let next = i0 + im;
-                    if next < mb {
-                        let rows = mr.min(mb - next);
-                        for r in next..next + rows {
-                            for q in (0..kc).step_by(16) {
-                                K::prefetch_l2(ap[r * ASTRIDE + q..].as_ptr());
-                            }
-                            let yrow = (m0 + r) * job.ldy + n0;
-                            for q in (0..nb).step_by(16) {
-                                K::prefetch_l2(job.out.0.wrapping_add(yrow + q));
-                            }
-                        }
-                    }
-                    for p in 0..panels {
-                        let col = n0 + p * nr;
-                        let pn = nr.min(nb - p * nr);
-                        let w_ptr = wp[p * kc * nr..].as_ptr();
-                        let st = match (k0, job.bias) {
-                            (0, Some(b)) => Store::Bias(b[col..].as_ptr()),
-                            (0, None) => Store::Set,
-                            _ => Store::Add,
-                        };
-                        // SAFETY: row m0+i0+im-1 < m and column col+pn <= n lie in the
-                        // output `matmul` checked; this task alone owns them.
-                        let c = unsafe { job.out.0.add((m0 + i0) * job.ldy + col) };
-                        if pn == nr {
-                            // SAFETY: see the `Kernels::tile` contract, established above.
-                            unsafe { K::tile(im, kc, a_ptr, w_ptr, c, job.ldy, st) };
-                        } else {
-                            // SAFETY: as above, for the partial tile.
-                            unsafe { tail_tile::<K>(im, pn, kc, a_ptr, w_ptr, c, job.ldy, st) };
-                        }
-                    }
-                    if k0 + kc == k && !job.ep.is_none() {
-                        for r in m0 + i0..m0 + i0 + im {
-                            // SAFETY: row r, columns n0 .. n0 + nb are this task's, complete
-                            // (last K block) and inside the checked output; `matmul_impl`
-                            // validated the epilogue for the whole output.
-                            unsafe {
-                                let seg = core::slice::from_raw_parts_mut(job.out.0.add(r * job.ldy + n0), nb);
-                                job.ep.apply_segment(r, n0, seg);
-                            }
-                        }
-                    }
-                    i0 += im;
-                }
-                n0 += nb;
-            }
+            // SAFETY: forwarded contract; `ap` now holds the block's rows.
+            unsafe { block::<K>(job, m0, mb, k0, kc, cols.clone(), ap, wp) };
             k0 += kc;
         }
         m0 += mb;
+    }
+}
+
+/// Columns `cols` of the product of one packed A block (rows `m0 .. m0 + mb`, inputs
+/// `k0 .. k0 + kc`, row `i` at `ap[i * ASTRIDE ..]`) and the weights: packs the W blocks into
+/// `wp` and runs the micro-kernels, then the epilogue after the last K block.
+///
+/// # Safety
+/// As [`drive`], for the `mb x cols` piece of the output; `ap` holds the packed block.
+#[allow(clippy::too_many_arguments)]
+unsafe fn block<K: Kernels>(
+    job: &Job<'_, '_, '_>,
+    m0: usize,
+    mb: usize,
+    k0: usize,
+    kc: usize,
+    cols: Range<usize>,
+    ap: &[f32],
+    wp: &mut [f32],
+) {
+    let k = job.a.cols();
+    let (mr, nr) = (K::MR, K::NR);
+    let nc = NC / nr * nr;
+    let mut n0 = cols.start;
+    while n0 < cols.end {
+        let nb = nc.min(cols.end - n0);
+        let panels = nb.div_ceil(nr);
+        for p in 0..panels {
+            let pn = nr.min(nb - p * nr);
+            let panel = &mut wp[p * kc * nr..(p + 1) * kc * nr];
+            if job.taps > 1 {
+                pack_w_taps(job.w, job.taps, nr, n0 + p * nr, pn, k0, kc, panel);
+            } else {
+                // SAFETY: n0 + p*nr + pn <= n and k0 + kc <= k, checked in `matmul`.
+                unsafe { K::pack_w(job.w, n0 + p * nr, pn, k0, kc, panel) };
+            }
+        }
+        let mut i0 = 0;
+        while i0 < mb {
+            let im = mr.min(mb - i0);
+            let a_ptr = ap[i0 * ASTRIDE..].as_ptr();
+            // The next row panel's A (from L3: the A block exceeds L2) and output rows
+            // (L3 or DRAM) are fetched to L2 while this panel computes; without this
+            // the kernel stalls ~10% on them. Addresses past the end are harmless.
+            let next = i0 + im;
+            if next < mb {
+                let rows = mr.min(mb - next);
+                for r in next..next + rows {
+                    for q in (0..kc).step_by(16) {
+                        K::prefetch_l2(ap[r * ASTRIDE + q..].as_ptr());
+                    }
+                    let yrow = (m0 + r) * job.ldy + n0;
+                    for q in (0..nb).step_by(16) {
+                        K::prefetch_l2(job.out.0.wrapping_add(yrow + q));
+                    }
+                }
+            }
+            for p in 0..panels {
+                let col = n0 + p * nr;
+                let pn = nr.min(nb - p * nr);
+                let w_ptr = wp[p * kc * nr..].as_ptr();
+                let st = match (k0, job.bias) {
+                    (0, Some(b)) => Store::Bias(b[col..].as_ptr()),
+                    (0, None) => Store::Set,
+                    _ => Store::Add,
+                };
+                // SAFETY: row m0+i0+im-1 < m and column col+pn <= n lie in the
+                // output `matmul` checked; this task alone owns them.
+                let c = unsafe { job.out.0.add((m0 + i0) * job.ldy + col) };
+                if pn == nr {
+                    // SAFETY: see the `Kernels::tile` contract, established above.
+                    unsafe { K::tile(im, kc, a_ptr, w_ptr, c, job.ldy, st) };
+                } else {
+                    // SAFETY: as above, for the partial tile.
+                    unsafe { tail_tile::<K>(im, pn, kc, a_ptr, w_ptr, c, job.ldy, st) };
+                }
+            }
+            if k0 + kc == k && !job.ep.is_none() {
+                for r in m0 + i0..m0 + i0 + im {
+                    // SAFETY: row r, columns n0 .. n0 + nb are this task's, complete
+                    // (last K block) and inside the checked output; `matmul_impl`
+                    // validated the epilogue for the whole output.
+                    unsafe {
+                        let seg = core::slice::from_raw_parts_mut(job.out.0.add(r * job.ldy + n0), nb);
+                        job.ep.apply_segment(r, n0, seg);
+                    }
+                }
+            }
+            i0 += im;
+        }
+        n0 += nb;
     }
 }
 
