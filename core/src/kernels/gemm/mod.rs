@@ -648,6 +648,30 @@ pub(crate) trait Kernels {
     unsafe fn pack_w(w: &Matrix<'_>, n0: usize, nr: usize, k0: usize, kc: usize, dst: &mut [f32]);
     /// Hints that the line holding `p` will be needed soon (into L2). Never faults.
     fn prefetch_l2(_p: *const f32) {}
+    /// [`Kernels::tile`], also fetching the `lines` cache lines from `pf` on into L2. Paths
+    /// whose kernel can spread them over its K loop override this: issued in one burst they
+    /// fill the line-fill buffers that the kernel's own weight loads need.
+    ///
+    /// # Safety
+    /// As [`Kernels::tile`]; `pf` may point anywhere (prefetches never fault).
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn tile_prefetch(
+        m: usize,
+        kc: usize,
+        a: *const f32,
+        w: *const f32,
+        c: *mut f32,
+        ldc: usize,
+        st: Store,
+        pf: *const f32,
+        lines: usize,
+    ) {
+        for l in 0..lines {
+            Self::prefetch_l2(pf.wrapping_add(16 * l));
+        }
+        // SAFETY: forwarded contract.
+        unsafe { Self::tile(m, kc, a, w, c, ldc, st) }
+    }
 }
 
 /// Offsets (in elements, from the start of a task's scratch part at `base`) of its A block
@@ -743,23 +767,26 @@ unsafe fn block<K: Kernels>(
             let a_ptr = ap[i0 * ASTRIDE..].as_ptr();
             // The next row panel's A (from L3: the A block exceeds L2) and output rows
             // (L3 or DRAM) are fetched to L2 while this panel computes; without this
-            // the kernel stalls ~10% on them. Addresses past the end are harmless.
+            // the kernel stalls ~10% on them. The A rows are one contiguous range (stride
+            // ASTRIDE), split over this panel's tiles; each tile fetches the next panel's
+            // output rows of its own columns. (All in one burst before the panel, they stalled
+            // on the fill buffers: 5% of a frame's samples sat on these prefetches.)
+            // Addresses past the end are harmless.
             let next = i0 + im;
-            if next < mb {
-                let rows = mr.min(mb - next);
-                for r in next..next + rows {
-                    for q in (0..kc).step_by(16) {
-                        K::prefetch_l2(ap[r * ASTRIDE + q..].as_ptr());
-                    }
-                    let yrow = (m0 + r) * job.ldy + n0;
-                    for q in (0..nb).step_by(16) {
-                        K::prefetch_l2(job.out.0.wrapping_add(yrow + q));
-                    }
-                }
-            }
+            let next_rows = if next < mb { mr.min(mb - next) } else { 0 };
+            let a_next = ap.as_ptr().wrapping_add(next * ASTRIDE);
+            let a_lines = (next_rows * ASTRIDE).div_ceil(16);
             for p in 0..panels {
                 let col = n0 + p * nr;
                 let pn = nr.min(nb - p * nr);
+                for r in next..next + next_rows {
+                    let yrow = (m0 + r) * job.ldy + col;
+                    for q in (0..pn).step_by(16) {
+                        K::prefetch_l2(job.out.0.wrapping_add(yrow + q));
+                    }
+                }
+                let (l0, l1) = (a_lines * p / panels, a_lines * (p + 1) / panels);
+                let pf = a_next.wrapping_add(16 * l0);
                 let w_ptr = wp[p * kc * nr..].as_ptr();
                 let st = match (k0, job.bias) {
                     (0, Some(b)) => Store::Bias(b[col..].as_ptr()),
@@ -771,8 +798,11 @@ unsafe fn block<K: Kernels>(
                 let c = unsafe { job.out.0.add((m0 + i0) * job.ldy + col) };
                 if pn == nr {
                     // SAFETY: see the `Kernels::tile` contract, established above.
-                    unsafe { K::tile(im, kc, a_ptr, w_ptr, c, job.ldy, st) };
+                    unsafe { K::tile_prefetch(im, kc, a_ptr, w_ptr, c, job.ldy, st, pf, l1 - l0) };
                 } else {
+                    for l in l0..l1 {
+                        K::prefetch_l2(a_next.wrapping_add(16 * l));
+                    }
                     // SAFETY: as above, for the partial tile.
                     unsafe { tail_tile::<K>(im, pn, kc, a_ptr, w_ptr, c, job.ldy, st) };
                 }

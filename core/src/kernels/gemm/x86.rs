@@ -91,7 +91,29 @@ impl Kernels for Avx512 {
             ($($m:literal)*) => {
                 match m {
                     // SAFETY: forwarded `Kernels::tile` contract (features checked by the caller).
-                    $($m => unsafe { k512::<$m>(kc, a, w, c, ldc, st) },)*
+                    $($m => unsafe { k512::<$m>(kc, a, w, c, ldc, st, core::ptr::null(), 0) },)*
+                    _ => {}
+                }
+            };
+        }
+        go!(1 2 3 4 5 6 7 8 9 10 11 12 13 14)
+    }
+    unsafe fn tile_prefetch(
+        m: usize,
+        kc: usize,
+        a: *const f32,
+        w: *const f32,
+        c: *mut f32,
+        ldc: usize,
+        st: Store,
+        pf: *const f32,
+        lines: usize,
+    ) {
+        macro_rules! go {
+            ($($m:literal)*) => {
+                match m {
+                    // SAFETY: forwarded `Kernels::tile` contract (features checked by the caller).
+                    $($m => unsafe { k512::<$m>(kc, a, w, c, ldc, st, pf, lines) },)*
                     _ => {}
                 }
             };
@@ -108,9 +130,14 @@ impl Kernels for Avx512 {
     }
 }
 
+/// K iterations per prefetched line of [`Kernels::tile_prefetch`]'s range: one line per 8
+/// iterations (192 FMAs) keeps a few fill buffers busy with it, not all of them.
+const PF_EVERY: usize = 8;
+
 /// # Safety
-/// [`Kernels::tile`] with `m = M`, AVX-512F available.
+/// [`Kernels::tile`] with `m = M`, AVX-512F available; `pf` may point anywhere.
 #[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
 unsafe fn k512<const M: usize>(
     kc: usize,
     a: *const f32,
@@ -118,10 +145,20 @@ unsafe fn k512<const M: usize>(
     c: *mut f32,
     ldc: usize,
     st: Store,
+    pf: *const f32,
+    lines: usize,
 ) {
     let mut acc = [[_mm512_setzero_ps(); NV512]; M];
     let (mut a, mut w) = (a, w);
+    // Lines that the K loop has no turn for go out in one burst.
+    for l in kc.div_ceil(PF_EVERY).min(lines)..lines {
+        // Safe inside this avx512f function: a prefetch never faults.
+        _mm_prefetch::<_MM_HINT_T1>(pf.wrapping_add(16 * l) as *const i8);
+    }
     for k in 0..kc {
+        if k % PF_EVERY == 0 && k / PF_EVERY < lines {
+            _mm_prefetch::<_MM_HINT_T1>(pf.wrapping_add(16 * (k / PF_EVERY)) as *const i8);
+        }
         // The output tile is only touched after the loop. The driver prefetched it to L2; pull
         // it into L1 now, late enough that the streaming weights do not evict it again.
         if k + 32 == kc {
