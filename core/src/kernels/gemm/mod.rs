@@ -930,29 +930,37 @@ pub(crate) fn pack_w_taps(
         dst.fill(0.0);
     }
     let cin = w.cols / taps;
+    let nr = nr.min(full);
+    // k outer, outputs inner: each packed row of `full` values is written once, in order,
+    // reading the `nr` weight rows at one offset. (Output by output, every value went to a
+    // different line of a panel larger than L1: 2.2% of a frame's samples.)
     macro_rules! pack {
-        ($v:expr, $conv:expr) => {
-            for j in 0..nr {
-                let row = &$v[(n0 + j) * w.cols..(n0 + j + 1) * w.cols];
-                let conv = $conv(n0 + j);
-                let (mut tap, mut ci) = (k0 / cin, k0 % cin);
-                for d in dst.chunks_exact_mut(full) {
-                    d[j] = conv(row[ci * taps + tap]);
-                    ci += 1;
-                    if ci == cin {
-                        ci = 0;
-                        tap += 1;
-                    }
+        ($v:expr, |$x:ident, $j:ident| $conv:expr) => {
+            let (mut tap, mut ci) = (k0 / cin, k0 % cin);
+            for d in dst.chunks_exact_mut(full) {
+                let at = ci * taps + tap;
+                for ($j, d) in d[..nr].iter_mut().enumerate() {
+                    let $x = $v[(n0 + $j) * w.cols + at];
+                    *d = $conv;
+                }
+                ci += 1;
+                if ci == cin {
+                    ci = 0;
+                    tap += 1;
                 }
             }
         };
     }
     match w.data {
-        WeightData::F32(v) => pack!(v, |_| |x: f32| x),
-        WeightData::F16(v) => pack!(v, |_| |x: half::f16| x.to_f32()),
-        WeightData::I8 { q, scale } => pack!(q, |n: usize| {
-            let s = scale[n];
-            move |x: i8| x as f32 * s
-        }),
+        WeightData::F32(v) => {
+            pack!(v, |x, _j| x);
+        }
+        WeightData::F16(v) => {
+            pack!(v, |x, _j| x.to_f32());
+        }
+        WeightData::I8 { q, scale } => {
+            let scale = &scale[n0..n0 + nr];
+            pack!(q, |x, j| x as f32 * scale[j]);
+        }
     }
 }
