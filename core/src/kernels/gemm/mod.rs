@@ -20,6 +20,10 @@
 //!         for each NR outputs:     micro-kernel    MR x NR accumulators in registers
 //! ```
 //!
+//! When the tiles are column ranges over all rows (the transformer's products), the tasks
+//! share each A block: all pack a range of its rows into one copy, then each computes its
+//! columns from it (two fan-outs per block; before, every task packed the whole block).
+//!
 //! The first K block stores `acc + bias`, later ones add into `y`, so `y` needs no init pass.
 //! After the last K block an [`Epilogue`] (GELU, a LayerScaled residual add) finishes each
 //! MR x NC piece of `y` while it is still in L1 ([`matmul_fused`]), so the block code needs no
