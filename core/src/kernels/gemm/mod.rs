@@ -20,6 +20,10 @@
 //!         for each NR outputs:     micro-kernel    MR x NR accumulators in registers
 //! ```
 //!
+//! When the tiles are column ranges over all rows (the transformer's products), the tasks
+//! share each A block: all pack a range of its rows into one copy, then each computes its
+//! columns from it (two fan-outs per block; before, every task packed the whole block).
+//!
 //! The first K block stores `acc + bias`, later ones add into `y`, so `y` needs no init pass.
 //! After the last K block an [`Epilogue`] (GELU, a LayerScaled residual add) finishes each
 //! MR x NC piece of `y` while it is still in L1 ([`matmul_fused`]), so the block code needs no
@@ -209,7 +213,7 @@ impl GemmPath {
     }
 
     /// Micro-tile (MR rows, NR outputs).
-    const fn tile(self) -> (usize, usize) {
+    pub(crate) const fn tile(self) -> (usize, usize) {
         match self {
             GemmPath::Scalar => (scalar::MR, scalar::NR),
             GemmPath::Avx2 => (6, 16),
@@ -373,7 +377,12 @@ fn matmul_impl(
         path,
         taps,
     };
-    let scr = SharedMut::new(&mut scratch[..need]);
+    let scratch = &mut scratch[..need];
+    if p.tm == 1 && p.tn > 1 && m.saturating_mul(k) >= SHARED_PACK_MIN {
+        shared_a(par, &job, m, n, k, tasks, scratch);
+        return Ok(());
+    }
+    let scr = SharedMut::new(scratch);
     par.run(tasks, &|t| {
         // SAFETY: task t alone uses [t * TASK_SCRATCH, (t + 1) * TASK_SCRATCH) of the scratch,
         // which holds `tasks` such parts (checked above).
@@ -382,10 +391,72 @@ fn matmul_impl(
         let rows = chunk(m, mr, p.tm, ti);
         let cols = chunk(n, nr, p.tn, tj);
         if !rows.is_empty() && !cols.is_empty() {
-            job.run(rows, cols, s);
+            job.run(Step::Tile { rows, cols, s });
         }
     });
     Ok(())
+}
+
+/// Elements of A (`m x k`) from which column tasks share one packed copy of each A block
+/// instead of each packing its own: below it, the second fan-out per block costs more than
+/// the copy it saves.
+const SHARED_PACK_MIN: usize = 1 << 16;
+
+/// The column-split plan (`tasks` column tiles over all `m` rows) with each A block packed
+/// once, its rows split over the tasks, into task 0's A area, then read by every column task;
+/// without this every task packed the whole block (3.5% of a frame's samples). Each task
+/// computes exactly what [`drive`] would, so results are bit-identical to it.
+fn shared_a(
+    par: &dyn Parallel,
+    job: &Job<'_, '_, '_>,
+    m: usize,
+    n: usize,
+    k: usize,
+    tasks: usize,
+    scratch: &mut [f32],
+) {
+    let (mr, nr) = job.path.tile();
+    let (a_off, _) = scratch_offsets(scratch.as_ptr());
+    let scr = SharedMut::new(scratch);
+    let mc = row_block(m, mr);
+    let mut m0 = 0;
+    while m0 < m {
+        let mb = mc.min(m - m0);
+        let mut k0 = 0;
+        while k0 < k {
+            let kc = KC.min(k - k0);
+            par.run(tasks, &|t| {
+                let r = crate::parallel::split_range(mb, tasks, t);
+                if r.is_empty() {
+                    return;
+                }
+                // SAFETY: the tasks' row ranges are disjoint, inside task 0's A area
+                // (mb <= MC rows of ASTRIDE), and nothing reads the area during this run.
+                let dst = unsafe { scr.slice(a_off + r.start * ASTRIDE..a_off + r.end * ASTRIDE) };
+                job.a.pack_rows(m0 + r.start, r.len(), k0, kc, dst, ASTRIDE);
+            });
+            par.run(tasks, &|t| {
+                let cols = chunk(n, nr, tasks, t);
+                if cols.is_empty() {
+                    return;
+                }
+                // SAFETY: during this run the A area is only read; task t's W area lies in
+                // its own part [t * TASK_SCRATCH, (t + 1) * TASK_SCRATCH), after task 0's A
+                // area for t = 0, and no other task touches it.
+                let (ap, wp) = unsafe {
+                    let base = t * TASK_SCRATCH;
+                    let (_, w_off) = scratch_offsets(scr.ptr().wrapping_add(base));
+                    (
+                        scr.slice_ref(a_off..a_off + MC * ASTRIDE),
+                        scr.slice(base + w_off..base + w_off + NC * KC),
+                    )
+                };
+                job.run(Step::Block { m0, mb, k0, kc, cols, ap, wp });
+            });
+            k0 += kc;
+        }
+        m0 += mb;
+    }
 }
 
 /// Rejects every shape the kernels could not handle without indexing out of bounds.
@@ -507,20 +578,39 @@ struct Job<'j, 'w, 'e> {
     taps: usize,
 }
 
+/// One step of a task's work, for [`Job::run`]'s dispatch on the path.
+enum Step<'s> {
+    /// A whole `rows x cols` tile, packing its own A blocks into the task's scratch.
+    Tile { rows: Range<usize>, cols: Range<usize>, s: &'s mut [f32] },
+    /// Columns `cols` of one already packed A block (rows `m0 .. m0 + mb`, inputs
+    /// `k0 .. k0 + kc`), shared read-only with the other column tasks; `wp` is this task's
+    /// weight block.
+    Block { m0: usize, mb: usize, k0: usize, kc: usize, cols: Range<usize>, ap: &'s [f32], wp: &'s mut [f32] },
+}
+
 impl Job<'_, '_, '_> {
-    fn run(&self, rows: Range<usize>, cols: Range<usize>, s: &mut [f32]) {
+    fn run(&self, step: Step<'_>) {
+        macro_rules! go {
+            ($k:ty) => {
+                match step {
+                    // SAFETY: `matmul_impl` checked that the CPU has the path's features and
+                    // gives every task a disjoint output tile.
+                    Step::Tile { rows, cols, s } => unsafe { drive::<$k>(self, rows, cols, s) },
+                    // SAFETY: as above; `ap` holds the packed rows `matmul_impl` describes.
+                    Step::Block { m0, mb, k0, kc, cols, ap, wp } => unsafe {
+                        block::<$k>(self, m0, mb, k0, kc, cols, ap, wp)
+                    },
+                }
+            };
+        }
         match self.path {
             #[cfg(target_arch = "x86_64")]
-            // SAFETY: `matmul_with` checked that the CPU has the path's features.
-            GemmPath::Avx2 => unsafe { drive::<x86::Avx2>(self, rows, cols, s) },
+            GemmPath::Avx2 => go!(x86::Avx2),
             #[cfg(target_arch = "x86_64")]
-            // SAFETY: as above.
-            GemmPath::Avx512 => unsafe { drive::<x86::Avx512>(self, rows, cols, s) },
+            GemmPath::Avx512 => go!(x86::Avx512),
             #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
-            // SAFETY: the target enables NEON.
-            GemmPath::Neon => unsafe { drive::<neon::Neon>(self, rows, cols, s) },
-            // SAFETY: the scalar kernels need no CPU feature.
-            _ => unsafe { drive::<scalar::Scalar>(self, rows, cols, s) },
+            GemmPath::Neon => go!(neon::Neon),
+            _ => go!(scalar::Scalar),
         }
     }
 }
@@ -562,15 +652,54 @@ pub(crate) trait Kernels {
     unsafe fn pack_w(w: &Matrix<'_>, n0: usize, nr: usize, k0: usize, kc: usize, dst: &mut [f32]);
     /// Hints that the line holding `p` will be needed soon (into L2). Never faults.
     fn prefetch_l2(_p: *const f32) {}
+    /// [`Kernels::tile`], also fetching the `lines` cache lines from `pf` on into L2. Paths
+    /// whose kernel can spread them over its K loop override this: issued in one burst they
+    /// fill the line-fill buffers that the kernel's own weight loads need.
+    ///
+    /// # Safety
+    /// As [`Kernels::tile`]; `pf` may point anywhere (prefetches never fault).
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn tile_prefetch(
+        m: usize,
+        kc: usize,
+        a: *const f32,
+        w: *const f32,
+        c: *mut f32,
+        ldc: usize,
+        st: Store,
+        pf: *const f32,
+        lines: usize,
+    ) {
+        for l in 0..lines {
+            Self::prefetch_l2(pf.wrapping_add(16 * l));
+        }
+        // SAFETY: forwarded contract.
+        unsafe { Self::tile(m, kc, a, w, c, ldc, st) }
+    }
+}
+
+/// Offsets (in elements, from the start of a task's scratch part at `base`) of its A block
+/// and W block, each 64-byte aligned.
+fn scratch_offsets(base: *const f32) -> (usize, usize) {
+    let a = base.align_offset(64).min(16);
+    let w_end_of_a = a + MC * ASTRIDE;
+    let w = w_end_of_a + base.wrapping_add(w_end_of_a).align_offset(64).min(16);
+    (a, w)
 }
 
 /// Splits a task's scratch into its A block and W block, each 64-byte aligned.
 fn split_scratch(s: &mut [f32]) -> (&mut [f32], &mut [f32]) {
-    let skip = s.as_ptr().align_offset(64).min(16);
-    let s = &mut s[skip..];
-    let (ap, rest) = s.split_at_mut(MC * ASTRIDE);
-    let skip = rest.as_ptr().align_offset(64).min(16);
-    (ap, &mut rest[skip..skip + NC * KC])
+    let (a, w) = scratch_offsets(s.as_ptr());
+    let (ap, rest) = s.split_at_mut(w);
+    (&mut ap[a..a + MC * ASTRIDE], &mut rest[..NC * KC])
+}
+
+/// Rows per A block for a tile of `rows` rows: equal blocks (rounded to MR) so that a
+/// 1100-row tile is not cut 1056 + 44.
+fn row_block(rows: usize, mr: usize) -> usize {
+    let mc_max = MC / mr * mr;
+    let blocks = rows.div_ceil(mc_max).max(1);
+    rows.div_ceil(blocks).next_multiple_of(mr).min(mc_max)
 }
 
 /// One task's tile: the loop nest of the module docs.
@@ -586,16 +715,7 @@ unsafe fn drive<K: Kernels>(
 ) {
     let (ap, wp) = split_scratch(s);
     let k = job.a.cols();
-    let (mr, nr) = (K::MR, K::NR);
-    let mc_max = MC / mr * mr;
-    let nc = NC / nr * nr;
-    // Equal row blocks (rounded to MR) so that a 1100-row tile is not cut 1056 + 44.
-    let mblocks = rows.len().div_ceil(mc_max);
-    let mc = rows
-        .len()
-        .div_ceil(mblocks)
-        .next_multiple_of(mr)
-        .min(mc_max);
+    let mc = row_block(rows.len(), K::MR);
     let mut m0 = rows.start;
     while m0 < rows.end {
         let mb = mc.min(rows.end - m0);
@@ -603,78 +723,108 @@ unsafe fn drive<K: Kernels>(
         while k0 < k {
             let kc = KC.min(k - k0);
             job.a.pack_rows(m0, mb, k0, kc, ap, ASTRIDE);
-            let mut n0 = cols.start;
-            while n0 < cols.end {
-                let nb = nc.min(cols.end - n0);
-                let panels = nb.div_ceil(nr);
-                for p in 0..panels {
-                    let pn = nr.min(nb - p * nr);
-                    let panel = &mut wp[p * kc * nr..(p + 1) * kc * nr];
-                    if job.taps > 1 {
-                        pack_w_taps(job.w, job.taps, nr, n0 + p * nr, pn, k0, kc, panel);
-                    } else {
-                        // SAFETY: n0 + p*nr + pn <= n and k0 + kc <= k, checked in `matmul`.
-                        unsafe { K::pack_w(job.w, n0 + p * nr, pn, k0, kc, panel) };
-                    }
-                }
-                let mut i0 = 0;
-                while i0 < mb {
-                    let im = mr.min(mb - i0);
-                    let a_ptr = ap[i0 * ASTRIDE..].as_ptr();
-                    // The next row panel's A (from L3: the A block exceeds L2) and output rows
-                    // (L3 or DRAM) are fetched to L2 while this panel computes; without this
-                    // the kernel stalls ~10% on them. Addresses past the end are harmless.
-                    let next = i0 + im;
-                    if next < mb {
-                        let rows = mr.min(mb - next);
-                        for r in next..next + rows {
-                            for q in (0..kc).step_by(16) {
-                                K::prefetch_l2(ap[r * ASTRIDE + q..].as_ptr());
-                            }
-                            let yrow = (m0 + r) * job.ldy + n0;
-                            for q in (0..nb).step_by(16) {
-                                K::prefetch_l2(job.out.0.wrapping_add(yrow + q));
-                            }
-                        }
-                    }
-                    for p in 0..panels {
-                        let col = n0 + p * nr;
-                        let pn = nr.min(nb - p * nr);
-                        let w_ptr = wp[p * kc * nr..].as_ptr();
-                        let st = match (k0, job.bias) {
-                            (0, Some(b)) => Store::Bias(b[col..].as_ptr()),
-                            (0, None) => Store::Set,
-                            _ => Store::Add,
-                        };
-                        // SAFETY: row m0+i0+im-1 < m and column col+pn <= n lie in the
-                        // output `matmul` checked; this task alone owns them.
-                        let c = unsafe { job.out.0.add((m0 + i0) * job.ldy + col) };
-                        if pn == nr {
-                            // SAFETY: see the `Kernels::tile` contract, established above.
-                            unsafe { K::tile(im, kc, a_ptr, w_ptr, c, job.ldy, st) };
-                        } else {
-                            // SAFETY: as above, for the partial tile.
-                            unsafe { tail_tile::<K>(im, pn, kc, a_ptr, w_ptr, c, job.ldy, st) };
-                        }
-                    }
-                    if k0 + kc == k && !job.ep.is_none() {
-                        for r in m0 + i0..m0 + i0 + im {
-                            // SAFETY: row r, columns n0 .. n0 + nb are this task's, complete
-                            // (last K block) and inside the checked output; `matmul_impl`
-                            // validated the epilogue for the whole output.
-                            unsafe {
-                                let seg = core::slice::from_raw_parts_mut(job.out.0.add(r * job.ldy + n0), nb);
-                                job.ep.apply_segment(r, n0, seg);
-                            }
-                        }
-                    }
-                    i0 += im;
-                }
-                n0 += nb;
-            }
+            // SAFETY: forwarded contract; `ap` now holds the block's rows.
+            unsafe { block::<K>(job, m0, mb, k0, kc, cols.clone(), ap, wp) };
             k0 += kc;
         }
         m0 += mb;
+    }
+}
+
+/// Columns `cols` of the product of one packed A block (rows `m0 .. m0 + mb`, inputs
+/// `k0 .. k0 + kc`, row `i` at `ap[i * ASTRIDE ..]`) and the weights: packs the W blocks into
+/// `wp` and runs the micro-kernels, then the epilogue after the last K block.
+///
+/// # Safety
+/// As [`drive`], for the `mb x cols` piece of the output; `ap` holds the packed block.
+#[allow(clippy::too_many_arguments)]
+unsafe fn block<K: Kernels>(
+    job: &Job<'_, '_, '_>,
+    m0: usize,
+    mb: usize,
+    k0: usize,
+    kc: usize,
+    cols: Range<usize>,
+    ap: &[f32],
+    wp: &mut [f32],
+) {
+    let k = job.a.cols();
+    let (mr, nr) = (K::MR, K::NR);
+    let nc = NC / nr * nr;
+    let mut n0 = cols.start;
+    while n0 < cols.end {
+        let nb = nc.min(cols.end - n0);
+        let panels = nb.div_ceil(nr);
+        for p in 0..panels {
+            let pn = nr.min(nb - p * nr);
+            let panel = &mut wp[p * kc * nr..(p + 1) * kc * nr];
+            if job.taps > 1 {
+                pack_w_taps(job.w, job.taps, nr, n0 + p * nr, pn, k0, kc, panel);
+            } else {
+                // SAFETY: n0 + p*nr + pn <= n and k0 + kc <= k, checked in `matmul`.
+                unsafe { K::pack_w(job.w, n0 + p * nr, pn, k0, kc, panel) };
+            }
+        }
+        let mut i0 = 0;
+        while i0 < mb {
+            let im = mr.min(mb - i0);
+            let a_ptr = ap[i0 * ASTRIDE..].as_ptr();
+            // The next row panel's A (from L3: the A block exceeds L2) and output rows
+            // (L3 or DRAM) are fetched to L2 while this panel computes; without this
+            // the kernel stalls ~10% on them. The A rows are one contiguous range (stride
+            // ASTRIDE), split over this panel's tiles; each tile fetches the next panel's
+            // output rows of its own columns. (All in one burst before the panel, they stalled
+            // on the fill buffers: 5% of a frame's samples sat on these prefetches.)
+            // Addresses past the end are harmless.
+            let next = i0 + im;
+            let next_rows = if next < mb { mr.min(mb - next) } else { 0 };
+            let a_next = ap.as_ptr().wrapping_add(next * ASTRIDE);
+            let a_lines = (next_rows * ASTRIDE).div_ceil(16);
+            for p in 0..panels {
+                let col = n0 + p * nr;
+                let pn = nr.min(nb - p * nr);
+                for r in next..next + next_rows {
+                    let yrow = (m0 + r) * job.ldy + col;
+                    for q in (0..pn).step_by(16) {
+                        K::prefetch_l2(job.out.0.wrapping_add(yrow + q));
+                    }
+                }
+                let (l0, l1) = (a_lines * p / panels, a_lines * (p + 1) / panels);
+                let pf = a_next.wrapping_add(16 * l0);
+                let w_ptr = wp[p * kc * nr..].as_ptr();
+                let st = match (k0, job.bias) {
+                    (0, Some(b)) => Store::Bias(b[col..].as_ptr()),
+                    (0, None) => Store::Set,
+                    _ => Store::Add,
+                };
+                // SAFETY: row m0+i0+im-1 < m and column col+pn <= n lie in the
+                // output `matmul` checked; this task alone owns them.
+                let c = unsafe { job.out.0.add((m0 + i0) * job.ldy + col) };
+                if pn == nr {
+                    // SAFETY: see the `Kernels::tile` contract, established above.
+                    unsafe { K::tile_prefetch(im, kc, a_ptr, w_ptr, c, job.ldy, st, pf, l1 - l0) };
+                } else {
+                    for l in l0..l1 {
+                        K::prefetch_l2(a_next.wrapping_add(16 * l));
+                    }
+                    // SAFETY: as above, for the partial tile.
+                    unsafe { tail_tile::<K>(im, pn, kc, a_ptr, w_ptr, c, job.ldy, st) };
+                }
+            }
+            if k0 + kc == k && !job.ep.is_none() {
+                for r in m0 + i0..m0 + i0 + im {
+                    // SAFETY: row r, columns n0 .. n0 + nb are this task's, complete
+                    // (last K block) and inside the checked output; `matmul_impl`
+                    // validated the epilogue for the whole output.
+                    unsafe {
+                        let seg = core::slice::from_raw_parts_mut(job.out.0.add(r * job.ldy + n0), nb);
+                        job.ep.apply_segment(r, n0, seg);
+                    }
+                }
+            }
+            i0 += im;
+        }
+        n0 += nb;
     }
 }
 
@@ -784,29 +934,37 @@ pub(crate) fn pack_w_taps(
         dst.fill(0.0);
     }
     let cin = w.cols / taps;
+    let nr = nr.min(full);
+    // k outer, outputs inner: each packed row of `full` values is written once, in order,
+    // reading the `nr` weight rows at one offset. (Output by output, every value went to a
+    // different line of a panel larger than L1: 2.2% of a frame's samples.)
     macro_rules! pack {
-        ($v:expr, $conv:expr) => {
-            for j in 0..nr {
-                let row = &$v[(n0 + j) * w.cols..(n0 + j + 1) * w.cols];
-                let conv = $conv(n0 + j);
-                let (mut tap, mut ci) = (k0 / cin, k0 % cin);
-                for d in dst.chunks_exact_mut(full) {
-                    d[j] = conv(row[ci * taps + tap]);
-                    ci += 1;
-                    if ci == cin {
-                        ci = 0;
-                        tap += 1;
-                    }
+        ($v:expr, |$x:ident, $j:ident| $conv:expr) => {
+            let (mut tap, mut ci) = (k0 / cin, k0 % cin);
+            for d in dst.chunks_exact_mut(full) {
+                let at = ci * taps + tap;
+                for ($j, d) in d[..nr].iter_mut().enumerate() {
+                    let $x = $v[(n0 + $j) * w.cols + at];
+                    *d = $conv;
+                }
+                ci += 1;
+                if ci == cin {
+                    ci = 0;
+                    tap += 1;
                 }
             }
         };
     }
     match w.data {
-        WeightData::F32(v) => pack!(v, |_| |x: f32| x),
-        WeightData::F16(v) => pack!(v, |_| |x: half::f16| x.to_f32()),
-        WeightData::I8 { q, scale } => pack!(q, |n: usize| {
-            let s = scale[n];
-            move |x: i8| x as f32 * s
-        }),
+        WeightData::F32(v) => {
+            pack!(v, |x, _j| x);
+        }
+        WeightData::F16(v) => {
+            pack!(v, |x, _j| x.to_f32());
+        }
+        WeightData::I8 { q, scale } => {
+            let scale = &scale[n0..n0 + nr];
+            pack!(q, |x, j| x as f32 * scale[j]);
+        }
     }
 }
