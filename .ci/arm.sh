@@ -85,7 +85,8 @@ if [ "$ARM_TESTS" = all ]; then
 else
     step parity-tests-aarch64 cross_test -p ivggt-suite \
         --test model_parity --test kv_rolling_memory \
-        --test kernels_gemm --test kernels_attention --test kernels_misc --test kernels_lowp --test arm_paths --test kv_int8_kernels
+        --test kernels_gemm --test kernels_attention --test kernels_attention_bf16 --test kernels_misc --test kernels_lowp \
+        --test dpt_convs_packed --test arm_paths --test kv_int8_kernels
 fi
 # The same core tests built with the dot-product instructions enabled at compile time
 # (`+dotprod`, as for a Cortex-A55/A76 or newer), so the SDOT int8 path, where there is one, is
