@@ -60,6 +60,11 @@ impl<'a, T> SharedMut<'a, T> {
     pub(crate) fn ptr(&self) -> *const T {
         self.ptr
     }
+    /// The address of element `i` (for prefetches; never dereferenced through this, so `i`
+    /// may be past the end).
+    pub(crate) fn ptr_at(&self, i: usize) -> *const T {
+        self.ptr.wrapping_add(i)
+    }
     /// A shared view of `range`.
     ///
     /// # Safety

@@ -88,6 +88,16 @@ impl<'a> Epilogue<'a> {
         }
     }
 
+    /// Prefetches for writing what finishing the segment `col0 .. col0 + len` of `row` will
+    /// update besides the output (the residual's elements): a hint, never a fault, so it needs
+    /// no validation.
+    #[inline]
+    pub(crate) fn prefetch_segment(&self, row: usize, col0: usize, len: usize) {
+        if let Epilogue::ScaledResidual(r) = self {
+            super::cache::prefetch_write_range(r.x.ptr_at(row * r.ld + col0), len);
+        }
+    }
+
     /// The unfused form: finishes all `m x n` outputs of `y` (row stride `ldy`) in one pass,
     /// the rows split over the executor.
     pub fn apply_rows(&self, par: &dyn Parallel, y: &mut [f32], m: usize, n: usize, ldy: usize) -> Result<()> {

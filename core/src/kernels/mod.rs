@@ -3,6 +3,7 @@
 
 pub mod act;
 pub mod attention;
+pub(crate) mod cache;
 pub mod conv;
 pub mod cpu;
 pub mod dispatch;

@@ -13,6 +13,7 @@
 use super::{check_io, check_len, drive, no_setup, pack_rows, round_up, MicroKernel, Tile, NR, PANEL};
 use crate::error::{Error, Result};
 use crate::kernels::cpu::Cpu;
+use crate::kernels::epilogue::Epilogue;
 use crate::parallel::Parallel;
 use crate::weights::{Matrix, WeightData};
 use half::f16;
@@ -133,7 +134,7 @@ pub fn matmul_f16(
         Some(b) => dst.iter_mut().zip(acc).zip(&b[c0..]).for_each(|((d, a), b)| *d = a + b),
         None => dst.iter_mut().zip(acc).for_each(|(d, a)| *d = a + 0.0),
     };
-    drive(par, kernel, a, m, kp, w.data, &[], n, epilogue, y, ldy);
+    drive(par, kernel, a, m, kp, w.data, &[], n, &Epilogue::None, epilogue, y, ldy);
     Ok(())
 }
 

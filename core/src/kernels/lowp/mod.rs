@@ -55,6 +55,7 @@ mod neon_i8mm;
 mod neon_sdot;
 
 use super::cpu::Cpu;
+use super::cache;
 use super::epilogue::Epilogue;
 use super::gemm::{Dense, RowSource};
 use crate::error::{Error, Result};
@@ -727,7 +728,7 @@ fn bf16_rows(
         // SAFETY: validated above; `drive` hands each row segment to one task only.
         unsafe { ep.apply_segment(r, c0, dst) };
     };
-    drive(par, kernel, a, m, kp, w.data, &[], n, epilogue, y, ldy);
+    drive(par, kernel, a, m, kp, w.data, &[], n, ep, epilogue, y, ldy);
     Ok(())
 }
 
@@ -885,7 +886,7 @@ fn i8_product(
         // one task only.
         unsafe { ep.apply_segment(r, c0, dst) };
     };
-    drive(par, kernel, a, m, round_up(w.k, I8_KB), w.q, w.sums, w.n, epilogue, y, ldy);
+    drive(par, kernel, a, m, round_up(w.k, I8_KB), w.q, w.sums, w.n, ep, epilogue, y, ldy);
 }
 
 /// The loop nest shared by both precisions: per task a range of 32-wide column blocks; per
@@ -905,6 +906,7 @@ fn drive<T: Sync, C: Copy + Default>(
     w: &[T],
     wsum: &[i32],
     n: usize,
+    ep: &Epilogue<'_>,
     epilogue: impl Fn(usize, usize, &[C], &mut [f32]) + Sync,
     y: &mut [f32],
     ldy: usize,
@@ -926,7 +928,16 @@ fn drive<T: Sync, C: Copy + Default>(
         for mb in (0..mp).step_by(rows_per_block) {
             for g0 in mine.clone().step_by(GROUP) {
                 let group = g0..(g0 + GROUP).min(mine.end);
+                let cols = group.start * NR..(group.end * NR).min(n);
                 for r0 in (mb..(mb + rows_per_block).min(mp)).step_by(MR) {
+                    // The lines the write-out below stores to (and the residual it updates)
+                    // are requested now, so their misses overlap the products instead of
+                    // stalling the epilogue: rows of `y` are `ldy` apart, a stride no hardware
+                    // prefetcher follows, and the stores were a quarter of the GEMM's time.
+                    for r in r0..(r0 + MR).min(m) {
+                        cache::prefetch_write_range(out.ptr_at(r * ldy + cols.start), cols.len());
+                        ep.prefetch_segment(r, cols.start, cols.len());
+                    }
                     // No clearing of `c`: the first chunk of each block overwrites it, and with
                     // K = 0 (no chunk) it keeps its initial zeros.
                     for k0 in (0..kp).step_by(kc) {
