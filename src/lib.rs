@@ -2,6 +2,7 @@
 //! golden vectors live, an owned tensor store to read them, and the parity comparison.
 
 pub mod accuracy;
+pub mod threads;
 
 use ivggt_core::model::{StreamVggt, TensorRole};
 use ivggt_core::weights::{DType, TensorRef, WeightSource};

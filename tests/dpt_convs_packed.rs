@@ -14,21 +14,7 @@ use ivggt_core::kernels::lowp::{
 use ivggt_core::model::packing::quantise_per_output;
 use ivggt_core::weights::{Linear, Matrix, WeightData};
 use ivggt_core::{Error, Parallel, Sequential};
-
-/// Each task on its own OS thread (the AMX tile configuration is per thread).
-struct Threads(usize);
-impl Parallel for Threads {
-    fn threads(&self) -> usize {
-        self.0
-    }
-    fn run(&self, tasks: usize, job: &(dyn Fn(usize) + Sync)) {
-        std::thread::scope(|s| {
-            for t in 0..tasks {
-                s.spawn(move || job(t));
-            }
-        });
-    }
-}
+use ivggt_suite::threads::OsThreads;
 
 struct Rng(u64);
 impl Rng {
@@ -80,7 +66,7 @@ fn pointwise_convolutions_run_their_packed_weights() {
         let mut gs = vec![0f32; gemm_scratch_len(2)];
         matmul(&Sequential, &Dense::new(&x, px, cin), &wm, Some(&bias), &mut want, cout, &mut gs).unwrap();
         let plain = Linear::new(wm, Some(&bias));
-        for par in [&Threads(1) as &dyn Parallel, &Threads(2)] {
+        for par in [&OsThreads(1) as &dyn Parallel, &OsThreads(2)] {
             let mut out = vec![f32::NAN; px * cout];
             conv1x1(par, &x, px, &plain, &mut out, &mut gs).unwrap();
             assert!(out.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits()), "f32 conv1x1 {px}x{cin}->{cout}");
@@ -97,7 +83,7 @@ fn pointwise_convolutions_run_their_packed_weights() {
             let (ql, sl) = packed_i8_len(cout, cin);
             let (mut qp, mut sums) = (vec![0i8; ql], vec![0i32; sl]);
             let lin = Linear { w: wq, b: Some(&bias), packed: Some(PackedGemm::I8(pack_i8_taps(&kernel, &wq, 1, &mut qp, &mut sums).unwrap(), kernel)) };
-            for par in [&Threads(1) as &dyn Parallel, &Threads(2)] {
+            for par in [&OsThreads(1) as &dyn Parallel, &OsThreads(2)] {
                 let mut out = vec![f32::NAN; px * cout];
                 let mut scratch = vec![0f32; 2 * i8_scratch_len(32, cin) + 5];
                 conv1x1(par, &x, px, &lin, &mut out, &mut scratch).unwrap();
@@ -114,7 +100,7 @@ fn pointwise_convolutions_run_their_packed_weights() {
         for kernel in bf16_kernels(&cpu) {
             let mut wp = vec![0u16; packed_bf16_len(cout, cin)];
             let lin = Linear { w: wm, b: Some(&bias), packed: Some(PackedGemm::Bf16(pack_bf16_taps(&kernel, &wm, 1, &mut wp).unwrap(), kernel)) };
-            for par in [&Threads(1) as &dyn Parallel, &Threads(2)] {
+            for par in [&OsThreads(1) as &dyn Parallel, &OsThreads(2)] {
                 let mut out = vec![f32::NAN; px * cout];
                 let mut scratch = vec![0f32; 2 * bf16_scratch_len(32, cin) + 5];
                 conv1x1(par, &x, px, &lin, &mut out, &mut scratch).unwrap();
@@ -173,7 +159,7 @@ fn transposed_convolutions_quantised_at_packing_run_on_int8() {
             let (ql, sl) = packed_i8_len(n, cin);
             let (mut qp, mut sums) = (vec![0i8; ql], vec![0i32; sl]);
             let lin = Linear { w: wm, b: Some(&bias), packed: Some(PackedGemm::I8(pack_i8_taps(&kernel, &wq, 1, &mut qp, &mut sums).unwrap(), kernel)) };
-            for par in [&Threads(1) as &dyn Parallel, &Threads(2)] {
+            for par in [&OsThreads(1) as &dyn Parallel, &OsThreads(2)] {
                 let mut out = vec![f32::NAN; h * k * w * k * cout];
                 let mut scratch = vec![0f32; conv_transpose_scratch_len(2, h, w, cout, k)];
                 conv_transpose(par, &x, h, w, &lin, k, &mut out, &mut scratch).unwrap();
@@ -225,7 +211,7 @@ fn relu_while_gathering_is_a_relu_pass_then_the_convolution() {
             lins.push(Linear { w: wq, b: Some(&bias), packed: Some(PackedGemm::I8(pack_i8_taps(&kernel, &wq, taps, &mut qp, &mut sums).unwrap(), kernel)) });
         }
         for lin in &lins {
-            for par in [&Threads(1) as &dyn Parallel, &Threads(2)] {
+            for par in [&OsThreads(1) as &dyn Parallel, &OsThreads(2)] {
                 let mut scratch = vec![0f32; gemm_scratch_len(2)];
                 let (mut want, mut got) = (vec![0f32; oh * ow * cout], vec![f32::NAN; oh * ow * cout]);
                 conv2d(par, &xr, s, lin, &mut want, &mut scratch).unwrap();

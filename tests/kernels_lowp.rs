@@ -38,23 +38,9 @@ use ivggt_core::kernels::lowp::{
 };
 use ivggt_core::weights::{Matrix, WeightData};
 use ivggt_core::{Error, Parallel, Sequential};
+use ivggt_suite::threads::OsThreads;
 
 /// Runs each task on its own OS thread, so per-thread state (the AMX tile configuration) is
-/// exercised as under a real pool.
-struct Threads(usize);
-impl Parallel for Threads {
-    fn threads(&self) -> usize {
-        self.0
-    }
-    fn run(&self, tasks: usize, job: &(dyn Fn(usize) + Sync)) {
-        std::thread::scope(|s| {
-            for t in 0..tasks {
-                s.spawn(move || job(t));
-            }
-        });
-    }
-}
-
 struct Rng(u64);
 impl Rng {
     fn next(&mut self) -> f32 {
@@ -202,7 +188,7 @@ fn bf16_scalar_and_avx512_are_bit_identical_to_the_reference() {
                 if matches!(isa, Bf16Isa::AmxBf16 | Bf16Isa::NeonBfmmla) {
                     continue;
                 }
-                for par in [&Sequential as &dyn Parallel, &Threads(2)] {
+                for par in [&Sequential as &dyn Parallel, &OsThreads(2)] {
                     let got = run_bf16(par, &kern, &x, &w, shape, bias);
                     for (i, (g, e)) in got.iter().zip(&want).enumerate() {
                         assert_eq!(g.to_bits(), e.to_bits(), "{} {shape:?} at {i}: {g} vs {e}", kern.name());
@@ -232,7 +218,7 @@ fn bf16_amx_is_within_the_exact_sum_bound_and_exact_on_integers() {
         let gamma = kp as f64 * u / (1.0 - kp as f64 * u);
         let (exact, mag) = bf16_exact(&x, &w, m, k, n);
         let seq = bf16_reference(&x, &w, m, k, n, None);
-        for par in [&Sequential as &dyn Parallel, &Threads(2)] {
+        for par in [&Sequential as &dyn Parallel, &OsThreads(2)] {
             let got = run_bf16(par, &kern, &x, &w, shape, None);
             for i in 0..m * n {
                 let err = (got[i] as f64 - exact[i]).abs();
@@ -246,7 +232,7 @@ fn bf16_amx_is_within_the_exact_sum_bound_and_exact_on_integers() {
         // Integers in [-8, 8]: every partial sum is an integer below 2^24, exact in any order.
         let (xi, wi) = (rng.ints(m * k, 8), rng.ints(n * k, 8));
         let want = bf16_reference(&xi, &wi, m, k, n, None);
-        for par in [&Sequential as &dyn Parallel, &Threads(2)] {
+        for par in [&Sequential as &dyn Parallel, &OsThreads(2)] {
             let got = run_bf16(par, &kern, &xi, &wi, shape, None);
             for (i, (g, e)) in got.iter().zip(&want).enumerate() {
                 assert_eq!(g.to_bits(), e.to_bits(), "amx-bf16 integers {shape:?} at {i}: {g} vs {e}");
@@ -312,7 +298,7 @@ fn int8_paths_are_bit_identical_to_the_reference() {
         let rows = Matrix { data: WeightData::I8 { q: &q, scale: &sw }, rows: n, cols: k, k_major: false };
         let cols = Matrix { data: WeightData::I8 { q: &qt, scale: &sw }, rows: n, cols: k, k_major: true };
         for kern in &kernels {
-            for (mat, par) in [(&rows, &Sequential as &dyn Parallel), (&cols, &Threads(2))] {
+            for (mat, par) in [(&rows, &Sequential as &dyn Parallel), (&cols, &OsThreads(2))] {
                 let got = run_i8(par, kern, &x, mat, m, Some(&b));
                 for (i, (g, e)) in got.iter().zip(&want).enumerate() {
                     assert_eq!(g.to_bits(), e.to_bits(), "{} {shape:?} at {i}: {g} vs {e}", kern.name());
@@ -509,7 +495,7 @@ fn bf16_bfmmla_is_bit_identical_to_the_arm_definition() {
         for bias in [None, Some(&b[..])] {
             let want = bfmmla_reference(&x, &w, m, k, n, bias);
             let nearest = bf16_reference(&x, &w, m, k, n, bias);
-            for par in [&Sequential as &dyn Parallel, &Threads(2)] {
+            for par in [&Sequential as &dyn Parallel, &OsThreads(2)] {
                 let got = run_bf16(par, &kern, &x, &w, shape, bias);
                 for (i, (g, e)) in got.iter().zip(&want).enumerate() {
                     assert_eq!(g.to_bits(), e.to_bits(), "neon-bfmmla {shape:?} at {i}: {g} vs {e}");
@@ -705,7 +691,7 @@ fn f16_paths_are_bit_identical_to_the_fmlal_definition() {
         for bias in [None, Some(&b[..])] {
             let want = f16_reference(&x, &wf, m, k, n, bias);
             for kern in &kernels {
-                for par in [&Sequential as &dyn Parallel, &Threads(2)] {
+                for par in [&Sequential as &dyn Parallel, &OsThreads(2)] {
                     let mut scratch = vec![f32::NAN; f16_scratch_len(m, k)];
                     let ldy = n + 3;
                     let mut y = vec![-7.0f32; m * ldy];
@@ -799,7 +785,7 @@ fn convolutions_on_packed_weights_match_the_reference() {
             let (mut qp, mut sums) = (vec![0i8; ql], vec![0i32; sl]);
             let packed = pack_i8_taps(&kernel, &wq, taps, &mut qp, &mut sums).unwrap();
             let lin = Linear { w: wq, b: Some(&bias), packed: Some(PackedGemm::I8(packed, kernel)) };
-            for par in [&Threads(1) as &dyn Parallel, &Threads(2)] {
+            for par in [&OsThreads(1) as &dyn Parallel, &OsThreads(2)] {
                 let mut out = vec![f32::NAN; oh * ow * cout];
                 let mut scratch = vec![0f32; scratch_len(i8_scratch_len(32, kk))];
                 conv2d(par, &x, s, &lin, &mut out, &mut scratch).unwrap();
@@ -816,7 +802,7 @@ fn convolutions_on_packed_weights_match_the_reference() {
             let lin = Linear { w: wm, b: Some(&bias), packed: Some(PackedGemm::Bf16(packed, kernel)) };
             let mut out = vec![f32::NAN; oh * ow * cout];
             let mut scratch = vec![0f32; scratch_len(bf16_scratch_len(32, kk))];
-            conv2d(&Threads(2), &x, s, &lin, &mut out, &mut scratch).unwrap();
+            conv2d(&OsThreads(2), &x, s, &lin, &mut out, &mut scratch).unwrap();
             let gamma = {
                 let nu = kk.div_ceil(32) as f64 * 32.0 * 2f64.powi(-24);
                 nu / (1.0 - nu)
@@ -843,13 +829,13 @@ fn convolutions_on_packed_weights_match_the_reference() {
     let mut plain = vec![0f32; h * k * w * k * cout];
     let lin = Linear::new(wm, Some(&bias));
     let mut scratch = vec![0f32; ivggt_core::kernels::conv::conv_transpose_scratch_len(2, h, w, cout, k)];
-    conv_transpose(&Threads(2), &x, h, w, &lin, k, &mut plain, &mut scratch).unwrap();
+    conv_transpose(&OsThreads(2), &x, h, w, &lin, k, &mut plain, &mut scratch).unwrap();
     for (_, kernel) in bf16_kernels(&cpu) {
         let mut wp = vec![0u16; packed_bf16_len(cout * k * k, cin)];
         let packed = pack_bf16_taps(&kernel, &wm, 1, &mut wp).unwrap();
         let lin = Linear { w: wm, b: Some(&bias), packed: Some(PackedGemm::Bf16(packed, kernel)) };
         let mut out = vec![f32::NAN; plain.len()];
-        conv_transpose(&Threads(2), &x, h, w, &lin, k, &mut out, &mut scratch).unwrap();
+        conv_transpose(&OsThreads(2), &x, h, w, &lin, k, &mut out, &mut scratch).unwrap();
         // Every output is one input pixel's product with one weight column: within bf16's
         // rounding of the f32 result (relative 2^-8 per operand, K = 12 terms).
         for iy in 0..h * k {
@@ -922,7 +908,7 @@ fn fused_epilogues_are_bit_identical_to_the_separate_pass() {
         let fmat = Matrix { data: WeightData::F32(&wf), rows: n, cols: k, k_major: false };
         let qmat = Matrix { data: WeightData::I8 { q: &q, scale: &sw }, rows: n, cols: k, k_major: false };
         for which in [Ep::Gelu, Ep::Residual] {
-            for par in [&Sequential as &dyn Parallel, &Threads(2)] {
+            for par in [&Sequential as &dyn Parallel, &OsThreads(2)] {
                 for (_, kern) in bf16_kernels(&cpu) {
                     if kern.kgroup() != 2 {
                         continue; // neon-bfmmla: its own layout, same driver
