@@ -40,7 +40,6 @@ use ivggt_core::weights::{Matrix, WeightData};
 use ivggt_core::{Error, Parallel, Sequential};
 use ivggt_suite::threads::OsThreads;
 
-/// Runs each task on its own OS thread, so per-thread state (the AMX tile configuration) is
 struct Rng(u64);
 impl Rng {
     fn next(&mut self) -> f32 {
