@@ -9,6 +9,7 @@
 //!   time; per 32 keys, B = the weights `[16 pairs][16][2]`, A = 16 rows of the transposed V.
 
 use super::bf16::{convert_rows, transpose_v, Bufs, Ctx, Products, KT};
+use super::x86::exp2_512;
 use super::{KvBlock, KvBlocks, KvData, LANES};
 use core::arch::asm;
 use core::arch::x86_64::*;
@@ -115,6 +116,12 @@ unsafe impl Products for Amx {
         }
     }
 
+    #[inline(always)]
+    unsafe fn softmax(s: &[f32], len: usize, m: &mut [f32], l: &mut [f32], pb: &mut [u32], ot: &mut [f32]) {
+        // SAFETY: AVX-512F/BW/BF16 present (the kernel's contract).
+        unsafe { softmax16(s, len, m, l, pb, ot) }
+    }
+
     unsafe fn chunk(ctx: &Ctx<'_>, b: &mut Bufs<'_>, blk: &KvBlock<'_>, first: usize, len: usize, tiles: usize) -> bool {
         // SAFETY: forwarded contract (AMX and AVX-512F present).
         unsafe { chunk(ctx, b, blk, first, len, tiles) }
@@ -161,6 +168,72 @@ unsafe impl Products for Amx {
             transpose_v(vrow, vt, d, dp);
         }
         true
+    }
+}
+
+/// Word `w` of a pair row takes word `w / 2` of the even keys' weights (`w` even) or of the odd
+/// keys' (`16 + w / 2`): `vcvtne2ps2bf16` puts the two rows side by side, `vpermw` interleaves.
+static PAIR_IDX: [u16; 32] = {
+    let mut t = [0u16; 32];
+    let mut w = 0;
+    while w < 32 {
+        t[w] = (w / 2 + (w % 2) * 16) as u16;
+        w += 1;
+    }
+    t
+};
+
+/// [`super::bf16::softmax`] on one zmm per key row: the running state and sums stay in
+/// registers (the portable loops over `[f32; 16]` spill them), the exponential is the f32
+/// kernel's AVX-512 one (FMA polynomial, within the definition's η), and the weights are
+/// rounded by `vcvtne2ps2bf16` (the same nearest-even rounding: the weights are normal, at
+/// least 2⁻¹⁰⁰ by the exponential's clamp, so its flushing of subnormals never applies).
+///
+/// # Safety
+/// Sizes as for the portable step (`s`: `len·LANES`, `len ≤ KT`, `m`, `l`: `LANES`, `pb`:
+/// `KT/2·LANES`, `ot`: a multiple of `LANES`); AVX-512F/BW and AVX512-BF16.
+#[inline(always)]
+unsafe fn softmax16(s: &[f32], len: usize, m: &mut [f32], l: &mut [f32], pb: &mut [u32], ot: &mut [f32]) {
+    assert!(len <= KT && s.len() >= len * LANES && m.len() >= LANES && l.len() >= LANES && pb.len() >= KT / 2 * LANES);
+    // SAFETY: every access is one row of LANES inside the slices asserted above (rows j < len
+    // of s, pair rows < KT/2 of pb, whole rows of ot); the features are the caller's contract.
+    unsafe {
+        let row = |j: usize| _mm512_loadu_ps(s.as_ptr().add(j * LANES));
+        let mut mx = _mm512_set1_ps(f32::NEG_INFINITY);
+        for j in 0..len {
+            // `v > mx ? v : mx`, as the definition's comparison (NaN scores are skipped).
+            mx = _mm512_max_ps(row(j), mx);
+        }
+        let m_old = _mm512_loadu_ps(m.as_ptr());
+        let m_new = _mm512_max_ps(mx, m_old);
+        let corr = exp2_512(_mm512_sub_ps(m_old, m_new));
+        let moved = _mm512_cmp_ps_mask::<_CMP_NEQ_UQ>(corr, _mm512_set1_ps(1.0)) != 0;
+        let idx = _mm512_loadu_si512(PAIR_IDX.as_ptr().cast());
+        let (mut even, mut odd) = (_mm512_setzero_ps(), _mm512_setzero_ps());
+        let pp = pb.as_mut_ptr();
+        for pr in 0..len / 2 {
+            let p0 = exp2_512(_mm512_sub_ps(row(2 * pr), m_new));
+            let p1 = exp2_512(_mm512_sub_ps(row(2 * pr + 1), m_new));
+            even = _mm512_add_ps(even, p0);
+            odd = _mm512_add_ps(odd, p1);
+            let w: __m512i = core::mem::transmute(_mm512_cvtne2ps_pbh(p1, p0));
+            _mm512_storeu_si512(pp.add(pr * LANES).cast(), _mm512_permutexvar_epi16(idx, w));
+        }
+        pb[len / 2 * LANES..KT / 2 * LANES].fill(0);
+        if len % 2 == 1 {
+            let p0 = exp2_512(_mm512_sub_ps(row(len - 1), m_new));
+            even = _mm512_add_ps(even, p0);
+            let w: __m256i = core::mem::transmute(_mm512_cvtneps_pbh(p0));
+            _mm512_storeu_si512(pp.add(len / 2 * LANES).cast(), _mm512_cvtepu16_epi32(w));
+        }
+        let l_new = _mm512_add_ps(_mm512_mul_ps(_mm512_loadu_ps(l.as_ptr()), corr), _mm512_add_ps(even, odd));
+        _mm512_storeu_ps(l.as_mut_ptr(), l_new);
+        _mm512_storeu_ps(m.as_mut_ptr(), m_new);
+        if moved {
+            for oe in ot.chunks_exact_mut(LANES) {
+                _mm512_storeu_ps(oe.as_mut_ptr(), _mm512_mul_ps(_mm512_loadu_ps(oe.as_ptr()), corr));
+            }
+        }
     }
 }
 

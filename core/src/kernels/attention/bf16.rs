@@ -253,6 +253,15 @@ pub(super) unsafe trait Products {
     /// As for the products; `b` carved by `Ctx::item`.
     unsafe fn chunk(ctx: &Ctx<'_>, b: &mut Bufs<'_>, blk: &KvBlock<'_>, first: usize, len: usize, tiles: usize) -> bool;
 
+    /// The online-softmax step of one tile, as [`softmax`] defines it.
+    ///
+    /// # Safety
+    /// As for the products.
+    #[inline(always)]
+    unsafe fn softmax(s: &[f32], len: usize, m: &mut [f32], l: &mut [f32], pb: &mut [u32], ot: &mut [f32]) {
+        softmax(s, len, m, l, pb, ot)
+    }
+
     /// One chunk's K rows into `kb` and V transposed into `vt` (through `vrow`), as
     /// [`convert_rows`] and [`transpose_v`] define them; false for a block that is not f32/f16.
     ///
@@ -439,7 +448,8 @@ impl Ctx<'_> {
                 unsafe { P::scores(b.qb[(t + 1) * LANES * dp..].as_ptr(), b.kb.as_ptr(), bufs[(t + 1) % 2].as_mut_ptr(), dp) };
             }
             let ot = &mut b.ot[t * LANES * dp..(t + 1) * LANES * dp];
-            softmax(bufs[t % 2], len, &mut b.m[t * LANES..][..LANES], &mut b.l[t * LANES..][..LANES], b.pb, ot);
+            // SAFETY: as above.
+            unsafe { P::softmax(bufs[t % 2], len, &mut b.m[t * LANES..][..LANES], &mut b.l[t * LANES..][..LANES], b.pb, ot) };
             // SAFETY: as above.
             unsafe { P::weighted_values(b.vt.as_ptr(), b.pb.as_ptr(), ot.as_mut_ptr(), dp) };
         }
@@ -452,7 +462,7 @@ impl Ctx<'_> {
 /// moved: the factor is then exactly 1), the weights rounded into `pb` (pairs of keys; keys
 /// past `len` zero).
 #[inline(always)]
-fn softmax(s: &[f32], len: usize, m: &mut [f32], l: &mut [f32], pb: &mut [u32], ot: &mut [f32]) {
+pub(super) fn softmax(s: &[f32], len: usize, m: &mut [f32], l: &mut [f32], pb: &mut [u32], ot: &mut [f32]) {
     let mut mx = [f32::NEG_INFINITY; LANES];
     for sj in s[..len * LANES].chunks_exact(LANES) {
         for (x, &v) in mx.iter_mut().zip(sj) {
