@@ -7,7 +7,7 @@
 //! report), the f32 path unchanged bit for bit, and the exact errors.
 
 use half::{bf16, f16};
-use ivggt_core::kernels::attention::bf16::{bf16_bits, Bf16AttnIsa, Bf16Attention};
+use ivggt_core::kernels::attention::bf16::{bf16_bits, exp2_weight, Bf16AttnIsa, Bf16Attention};
 use ivggt_core::kernels::attention::int8_dot::DotIsa;
 use ivggt_core::kernels::attention::{
     attention, attention_isa, attention_scratch_len, AttentionKernel, AttentionPath, Heads, Isa, KvBlock, KvStorage, KvData,
@@ -167,7 +167,8 @@ fn gamma(n: usize) -> f64 {
 /// - the score sum: `|ŝ_j − s*_j| ≤ E_j = γ_dp · Σ_e |q̃_e k̃_je|` (any order of dp terms);
 /// - `s − m` in f32: ≤ u·|s − m| ≤ 100u while `2^{s−m}` is not clamped (clamped weights are
 ///   below 2⁻¹⁰⁰ and go into the absolute term `N · 2⁻¹⁰⁰ · max|v|`);
-/// - the exp2 polynomial: relative η ≤ 1e-6 (1e-8 in exact arithmetic, plus its f32 steps);
+/// - the exp2 polynomial (degree 5): relative η ≤ 1e-6 (< 3e-7 with its f32 steps, checked by
+///   `the_softmax_exponential_is_within_eta`);
 /// - the bf16 rounding of the numerator's weight: 2⁻⁸ (the sum `l` keeps the f32 weights);
 /// - the f32 sums of `l` and of `Σ p̃ ṽ` over N keys, with one rescale per chunk (the same
 ///   factor multiplies both, so only its rounding counts): γ_{N + chunks} each;
@@ -267,6 +268,25 @@ fn rounding_matches_half_bit_for_bit() {
     for x in xs {
         assert_eq!(bf16_bits(x), bf16::from_f32(x).to_bits(), "{x:e} ({:#x})", x.to_bits());
     }
+}
+
+/// The η of [`reference`]'s bound: `exp2_weight` against f64 `exp2` over [-100, 0] (every f32
+/// in [-1, 0] at a step of 2⁻¹⁶, whose reduced arguments cover [-1/2, 1/2] densely, then a
+/// coarser sweep to -100; below, the clamp's 2⁻¹⁰⁰ is the bound's absolute term), and exactly
+/// 1 at 0 (the rescale is skipped on that).
+#[test]
+fn the_softmax_exponential_is_within_eta() {
+    assert_eq!(exp2_weight(0.0), 1.0);
+    assert_eq!(exp2_weight(-1000.0), 2f32.powi(-100));
+    let mut worst = 0.0f64;
+    let xs = (0..=1 << 16).map(|i| -(i as f32) / 65536.0).chain((0..=100_000).map(|i| -(i as f32) * 1e-3).filter(|&x| x >= -100.0));
+    for x in xs {
+        let got = exp2_weight(x) as f64;
+        let want = (x as f64).exp2();
+        worst = worst.max((got / want - 1.0).abs());
+    }
+    eprintln!("exp2_weight: worst relative error {worst:e}");
+    assert!(worst < 3e-7, "exp2_weight off by {worst:e} relative");
 }
 
 #[test]

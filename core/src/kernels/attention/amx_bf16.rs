@@ -8,9 +8,8 @@
 //! - `Oᵀ += Vᵀ·Pᵀ`: C = 16 output elements × 16 queries loaded from the accumulator, four at a
 //!   time; per 32 keys, B = the weights `[16 pairs][16][2]`, A = 16 rows of the transposed V.
 
-use super::bf16::{convert_rows, transpose_v, Bufs, Ctx, Products, KT};
-use super::x86::exp2_512;
-use super::{KvBlock, KvBlocks, KvData, LANES};
+use super::bf16::{convert_rows, EXP2_W, transpose_v, Bufs, Ctx, Products, KT};
+use super::{KvBlock, KvBlocks, KvData, EXP2_MIN, LANES, ROUND_MAGIC};
 use core::arch::asm;
 use core::arch::x86_64::*;
 
@@ -171,6 +170,29 @@ unsafe impl Products for Amx {
     }
 }
 
+/// [`super::bf16::exp2_weight`] on 16 lanes, the polynomial in FMAs (its error bound holds
+/// with or without them).
+///
+/// # Safety
+/// AVX-512F.
+#[inline(always)]
+unsafe fn exp2_w512(x: __m512) -> __m512 {
+    // SAFETY: the caller's contract.
+    unsafe {
+        let x = _mm512_max_ps(x, _mm512_set1_ps(EXP2_MIN));
+        let t = _mm512_add_ps(x, _mm512_set1_ps(ROUND_MAGIC));
+        let f = _mm512_sub_ps(x, _mm512_sub_ps(t, _mm512_set1_ps(ROUND_MAGIC)));
+        let mut p = _mm512_set1_ps(EXP2_W[4]);
+        for c in EXP2_W[..4].iter().rev() {
+            p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(*c));
+        }
+        p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.0));
+        let bias = 127 - ROUND_MAGIC.to_bits() as i32;
+        let e = _mm512_slli_epi32::<23>(_mm512_add_epi32(_mm512_castps_si512(t), _mm512_set1_epi32(bias)));
+        _mm512_mul_ps(p, _mm512_castsi512_ps(e))
+    }
+}
+
 /// Word `w` of a pair row takes word `w / 2` of the even keys' weights (`w` even) or of the odd
 /// keys' (`16 + w / 2`): `vcvtne2ps2bf16` puts the two rows side by side, `vpermw` interleaves.
 static PAIR_IDX: [u16; 32] = {
@@ -184,8 +206,8 @@ static PAIR_IDX: [u16; 32] = {
 };
 
 /// [`super::bf16::softmax`] on one zmm per key row: the running state and sums stay in
-/// registers (the portable loops over `[f32; 16]` spill them), the exponential is the f32
-/// kernel's AVX-512 one (FMA polynomial, within the definition's η), and the weights are
+/// registers (the portable loops over `[f32; 16]` spill them), the exponential is
+/// [`exp2_w512`], and the weights are
 /// rounded by `vcvtne2ps2bf16` (the same nearest-even rounding: the weights are normal, at
 /// least 2⁻¹⁰⁰ by the exponential's clamp, so its flushing of subnormals never applies).
 ///
@@ -206,14 +228,14 @@ unsafe fn softmax16(s: &[f32], len: usize, m: &mut [f32], l: &mut [f32], pb: &mu
         }
         let m_old = _mm512_loadu_ps(m.as_ptr());
         let m_new = _mm512_max_ps(mx, m_old);
-        let corr = exp2_512(_mm512_sub_ps(m_old, m_new));
+        let corr = exp2_w512(_mm512_sub_ps(m_old, m_new));
         let moved = _mm512_cmp_ps_mask::<_CMP_NEQ_UQ>(corr, _mm512_set1_ps(1.0)) != 0;
         let idx = _mm512_loadu_si512(PAIR_IDX.as_ptr().cast());
         let (mut even, mut odd) = (_mm512_setzero_ps(), _mm512_setzero_ps());
         let pp = pb.as_mut_ptr();
         for pr in 0..len / 2 {
-            let p0 = exp2_512(_mm512_sub_ps(row(2 * pr), m_new));
-            let p1 = exp2_512(_mm512_sub_ps(row(2 * pr + 1), m_new));
+            let p0 = exp2_w512(_mm512_sub_ps(row(2 * pr), m_new));
+            let p1 = exp2_w512(_mm512_sub_ps(row(2 * pr + 1), m_new));
             even = _mm512_add_ps(even, p0);
             odd = _mm512_add_ps(odd, p1);
             let w: __m512i = core::mem::transmute(_mm512_cvtne2ps_pbh(p1, p0));
@@ -221,7 +243,7 @@ unsafe fn softmax16(s: &[f32], len: usize, m: &mut [f32], l: &mut [f32], pb: &mu
         }
         pb[len / 2 * LANES..KT / 2 * LANES].fill(0);
         if len % 2 == 1 {
-            let p0 = exp2_512(_mm512_sub_ps(row(len - 1), m_new));
+            let p0 = exp2_w512(_mm512_sub_ps(row(len - 1), m_new));
             even = _mm512_add_ps(even, p0);
             let w: __m256i = core::mem::transmute(_mm512_cvtneps_pbh(p0));
             _mm512_storeu_si512(pp.add(len / 2 * LANES).cast(), _mm512_cvtepu16_epi32(w));

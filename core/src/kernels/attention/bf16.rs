@@ -1,8 +1,9 @@
 //! Attention with bf16 operands and f32 sums (issue 12): `S = Q·Kᵀ` and `O += P·V` with the
 //! pre-scaled queries, the keys, the softmax weights P and the values rounded to bf16 (nearest
-//! even), every product summed in f32; the online softmax (running max and sum, the base-2
-//! exponential, the rescale) is the f32 kernel's, in f32. Reads f32 and f16 KV pages; int8
-//! pages stay with `int8_dot` (the dispatch in [`super::AttentionKernel`] sends them there).
+//! even), every product summed in f32; the online softmax (running max and sum, the rescale)
+//! is the f32 kernel's, in f32, with a shorter exponential ([`exp2_weight`]: degree 5,
+//! relative error < 3e-7). Reads f32 and f16 KV pages; int8 pages stay with `int8_dot` (the
+//! dispatch in [`super::AttentionKernel`] sends them there).
 //!
 //! The definition every path computes (the portable one in plain Rust, the tests' reference):
 //! - `q̃ = bf16(q · log2(e)/√d)`, `k̃ = bf16(k)`, `ṽ = bf16(v)` (f16 pages widened exactly first),
@@ -22,7 +23,7 @@
 //! - the weights of one tile and chunk `[KT/2][LANES][2]` (B of `Oᵀ`),
 //! - the accumulator `[tile][dp][LANES]` f32 (C of `Oᵀ`) and one tile's scores `[KT][LANES]`.
 
-use super::{block_ok, check_rows, exp2_lane, f16_bits_to_f32, write_group, Heads, KvBlock, KvBlocks, KvData, RawOut, LANES, TILES};
+use super::{block_ok, check_rows, f16_bits_to_f32, EXP2_MIN, ROUND_MAGIC, write_group, Heads, KvBlock, KvBlocks, KvData, RawOut, LANES, TILES};
 use crate::error::{Error, Result};
 use crate::kernels::cpu::Cpu;
 use crate::parallel::{split_range, Parallel};
@@ -146,6 +147,31 @@ pub fn bf16_bits(x: f32) -> u16 {
     } else {
         rounded
     }
+}
+
+/// Coefficients c₁..c₅ of the softmax's `2^f = 1 + f(c₁ + f(c₂ + …))` on [-1/2, 1/2]
+/// (interpolation at the Chebyshev nodes, rounded to f32; c₁ comes out as ln 2): relative error below 3e-7 in f32
+/// Horner steps, with or without FMA (2.8e-7 measured on a 400k-point grid), inside the
+/// η = 1e-6 the derived bound allows. Two terms fewer than the f32 kernel's degree-7
+/// polynomial: the weights are rounded to bf16 (2⁻⁸) right after.
+pub(super) const EXP2_W: [f32; 5] = [core::f32::consts::LN_2, 0.240_223_5, 0.055_503_81, 0.009_666_368, 0.001_338_130_2];
+
+/// The softmax's base-2 exponential: [`EXP2_W`] after the f32 kernel's range reduction
+/// (`x` rounded to the nearest integer n, `2^n` built in the exponent field, inputs below
+/// -100 give 2^-100 so the result is always normal). Exact at 0 (the "max did not move"
+/// test relies on it).
+#[inline(always)]
+pub fn exp2_weight(x: f32) -> f32 {
+    let x = x.max(EXP2_MIN);
+    let t = x + ROUND_MAGIC;
+    let f = x - (t - ROUND_MAGIC);
+    let mut p = EXP2_W[4];
+    for c in EXP2_W[..4].iter().rev() {
+        p = p * f + c;
+    }
+    p = p * f + 1.0;
+    let n = (t.to_bits() as i32).wrapping_sub(ROUND_MAGIC.to_bits() as i32);
+    p * f32::from_bits(((n + 127) << 23) as u32)
 }
 
 #[inline(always)]
@@ -474,7 +500,7 @@ pub(super) fn softmax(s: &[f32], len: usize, m: &mut [f32], l: &mut [f32], pb: &
     let mut moved = false;
     for i in 0..LANES {
         m_new[i] = if mx[i] > m[i] { mx[i] } else { m[i] };
-        corr[i] = exp2_lane(m[i] - m_new[i]);
+        corr[i] = exp2_weight(m[i] - m_new[i]);
         moved |= corr[i] != 1.0;
     }
     // Two partial sums (even and odd keys) keep the additions off one dependency chain.
@@ -484,8 +510,8 @@ pub(super) fn softmax(s: &[f32], len: usize, m: &mut [f32], l: &mut [f32], pb: &
     for (pair, s2) in done.chunks_exact_mut(LANES).zip(s.chunks_exact(2 * LANES)) {
         let (s0, s1) = s2.split_at(LANES);
         for i in 0..LANES {
-            let p0 = exp2_lane(s0[i] - m_new[i]);
-            let p1 = exp2_lane(s1[i] - m_new[i]);
+            let p0 = exp2_weight(s0[i] - m_new[i]);
+            let p1 = exp2_weight(s1[i] - m_new[i]);
             even[i] += p0;
             odd[i] += p1;
             pair[i] = bf16_bits(p0) as u32 | (bf16_bits(p1) as u32) << 16;
@@ -495,7 +521,7 @@ pub(super) fn softmax(s: &[f32], len: usize, m: &mut [f32], l: &mut [f32], pb: &
     if len % 2 == 1 {
         let s0 = &s[(len - 1) * LANES..][..LANES];
         for i in 0..LANES {
-            let p0 = exp2_lane(s0[i] - m_new[i]);
+            let p0 = exp2_weight(s0[i] - m_new[i]);
             even[i] += p0;
             rest[i] = bf16_bits(p0) as u32;
         }

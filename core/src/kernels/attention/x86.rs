@@ -205,31 +205,23 @@ unsafe impl Lanes for Avx512 {
     }
     #[inline(always)]
     fn exp2(self) -> Self {
-        // SAFETY: AVX-512F available (trait contract).
-        unsafe { Avx512(exp2_512(self.0)) }
-    }
-}
-
-/// `2^x` on 16 lanes: `exp2_lane`'s algorithm, the polynomial in FMAs (also the bf16
-/// attention's softmax on AMX machines).
-///
-/// # Safety
-/// AVX-512F.
-#[inline(always)]
-pub(super) unsafe fn exp2_512(x: __m512) -> __m512 {
-    // SAFETY: the caller's contract.
-    unsafe {
-        let x = _mm512_max_ps(x, _mm512_set1_ps(EXP2_MIN));
-        let t = _mm512_add_ps(x, _mm512_set1_ps(ROUND_MAGIC));
-        let f = _mm512_sub_ps(x, _mm512_sub_ps(t, _mm512_set1_ps(ROUND_MAGIC)));
-        let mut p = _mm512_set1_ps(EXP2_C[6]);
-        for c in EXP2_C[..6].iter().rev() {
-            p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(*c));
+        // SAFETY: AVX-512F available (trait contract). Same algorithm as `exp2_lane`.
+        unsafe {
+            let x = _mm512_max_ps(self.0, _mm512_set1_ps(EXP2_MIN));
+            let t = _mm512_add_ps(x, _mm512_set1_ps(ROUND_MAGIC));
+            let f = _mm512_sub_ps(x, _mm512_sub_ps(t, _mm512_set1_ps(ROUND_MAGIC)));
+            let mut p = _mm512_set1_ps(EXP2_C[6]);
+            for c in EXP2_C[..6].iter().rev() {
+                p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(*c));
+            }
+            p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.0));
+            let bias = 127 - ROUND_MAGIC.to_bits() as i32;
+            let e = _mm512_slli_epi32::<23>(_mm512_add_epi32(
+                _mm512_castps_si512(t),
+                _mm512_set1_epi32(bias),
+            ));
+            Avx512(_mm512_mul_ps(p, _mm512_castsi512_ps(e)))
         }
-        p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.0));
-        let bias = 127 - ROUND_MAGIC.to_bits() as i32;
-        let e = _mm512_slli_epi32::<23>(_mm512_add_epi32(_mm512_castps_si512(t), _mm512_set1_epi32(bias)));
-        _mm512_mul_ps(p, _mm512_castsi512_ps(e))
     }
 }
 
