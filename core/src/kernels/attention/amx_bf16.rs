@@ -221,11 +221,14 @@ unsafe fn softmax16(s: &[f32], len: usize, m: &mut [f32], l: &mut [f32], pb: &mu
     // of s, pair rows < KT/2 of pb, whole rows of ot); the features are the caller's contract.
     unsafe {
         let row = |j: usize| _mm512_loadu_ps(s.as_ptr().add(j * LANES));
-        let mut mx = _mm512_set1_ps(f32::NEG_INFINITY);
+        // `v > mx ? v : mx`, as the definition's comparison (NaN scores are skipped), on four
+        // chains: one would wait out `vmaxps`'s latency per key. The order cannot matter (a
+        // maximum; a zero's sign cancels in `s − m`).
+        let mut mx4 = [_mm512_set1_ps(f32::NEG_INFINITY); 4];
         for j in 0..len {
-            // `v > mx ? v : mx`, as the definition's comparison (NaN scores are skipped).
-            mx = _mm512_max_ps(row(j), mx);
+            mx4[j % 4] = _mm512_max_ps(row(j), mx4[j % 4]);
         }
+        let mx = _mm512_max_ps(_mm512_max_ps(mx4[0], mx4[1]), _mm512_max_ps(mx4[2], mx4[3]));
         let m_old = _mm512_loadu_ps(m.as_ptr());
         let m_new = _mm512_max_ps(mx, m_old);
         let corr = exp2_w512(_mm512_sub_ps(m_old, m_new));
