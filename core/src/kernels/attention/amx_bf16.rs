@@ -9,7 +9,7 @@
 //!   time; per 32 keys, B = the weights `[16 pairs][16][2]`, A = 16 rows of the transposed V.
 
 use super::bf16::{convert_rows, EXP2_W, transpose_v, Bufs, Ctx, Products, KT};
-use super::{KvBlock, KvBlocks, KvData, EXP2_MIN, LANES, ROUND_MAGIC};
+use super::{KvBlock, KvBlocks, KvData, EXP2_MIN, LANES};
 use core::arch::asm;
 use core::arch::x86_64::*;
 
@@ -180,16 +180,17 @@ unsafe fn exp2_w512(x: __m512) -> __m512 {
     // SAFETY: the caller's contract.
     unsafe {
         let x = _mm512_max_ps(x, _mm512_set1_ps(EXP2_MIN));
-        let t = _mm512_add_ps(x, _mm512_set1_ps(ROUND_MAGIC));
-        let f = _mm512_sub_ps(x, _mm512_sub_ps(t, _mm512_set1_ps(ROUND_MAGIC)));
+        // n = x rounded to nearest even, as the portable code's magic-number addition; p·2ⁿ
+        // by `vscalefps` is the same exact scaling as its exponent-field multiply (p·2ⁿ is
+        // normal for n ≥ -100), in one instruction instead of four.
+        let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(x);
+        let f = _mm512_sub_ps(x, n);
         let mut p = _mm512_set1_ps(EXP2_W[4]);
         for c in EXP2_W[..4].iter().rev() {
             p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(*c));
         }
         p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.0));
-        let bias = 127 - ROUND_MAGIC.to_bits() as i32;
-        let e = _mm512_slli_epi32::<23>(_mm512_add_epi32(_mm512_castps_si512(t), _mm512_set1_epi32(bias)));
-        _mm512_mul_ps(p, _mm512_castsi512_ps(e))
+        _mm512_scalef_ps(p, n)
     }
 }
 
@@ -337,4 +338,48 @@ pub(super) unsafe fn items(ctx: &Ctx<'_>, range: core::ops::Range<usize>, kv: &d
     ctx.items::<Amx>(range, kv, scratch);
     // SAFETY: as above.
     unsafe { crate::kernels::lowp::amx::end() };
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::kernels::attention::ROUND_MAGIC;
+
+    /// `exp2_w512`'s `vroundscaleps`/`vscalefps` reduction gives the same bits as the portable
+    /// code's magic-number rounding and exponent-field multiply (with the same FMA polynomial),
+    /// over [-110, 0] at a step of 2⁻¹² (the clamp at -100 included).
+    #[test]
+    fn scalef_reduction_is_the_exponent_field_multiply() {
+        if !crate::kernels::cpu::Cpu::detect(false).avx512f {
+            return;
+        }
+        // SAFETY: AVX-512F checked above.
+        unsafe { check() }
+    }
+
+    #[target_feature(enable = "avx512f")]
+    unsafe fn check() {
+        // SAFETY: AVX-512F (the caller checked); loads and stores of 16-lane arrays.
+        unsafe {
+            let (mut got, mut want) = ([0f32; 16], [0f32; 16]);
+            for i in 0..110 * 4096 / 16 {
+                let xs: [f32; 16] = core::array::from_fn(|l| -((i * 16 + l) as f32) / 4096.0);
+                let x = _mm512_loadu_ps(xs.as_ptr());
+                _mm512_storeu_ps(got.as_mut_ptr(), exp2_w512(x));
+                let x = _mm512_max_ps(x, _mm512_set1_ps(EXP2_MIN));
+                let t = _mm512_add_ps(x, _mm512_set1_ps(ROUND_MAGIC));
+                let f = _mm512_sub_ps(x, _mm512_sub_ps(t, _mm512_set1_ps(ROUND_MAGIC)));
+                let mut p = _mm512_set1_ps(EXP2_W[4]);
+                for c in EXP2_W[..4].iter().rev() {
+                    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(*c));
+                }
+                p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.0));
+                let e = _mm512_slli_epi32::<23>(_mm512_add_epi32(_mm512_castps_si512(t), _mm512_set1_epi32(127 - ROUND_MAGIC.to_bits() as i32)));
+                _mm512_storeu_ps(want.as_mut_ptr(), _mm512_mul_ps(p, _mm512_castsi512_ps(e)));
+                for l in 0..16 {
+                    assert_eq!(got[l].to_bits(), want[l].to_bits(), "x = {}", xs[l]);
+                }
+            }
+        }
+    }
 }
