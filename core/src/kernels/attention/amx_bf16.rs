@@ -8,8 +8,8 @@
 //! - `Oᵀ += Vᵀ·Pᵀ`: C = 16 output elements × 16 queries loaded from the accumulator, four at a
 //!   time; per 32 keys, B = the weights `[16 pairs][16][2]`, A = 16 rows of the transposed V.
 
-use super::bf16::{convert_rows, transpose_v, Bufs, Ctx, Products, KT};
-use super::{KvBlock, KvBlocks, KvData, LANES};
+use super::bf16::{convert_rows, EXP2_W, transpose_v, Bufs, Ctx, Products, KT};
+use super::{KvBlock, KvBlocks, KvData, EXP2_MIN, LANES};
 use core::arch::asm;
 use core::arch::x86_64::*;
 
@@ -115,6 +115,12 @@ unsafe impl Products for Amx {
         }
     }
 
+    #[inline(always)]
+    unsafe fn softmax(s: &[f32], len: usize, m: &mut [f32], l: &mut [f32], pb: &mut [u32], ot: &mut [f32]) {
+        // SAFETY: AVX-512F/BW/BF16 present (the kernel's contract).
+        unsafe { softmax16(s, len, m, l, pb, ot) }
+    }
+
     unsafe fn chunk(ctx: &Ctx<'_>, b: &mut Bufs<'_>, blk: &KvBlock<'_>, first: usize, len: usize, tiles: usize) -> bool {
         // SAFETY: forwarded contract (AMX and AVX-512F present).
         unsafe { chunk(ctx, b, blk, first, len, tiles) }
@@ -161,6 +167,99 @@ unsafe impl Products for Amx {
             transpose_v(vrow, vt, d, dp);
         }
         true
+    }
+}
+
+/// [`super::bf16::exp2_weight`] on 16 lanes, the polynomial in FMAs (its error bound holds
+/// with or without them).
+///
+/// # Safety
+/// AVX-512F.
+#[inline(always)]
+unsafe fn exp2_w512(x: __m512) -> __m512 {
+    // SAFETY: the caller's contract.
+    unsafe {
+        let x = _mm512_max_ps(x, _mm512_set1_ps(EXP2_MIN));
+        // n = x rounded to nearest even, as the portable code's magic-number addition; p·2ⁿ
+        // by `vscalefps` is the same exact scaling as its exponent-field multiply (p·2ⁿ is
+        // normal for n ≥ -100), in one instruction instead of four.
+        let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(x);
+        let f = _mm512_sub_ps(x, n);
+        let mut p = _mm512_set1_ps(EXP2_W[4]);
+        for c in EXP2_W[..4].iter().rev() {
+            p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(*c));
+        }
+        p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.0));
+        _mm512_scalef_ps(p, n)
+    }
+}
+
+/// Word `w` of a pair row takes word `w / 2` of the even keys' weights (`w` even) or of the odd
+/// keys' (`16 + w / 2`): `vcvtne2ps2bf16` puts the two rows side by side, `vpermw` interleaves.
+static PAIR_IDX: [u16; 32] = {
+    let mut t = [0u16; 32];
+    let mut w = 0;
+    while w < 32 {
+        t[w] = (w / 2 + (w % 2) * 16) as u16;
+        w += 1;
+    }
+    t
+};
+
+/// [`super::bf16::softmax`] on one zmm per key row: the running state and sums stay in
+/// registers (the portable loops over `[f32; 16]` spill them), the exponential is
+/// [`exp2_w512`], and the weights are
+/// rounded by `vcvtne2ps2bf16` (the same nearest-even rounding: the weights are normal, at
+/// least 2⁻¹⁰⁰ by the exponential's clamp, so its flushing of subnormals never applies).
+///
+/// # Safety
+/// Sizes as for the portable step (`s`: `len·LANES`, `len ≤ KT`, `m`, `l`: `LANES`, `pb`:
+/// `KT/2·LANES`, `ot`: a multiple of `LANES`); AVX-512F/BW and AVX512-BF16.
+#[inline(always)]
+unsafe fn softmax16(s: &[f32], len: usize, m: &mut [f32], l: &mut [f32], pb: &mut [u32], ot: &mut [f32]) {
+    assert!(len <= KT && s.len() >= len * LANES && m.len() >= LANES && l.len() >= LANES && pb.len() >= KT / 2 * LANES);
+    // SAFETY: every access is one row of LANES inside the slices asserted above (rows j < len
+    // of s, pair rows < KT/2 of pb, whole rows of ot); the features are the caller's contract.
+    unsafe {
+        let row = |j: usize| _mm512_loadu_ps(s.as_ptr().add(j * LANES));
+        // `v > mx ? v : mx`, as the definition's comparison (NaN scores are skipped), on four
+        // chains: one would wait out `vmaxps`'s latency per key. The order cannot matter (a
+        // maximum; a zero's sign cancels in `s − m`).
+        let mut mx4 = [_mm512_set1_ps(f32::NEG_INFINITY); 4];
+        for j in 0..len {
+            mx4[j % 4] = _mm512_max_ps(row(j), mx4[j % 4]);
+        }
+        let mx = _mm512_max_ps(_mm512_max_ps(mx4[0], mx4[1]), _mm512_max_ps(mx4[2], mx4[3]));
+        let m_old = _mm512_loadu_ps(m.as_ptr());
+        let m_new = _mm512_max_ps(mx, m_old);
+        let corr = exp2_w512(_mm512_sub_ps(m_old, m_new));
+        let moved = _mm512_cmp_ps_mask::<_CMP_NEQ_UQ>(corr, _mm512_set1_ps(1.0)) != 0;
+        let idx = _mm512_loadu_si512(PAIR_IDX.as_ptr().cast());
+        let (mut even, mut odd) = (_mm512_setzero_ps(), _mm512_setzero_ps());
+        let pp = pb.as_mut_ptr();
+        for pr in 0..len / 2 {
+            let p0 = exp2_w512(_mm512_sub_ps(row(2 * pr), m_new));
+            let p1 = exp2_w512(_mm512_sub_ps(row(2 * pr + 1), m_new));
+            even = _mm512_add_ps(even, p0);
+            odd = _mm512_add_ps(odd, p1);
+            let w: __m512i = core::mem::transmute(_mm512_cvtne2ps_pbh(p1, p0));
+            _mm512_storeu_si512(pp.add(pr * LANES).cast(), _mm512_permutexvar_epi16(idx, w));
+        }
+        pb[len / 2 * LANES..KT / 2 * LANES].fill(0);
+        if len % 2 == 1 {
+            let p0 = exp2_w512(_mm512_sub_ps(row(len - 1), m_new));
+            even = _mm512_add_ps(even, p0);
+            let w: __m256i = core::mem::transmute(_mm512_cvtneps_pbh(p0));
+            _mm512_storeu_si512(pp.add(len / 2 * LANES).cast(), _mm512_cvtepu16_epi32(w));
+        }
+        let l_new = _mm512_add_ps(_mm512_mul_ps(_mm512_loadu_ps(l.as_ptr()), corr), _mm512_add_ps(even, odd));
+        _mm512_storeu_ps(l.as_mut_ptr(), l_new);
+        _mm512_storeu_ps(m.as_mut_ptr(), m_new);
+        if moved {
+            for oe in ot.chunks_exact_mut(LANES) {
+                _mm512_storeu_ps(oe.as_mut_ptr(), _mm512_mul_ps(_mm512_loadu_ps(oe.as_ptr()), corr));
+            }
+        }
     }
 }
 
@@ -239,4 +338,48 @@ pub(super) unsafe fn items(ctx: &Ctx<'_>, range: core::ops::Range<usize>, kv: &d
     ctx.items::<Amx>(range, kv, scratch);
     // SAFETY: as above.
     unsafe { crate::kernels::lowp::amx::end() };
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::kernels::attention::ROUND_MAGIC;
+
+    /// `exp2_w512`'s `vroundscaleps`/`vscalefps` reduction gives the same bits as the portable
+    /// code's magic-number rounding and exponent-field multiply (with the same FMA polynomial),
+    /// over [-110, 0] at a step of 2⁻¹² (the clamp at -100 included).
+    #[test]
+    fn scalef_reduction_is_the_exponent_field_multiply() {
+        if !crate::kernels::cpu::Cpu::detect(false).avx512f {
+            return;
+        }
+        // SAFETY: AVX-512F checked above.
+        unsafe { check() }
+    }
+
+    #[target_feature(enable = "avx512f")]
+    unsafe fn check() {
+        // SAFETY: AVX-512F (the caller checked); loads and stores of 16-lane arrays.
+        unsafe {
+            let (mut got, mut want) = ([0f32; 16], [0f32; 16]);
+            for i in 0..110 * 4096 / 16 {
+                let xs: [f32; 16] = core::array::from_fn(|l| -((i * 16 + l) as f32) / 4096.0);
+                let x = _mm512_loadu_ps(xs.as_ptr());
+                _mm512_storeu_ps(got.as_mut_ptr(), exp2_w512(x));
+                let x = _mm512_max_ps(x, _mm512_set1_ps(EXP2_MIN));
+                let t = _mm512_add_ps(x, _mm512_set1_ps(ROUND_MAGIC));
+                let f = _mm512_sub_ps(x, _mm512_sub_ps(t, _mm512_set1_ps(ROUND_MAGIC)));
+                let mut p = _mm512_set1_ps(EXP2_W[4]);
+                for c in EXP2_W[..4].iter().rev() {
+                    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(*c));
+                }
+                p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.0));
+                let e = _mm512_slli_epi32::<23>(_mm512_add_epi32(_mm512_castps_si512(t), _mm512_set1_epi32(127 - ROUND_MAGIC.to_bits() as i32)));
+                _mm512_storeu_ps(want.as_mut_ptr(), _mm512_mul_ps(p, _mm512_castsi512_ps(e)));
+                for l in 0..16 {
+                    assert_eq!(got[l].to_bits(), want[l].to_bits(), "x = {}", xs[l]);
+                }
+            }
+        }
+    }
 }
