@@ -15,21 +15,7 @@ use ivggt_core::kernels::attention::{
 use ivggt_core::kernels::cpu::Cpu;
 use ivggt_core::kernels::dispatch::{Compute, ComputeContext};
 use ivggt_core::{Error, Parallel, Sequential};
-
-/// Each task on its own OS thread, so the per-thread AMX tile configuration is exercised.
-struct Threads(usize);
-impl Parallel for Threads {
-    fn threads(&self) -> usize {
-        self.0
-    }
-    fn run(&self, tasks: usize, job: &(dyn Fn(usize) + Sync)) {
-        std::thread::scope(|s| {
-            for t in 0..tasks {
-                s.spawn(move || job(t));
-            }
-        });
-    }
-}
+use ivggt_suite::threads::OsThreads;
 
 struct Rng(u64);
 impl Rng {
@@ -315,7 +301,7 @@ fn bf16_paths_are_within_the_derived_bound() {
                 let paged = Blocks::paged(&kv, &nk_sizes, page, half);
                 let rows = Blocks::rows(&kv, &[nk], 2 * c.heads * c.d, half);
                 for (pi, k) in paths.iter().enumerate() {
-                    for par in [&Sequential as &dyn Parallel, &Threads(2)] {
+                    for par in [&Sequential as &dyn Parallel, &OsThreads(2)] {
                         let what = format!("nq {} heads {} d {} keys {nk_sizes:?} half {half} threads {}", c.nq, c.heads, c.d, par.threads());
                         let a = check(k, par, c, &q, &paged.views(), &want, &format!("pages, {what}"));
                         let b = check(k, par, c, &q, &rows.views(), &want, &format!("rows, {what}"));
@@ -359,7 +345,7 @@ fn amx_agrees_with_the_portable_definition() {
         for k in [&amx, &portable] {
             let mut out = vec![0.0f32; nq * h * d];
             let mut s = vec![f32::NAN; attention_scratch_len(2, d)];
-            k.run(&Threads(2), shape, &q, h * d, &&views[..], &mut out, h * d, &mut s).unwrap();
+            k.run(&OsThreads(2), shape, &q, h * d, &&views[..], &mut out, h * d, &mut s).unwrap();
             outs.push(out);
         }
         let (mut max, mut sum) = (0.0f64, 0.0f64);
