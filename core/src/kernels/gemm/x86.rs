@@ -87,16 +87,8 @@ impl Kernels for Avx512 {
         ldc: usize,
         st: Store,
     ) {
-        macro_rules! go {
-            ($($m:literal)*) => {
-                match m {
-                    // SAFETY: forwarded `Kernels::tile` contract (features checked by the caller).
-                    $($m => unsafe { k512::<$m>(kc, a, w, c, ldc, st, core::ptr::null(), 0) },)*
-                    _ => {}
-                }
-            };
-        }
-        go!(1 2 3 4 5 6 7 8 9 10 11 12 13 14)
+        // SAFETY: forwarded contract; no lines to prefetch.
+        unsafe { Self::tile_prefetch(m, kc, a, w, c, ldc, st, core::ptr::null(), 0) }
     }
     unsafe fn tile_prefetch(
         m: usize,

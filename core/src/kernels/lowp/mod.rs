@@ -466,10 +466,7 @@ impl PackedGemm<'_> {
     /// `y = x · Wᵀ + b` ([`matmul_bf16`] or [`matmul_i8`]).
     #[allow(clippy::too_many_arguments)]
     pub fn matmul(&self, par: &dyn Parallel, x: &[f32], m: usize, bias: Option<&[f32]>, y: &mut [f32], ldy: usize, scratch: &mut [f32]) -> Result<()> {
-        match self {
-            PackedGemm::Bf16(w, k) => matmul_bf16(par, k, x, m, w, bias, y, ldy, scratch),
-            PackedGemm::I8(w, k) => matmul_i8(par, k, x, m, w, bias, y, ldy, scratch),
-        }
+        self.matmul_then(par, x, m, bias, &Epilogue::None, y, ldy, scratch)
     }
 
     /// `y = x · Wᵀ + b`, each finished row segment then finished by `ep` while it is in L1
