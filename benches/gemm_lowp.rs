@@ -1,6 +1,7 @@
 //! Low-precision GEMM throughput (`kernels::lowp`) on the transformer's shapes (1041 tokens =
-//! one 518x392 frame plus special tokens): K=1024 -> N=3072 / 4096 and K=4096 -> N=1024, every
-//! bf16 and int8 micro-kernel this CPU runs except the scalar reference, on 1 and 2 threads.
+//! one 518x392 frame plus special tokens): K=1024 -> N=3072 / 1024 / 4096 and K=4096 -> N=1024
+//! (ViT-L's qkv, proj, fc1, fc2), every bf16 and int8 micro-kernel this CPU runs except the
+//! scalar reference, on 1 and 2 threads.
 //! Criterion's "elem/s" is FLOP/s (2·M·N·K per call); weights are packed once, outside the
 //! timing, as a loaded model would; activation conversion / quantisation is inside.
 //!
@@ -41,7 +42,7 @@ fn bench(c: &mut Criterion) {
     const M: usize = 1041;
     let mut g = c.benchmark_group("gemm_lowp");
     g.sample_size(10).warm_up_time(Duration::from_millis(500)).measurement_time(Duration::from_secs(2));
-    for (k, n) in [(1024, 3072), (1024, 4096), (4096, 1024)] {
+    for (k, n) in [(1024, 3072), (1024, 1024), (1024, 4096), (4096, 1024)] {
         let a = rand_vec(M * k, 1);
         let wf = rand_vec(n * k, 2);
         let wq: Vec<i8> = wf.iter().map(|&x| (x * 254.0) as i8).collect();

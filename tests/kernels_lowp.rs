@@ -64,8 +64,10 @@ fn cpu() -> Cpu {
 /// (M, K, N): ragged everywhere, plus whole blocks and K = 0; K above one 512-byte chunk, N
 /// above one group of 4 column blocks per task, and (K = 4100) M above one row block. For the
 /// AMX tile layout: M = 17 (the second 16-row tile of a block half padding), bf16 K = 96 (a
-/// multiple of the 32-value K group but not of the 64-value conversion segment), N = 161.
-const SHAPES: [(usize, usize, usize); 13] = [
+/// multiple of the 32-value K group but not of the 64-value conversion segment), N = 161; and
+/// K = 4100 with N = 300, several groups of column blocks on one and two threads where the
+/// whole K is one chunk (AMX: groups of ~1 MB of weights, each block written out at once).
+const SHAPES: [(usize, usize, usize); 14] = [
     (1, 1, 1),
     (3, 5, 7),
     (7, 33, 17),
@@ -79,6 +81,7 @@ const SHAPES: [(usize, usize, usize); 13] = [
     (100, 4100, 40),
     (17, 96, 47),
     (65, 160, 161),
+    (40, 4100, 300),
 ];
 
 /// Every kernel this CPU runs (each converting with the fastest converter it has), and the

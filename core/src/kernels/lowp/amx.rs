@@ -7,7 +7,8 @@
 //! survives until [`end`] on the same thread. Tiles: C = tmm0..3 (32 rows × 32 outputs of
 //! f32/i32), A = tmm4/5 (16 rows × 64 bytes each, one contiguous kB: the driver's tile
 //! layout), B = tmm6/7 (one packed panel each: 16 K groups × 16 outputs). Every tile is 16
-//! rows × 64 bytes.
+//! rows × 64 bytes. The loop also asks for the block's output lines (`prefetchw`, two rows per
+//! step), so the driver's write-out finds them in L1 without a burst of prefetches stalling it.
 
 /// Palette 1, tiles 0..7 of 16 rows × 64 bytes (the `ldtilecfg` memory format).
 #[repr(C, align(64))]
@@ -121,6 +122,20 @@ macro_rules! amx_block {
                 "prefetcht0 [{b1} + {pd} + 960]",
                 concat!($insn, " tmm2, tmm5, tmm6"),
                 concat!($insn, " tmm3, tmm5, tmm7"),
+                // Two output rows' lines (32 f32 from an unaligned start: at most three) per
+                // step, until the block's rows are asked for.
+                "test {pr}, {pr}",
+                "jz 4f",
+                "prefetchw [{po}]",
+                "prefetchw [{po} + 64]",
+                "prefetchw [{po} + 124]",
+                "add {po}, {pl}",
+                "prefetchw [{po}]",
+                "prefetchw [{po} + 64]",
+                "prefetchw [{po} + 124]",
+                "add {po}, {pl}",
+                "dec {pr}",
+                "4:",
                 "add {a}, 2048",
                 "add {b0}, 1024",
                 "add {b1}, 1024",
@@ -134,6 +149,9 @@ macro_rules! amx_block {
                 b0 = inout(reg) t.w => _,
                 b1 = inout(reg) t.w.add(t.wpanel) => _,
                 n = inout(reg) steps => _,
+                po = inout(reg) t.out => _,
+                pl = in(reg) t.out_ld,
+                pr = inout(reg) if t.out.is_null() { 0 } else { t.out_rows.div_ceil(super::OUT_ROWS_PER_STEP) } => _,
                 cl = in(reg) t.c,
                 acc = in(reg) t.accumulate as usize,
                 s64 = in(reg) 64usize,

@@ -77,6 +77,13 @@ pub const I8_KB: usize = 64;
 const A_BLOCK_BYTES: usize = 512 * 1024;
 /// Bytes of K per chunk: 32 rows of it (16 kB) stay in L1 while [`GROUP`] column blocks use them.
 pub(crate) const KC_BYTES: usize = 512;
+/// Bytes of packed weights a group of column blocks keeps in L2 when K is one chunk (see
+/// [`drive`]): about half of a Sapphire Rapids core's 2 MB L2, leaving room for the streamed
+/// activations and output lines (measured: a working set of 1 MB streams at ~2 TFLOP/s from
+/// L2, 2 MB at under half that).
+const B_GROUP_BYTES: usize = 1024 * 1024;
+/// Output rows whose lines a kernel that prefetches its own output asks for per 64-byte K step.
+pub(crate) const OUT_ROWS_PER_STEP: usize = 2;
 /// Column blocks whose accumulators a task keeps across the K chunks (16 kB of f32 / i32).
 const GROUP: usize = 4;
 
@@ -137,6 +144,15 @@ pub(crate) struct Tile<T, C> {
     pub kc: usize,
     pub accumulate: bool,
     pub c: *mut C,
+    /// For a kernel that [`MicroKernel::prefetches_out`]: the block's first output row in `y`
+    /// (column `c0`), rows `out_ld` bytes apart, of which the kernel asks for the lines of the
+    /// first `out_rows` while it computes (null: none; only the last K chunk carries it).
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+    pub out: *const f32,
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+    pub out_ld: usize,
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+    pub out_rows: usize,
     // Read only by the VNNI kernel (x86-64).
     #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     pub wsum: *const i32,
@@ -156,6 +172,11 @@ pub struct MicroKernel<T, C> {
     /// Bytes of K per call (a multiple of 64: the chunk whose `MR` rows stay in L1), or 0 for
     /// the whole K in one call.
     kc_bytes: usize,
+    /// Issues the write prefetches of its block's output rows itself, a few per K step (see
+    /// [`Tile::out`]), rather than the driver all at once before the products: a burst of
+    /// 288 `prefetchw` per 32 rows filled the fill buffers and stalled the core on each miss
+    /// (half the driver's time).
+    prefetches_out: bool,
     /// Converts the activations (the fastest the CPU runs; bit-identical to the scalar one).
     convert: convert::RowConverter,
 }
@@ -887,12 +908,18 @@ fn i8_product(
 }
 
 /// The loop nest shared by both precisions: per task a range of 32-wide column blocks; per
-/// row block of ~512 kB of packed activations (kept in L2), per group of [`GROUP`] column
-/// blocks (their weights also in L2), per 32 rows, per K chunk of the kernel's `kc_bytes`
-/// ([`KC_BYTES`]: those rows' chunk in L1, read by every block of the group; AMX: the whole
-/// K, its C tiles never leave the tile registers), every block, every `mr` rows. The
-/// accumulators of a group live in a 16 kB buffer across the chunks, so the order of each
-/// output's additions is still K order (what makes the scalar and AVX-512 paths exact).
+/// row block, per group of column blocks, per 32 rows, per K chunk of the kernel's `kc_bytes`,
+/// every block of the group, every `mr` rows. Two blockings, by whether K is one chunk:
+///
+/// - several chunks ([`KC_BYTES`]: 32 rows of a chunk in L1, read by every block of the
+///   group): row blocks of ~512 kB of packed activations kept in L2, groups of [`GROUP`]
+///   blocks whose accumulators live in a 16 kB buffer across the chunks, so the order of each
+///   output's additions is still K order (what makes the scalar and AVX-512 paths exact);
+/// - one chunk (AMX: the whole K, C never leaves the tile registers): the group's weights,
+///   ~[`B_GROUP_BYTES`], stay in L2 while every row of the activations streams past, and each
+///   block is written out as soon as it is computed (one 4 kB accumulator). Blocking the rows
+///   instead kept a 512 kB activation block in L2, which the stream of `y` evicted (a
+///   quarter of the time in the kernel went to reloading it).
 #[allow(clippy::too_many_arguments)]
 fn drive<T: Sync, C: Copy + Default>(
     par: &dyn Parallel,
@@ -911,34 +938,56 @@ fn drive<T: Sync, C: Copy + Default>(
     let mp = round_up(m, MR);
     let blocks = n.div_ceil(NR);
     let elem = core::mem::size_of::<T>();
-    let rows_per_block = (A_BLOCK_BYTES / (kp * elem).max(1) / MR * MR).max(MR);
     // `max(1)`: `step_by` refuses 0 (with K = 0 no chunk runs and `c` stays zero).
     let kc = if kernel.kc_bytes == 0 { kp.max(1) } else { kernel.kc_bytes / elem };
+    let one_chunk = kc >= kp;
+    let (rows_per_block, group_len) = if one_chunk {
+        (mp, (B_GROUP_BYTES / (NR * kp * elem).max(1)).max(1))
+    } else {
+        ((A_BLOCK_BYTES / (kp * elem).max(1) / MR * MR).max(MR), GROUP)
+    };
+    // A kernel that prefetches its own output covers `OUT_ROWS_PER_STEP` rows per K step of
+    // its (last) chunk; rows beyond that (small K) are asked for by the driver.
+    let own = if kernel.prefetches_out { OUT_ROWS_PER_STEP * ((kp - kp.saturating_sub(1) / kc * kc) * elem / 64) } else { 0 };
     let tasks = par.threads().clamp(1, blocks);
     let out = SharedMut::new(y);
     let kernel = *kernel;
     par.run(tasks, &|t| {
         let mut c = [C::default(); GROUP * MR * NR];
         let mine = split_range(blocks, tasks, t);
+        // Writes block `cb`'s rows r0.. from its accumulators, `c`'s first MR × NR.
+        let write_out = |c: &[C], r0: usize, cb: usize| {
+            let c0 = cb * NR;
+            let cols = NR.min(n - c0);
+            for r in r0..(r0 + MR).min(m) {
+                // SAFETY: columns c0..c0+cols of row r belong to this task only.
+                let dst = unsafe { out.slice(r * ldy + c0..r * ldy + c0 + cols) };
+                epilogue(r, c0, &c[(r - r0) * NR..][..cols], dst);
+            }
+        };
         // SAFETY: `kernel` came from `*Isa::kernel`, which checked that this CPU runs it.
         unsafe { (kernel.begin)() };
         for mb in (0..mp).step_by(rows_per_block) {
-            for g0 in mine.clone().step_by(GROUP) {
-                let group = g0..(g0 + GROUP).min(mine.end);
+            for g0 in mine.clone().step_by(group_len) {
+                let group = g0..(g0 + group_len).min(mine.end);
                 let cols = group.start * NR..(group.end * NR).min(n);
                 for r0 in (mb..(mb + rows_per_block).min(mp)).step_by(MR) {
-                    // The lines the write-out below stores to (and the residual it updates)
-                    // are requested now, so their misses overlap the products instead of
-                    // stalling the epilogue: rows of `y` are `ldy` apart, a stride no hardware
-                    // prefetcher follows, and the stores were a quarter of the GEMM's time.
+                    // The lines the write-out stores to (and the residual it updates) are
+                    // requested now, so their misses overlap the products instead of stalling
+                    // the epilogue: rows of `y` are `ldy` apart, a stride no hardware prefetcher
+                    // follows, and the stores were a quarter of the GEMM's time.
                     for r in r0..(r0 + MR).min(m) {
-                        cache::prefetch_write_range(out.ptr_at(r * ldy + cols.start), cols.len());
+                        if r - r0 >= own {
+                            cache::prefetch_write_range(out.ptr_at(r * ldy + cols.start), cols.len());
+                        }
                         ep.prefetch_segment(r, cols.start, cols.len());
                     }
                     // No clearing of `c`: the first chunk of each block overwrites it, and with
                     // K = 0 (no chunk) it keeps its initial zeros.
                     for k0 in (0..kp).step_by(kc) {
                         for (j, cb) in group.clone().enumerate() {
+                            // One chunk: every block in the first buffer, written out at once.
+                            let at = if one_chunk { 0 } else { j * MR * NR };
                             for rr in (0..MR).step_by(kernel.mr) {
                                 let tile = Tile {
                                     a: if kernel.tiled {
@@ -951,7 +1000,14 @@ fn drive<T: Sync, C: Copy + Default>(
                                     wpanel: kp * PANEL,
                                     kc: kc.min(kp - k0),
                                     accumulate: k0 > 0,
-                                    c: c[(j * MR + rr) * NR..].as_mut_ptr(),
+                                    c: c[at + rr * NR..].as_mut_ptr(),
+                                    out: if kernel.prefetches_out && k0 + kc >= kp {
+                                        out.ptr_at(r0 * ldy + cb * NR)
+                                    } else {
+                                        core::ptr::null()
+                                    },
+                                    out_ld: ldy * core::mem::size_of::<f32>(),
+                                    out_rows: (MR.min(m - r0)).min(own),
                                     wsum: if wsum.is_empty() {
                                         core::ptr::null()
                                     } else {
@@ -964,15 +1020,15 @@ fn drive<T: Sync, C: Copy + Default>(
                                 // `c` holds mr × NR from there.
                                 unsafe { (kernel.tile)(&tile) };
                             }
+                            if one_chunk {
+                                write_out(&c, r0, cb);
+                            }
                         }
                     }
-                    for (j, cb) in group.clone().enumerate() {
-                        let c0 = cb * NR;
-                        let cols = NR.min(n - c0);
-                        for r in r0..(r0 + MR).min(m) {
-                            // SAFETY: columns c0..c0+cols of row r belong to this task only.
-                            let dst = unsafe { out.slice(r * ldy + c0..r * ldy + c0 + cols) };
-                            epilogue(r, c0, &c[(j * MR + r - r0) * NR..][..cols], dst);
+                    // With K = 0 no chunk ran: every block is its zeros plus the epilogue.
+                    if kp == 0 || !one_chunk {
+                        for (j, cb) in group.clone().enumerate() {
+                            write_out(&c[if one_chunk { 0 } else { j * MR * NR }..], r0, cb);
                         }
                     }
                 }
