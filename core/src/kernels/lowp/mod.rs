@@ -965,6 +965,18 @@ fn drive<T: Sync, C: Copy + Default>(
                 epilogue(r, c0, &c[(r - r0) * NR..][..cols], dst);
             }
         };
+        // Asks for the lines of rows r0.. that the write-out stores to in `cols` (and the
+        // residual it updates), so their misses overlap the products instead of stalling the
+        // epilogue: rows of `y` are `ldy` apart, a stride no hardware prefetcher follows, and
+        // the stores were a quarter of the GEMM's time.
+        let prefetch = |r0: usize, cols: core::ops::Range<usize>| {
+            for r in r0..(r0 + MR).min(m) {
+                if r - r0 >= own {
+                    cache::prefetch_write_range(out.ptr_at(r * ldy + cols.start), cols.len());
+                }
+                ep.prefetch_segment(r, cols.start, cols.len());
+            }
+        };
         // SAFETY: `kernel` came from `*Isa::kernel`, which checked that this CPU runs it.
         unsafe { (kernel.begin)() };
         for mb in (0..mp).step_by(rows_per_block) {
@@ -972,22 +984,20 @@ fn drive<T: Sync, C: Copy + Default>(
                 let group = g0..(g0 + group_len).min(mine.end);
                 let cols = group.start * NR..(group.end * NR).min(n);
                 for r0 in (mb..(mb + rows_per_block).min(mp)).step_by(MR) {
-                    // The lines the write-out stores to (and the residual it updates) are
-                    // requested now, so their misses overlap the products instead of stalling
-                    // the epilogue: rows of `y` are `ldy` apart, a stride no hardware prefetcher
-                    // follows, and the stores were a quarter of the GEMM's time.
-                    for r in r0..(r0 + MR).min(m) {
-                        if r - r0 >= own {
-                            cache::prefetch_write_range(out.ptr_at(r * ldy + cols.start), cols.len());
-                        }
-                        ep.prefetch_segment(r, cols.start, cols.len());
+                    if !one_chunk {
+                        prefetch(r0, cols.clone());
                     }
                     // No clearing of `c`: the first chunk of each block overwrites it, and with
                     // K = 0 (no chunk) it keeps its initial zeros.
                     for k0 in (0..kp).step_by(kc) {
                         for (j, cb) in group.clone().enumerate() {
-                            // One chunk: every block in the first buffer, written out at once.
+                            // One chunk: every block in the first buffer, written out at once,
+                            // and its lines asked for just before (a group's at once were a
+                            // burst of up to a thousand prefetches).
                             let at = if one_chunk { 0 } else { j * MR * NR };
+                            if one_chunk {
+                                prefetch(r0, cb * NR..(cb * NR + NR).min(n));
+                            }
                             for rr in (0..MR).step_by(kernel.mr) {
                                 let tile = Tile {
                                     a: if kernel.tiled {
