@@ -918,8 +918,8 @@ fn i8_product(
 /// - one chunk (AMX: the whole K, C never leaves the tile registers): the group's weights,
 ///   ~[`B_GROUP_BYTES`], stay in L2 while every row of the activations streams past, and each
 ///   block is written out as soon as it is computed (one 4 kB accumulator). Blocking the rows
-///   instead kept a 512 kB activation block in L2, which the stream of `y` evicted (a
-///   quarter of the time in the kernel went to reloading it).
+///   instead keeps a 512 kB activation block in L2, which the stream of `y` through the same
+///   L2 evicts: 5–25 % slower on the ViT-L shapes (`benches/gemm_lowp.rs`).
 #[allow(clippy::too_many_arguments)]
 fn drive<T: Sync, C: Copy + Default>(
     par: &dyn Parallel,
