@@ -14,7 +14,8 @@
 use crate::error::{to_usize, Error, Result};
 use crate::kernels::attention::{KvBlock, KvBlocks, KvData};
 use crate::kernels::kv_int8::{dequantise_row, quantise_row};
-use half::f16;
+use crate::parallel::SharedMut;
+use half::{f16, slice::HalfFloatSliceExt};
 
 /// Tokens per page.
 pub const PAGE_TOKENS: usize = 64;
@@ -287,96 +288,22 @@ impl<'a> KvArena<'a> {
         self.lens[layer] = len;
     }
 
-    /// Element offset of head `h` of the key of token `pos` (the value is `heads*head_dim*PAGE`
-    /// further on).
-    #[inline]
-    fn key_offset(&self, layer: usize, pos: usize, h: usize) -> usize {
-        let page = self.tables[layer * self.pages + pos / PAGE_TOKENS] as usize;
-        page * self.page_elems() + (h * PAGE_TOKENS + pos % PAGE_TOKENS) * self.head_dim
-    }
-
     fn value_delta(&self) -> usize {
         self.heads * self.head_dim * PAGE_TOKENS
     }
 
-    /// Reads head `h` of the key at `pos` into `dst` (`head_dim` long).
-    pub(crate) fn read_key(&self, layer: usize, pos: usize, h: usize, dst: &mut [f32]) {
-        let o = self.key_offset(layer, pos, h);
-        match &self.store {
-            Store::F32(d) => dst.copy_from_slice(&d[o..o + self.head_dim]),
-            Store::F16(d) => {
-                for (x, s) in dst.iter_mut().zip(&d[o..o + self.head_dim]) {
-                    *x = s.to_f32();
-                }
-            }
-            Store::I8 { q, scale } => dequantise_row(&q[o..o + self.head_dim], scale[o / self.head_dim], dst),
-        }
-    }
-
-    /// `src` (one head of a key, `head_dim` long) as this arena would store and read it back:
-    /// int8 rows are quantised and widened again, so eviction scores new keys on the values
-    /// the cache will hold. f32 and f16 arenas copy it unchanged (the scores of f16 arenas stay
-    /// those of the exact new keys, as before int8 existed).
-    pub(crate) fn as_stored(&self, src: &[f32], dst: &mut [f32]) {
-        match &self.store {
-            Store::I8 { .. } => {
-                let mut q = [0i8; MAX_ROW];
-                let n = src.len().min(MAX_ROW);
-                let s = quantise_row(&src[..n], &mut q[..n]);
-                dequantise_row(&q[..n], s, &mut dst[..n]);
-            }
-            _ => dst.copy_from_slice(src),
-        }
-    }
-
-    /// Writes head `h` of a token's key and value at `pos` (pages must be held).
-    pub(crate) fn write(&mut self, layer: usize, pos: usize, h: usize, k: &[f32], v: &[f32]) {
-        let o = self.key_offset(layer, pos, h);
-        let vo = o + self.value_delta();
+    /// A view of `layer` through which parallel tasks read and write, each task its own heads
+    /// (one head of one page is a contiguous block, so heads never share an element). The
+    /// layer's page table is frozen while the view lives.
+    pub(crate) fn heads_view(&mut self, layer: usize) -> LayerHeads<'_> {
         let d = self.head_dim;
-        match &mut self.store {
-            Store::F32(s) => {
-                s[o..o + d].copy_from_slice(&k[..d]);
-                s[vo..vo + d].copy_from_slice(&v[..d]);
-            }
-            Store::F16(s) => {
-                for (x, y) in s[o..o + d].iter_mut().zip(k) {
-                    *x = f16::from_f32(*y);
-                }
-                for (x, y) in s[vo..vo + d].iter_mut().zip(v) {
-                    *x = f16::from_f32(*y);
-                }
-            }
-            Store::I8 { q, scale } => {
-                scale[o / d] = quantise_row(&k[..d], &mut q[o..o + d]);
-                scale[vo / d] = quantise_row(&v[..d], &mut q[vo..vo + d]);
-            }
-        }
-    }
-
-    /// Moves head `h` of token `from` to position `to` within `layer`.
-    pub(crate) fn copy_within(&mut self, layer: usize, from: usize, to: usize, h: usize) {
-        if from == to {
-            return;
-        }
-        let (fo, to_) = (self.key_offset(layer, from, h), self.key_offset(layer, to, h));
-        let (vd, d) = (self.value_delta(), self.head_dim);
-        match &mut self.store {
-            Store::F32(s) => {
-                s.copy_within(fo..fo + d, to_);
-                s.copy_within(fo + vd..fo + vd + d, to_ + vd);
-            }
-            Store::F16(s) => {
-                s.copy_within(fo..fo + d, to_);
-                s.copy_within(fo + vd..fo + vd + d, to_ + vd);
-            }
-            Store::I8 { q, scale } => {
-                q.copy_within(fo..fo + d, to_);
-                q.copy_within(fo + vd..fo + vd + d, to_ + vd);
-                scale[to_ / d] = scale[fo / d];
-                scale[(to_ + vd) / d] = scale[(fo + vd) / d];
-            }
-        }
+        let geo = Geometry { table: &self.tables[layer * self.pages..(layer + 1) * self.pages], page_elems: self.page_elems(), value_delta: self.value_delta(), head_dim: d };
+        let store = match &mut self.store {
+            Store::F32(s) => SharedStore::F32(SharedMut::new(s)),
+            Store::F16(s) => SharedStore::F16(SharedMut::new(s)),
+            Store::I8 { q, scale } => SharedStore::I8 { q: SharedMut::new(q), scale: SharedMut::new(scale) },
+        };
+        LayerHeads { store, geo }
     }
 
     /// The cached tokens of `layer`, as attention blocks (one per page).
@@ -421,3 +348,126 @@ impl KvBlocks for LayerBlocks<'_, '_> {
     }
 }
 
+
+/// Where head `h` of token `pos` of one layer lies.
+struct Geometry<'r> {
+    table: &'r [u32],
+    page_elems: usize,
+    value_delta: usize,
+    head_dim: usize,
+}
+
+impl Geometry<'_> {
+    /// Element offset of head `h` of the key of token `pos` (the value is `value_delta`
+    /// further on).
+    #[inline]
+    fn key_offset(&self, pos: usize, h: usize) -> usize {
+        self.table[pos / PAGE_TOKENS] as usize * self.page_elems + (h * PAGE_TOKENS + pos % PAGE_TOKENS) * self.head_dim
+    }
+}
+
+enum SharedStore<'r> {
+    F32(SharedMut<'r, f32>),
+    F16(SharedMut<'r, f16>),
+    I8 { q: SharedMut<'r, i8>, scale: SharedMut<'r, f32> },
+}
+
+/// One layer of a [`KvArena`], shared by tasks that each own a disjoint set of heads
+/// ([`KvArena::heads_view`]). Every method's safety contract is that one head is touched by
+/// one task at a time.
+pub(crate) struct LayerHeads<'r> {
+    store: SharedStore<'r>,
+    geo: Geometry<'r>,
+}
+
+impl LayerHeads<'_> {
+    /// Reads head `h` of the key at `pos` into `dst` (`head_dim` long).
+    ///
+    /// # Safety
+    /// No other task writes head `h` while this runs.
+    pub(crate) unsafe fn read_key(&self, pos: usize, h: usize, dst: &mut [f32]) {
+        let (o, d) = (self.geo.key_offset(pos, h), self.geo.head_dim);
+        // SAFETY (all three): head `h` is this task's (the caller's contract).
+        match &self.store {
+            SharedStore::F32(s) => dst[..d].copy_from_slice(unsafe { s.slice_ref(o..o + d) }),
+            // The crate's slice conversion: 8 lanes of F16C where present, the same rounding.
+            SharedStore::F16(s) => unsafe { s.slice_ref(o..o + d) }.convert_to_f32_slice(&mut dst[..d]),
+            SharedStore::I8 { q, scale } => {
+                dequantise_row(unsafe { q.slice_ref(o..o + d) }, unsafe { scale.slice_ref(o / d..o / d + 1) }[0], &mut dst[..d])
+            }
+        }
+    }
+
+    /// Writes head `h` of a token's key and value at `pos` (pages must be held).
+    ///
+    /// # Safety
+    /// No other task reads or writes head `h` while this runs.
+    pub(crate) unsafe fn write(&self, pos: usize, h: usize, k: &[f32], v: &[f32]) {
+        let (o, d) = (self.geo.key_offset(pos, h), self.geo.head_dim);
+        let vo = o + self.geo.value_delta;
+        // SAFETY (all): head `h` is this task's (the caller's contract); K and V rows are
+        // disjoint (`value_delta` >= `head_dim`).
+        match &self.store {
+            SharedStore::F32(s) => {
+                unsafe { s.slice(o..o + d) }.copy_from_slice(&k[..d]);
+                unsafe { s.slice(vo..vo + d) }.copy_from_slice(&v[..d]);
+            }
+            SharedStore::F16(s) => {
+                unsafe { s.slice(o..o + d) }.convert_from_f32_slice(&k[..d]);
+                unsafe { s.slice(vo..vo + d) }.convert_from_f32_slice(&v[..d]);
+            }
+            SharedStore::I8 { q, scale } => {
+                let sk = quantise_row(&k[..d], unsafe { q.slice(o..o + d) });
+                unsafe { scale.slice(o / d..o / d + 1) }.fill(sk);
+                let sv = quantise_row(&v[..d], unsafe { q.slice(vo..vo + d) });
+                unsafe { scale.slice(vo / d..vo / d + 1) }.fill(sv);
+            }
+        }
+    }
+
+    /// Moves head `h` of token `from` to position `to`.
+    ///
+    /// # Safety
+    /// No other task reads or writes head `h` while this runs.
+    pub(crate) unsafe fn copy_within(&self, from: usize, to: usize, h: usize) {
+        if from == to {
+            return;
+        }
+        let (fo, t, vd, d) = (self.geo.key_offset(from, h), self.geo.key_offset(to, h), self.geo.value_delta, self.geo.head_dim);
+        // SAFETY (all): head `h` is this task's; `from != to`, so each source row and its
+        // destination are distinct `head_dim`-long rows, which never overlap.
+        match &self.store {
+            SharedStore::F32(s) => {
+                unsafe { s.slice(t..t + d) }.copy_from_slice(unsafe { s.slice_ref(fo..fo + d) });
+                unsafe { s.slice(t + vd..t + vd + d) }.copy_from_slice(unsafe { s.slice_ref(fo + vd..fo + vd + d) });
+            }
+            SharedStore::F16(s) => {
+                unsafe { s.slice(t..t + d) }.copy_from_slice(unsafe { s.slice_ref(fo..fo + d) });
+                unsafe { s.slice(t + vd..t + vd + d) }.copy_from_slice(unsafe { s.slice_ref(fo + vd..fo + vd + d) });
+            }
+            SharedStore::I8 { q, scale } => {
+                unsafe { q.slice(t..t + d) }.copy_from_slice(unsafe { q.slice_ref(fo..fo + d) });
+                unsafe { q.slice(t + vd..t + vd + d) }.copy_from_slice(unsafe { q.slice_ref(fo + vd..fo + vd + d) });
+                let (a, b) = (unsafe { scale.slice_ref(fo / d..fo / d + 1) }[0], unsafe { scale.slice_ref((fo + vd) / d..(fo + vd) / d + 1) }[0]);
+                unsafe { scale.slice(t / d..t / d + 1) }.fill(a);
+                unsafe { scale.slice((t + vd) / d..(t + vd) / d + 1) }.fill(b);
+            }
+        }
+    }
+
+    /// `src` (one head of a key, `head_dim` long) as this arena would store and read it back:
+    /// int8 rows are quantised and widened again, so eviction scores new keys on the values
+    /// the cache will hold. f32 and f16 arenas copy it unchanged (the scores of f16 arenas stay
+    /// those of the exact new keys, as before int8 existed).
+    pub(crate) fn as_stored(&self, src: &[f32], dst: &mut [f32]) {
+        match &self.store {
+            SharedStore::I8 { .. } => {
+                let mut q = [0i8; MAX_ROW];
+                let n = src.len().min(MAX_ROW);
+                let s = quantise_row(&src[..n], &mut q[..n]);
+                dequantise_row(&q[..n], s, &mut dst[..n]);
+            }
+            _ => dst.copy_from_slice(src),
+        }
+    }
+}

@@ -13,7 +13,7 @@ use crate::config::{ModelConfig, MAX_DEPTH};
 use crate::error::{Error, Result};
 use crate::kernels::rope::{rope_table_len, try_rope_table};
 use crate::kv::arena::KvArena;
-use crate::kv::evict::{evict_scratch_len, Update};
+use crate::kv::evict::{evict_scratch_len_par, Update};
 use crate::parallel::{for_row_chunks, Parallel};
 use crate::profile::{Profile, Stage};
 use crate::weights::Loader;
@@ -43,7 +43,8 @@ const fn max_pos(cfg: &ModelConfig, h: usize, w: usize) -> usize {
 /// Scratch for [`Aggregator::forward`] when a layer may hold `max_layer_tokens` tokens.
 pub const fn scratch_len(cfg: &ModelConfig, h: usize, w: usize, threads: usize, max_layer_tokens: usize) -> usize {
     let p = cfg.frame_tokens(h, w);
-    let evict = evict_scratch_len(max_layer_tokens, p, cfg.head_dim());
+    // One eviction scratch per task: the heads are evicted in parallel.
+    let evict = evict_scratch_len_par(max_layer_tokens, p, cfg.head_dim(), threads);
     p * cfg.embed_dim // the frame block's output, kept for the concatenation
         + rope_table_len(cfg.head_dim(), max_pos(cfg, h, w))
         + super::block::block_scratch_len(&block_shape(cfg), p, threads, evict)
@@ -121,7 +122,7 @@ impl<'a> Aggregator<'a> {
         try_rope_table(cfg.rope_freq, cfg.head_dim(), mp, table)?;
         let pos = move |t: usize| if t < special { (0, 0) } else { ((t - special) / gw + 1, (t - special) % gw + 1) };
         let rope = Rope { table, pos: &pos };
-        let evict = evict_scratch_len(max_layer_tokens, p, cfg.head_dim());
+        let evict = evict_scratch_len_par(max_layer_tokens, p, cfg.head_dim(), threads);
         let mut s = BlockScratch::carve(ws, &block_shape(cfg), p, threads, evict)?;
 
         let LayerCaches { arena, budgets, last_scores, tightened, .. } = caches;

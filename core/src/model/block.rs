@@ -10,7 +10,7 @@ use crate::kernels::linear::{linear, linear_scratch_len};
 use crate::kernels::epilogue::{linear_then, Epilogue};
 use crate::kernels::{norm, rope};
 use crate::kv::arena::KvArena;
-use crate::kv::evict::{update_layer, NewTokens, Update};
+use crate::kv::evict::{update_layer_par, NewTokens, Update};
 use crate::parallel::{for_row_chunks, Parallel};
 use crate::profile::{Profile, Stage};
 use crate::weights::{Linear, Loader, Norm};
@@ -225,7 +225,7 @@ impl<'a> Block<'a> {
             KvTarget::Cache { arena, layer, anchor, target } => {
                 let new = NewTokens { data: qkv, n, stride: 3 * c, k_off: c, v_off: 2 * c };
                 let m = prof.start();
-                let u = update_layer(arena, layer, anchor, &new, target, s.evict)?;
+                let u = update_layer_par(par, arena, layer, anchor, &new, target, s.evict)?;
                 prof.stop(Stage::GlobalEviction, m);
                 let m = prof.start();
                 self.attention.run(par, shape, qkv, 3 * c, &arena.blocks(layer), att, c, s.attn)?;
