@@ -7,11 +7,11 @@
 //! threads) would be on an otherwise idle box, without the pool's wake-up costs — and then the
 //! fan-out call sites that idle cores the most (first frames of their stacks).
 //!
-//! `cargo run --release --example idle_cores -- [f32|bf16|int8 compute] [threads] [frames]`
+//! `cargo run --release --example idle_cores -- [f32|bf16|int8 compute] [threads] [frames] [rayon|spin]`
 //! (f32 weights for f32/bf16, int8 ones for int8, synthetic as in `published_frame`).
 
 use ivggt_cli::demo::weights::SynthWeights;
-use ivggt_cli::exec::pool;
+use ivggt_cli::exec::{pool, spinning_pool};
 use ivggt_core::kernels::dispatch::{Compute, ComputeContext};
 use ivggt_core::kv::KvDtype;
 use ivggt_core::model::packing::packed_weights_bytes;
@@ -168,7 +168,7 @@ fn main() {
     let ctx = ComputeContext::new(ivggt_cli::cpu::detect());
     let mut region = vec![0u8; packed_weights_bytes(&cfg, compute)];
     let model = model.pack(compute, &ctx, &mut region).unwrap();
-    let exec = pool(threads).unwrap();
+    let exec = if args.get(4).is_some_and(|s| s == "spin") { spinning_pool(threads) } else { pool(threads) }.unwrap();
     let opts = StreamOptions { max_frames: Some(frames as u64), kv_dtype: KvDtype::F16, ..StreamOptions::DEFAULT };
     let sizes = stream_sizes(&cfg, h, w, exec.threads(), &opts);
     let (mut ws, mut kv, mut cam) = (vec![0f32; sizes.workspace_f32], vec![0u8; sizes.kv_arena_bytes as usize], vec![0u8; sizes.camera_arena_bytes as usize]);

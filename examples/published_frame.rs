@@ -8,10 +8,10 @@
 //! fifth (`f32`, `bf16`, `int8`) packs the model for that compute as `ivggt run` does (bf16
 //! needs f32/f16 weights, int8 int8 weights).
 //!
-//! `cargo run --release --example published_frame -- [f32|f16|int8] [threads] [frames] [profile|profile-cpu|-] [f32|bf16|int8]`
+//! `cargo run --release --example published_frame -- [f32|f16|int8] [threads] [frames] [profile|profile-cpu|-] [f32|bf16|int8] [rayon|spin]`
 
 use ivggt_cli::demo::weights::SynthWeights;
-use ivggt_cli::exec::pool;
+use ivggt_cli::exec::{pool, spinning_pool};
 use ivggt_core::kernels::dispatch::{Compute, ComputeContext};
 use ivggt_core::kv::KvDtype;
 use ivggt_core::model::packing::packed_weights_bytes;
@@ -71,7 +71,8 @@ fn main() {
     let ctx = ComputeContext::new(ivggt_cli::cpu::detect());
     let mut region = vec![0u8; packed_weights_bytes(&cfg, compute)];
     let model = model.pack(compute, &ctx, &mut region).unwrap();
-    let par = pool(threads).unwrap();
+    // A sixth argument `spin` runs the spinning worker pool instead of rayon's.
+    let par = if args.get(6).is_some_and(|s| s == "spin") { spinning_pool(threads) } else { pool(threads) }.unwrap();
     let opts = StreamOptions { max_frames: Some(frames as u64), kv_dtype: KvDtype::F16, ..StreamOptions::DEFAULT };
     let sizes = stream_sizes(&cfg, h, w, par.threads(), &opts);
     let (mut ws, mut kv, mut cam) = (vec![0f32; sizes.workspace_f32], vec![0u8; sizes.kv_arena_bytes as usize], vec![0u8; sizes.camera_arena_bytes as usize]);

@@ -1,13 +1,18 @@
-//! The thread pool the core's kernels fan out through: a pool of spinning workers when the
-//! `parallel` feature is on, the core's sequential executor otherwise.
+//! The thread pools the core's kernels fan out through: rayon (the default) or a pool of
+//! spinning workers when the `parallel` feature is on, the core's sequential executor
+//! otherwise.
 //!
-//! Hand-rolled rather than rayon: a frame makes ~2000 fan-outs separated by tens of µs of
-//! serial work; rayon's idle workers go to sleep within a few µs (not tunable), and waking a
-//! halted vCPU costs tens to hundreds of µs, which left one core idle ~10% of a bf16 frame.
-//! Here a worker spins for [`SPIN`] after its last task before it sleeps (as OpenMP runtimes
-//! do), the caller runs tasks itself, and tasks are claimed from a counter, so a call costs
-//! one atomic store to start and one counter to finish. Allocation-free per call: the job is
-//! borrowed from the caller's stack for the length of the call.
+//! rayon is allocation-free in steady state: work is split with `rayon::join`, whose jobs live
+//! on the stack, and the caller runs its whole frame loop inside [`Executor::install`], so no
+//! job is ever injected into the pool from outside (each injection may allocate a queue block).
+//!
+//! The spinning pool ([`spinning_pool`]) is hand-rolled because rayon's idle workers sleep
+//! within tens of µs (not tunable), and a frame makes ~2000 fan-outs tens of µs apart: each
+//! may pay a wake-up of a halted vCPU. Its workers spin for [`SPIN`] after their last task
+//! (pausing, then yielding the core, so an oversubscribed machine is not starved), the caller
+//! runs tasks itself, and tasks are claimed from one counter. Also allocation-free per call.
+//! Not the default: on this session's oversubscribed box (load 7-10) it could not be shown
+//! faster (README "Measured speed").
 
 use ivggt_core::{Parallel, Sequential};
 
@@ -15,14 +20,20 @@ use ivggt_core::{Parallel, Sequential};
 pub enum Executor {
     Sequential(Sequential),
     #[cfg(feature = "parallel")]
-    Pool(pool::SpinPool),
+    Rayon(rayon::ThreadPool),
+    #[cfg(feature = "parallel")]
+    Spin(pool::SpinPool),
 }
 
 impl Executor {
-    /// Runs `f` (kept for callers written against a pool that had to be entered; every thread
-    /// may call [`Parallel::run`] directly now).
+    /// Runs `f` on one of the pool's threads (on this thread when sequential or spinning);
+    /// kernels called from inside then split work without touching the heap.
     pub fn install<R: Send>(&self, f: impl FnOnce() -> R + Send) -> R {
-        f()
+        match self {
+            #[cfg(feature = "parallel")]
+            Executor::Rayon(pool) => pool.install(f),
+            _ => f(),
+        }
     }
 }
 
@@ -31,15 +42,37 @@ impl Parallel for Executor {
         match self {
             Executor::Sequential(s) => s.threads(),
             #[cfg(feature = "parallel")]
-            Executor::Pool(p) => p.threads(),
+            Executor::Rayon(pool) => pool.current_num_threads(),
+            #[cfg(feature = "parallel")]
+            Executor::Spin(p) => p.threads(),
         }
     }
     fn run(&self, tasks: usize, job: &(dyn Fn(usize) + Sync)) {
         match self {
             Executor::Sequential(s) => s.run(tasks, job),
             #[cfg(feature = "parallel")]
-            Executor::Pool(p) => p.run(tasks, job),
+            Executor::Rayon(pool) => {
+                if tasks <= 1 {
+                    (0..tasks).for_each(job);
+                } else if pool.current_thread_index().is_some() {
+                    split(0..tasks, job);
+                } else {
+                    pool.install(|| split(0..tasks, job));
+                }
+            }
+            #[cfg(feature = "parallel")]
+            Executor::Spin(p) => p.run(tasks, job),
         }
+    }
+}
+
+#[cfg(feature = "parallel")]
+fn split(range: std::ops::Range<usize>, job: &(dyn Fn(usize) + Sync)) {
+    if range.len() == 1 {
+        job(range.start);
+    } else {
+        let mid = range.start + range.len() / 2;
+        rayon::join(|| split(range.start..mid, job), || split(mid..range.end, job));
     }
 }
 
@@ -169,14 +202,27 @@ mod pool {
                 s.wake.notify_all();
             }
             s.work(epoch);
+            let mut spins = 0u32;
             while s.done.load(Ordering::Acquire) < tasks {
-                std::hint::spin_loop();
+                backoff(&mut spins);
             }
             let panic = s.panic.lock().unwrap_or_else(|e| e.into_inner()).take();
             self.busy.store(false, Ordering::Release);
             if let Some(p) = panic {
                 std::panic::resume_unwind(p);
             }
+        }
+    }
+
+    /// One round of waiting: a pause for the first rounds, then a `sched_yield`, which returns
+    /// at once on an idle core but hands the core over when the machine is oversubscribed
+    /// (pure spinning there starved the very thread being waited for: 1.5x the wall time).
+    fn backoff(spins: &mut u32) {
+        *spins = spins.wrapping_add(1);
+        if *spins < 64 {
+            std::hint::spin_loop();
+        } else {
+            std::thread::yield_now();
         }
     }
 
@@ -191,15 +237,15 @@ mod pool {
                     seen = epoch;
                     s.work(epoch);
                     idle_since = Instant::now();
+                    spins = 0;
                     continue;
                 }
                 if s.stop.load(Ordering::Relaxed) {
                     return;
                 }
-                std::hint::spin_loop();
-                spins += 1;
-                // The clock is read every 256 spins only (a pause is ~100 cycles).
-                if spins.is_multiple_of(256) && idle_since.elapsed() > SPIN {
+                backoff(&mut spins);
+                // The clock is read every 64 rounds only.
+                if spins.is_multiple_of(64) && idle_since.elapsed() > SPIN {
                     break;
                 }
             }
@@ -232,14 +278,28 @@ pub fn executor(threads: usize) -> Result<Box<dyn Parallel>, String> {
     Ok(Box::new(pool(threads)?))
 }
 
-/// The executor for `threads` workers (0 = one per core): the spinning pool, or the
-/// sequential one for 1 thread or when built without the `parallel` feature.
+/// The executor for `threads` workers (0 = one per core): a rayon pool, or the sequential one
+/// for 1 thread or when built without the `parallel` feature.
 pub fn pool(threads: usize) -> Result<Executor, String> {
+    #[cfg(feature = "parallel")]
+    if threads != 1 {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .map_err(|e| format!("cannot start {threads} worker threads: {e}"))?;
+        return Ok(Executor::Rayon(pool));
+    }
+    let _ = threads;
+    Ok(Executor::Sequential(Sequential))
+}
+
+/// Like [`pool`], with the spinning workers instead of rayon's.
+pub fn spinning_pool(threads: usize) -> Result<Executor, String> {
     #[cfg(feature = "parallel")]
     if threads != 1 {
         let n = if threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { threads };
         if n > 1 {
-            return Ok(Executor::Pool(pool::SpinPool::new(n)?));
+            return Ok(Executor::Spin(pool::SpinPool::new(n)?));
         }
     }
     let _ = threads;

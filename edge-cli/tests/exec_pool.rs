@@ -1,9 +1,9 @@
-//! The spinning worker pool (`exec::pool`): every task index runs exactly once per call, on
+//! The spinning worker pool (`exec::spinning_pool`): every task index runs exactly once per call, on
 //! more than one thread, across many back-to-back calls, calls after its workers fell asleep,
 //! task counts above and below the thread count, nested calls, and a panicking task, which
 //! reaches the caller only after every other task of the call has finished.
 
-use ivggt_cli::exec::{pool, SPIN};
+use ivggt_cli::exec::{spinning_pool as pool, SPIN};
 use ivggt_core::Parallel;
 use std::collections::HashSet;
 use std::sync::atomic::{AtomicUsize, Ordering};
