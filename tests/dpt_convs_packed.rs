@@ -226,3 +226,125 @@ fn relu_while_gathering_is_a_relu_pass_then_the_convolution() {
         }
     }
 }
+
+/// `conv2d_staged` (the input map converted to bf16 once, or its per-pixel int8 maxima) is bit
+/// for bit `conv2d` / `conv2d_relu_in` on every bf16 and int8 kernel this CPU runs: stride 1
+/// and 2, with and without the input ReLU, outputs narrower than a column block per thread
+/// (rows split over the threads), channels that only bf16 stages (96: not whole int8
+/// segments), a stage one value short (the gathering path), 1 and 2 threads, scratch for a few
+/// row blocks.
+#[test]
+fn staged_convolutions_are_bit_identical_to_the_gathering_ones() {
+    use ivggt_core::kernels::conv::{conv2d, conv2d_relu_in, conv2d_staged, conv_stage_len, conv_taps, ConvShape};
+    let cpu = ivggt_cli::cpu::detect();
+    let mut rng = Rng(0x5a9);
+    // (h, w, cin, cout, stride)
+    for &(h, w, cin, cout, stride) in &[(7, 9, 64, 40, 1), (9, 8, 128, 70, 2), (11, 6, 64, 4, 1), (10, 7, 64, 32, 1), (5, 6, 96, 33, 1), (1, 1, 64, 3, 1)] {
+        let s = ConvShape { h, w, cin, k: 3, stride, pad: 1 };
+        let (oh, ow) = s.out_hw();
+        let kk = cin * 9;
+        let mut x = rng.vec(h * w * cin, 1.0);
+        // A pixel whose maximum is its last segment's, and an all-zero pixel.
+        x[cin - 1] = 3.0;
+        if h * w >= 2 {
+            x[cin..2 * cin].fill(0.0);
+        }
+        let wf = rng.vec(cout * kk, 0.5);
+        let bias = rng.vec(cout, 1.0);
+        let wm = Matrix { data: WeightData::F32(&wf), rows: cout, cols: kk, k_major: false };
+        let taps = conv_taps(cin, 3);
+        let sw: Vec<f32> = (0..cout).map(|c| wf[c * kk..(c + 1) * kk].iter().fold(0f32, |m, v| m.max(v.abs())) / 127.0).collect();
+        let q: Vec<i8> = wf.iter().enumerate().map(|(i, v)| (v / sw[i / kk]).round() as i8).collect();
+        let wq = Matrix { data: WeightData::I8 { q: &q, scale: &sw }, rows: cout, cols: kk, k_major: false };
+        let mut packs: Vec<(Vec<u16>, Vec<i8>, Vec<i32>)> = Vec::new();
+        let (bk, ik) = (bf16_kernels(&cpu), i8_kernels(&cpu));
+        for _ in 0..bk.len().max(ik.len()) {
+            let (ql, sl) = packed_i8_len(cout, kk);
+            packs.push((vec![0u16; packed_bf16_len(cout, kk)], vec![0i8; ql], vec![0i32; sl]));
+        }
+        let mut lins = Vec::new();
+        let mut packs = packs.iter_mut();
+        for i in 0..bk.len().max(ik.len()) {
+            let (wp, qp, sums) = packs.next().unwrap();
+            if let Some(kernel) = bk.get(i) {
+                lins.push(Linear { w: wm, b: Some(&bias), packed: Some(PackedGemm::Bf16(pack_bf16_taps(kernel, &wm, taps, wp).unwrap(), *kernel)) });
+            }
+            if let Some(kernel) = ik.get(i) {
+                lins.push(Linear { w: wq, b: Some(&bias), packed: Some(PackedGemm::I8(pack_i8_taps(kernel, &wq, taps, qp, sums).unwrap(), *kernel)) });
+            }
+        }
+        let blocks = 3 * bf16_scratch_len(32, kk).max(i8_scratch_len(32, kk)) + 5;
+        for lin in &lins {
+            let name = ivggt_core::kernels::linear::kernel_name(lin);
+            for par in [&OsThreads(1) as &dyn Parallel, &OsThreads(2)] {
+                for relu in [false, true] {
+                    let mut scratch = vec![0f32; blocks];
+                    let mut want = vec![0f32; oh * ow * cout];
+                    if relu {
+                        conv2d_relu_in(par, &x, s, lin, &mut want, &mut scratch).unwrap();
+                    } else {
+                        conv2d(par, &x, s, lin, &mut want, &mut scratch).unwrap();
+                    }
+                    let need = conv_stage_len(h, w, cin);
+                    for stage_len in [need, need - 1] {
+                        let mut stage = vec![f32::NAN; stage_len];
+                        let mut got = vec![f32::NAN; oh * ow * cout];
+                        conv2d_staged(par, &x, s, lin, &mut got, &mut scratch, &mut stage, relu).unwrap();
+                        for (i, (g, e)) in got.iter().zip(&want).enumerate() {
+                            assert_eq!(g.to_bits(), e.to_bits(), "{name} staged {h}x{w} cin {cin} -> {cout} stride {stride} relu {relu} stage {stage_len} at {i}: {g} vs {e}");
+                        }
+                    }
+                }
+            }
+        }
+        // Scratch below one row block, and a short output, are errors naming the buffer.
+        // (The first layer is bf16 on the scalar kernel, which every CPU runs.)
+        if let Some(lin) = lins.first() {
+            let mut stage = vec![0f32; conv_stage_len(h, w, cin)];
+            let mut out = vec![0f32; oh * ow * cout];
+            let e = conv2d_staged(&OsThreads(2), &x, s, lin, &mut out, &mut [0f32; 7], &mut stage, false).unwrap_err();
+            assert_eq!(e.to_string(), format!("conv: row-block scratch too small: needs {}, got 7", bf16_scratch_len(32, kk)));
+            let e = conv2d_staged(&OsThreads(2), &x, s, lin, &mut out[1..], &mut vec![0f32; blocks], &mut stage, false).unwrap_err();
+            assert_eq!(e.to_string(), format!("conv output too small: needs {}, got {}", oh * ow * cout, oh * ow * cout - 1));
+        }
+    }
+}
+
+/// The transposed convolution's scatter, split over the threads: the same bits on 1 and 2
+/// threads, and the definition `out[iy·k + a, ix·k + b, co] = Σ x[iy, ix, ci] · W[ci, co, a, b]
+/// + bias[co]` within f32 rounding, on a map large enough to be split.
+#[test]
+fn transposed_convolution_scatter_is_split_without_changing_a_bit() {
+    let mut rng = Rng(0x2c4);
+    let (h, w, cin, cout, k) = (12, 14, 8, 24, 4);
+    let n = cout * k * k;
+    let x = rng.vec(h * w * cin, 1.0);
+    let wf = rng.vec(cin * n, 0.5);
+    let bias = rng.vec(cout, 1.0);
+    let lin = Linear::new(Matrix { data: WeightData::F32(&wf), rows: n, cols: cin, k_major: true }, Some(&bias));
+    let mut outs = Vec::new();
+    for par in [&OsThreads(1) as &dyn Parallel, &OsThreads(2)] {
+        let mut out = vec![f32::NAN; h * w * n];
+        let mut scratch = vec![0f32; conv_transpose_scratch_len(2, h, w, cout, k)];
+        conv_transpose(par, &x, h, w, &lin, k, &mut out, &mut scratch).unwrap();
+        outs.push(out);
+    }
+    assert!(outs[0].iter().zip(&outs[1]).all(|(a, b)| a.to_bits() == b.to_bits()), "1 vs 2 threads");
+    let ow = w * k;
+    for iy in 0..h {
+        for ix in 0..w {
+            for a in 0..k {
+                for b in 0..k {
+                    for co in 0..cout {
+                        let col = co * k * k + a * k + b;
+                        let terms = (0..cin).map(|ci| x[(iy * w + ix) * cin + ci] as f64 * wf[ci * n + col] as f64);
+                        let (exact, abs) = terms.fold((0f64, 0f64), |(e, s), t| (e + t, s + t.abs()));
+                        let got = outs[1][((iy * k + a) * ow + ix * k + b) * cout + co] as f64;
+                        let tol = (cin as f64 + 1.0) * 2f64.powi(-24) * (abs + bias[co].abs() as f64) * 1.01;
+                        assert!((got - exact - bias[co] as f64).abs() <= tol, "({iy},{ix},{a},{b},{co}): {got} vs {}", exact + bias[co] as f64);
+                    }
+                }
+            }
+        }
+    }
+}

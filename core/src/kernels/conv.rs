@@ -14,10 +14,15 @@
 //!
 //! A layer whose weights were packed for bf16 or int8 compute (`Linear::packed`, in the order
 //! [`conv_taps`] names) runs on the low-precision driver instead, reading the same im2col rows.
+//! [`conv2d_staged`] gives such a layer a stage for its input map: bf16 converts the map once
+//! and gathers the converted taps (9 conversions of every value fewer), int8 takes each pixel's
+//! maximum once and reads each row once (not twice); products whose outputs are fewer than two
+//! column blocks split their rows over the threads instead. Both bit-identical to [`conv2d`].
 
 use super::gemm::{gemm_scratch_len, matmul, matmul_tap_major, Dense, RowSource};
+use super::lowp::{self, PackedGemm, MR, NR};
 use crate::error::{Error, Result};
-use crate::parallel::Parallel;
+use crate::parallel::{split_range, Parallel, Sequential, SharedMut};
 use crate::weights::Linear;
 
 /// Geometry of a square-kernel convolution on an `h x w x cin` HWC map.
@@ -212,7 +217,7 @@ fn run_src(par: &dyn Parallel, src: &dyn RowSource, conv: &Linear<'_>, taps: usi
     }
 }
 
-fn conv2d_impl(par: &dyn Parallel, x: &[f32], s: ConvShape, conv: &Linear<'_>, out: &mut [f32], scratch: &mut [f32], relu: bool) -> Result<()> {
+fn check_conv(x: &[f32], s: ConvShape, conv: &Linear<'_>) -> Result<()> {
     if x.len() < s.h * s.w * s.cin
         || s.k == 0
         || s.cin == 0
@@ -225,6 +230,11 @@ fn conv2d_impl(par: &dyn Parallel, x: &[f32], s: ConvShape, conv: &Linear<'_>, o
             what: "conv2d: input does not match the convolution",
         });
     }
+    Ok(())
+}
+
+fn conv2d_impl(par: &dyn Parallel, x: &[f32], s: ConvShape, conv: &Linear<'_>, out: &mut [f32], scratch: &mut [f32], relu: bool) -> Result<()> {
+    check_conv(x, s, conv)?;
     let (oh, ow) = s.out_hw();
     let src = Im2col {
         x,
@@ -236,6 +246,159 @@ fn conv2d_impl(par: &dyn Parallel, x: &[f32], s: ConvShape, conv: &Linear<'_>, o
         run_rows(par, Im2colTapMajor(src), conv, s.k * s.k, out, scratch, relu)
     } else {
         run_rows(par, src, conv, 0, out, scratch, relu)
+    }
+}
+
+/// Stage (f32 elements) that [`conv2d_staged`] uses for an `h × w × cin` input: the map in
+/// bf16 (whose int8 per-pixel maxima are fewer).
+pub const fn conv_stage_len(h: usize, w: usize, cin: usize) -> usize {
+    (h * w * cin).div_ceil(2)
+}
+
+/// [`conv2d`] (of `relu(x)` if `relu`) with `stage` for a packed layer's input map. bf16: the
+/// map converted once (ReLU'd first), the im2col rows gathered from it already converted;
+/// int8: each pixel's maximum taken once, so a row's quantiser maximum is the maximum of its
+/// taps' (exactly the maximum over the row) and its values are read once, not twice. Outputs
+/// fewer than two column blocks wide (32 channels) split their rows over the threads, since
+/// the driver splits columns. Bit-identical to [`conv2d`] / [`conv2d_relu_in`]; a layer that
+/// is not packed, gathers in torch's order, has channels that are not whole 64-byte segments,
+/// or a `stage` shorter than [`conv_stage_len`] runs as they do.
+#[allow(clippy::too_many_arguments)] // conv2d's operands plus the stage and the input ReLU
+pub fn conv2d_staged(par: &dyn Parallel, x: &[f32], s: ConvShape, conv: &Linear<'_>, out: &mut [f32], scratch: &mut [f32], stage: &mut [f32], relu: bool) -> Result<()> {
+    check_conv(x, s, conv)?;
+    let tap_major = gathers_tap_major(s.cin, s.k) && !conv.w.k_major;
+    let (cin, kk, px) = (s.cin, s.k * s.k, s.h * s.w);
+    let (oh, ow) = s.out_hw();
+    let (m, n, k) = (oh * ow, conv.out_dim(), cin * kk);
+    // The input pixel of output row `r`'s tap `t`, or None in the padding.
+    let pixel = |r: usize, t: usize| -> Option<usize> {
+        let (iy, ix) = ((r / ow) * s.stride + t / s.k, (r % ow) * s.stride + t % s.k);
+        (iy >= s.pad && iy - s.pad < s.h && ix >= s.pad && ix - s.pad < s.w).then(|| (iy - s.pad) * s.w + ix - s.pad)
+    };
+    match &conv.packed {
+        Some(PackedGemm::Bf16(w, kern)) if tap_major && cin.is_multiple_of(32) && stage.len() >= conv_stage_len(s.h, s.w, cin) => {
+            let map: &mut [u16] = &mut bytemuck::cast_slice_mut(stage)[..px * cin];
+            let cv = kern.converter();
+            crate::parallel::for_row_chunks(par, map, cin, &|pixels, dst| {
+                let mut seg = [0f32; 64];
+                for (src, dst) in x[pixels.start * cin..pixels.end * cin].chunks(64).zip(dst.chunks_mut(64)) {
+                    let seg = &mut seg[..src.len()];
+                    seg.copy_from_slice(src);
+                    if relu {
+                        super::act::relu(seg);
+                    }
+                    cv.bf16_segment(seg, dst);
+                }
+            });
+            let map: &[u16] = map;
+            const ZEROS: [u16; 32] = [0; 32];
+            let row = |r: usize, emit: &mut dyn FnMut(usize, &[u16])| {
+                for t in 0..kk {
+                    match pixel(r, t) {
+                        Some(p) => emit(t * cin, &map[p * cin..(p + 1) * cin]),
+                        None => (0..cin).step_by(32).for_each(|c| emit(t * cin + c, &ZEROS)),
+                    }
+                }
+            };
+            row_blocks(par, m, n, lowp::bf16_scratch_len(MR, k), out, scratch, &|par, r0, rows, y, scratch| {
+                lowp::matmul_bf16_emitted(par, kern, rows, &|r, emit| row(r0 + r, emit), w, conv.b, y, n, scratch)
+            })
+        }
+        Some(PackedGemm::I8(w, kern)) if tap_major && cin.is_multiple_of(64) && stage.len() >= px => {
+            let cv = kern.converter();
+            // Each pixel's maximum, as the driver takes a row's: of 64-value segments, from 0.
+            let amax = &mut stage[..px];
+            crate::parallel::for_row_chunks(par, amax, s.w, &|pixels, dst| {
+                let mut seg = [0f32; 64];
+                for (p, d) in (pixels.start * s.w..pixels.end * s.w).zip(dst.iter_mut()) {
+                    let mut a = 0f32;
+                    for src in x[p * cin..(p + 1) * cin].chunks(64) {
+                        let seg = &mut seg[..src.len()];
+                        seg.copy_from_slice(src);
+                        if relu {
+                            super::act::relu(seg);
+                        }
+                        a = a.max(cv.amax(seg));
+                    }
+                    *d = a;
+                }
+            });
+            let amax: &[f32] = amax;
+            const ZEROS: [i8; 64] = [0; 64];
+            let row = |r: usize, emit: &mut dyn FnMut(usize, &[i8])| -> f32 {
+                let a = (0..kk).fold(0f32, |a, t| a.max(pixel(r, t).map_or(0.0, |p| amax[p])));
+                let (scale, inv) = lowp::row_scales(a);
+                let (mut seg, mut q) = ([0f32; 64], [0i8; 64]);
+                for t in 0..kk {
+                    match pixel(r, t) {
+                        Some(p) => {
+                            for (j, src) in x[p * cin..(p + 1) * cin].chunks(64).enumerate() {
+                                let seg = &mut seg[..src.len()];
+                                seg.copy_from_slice(src);
+                                if relu {
+                                    super::act::relu(seg);
+                                }
+                                cv.quantise_segment(seg, inv, &mut q);
+                                emit(t * cin + 64 * j, &q[..seg.len()]);
+                            }
+                        }
+                        None => (0..cin).step_by(64).for_each(|c| emit(t * cin + c, &ZEROS)),
+                    }
+                }
+                scale
+            };
+            row_blocks(par, m, n, lowp::i8_scratch_len(MR, k), out, scratch, &|par, r0, rows, y, scratch| {
+                lowp::matmul_i8_emitted(par, kern, rows, &|r, emit| row(r0 + r, emit), w, conv.b, y, n, scratch)
+            })
+        }
+        _ => conv2d_impl(par, x, s, conv, out, scratch, relu),
+    }
+}
+
+/// A product's `m` rows of `n` outputs into `out` (stride `n`) by `run(par, r0, rows, y,
+/// scratch)` on blocks of as many rows as `scratch` holds (`per_mr` per [`MR`] rows). The
+/// driver splits the columns over the threads; outputs narrower than one block per thread get
+/// a row range per thread instead (each with its part of `scratch`, run on that thread).
+type BlockRun<'a> = dyn Fn(&dyn Parallel, usize, usize, &mut [f32], &mut [f32]) -> Result<()> + Sync + 'a;
+
+fn row_blocks(par: &dyn Parallel, m: usize, n: usize, per_mr: usize, out: &mut [f32], scratch: &mut [f32], run: &BlockRun<'_>) -> Result<()> {
+    if scratch.len() < per_mr {
+        return Err(Error::BufferTooSmall { what: "conv: row-block scratch", needed: per_mr as u64, got: scratch.len() as u64 });
+    }
+    if out.len() < m * n {
+        return Err(Error::BufferTooSmall { what: "conv output", needed: (m * n) as u64, got: out.len() as u64 });
+    }
+    let serial = |par: &dyn Parallel, rows: core::ops::Range<usize>, out: &mut [f32], scratch: &mut [f32]| -> Result<()> {
+        let block = (scratch.len() / per_mr).max(1) * MR;
+        let mut r0 = rows.start;
+        while r0 < rows.end {
+            let len = block.min(rows.end - r0);
+            run(par, r0, len, &mut out[(r0 - rows.start) * n..(r0 - rows.start + len) * n], scratch)?;
+            r0 += len;
+        }
+        Ok(())
+    };
+    const MAX_TASKS: usize = 8;
+    let tasks = par.threads().min(m.div_ceil(MR)).min(scratch.len() / per_mr).min(MAX_TASKS);
+    if n.div_ceil(NR) >= par.threads() || tasks < 2 {
+        return serial(par, 0..m, out, scratch);
+    }
+    let part = scratch.len() / tasks;
+    let (outs, parts) = (SharedMut::new(&mut out[..m * n]), SharedMut::new(scratch));
+    let mut errs: [Option<Error>; MAX_TASKS] = [const { None }; MAX_TASKS];
+    let errors = SharedMut::new(&mut errs[..]);
+    par.run(tasks, &|t| {
+        let blocks = split_range(m.div_ceil(MR), tasks, t);
+        let rows = (blocks.start * MR).min(m)..(blocks.end * MR).min(m);
+        // SAFETY: task `t` owns its rows of `out`, its part of the scratch and its error slot.
+        let (out, scratch, err) = unsafe { (outs.slice(rows.start * n..rows.end * n), parts.slice(t * part..(t + 1) * part), errors.slice(t..t + 1)) };
+        if let Err(e) = serial(&Sequential, rows, out, scratch) {
+            err[0] = Some(e);
+        }
+    });
+    match errs.into_iter().flatten().next() {
+        Some(e) => Err(e),
+        None => Ok(()),
     }
 }
 
@@ -255,8 +418,27 @@ fn conv1x1_impl(par: &dyn Parallel, x: &[f32], pixels: usize, conv: &Linear<'_>,
     if x.len() < pixels * conv.in_dim() {
         return Err(Error::BadInput { what: "conv1x1: input shorter than pixels*cin" });
     }
-    let src = Dense::new(&x[..pixels * conv.in_dim()], pixels, conv.in_dim());
-    run_rows(par, src, conv, 0, out, scratch, relu)
+    let (k, n) = (conv.in_dim(), conv.out_dim());
+    let src = Dense::new(&x[..pixels * k], pixels, k);
+    match &conv.packed {
+        // A narrow packed product (the last output conv, 2 or 4 channels) on one column block:
+        // its rows split over the threads.
+        Some(p) if n.div_ceil(NR) < par.threads() => {
+            let per_mr = match p {
+                PackedGemm::Bf16(..) => lowp::bf16_scratch_len(MR, k),
+                PackedGemm::I8(..) => lowp::i8_scratch_len(MR, k),
+            };
+            row_blocks(par, pixels, n, per_mr, out, scratch, &|par, r0, rows, y, scratch| {
+                let part = Dense::new(&x[r0 * k..(r0 + rows) * k], rows, k);
+                if relu {
+                    p.matmul_rows(par, &Relu(part), conv.b, y, n, scratch)
+                } else {
+                    p.matmul_rows(par, &part, conv.b, y, n, scratch)
+                }
+            })
+        }
+        _ => run_rows(par, src, conv, 0, out, scratch, relu),
+    }
 }
 
 /// Whether [`conv2d`] gathers a `k × k` convolution over `cin` channels tap-major, `(ky, kx,
@@ -333,12 +515,14 @@ pub fn conv_transpose(
         None => matmul(par, &src, &ct.w, None, prod, n, gs)?,
     }
     // Column n of the product is (co, a, b) = weight layout [cin][cout][kh][kw]. Output row
-    // (iy*k + a) is written left to right, so the stores are sequential.
+    // (iy*k + a) is written left to right, so the stores are sequential; the rows are split
+    // over the executor (it was serial).
     let ow = w * k;
     let kk = k * k;
-    for iy in 0..h {
-        for a in 0..k {
-            let orow = &mut out[(iy * k + a) * ow * cout..(iy * k + a + 1) * ow * cout];
+    let prod: &[f32] = prod;
+    crate::parallel::for_row_chunks(par, &mut out[..h * k * ow * cout], ow * cout, &|rows, chunk| {
+        for (orow, oy) in chunk.chunks_exact_mut(ow * cout).zip(rows) {
+            let (iy, a) = (oy / k, oy % k);
             for ix in 0..w {
                 let p = &prod[(iy * w + ix) * n..(iy * w + ix + 1) * n];
                 for b in 0..k {
@@ -359,6 +543,6 @@ pub fn conv_transpose(
                 }
             }
         }
-    }
+    });
     Ok(())
 }

@@ -14,7 +14,7 @@
 use super::workspace::{max, total, Bump};
 use crate::config::ModelConfig;
 use crate::error::Result;
-use crate::kernels::conv::{conv1x1, conv1x1_relu_in, conv2d, conv2d_relu_in, conv_transpose, conv_transpose_scratch_len, ConvShape};
+use crate::kernels::conv::{conv1x1, conv1x1_relu_in, conv2d_staged, conv_stage_len, conv_transpose, conv_transpose_scratch_len, ConvShape};
 use crate::kernels::gemm::gemm_scratch_len;
 use crate::kernels::resize;
 use crate::parallel::{for_row_chunks, Parallel};
@@ -80,6 +80,16 @@ const fn scratch_lens(cfg: &ModelConfig, h: usize, w: usize, threads: usize) -> 
     }
     let fine = l[0].0 * l[0].1 * f;
     let top = 4 * l[0].0 * l[0].1; // 2x the finest level
+    // Stages of the packed 3x3 convolutions' input maps (`conv2d_staged`): big map A holds
+    // those of the levels and the fusion blocks, the fusion temporaries those of the output
+    // convolutions.
+    let mut level_stage = max(conv_stage_len(gh, gw, oc[3]), conv_stage_len(l[0].0, l[0].1, f));
+    let mut j = 0;
+    while j < 4 {
+        level_stage = max(level_stage, conv_stage_len(l[j].0, l[j].1, oc[j]));
+        j += 1;
+    }
+    let out_stage = max(conv_stage_len(2 * l[0].0, 2 * l[0].1, f), conv_stage_len(h, w, f / 2));
     [
         g * cfg.head_in_dim(),               // normalised tokens
         g * max(max(oc[0], oc[1]), max(oc[2], oc[3])), // projected tokens
@@ -89,8 +99,8 @@ const fn scratch_lens(cfg: &ModelConfig, h: usize, w: usize, threads: usize) -> 
         l[1].0 * l[1].1 * f,
         l[2].0 * l[2].1 * f,
         l[3].0 * l[3].1 * f,
-        3 * fine,                            // fusion temporaries
-        max(top * f, h * w * HEAD_FEATURES_2),                // big map A
+        max(3 * fine, out_stage),            // fusion temporaries
+        max(max(top * f, h * w * HEAD_FEATURES_2), level_stage), // big map A
         max(max(top * f, h * w * (f / 2)), h * w * 4), // big map B (also the 1 + 3 raw outputs)
         gemm_scratch_len(threads),
     ]
@@ -220,12 +230,12 @@ impl<'a> DptHead<'a> {
                 2 => proj,
                 _ => {
                     let s = ConvShape { h: gh, w: gw, cin: oc, k: 3, stride: 2, pad: 1 };
-                    conv2d(par, proj, s, &self.down2, level, gemm)?;
+                    conv2d_staged(par, proj, s, &self.down2, level, gemm, big_a, false)?;
                     &level[..lh * lw * oc]
                 }
             };
             let s = ConvShape { h: lh, w: lw, cin: oc, k: 3, stride: 1, pad: 1 };
-            conv2d(par, src, s, &self.rn[i], rn[i], gemm)?;
+            conv2d_staged(par, src, s, &self.rn[i], rn[i], gemm, big_a, false)?;
         }
 
         // Fusion, coarse to fine: refinenet4 on level 4 alone, then each finer level joins.
@@ -244,10 +254,10 @@ impl<'a> DptHead<'a> {
             if let Some(r1) = &fu.rcu1 {
                 // `cur` (the coarser result, already at this size) + rcu1(rn level)
                 let lvl = &*rn[level_idx];
-                rcu(par, r1, lvl, hh, ww, f, &mut t_a[..n], &mut t_b[..n], gemm)?;
+                rcu(par, r1, lvl, hh, ww, f, &mut t_a[..n], &mut t_b[..n], gemm, big_a)?;
                 add_into(par, &mut t_sum[..n], &t_b[..n], f);
             }
-            rcu(par, &fu.rcu2, &t_sum[..n], hh, ww, f, &mut t_a[..n], &mut t_b[..n], gemm)?;
+            rcu(par, &fu.rcu2, &t_sum[..n], hh, ww, f, &mut t_a[..n], &mut t_b[..n], gemm, big_a)?;
             let next = if step < 3 { lv[level_idx - 1] } else { (2 * hh, 2 * ww) };
             let m = next.0 * next.1 * f;
             // Upstream upsamples, then applies the 1×1 out_conv; both are linear maps acting on
@@ -264,11 +274,11 @@ impl<'a> DptHead<'a> {
         let (fh, fw) = cur_hw;
         let half = f / 2;
         let s = ConvShape { h: fh, w: fw, cin: f, k: 3, stride: 1, pad: 1 };
-        conv2d(par, &big_b[..fh * fw * f], s, &self.out_conv1, &mut big_a[..fh * fw * half], gemm)?;
+        conv2d_staged(par, &big_b[..fh * fw * f], s, &self.out_conv1, &mut big_a[..fh * fw * half], gemm, tmp, false)?;
         resize::try_bilinear_align_corners_par(par, &big_a[..fh * fw * half], fh, fw, half, &mut big_b[..h * w * half], h, w)?;
         add_uv_pos_embed(par, &mut big_b[..h * w * half], h, w, half, w as f64 / h as f64);
         let s = ConvShape { h, w, cin: half, k: 3, stride: 1, pad: 1 };
-        conv2d(par, &big_b[..h * w * half], s, &self.out_conv2a, &mut big_a[..h * w * HEAD_FEATURES_2], gemm)?;
+        conv2d_staged(par, &big_b[..h * w * half], s, &self.out_conv2a, &mut big_a[..h * w * HEAD_FEATURES_2], gemm, tmp, false)?;
         let oc = self.main + 1;
         let res = &mut big_b[..h * w * oc];
         conv1x1_relu_in(par, &big_a[..h * w * HEAD_FEATURES_2], h * w, &self.out_conv2b, res, gemm)?;
@@ -298,12 +308,12 @@ impl<'a> DptHead<'a> {
 /// Residual conv unit on `x` (`h x w x f`): `out = conv2(relu(conv1(relu(x)))) + relu(x)`.
 /// Upstream's ReLU is in place, but nothing reads `x` after the unit, so here both ReLUs are
 /// applied as the convolutions gather their rows and in the residual add (`x` is left as it
-/// was): bit-identical, two passes over the map fewer.
+/// was): bit-identical, two passes over the map fewer. `stage`: the convolutions' input stage.
 #[allow(clippy::too_many_arguments)]
-fn rcu(par: &dyn Parallel, u: &Rcu<'_>, x: &[f32], h: usize, w: usize, f: usize, mid: &mut [f32], out: &mut [f32], gemm: &mut [f32]) -> Result<()> {
+fn rcu(par: &dyn Parallel, u: &Rcu<'_>, x: &[f32], h: usize, w: usize, f: usize, mid: &mut [f32], out: &mut [f32], gemm: &mut [f32], stage: &mut [f32]) -> Result<()> {
     let s = ConvShape { h, w, cin: f, k: 3, stride: 1, pad: 1 };
-    conv2d_relu_in(par, x, s, &u.conv1, mid, gemm)?;
-    conv2d_relu_in(par, mid, s, &u.conv2, out, gemm)?;
+    conv2d_staged(par, x, s, &u.conv1, mid, gemm, stage, true)?;
+    conv2d_staged(par, mid, s, &u.conv2, out, gemm, stage, true)?;
     add_relu_into(par, out, x, f);
     Ok(())
 }

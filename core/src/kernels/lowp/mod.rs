@@ -174,6 +174,12 @@ impl<T, C> MicroKernel<T, C> {
         self.kgroup
     }
     /// The same kernel converting activations with the fastest converter `cpu` runs.
+    /// The row converter the driver converts this kernel's activations with (a caller that
+    /// converts a whole map once, as the convolutions do, must round as the driver would).
+    pub(crate) fn converter(&self) -> &convert::RowConverter {
+        &self.convert
+    }
+
     fn converting_on(self, cpu: &Cpu) -> Self {
         MicroKernel { convert: convert::RowConverter::new(cpu), ..self }
     }
@@ -567,8 +573,9 @@ fn pack_rows<T: Send>(par: &dyn Parallel, a: &mut [T], mp: usize, kp: usize, row
     });
 }
 
-/// A driver's conversion of one row: `row(r, emit)` (see [`pack_segments`]).
-type RowWriter<'a, T> = dyn Fn(usize, &mut dyn FnMut(usize, &[T])) + Sync + 'a;
+/// A driver's conversion of one row: `row(r, emit)` (see [`pack_segments`]); also how a
+/// caller hands rows it converted itself ([`matmul_bf16_emitted`]).
+pub type RowWriter<'a, T> = dyn Fn(usize, &mut dyn FnMut(usize, &[T])) + Sync + 'a;
 
 /// Fills the `mp` operand rows of `a` (`kp` elements each; row-major, or the tile layout of
 /// [`Tile`] if `tiled`) in parallel over blocks of [`MR`] rows (contiguous in both layouts):
@@ -726,6 +733,90 @@ fn bf16_rows(
         unsafe { ep.apply_segment(r, c0, dst) };
     };
     drive(par, kernel, a, m, kp, w.data, &[], n, ep, epilogue, y, ldy);
+    Ok(())
+}
+
+/// [`matmul_bf16_rows`] on `m` rows of `w.k` values that the caller hands already in bf16:
+/// `row(r, emit)` emits row `r` in consecutive segments from K index 0, each a multiple of 32
+/// values except the row's last (a convolution gathering its im2col rows from a map it
+/// converted once, instead of converting every tap of every row).
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_bf16_emitted(
+    par: &dyn Parallel,
+    kernel: &Bf16Kernel,
+    m: usize,
+    row: &RowWriter<'_, u16>,
+    w: &PackedBf16<'_>,
+    bias: Option<&[f32]>,
+    y: &mut [f32],
+    ldy: usize,
+    scratch: &mut [f32],
+) -> Result<()> {
+    let (n, k) = (w.n, w.k);
+    check_out(m, n, bias, y, ldy)?;
+    check_len("lowp::matmul_bf16: scratch", bf16_scratch_len(m, k), scratch.len())?;
+    if w.kgroup != kernel.kgroup {
+        return Err(Error::BadInput { what: "lowp::matmul_bf16: weights packed for another kernel's layout" });
+    }
+    if m == 0 || n == 0 {
+        return Ok(());
+    }
+    let kp = round_up(k, BF16_KB);
+    let mp = round_up(m, MR);
+    let a: &mut [u16] = &mut bytemuck::cast_slice_mut(scratch)[..mp * kp];
+    pack_segments(par, a, mp, kp, kernel.tiled, &|r, emit| {
+        if r < m {
+            row(r, emit)
+        }
+    });
+    let epilogue = |_r: usize, c0: usize, acc: &[f32], dst: &mut [f32]| match bias {
+        Some(b) => dst.iter_mut().zip(acc).zip(&b[c0..]).for_each(|((d, a), b)| *d = a + b),
+        None => dst.iter_mut().zip(acc).for_each(|(d, a)| *d = a + 0.0),
+    };
+    drive(par, kernel, a, m, kp, w.data, &[], n, &Epilogue::None, epilogue, y, ldy);
+    Ok(())
+}
+
+/// A caller's quantisation of one int8 row: `row(r, emit)` emits row `r`'s values (segments as
+/// [`RowWriter`]'s, multiples of 64) and returns its scale `s_r`.
+pub type I8RowWriter<'a> = dyn Fn(usize, &mut dyn FnMut(usize, &[i8])) -> f32 + Sync + 'a;
+
+/// [`matmul_i8_rows`] on `m` rows of `w.k` values that the caller quantises itself (a
+/// convolution taking each im2col row's maximum from per-pixel maxima instead of a second
+/// gather): `row(r, emit)` as [`I8RowWriter`].
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_i8_emitted(
+    par: &dyn Parallel,
+    kernel: &I8Kernel,
+    m: usize,
+    row: &I8RowWriter<'_>,
+    w: &PackedI8<'_>,
+    bias: Option<&[f32]>,
+    y: &mut [f32],
+    ldy: usize,
+    scratch: &mut [f32],
+) -> Result<()> {
+    let (n, k) = (w.n, w.k);
+    check_out(m, n, bias, y, ldy)?;
+    check_len("lowp::matmul_i8: scratch", i8_scratch_len(m, k), scratch.len())?;
+    if w.kgroup != kernel.kgroup {
+        return Err(Error::BadInput { what: "lowp::matmul_i8: weights packed for another kernel's layout" });
+    }
+    if m == 0 || n == 0 {
+        return Ok(());
+    }
+    let (a, sa) = i8_operands(scratch, m, k);
+    {
+        let scales = SharedMut::new(&mut *sa);
+        pack_segments(par, a, round_up(m, MR), round_up(k, I8_KB), kernel.tiled, &|r, emit| {
+            if r < m {
+                let s = row(r, emit);
+                // SAFETY: `pack_segments` hands each row `r` to exactly one call, so scale `r` too.
+                unsafe { scales.slice(r..r + 1)[0] = s };
+            }
+        });
+    }
+    i8_product(par, kernel, a, sa, m, w, bias, &Epilogue::None, y, ldy);
     Ok(())
 }
 
@@ -991,11 +1082,15 @@ fn check_len(what: &'static str, needed: usize, got: usize) -> Result<()> {
 }
 
 fn check_io(src: &dyn RowSource, k: usize, n: usize, bias: Option<&[f32]>, y: &[f32], ldy: usize) -> Result<()> {
-    let m = src.rows();
     if src.cols() != k {
         return Err(Error::BadInput { what: "lowp: input width differs from the weights' K" });
     }
     src.validate()?;
+    check_out(src.rows(), n, bias, y, ldy)
+}
+
+/// The bias and the `m` output rows of `n` at stride `ldy`.
+fn check_out(m: usize, n: usize, bias: Option<&[f32]>, y: &[f32], ldy: usize) -> Result<()> {
     if let Some(b) = bias {
         check_len("lowp: bias", n, b.len())?;
     }
