@@ -291,17 +291,9 @@ pub fn conv2d_staged(par: &dyn Parallel, x: &[f32], s: ConvShape, conv: &Linear<
                 }
             });
             let map: &[u16] = map;
-            const ZEROS: [u16; 32] = [0; 32];
-            let row = |r: usize, emit: &mut dyn FnMut(usize, &[u16])| {
-                for t in 0..kk {
-                    match pixel(r, t) {
-                        Some(p) => emit(t * cin, &map[p * cin..(p + 1) * cin]),
-                        None => (0..cin).step_by(32).for_each(|c| emit(t * cin + c, &ZEROS)),
-                    }
-                }
-            };
+            let tap = |r: usize, t: usize| pixel(r, t).map(|p| &map[p * cin..(p + 1) * cin]);
             row_blocks(par, m, n, lowp::bf16_scratch_len(MR, k), out, scratch, &|par, r0, rows, y, scratch| {
-                lowp::matmul_bf16_emitted(par, kern, rows, &|r, emit| row(r0 + r, emit), w, conv.b, y, n, scratch)
+                lowp::matmul_bf16_taps(par, kern, rows, cin, &|r, t| tap(r0 + r, t), w, conv.b, y, n, scratch)
             })
         }
         Some(PackedGemm::I8(w, kern)) if tap_major && cin.is_multiple_of(64) && stage.len() >= px => {
@@ -421,23 +413,24 @@ fn conv1x1_impl(par: &dyn Parallel, x: &[f32], pixels: usize, conv: &Linear<'_>,
     let (k, n) = (conv.in_dim(), conv.out_dim());
     let src = Dense::new(&x[..pixels * k], pixels, k);
     match &conv.packed {
-        // A narrow packed product (the last output conv, 2 or 4 channels) on one column block:
-        // its rows split over the threads.
-        Some(p) if n.div_ceil(NR) < par.threads() => {
+        // Packed: in row blocks of the scratch's size (split over the threads by rows when the
+        // product is narrower than a column block per thread, as the last output conv's 2 or
+        // 4 channels), each converted from the map's rows directly unless ReLU'd on the way.
+        Some(p) => {
             let per_mr = match p {
                 PackedGemm::Bf16(..) => lowp::bf16_scratch_len(MR, k),
                 PackedGemm::I8(..) => lowp::i8_scratch_len(MR, k),
             };
             row_blocks(par, pixels, n, per_mr, out, scratch, &|par, r0, rows, y, scratch| {
-                let part = Dense::new(&x[r0 * k..(r0 + rows) * k], rows, k);
+                let part = &x[r0 * k..(r0 + rows) * k];
                 if relu {
-                    p.matmul_rows(par, &Relu(part), conv.b, y, n, scratch)
+                    p.matmul_rows(par, &Relu(Dense::new(part, rows, k)), conv.b, y, n, scratch)
                 } else {
-                    p.matmul_rows(par, &part, conv.b, y, n, scratch)
+                    p.matmul(par, part, rows, conv.b, y, n, scratch)
                 }
             })
         }
-        _ => run_rows(par, src, conv, 0, out, scratch, relu),
+        None => run_rows(par, src, conv, 0, out, scratch, relu),
     }
 }
 

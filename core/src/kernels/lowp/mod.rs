@@ -574,7 +574,7 @@ fn pack_rows<T: Send>(par: &dyn Parallel, a: &mut [T], mp: usize, kp: usize, row
 }
 
 /// A driver's conversion of one row: `row(r, emit)` (see [`pack_segments`]); also how a
-/// caller hands rows it converted itself ([`matmul_bf16_emitted`]).
+/// caller hands rows it quantised itself ([`matmul_i8_emitted`]).
 pub type RowWriter<'a, T> = dyn Fn(usize, &mut dyn FnMut(usize, &[T])) + Sync + 'a;
 
 /// Fills the `mp` operand rows of `a` (`kp` elements each; row-major, or the tile layout of
@@ -736,16 +736,20 @@ fn bf16_rows(
     Ok(())
 }
 
-/// [`matmul_bf16_rows`] on `m` rows of `w.k` values that the caller hands already in bf16:
-/// `row(r, emit)` emits row `r` in consecutive segments from K index 0, each a multiple of 32
-/// values except the row's last (a convolution gathering its im2col rows from a map it
-/// converted once, instead of converting every tap of every row).
+/// A convolution's im2col row `r` at tap `t`: its `cin` bf16 channels, or `None` (padding).
+pub type TapRows<'a> = dyn Fn(usize, usize) -> Option<&'a [u16]> + Sync + 'a;
+
+/// [`matmul_bf16_rows`] on `m` im2col rows of `taps` runs of `cin` (a multiple of 32) bf16
+/// values each, `tap(r, t)` (from a map converted once): the runs are copied into the operand
+/// layout 64 bytes at a time, with no per-segment call (through [`pack_segments`] the copies
+/// were calls to `memcpy`).
 #[allow(clippy::too_many_arguments)]
-pub fn matmul_bf16_emitted(
+pub fn matmul_bf16_taps(
     par: &dyn Parallel,
     kernel: &Bf16Kernel,
     m: usize,
-    row: &RowWriter<'_, u16>,
+    cin: usize,
+    tap: &TapRows<'_>,
     w: &PackedBf16<'_>,
     bias: Option<&[f32]>,
     y: &mut [f32],
@@ -753,6 +757,9 @@ pub fn matmul_bf16_emitted(
     scratch: &mut [f32],
 ) -> Result<()> {
     let (n, k) = (w.n, w.k);
+    if cin == 0 || !cin.is_multiple_of(BF16_KB) || !k.is_multiple_of(cin) {
+        return Err(Error::BadInput { what: "lowp::matmul_bf16_taps: taps are not whole 64-byte runs of K" });
+    }
     check_out(m, n, bias, y, ldy)?;
     check_len("lowp::matmul_bf16: scratch", bf16_scratch_len(m, k), scratch.len())?;
     if w.kgroup != kernel.kgroup {
@@ -761,12 +768,34 @@ pub fn matmul_bf16_emitted(
     if m == 0 || n == 0 {
         return Ok(());
     }
-    let kp = round_up(k, BF16_KB);
-    let mp = round_up(m, MR);
+    const G: usize = 32; // bf16 values in 64 bytes
+    let (kp, mp, taps, tiled) = (round_up(k, BF16_KB), round_up(m, MR), k / cin, kernel.tiled);
     let a: &mut [u16] = &mut bytemuck::cast_slice_mut(scratch)[..mp * kp];
-    pack_segments(par, a, mp, kp, kernel.tiled, &|r, emit| {
-        if r < m {
-            row(r, emit)
+    let at = |rr: usize, kk: usize| if tiled { kk * MR + rr * G } else { rr * kp + kk };
+    let nb = mp / MR;
+    let blocks = SharedMut::new(a);
+    let tasks = par.threads().clamp(1, nb);
+    par.run(tasks, &|t| {
+        for b in split_range(nb, tasks, t) {
+            // SAFETY: task `t` owns blocks `split_range(.., t)`, disjoint across tasks.
+            let blk = unsafe { blocks.slice(b * MR * kp..(b + 1) * MR * kp) };
+            for rr in 0..MR {
+                let r = b * MR + rr;
+                for tp in 0..taps {
+                    let run = if r < m { tap(r, tp) } else { None };
+                    for c in (0..cin).step_by(G) {
+                        // Both lengths the constant G: one 64-byte move, not a `memcpy` call.
+                        let dst = &mut blk[at(rr, tp * cin + c)..][..G];
+                        match run {
+                            Some(v) => dst.copy_from_slice(&v[c..c + G]),
+                            None => dst.fill(0),
+                        }
+                    }
+                }
+                for kk in (k..kp).step_by(G) {
+                    blk[at(rr, kk)..][..G].fill(0);
+                }
+            }
         }
     });
     let epilogue = |_r: usize, c0: usize, acc: &[f32], dst: &mut [f32]| match bias {
