@@ -310,6 +310,21 @@ fn staged_convolutions_are_bit_identical_to_the_gathering_ones() {
     }
 }
 
+/// `lowp::matmul_bf16_taps` refuses taps that are not whole 64-byte runs of K.
+#[test]
+fn bf16_taps_of_partial_runs_are_refused() {
+    use ivggt_core::kernels::lowp::matmul_bf16_taps;
+    let kernel = Bf16Isa::Scalar.kernel(&Cpu::SCALAR).unwrap();
+    let wf = vec![0.5f32; 2 * 360];
+    let wm = Matrix { data: WeightData::F32(&wf), rows: 2, cols: 360, k_major: false };
+    let mut wp = vec![0u16; packed_bf16_len(2, 360)];
+    let w = pack_bf16_taps(&kernel, &wm, 9, &mut wp).unwrap();
+    let run = vec![0u16; 40];
+    let mut scratch = vec![0f32; bf16_scratch_len(3, 360)];
+    let e = matmul_bf16_taps(&Sequential, &kernel, 3, 40, &|_, _| Some(&run[..]), &w, None, &mut [0f32; 6], 2, &mut scratch).unwrap_err();
+    assert_eq!(e.to_string(), "bad input: lowp::matmul_bf16_taps: taps are not whole 64-byte runs of K");
+}
+
 /// The transposed convolution's scatter, split over the threads: the same bits on 1 and 2
 /// threads, and the definition `out[iy·k + a, ix·k + b, co] = Σ x[iy, ix, ci] · W[ci, co, a, b]
 /// + bias[co]` within f32 rounding, on a map large enough to be split.

@@ -15,9 +15,10 @@
 //! A layer whose weights were packed for bf16 or int8 compute (`Linear::packed`, in the order
 //! [`conv_taps`] names) runs on the low-precision driver instead, reading the same im2col rows.
 //! [`conv2d_staged`] gives such a layer a stage for its input map: bf16 converts the map once
-//! and gathers the converted taps (9 conversions of every value fewer), int8 takes each pixel's
-//! maximum once and reads each row once (not twice); products whose outputs are fewer than two
-//! column blocks split their rows over the threads instead. Both bit-identical to [`conv2d`].
+//! (not once per tap, 9 times) and copies the converted taps (`lowp::matmul_bf16_taps`), int8
+//! takes each pixel's maximum once and reads each row once (not twice); products narrower than
+//! a column block per thread split their rows over the threads instead. Both bit-identical to
+//! [`conv2d`].
 
 use super::gemm::{gemm_scratch_len, matmul, matmul_tap_major, Dense, RowSource};
 use super::lowp::{self, PackedGemm, MR, NR};
