@@ -300,10 +300,16 @@ pub fn conv2d_staged(par: &dyn Parallel, x: &[f32], s: ConvShape, conv: &Linear<
         Some(PackedGemm::I8(w, kern)) if tap_major && cin.is_multiple_of(64) && stage.len() >= px => {
             let cv = kern.converter();
             // Each pixel's maximum, as the driver takes a row's: of 64-value segments, from 0.
-            let amax = &mut stage[..px];
-            crate::parallel::for_row_chunks(par, amax, s.w, &|pixels, dst| {
+            // Split by image rows whatever the map's size: the work is `cin` values a pixel,
+            // which `for_row_chunks`' threshold (counting the maxima) would not see.
+            let amax = SharedMut::new(&mut stage[..px]);
+            let tasks = par.threads().clamp(1, s.h);
+            par.run(tasks, &|t| {
+                let rows = split_range(s.h, tasks, t);
+                // SAFETY: the tasks' image rows, hence pixels, are disjoint.
+                let dst = unsafe { amax.slice(rows.start * s.w..rows.end * s.w) };
                 let mut seg = [0f32; 64];
-                for (p, d) in (pixels.start * s.w..pixels.end * s.w).zip(dst.iter_mut()) {
+                for (p, d) in (rows.start * s.w..rows.end * s.w).zip(dst.iter_mut()) {
                     let mut a = 0f32;
                     for src in x[p * cin..(p + 1) * cin].chunks(64) {
                         let seg = &mut seg[..src.len()];
@@ -316,6 +322,7 @@ pub fn conv2d_staged(par: &dyn Parallel, x: &[f32], s: ConvShape, conv: &Linear<
                     *d = a;
                 }
             });
+            let amax: &[f32] = &stage[..px];
             let amax: &[f32] = amax;
             const ZEROS: [i8; 64] = [0; 64];
             let row = |r: usize, emit: &mut dyn FnMut(usize, &[i8])| -> f32 {
