@@ -319,7 +319,7 @@ fn bf16_taps_of_partial_runs_are_refused() {
     let wm = Matrix { data: WeightData::F32(&wf), rows: 2, cols: 360, k_major: false };
     let mut wp = vec![0u16; packed_bf16_len(2, 360)];
     let w = pack_bf16_taps(&kernel, &wm, 9, &mut wp).unwrap();
-    let run = vec![0u16; 40];
+    let run = [0u16; 40];
     let mut scratch = vec![0f32; bf16_scratch_len(3, 360)];
     let e = matmul_bf16_taps(&Sequential, &kernel, 3, 40, &|_, _| Some(&run[..]), &w, None, &mut [0f32; 6], 2, &mut scratch).unwrap_err();
     assert_eq!(e.to_string(), "bad input: lowp::matmul_bf16_taps: taps are not whole 64-byte runs of K");
