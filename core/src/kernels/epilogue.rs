@@ -20,6 +20,10 @@ pub enum Epilogue<'a> {
     None,
     /// `y = gelu(y)` (exact GELU, [`act::gelu`]).
     Gelu,
+    /// `y = gelu(y)` for an output whose consumer rounds it to bf16 or quantises it to int8
+    /// (a packed layer): [`act::gelu_rounded`], relative error below 2⁻¹⁵, which that rounding
+    /// (2⁻⁹ for bf16) hides. Picked by the caller, which knows the consumer: [`Epilogue::gelu_for`].
+    GeluRounded,
     /// `x[r * ld + j] += gamma[j] * y[r][j]`; `y` itself is left as it is.
     ScaledResidual(Residual<'a>),
 }
@@ -37,6 +41,16 @@ impl<'a> Epilogue<'a> {
     pub fn scaled_residual(x: &'a mut [f32], ld: usize, gamma: &'a [f32]) -> Self {
         let len = x.len();
         Epilogue::ScaledResidual(Residual { x: SharedMut::new(x), len, ld, gamma })
+    }
+
+    /// The GELU for an output consumed by `next`: [`Epilogue::GeluRounded`] when `next` is
+    /// packed for a low-precision kernel (its operand is rounded anyway), else the exact one.
+    pub fn gelu_for(next: &Linear<'_>) -> Self {
+        if next.packed.is_some() {
+            Epilogue::GeluRounded
+        } else {
+            Epilogue::Gelu
+        }
     }
 
     pub fn is_none(&self) -> bool {
@@ -74,6 +88,7 @@ impl<'a> Epilogue<'a> {
         match self {
             Epilogue::None => {}
             Epilogue::Gelu => act::gelu(seg),
+            Epilogue::GeluRounded => act::gelu_rounded(seg),
             Epilogue::ScaledResidual(r) => {
                 let s = row * r.ld + col0;
                 // SAFETY: in bounds by `validate`; disjoint from other threads' segments by the

@@ -237,7 +237,7 @@ impl<'a> Block<'a> {
         linear_then(par, att, n, &self.proj, &Epilogue::scaled_residual(x, c, self.ls1), h, c, s.gemm)?;
 
         layer_norm_rows(par, x, h, &self.norm2)?;
-        linear_then(par, h, n, &self.fc1, &Epilogue::Gelu, mlp, hidden, s.gemm)?;
+        linear_then(par, h, n, &self.fc1, &Epilogue::gelu_for(&self.fc2), mlp, hidden, s.gemm)?;
         linear_then(par, mlp, n, &self.fc2, &Epilogue::scaled_residual(x, c, self.ls2), h, c, s.gemm)?;
         Ok(update)
     }
