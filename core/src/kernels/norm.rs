@@ -51,6 +51,37 @@ pub fn try_layer_norm_into(src: &[f32], dst: &mut [f32], norm: &Norm<'_>) -> Res
     Ok(())
 }
 
+/// Values per segment of [`layer_norm_row_segments`] (a low-precision driver's segment).
+pub const ROW_SEGMENT: usize = 64;
+
+/// `LayerNorm(row)` handed to `emit(k0, values)` in consecutive segments of up to
+/// [`ROW_SEGMENT`] values from `k0 = 0`, never stored as a whole row: for a consumer that
+/// converts the values as they come (a bf16 or int8 GEMM operand, `lowp::operand`). The values
+/// are those of [`layer_norm_into`] bit for bit (the same moments, the same expression per
+/// element). Does nothing if the parameters are unusable for this row (`row.len() != dim`, or
+/// what [`try_layer_norm`] refuses); the caller checks them once.
+pub fn layer_norm_row_segments(row: &[f32], norm: &Norm<'_>, emit: &mut dyn FnMut(usize, &[f32])) {
+    if row.len() != norm.dim || check(row.len(), norm).is_err() {
+        return;
+    }
+    let (mean, inv) = moments(row, norm.eps);
+    let mut seg = [0f32; ROW_SEGMENT];
+    for (i, src) in row.chunks(ROW_SEGMENT).enumerate() {
+        let k0 = i * ROW_SEGMENT;
+        let dst = &mut seg[..src.len()];
+        let (w, b) = (norm.weight.map(|w| &w[k0..]), norm.bias.map(|b| &b[k0..]));
+        // The expressions of `apply`, on a copy of the segment.
+        dst.copy_from_slice(src);
+        match (w, b) {
+            (Some(w), Some(b)) => dst.iter_mut().zip(w).zip(b).for_each(|((v, w), b)| *v = (*v - mean) * inv * w + b),
+            (Some(w), None) => dst.iter_mut().zip(w).for_each(|(v, w)| *v = (*v - mean) * inv * w),
+            (None, Some(b)) => dst.iter_mut().zip(b).for_each(|(v, b)| *v = (*v - mean) * inv + b),
+            (None, None) => dst.iter_mut().for_each(|v| *v = (*v - mean) * inv),
+        }
+        emit(k0, dst);
+    }
+}
+
 fn check(len: usize, norm: &Norm<'_>) -> Result<()> {
     let short = |p: Option<&[f32]>| p.is_some_and(|p| p.len() < norm.dim);
     if norm.dim == 0 || !len.is_multiple_of(norm.dim) || short(norm.weight) || short(norm.bias) {

@@ -8,6 +8,8 @@ use crate::error::Result;
 use crate::kernels::attention::{attention_scratch_len, AttentionKernel, Heads, KvBlock, KvData};
 use crate::kernels::linear::{linear, linear_scratch_len};
 use crate::kernels::epilogue::{linear_then, Epilogue};
+use crate::kernels::lowp::operand::Operand;
+use crate::kernels::lowp::PackedGemm;
 use crate::kernels::{norm, rope};
 use crate::kv::arena::KvArena;
 use crate::kv::evict::{update_layer, NewTokens, Update};
@@ -177,8 +179,17 @@ impl<'a> Block<'a> {
         let x = &mut x[..n * c];
         let (h, qkv, att, mlp) = (&mut s.h[..n * c], &mut s.qkv[..n * 3 * c], &mut s.att[..n * c], &mut s.mlp[..n * hidden]);
 
-        layer_norm_rows(par, x, h, &self.norm1)?;
-        linear(par, h, n, &self.qkv, qkv, 3 * c, s.gemm)?;
+        // A packed qkv takes its operand from the LayerNorm directly (no f32 `h` round trip).
+        match &self.qkv.packed {
+            Some(p) => {
+                let a = pack_normed(par, p, x, n, &self.norm1, s.gemm)?;
+                p.matmul_operand_then(par, &a, self.qkv.b, &Epilogue::None, qkv, 3 * c)?;
+            }
+            None => {
+                layer_norm_rows(par, x, h, &self.norm1)?;
+                linear(par, h, n, &self.qkv, qkv, 3 * c, s.gemm)?;
+            }
+        }
         for qk in [&self.q_norm, &self.k_norm].into_iter().flatten() {
             // Checked once here, so the per-row calls below cannot fail.
             norm::try_layer_norm(&mut [], qk)?;
@@ -236,11 +247,43 @@ impl<'a> Block<'a> {
         // The LayerScaled residual adds and the GELU run inside the GEMMs (kernels::epilogue).
         linear_then(par, att, n, &self.proj, &Epilogue::scaled_residual(x, c, self.ls1), h, c, s.gemm)?;
 
-        layer_norm_rows(par, x, h, &self.norm2)?;
-        linear_then(par, h, n, &self.fc1, &Epilogue::gelu_for(&self.fc2), mlp, hidden, s.gemm)?;
-        linear_then(par, mlp, n, &self.fc2, &Epilogue::scaled_residual(x, c, self.ls2), h, c, s.gemm)?;
+        let gelu = Epilogue::gelu_for(&self.fc2);
+        match (&self.fc1.packed, &self.fc2.packed) {
+            // bf16 throughout: fc1 writes fc2's operand (bias, GELU, rounding in its write-out),
+            // `h` holding the segments in between; where the buffers are too small for that
+            // (a few tokens: the operand is padded to 32 rows), fc1 writes f32 rows as below.
+            (Some(p1 @ PackedGemm::Bf16(..)), Some(p2 @ PackedGemm::Bf16(..)))
+                if p2.operand_scratch_len(n) <= mlp.len() && hidden <= h.len() =>
+            {
+                let a = pack_normed(par, p1, x, n, &self.norm2, s.gemm)?;
+                let a2 = p1.matmul_operand_into(par, &a, self.fc1.b, &gelu, p2, mlp, &mut h[..hidden])?;
+                p2.matmul_operand_then(par, &a2, self.fc2.b, &Epilogue::scaled_residual(x, c, self.ls2), h, c)?;
+            }
+            (Some(p1), _) => {
+                let a = pack_normed(par, p1, x, n, &self.norm2, s.gemm)?;
+                p1.matmul_operand_then(par, &a, self.fc1.b, &gelu, mlp, hidden)?;
+                linear_then(par, mlp, n, &self.fc2, &Epilogue::scaled_residual(x, c, self.ls2), h, c, s.gemm)?;
+            }
+            (None, _) => {
+                layer_norm_rows(par, x, h, &self.norm2)?;
+                linear_then(par, h, n, &self.fc1, &gelu, mlp, hidden, s.gemm)?;
+                linear_then(par, mlp, n, &self.fc2, &Epilogue::scaled_residual(x, c, self.ls2), h, c, s.gemm)?;
+            }
+        }
         Ok(update)
     }
+}
+
+/// `LayerNorm(x)` (`n` rows) converted straight into `p`'s operand in `scratch`.
+fn pack_normed<'s>(par: &dyn Parallel, p: &PackedGemm<'_>, x: &[f32], n: usize, nm: &Norm<'_>, scratch: &'s mut [f32]) -> Result<Operand<'s>> {
+    // Checked once here (the per-row calls then cannot refuse them).
+    norm::try_layer_norm(&mut [], nm)?;
+    let d = nm.dim;
+    p.pack_operand(par, n, d, &|r, emit| {
+        if let Some(row) = x.get(r * d..(r + 1) * d) {
+            norm::layer_norm_row_segments(row, nm, emit);
+        }
+    }, scratch)
 }
 
 /// `dst = LayerNorm(src)` row by row, the rows split over the executor.

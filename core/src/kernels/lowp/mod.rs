@@ -31,6 +31,7 @@
 
 pub mod convert;
 pub mod f16;
+pub mod operand;
 pub mod scalar;
 
 #[cfg(target_arch = "x86_64")]
@@ -715,18 +716,25 @@ fn bf16_rows(
             emit(k0, &out[..len]);
         }
     });
-    // Whole row segments, so that the loops vectorise (per element it cost a quarter of the
-    // AMX call's time).
-    let epilogue = |r: usize, c0: usize, acc: &[f32], dst: &mut [f32]| {
-        match bias {
-            Some(b) => dst.iter_mut().zip(acc).zip(&b[c0..]).for_each(|((d, a), b)| *d = a + b),
-            None => dst.iter_mut().zip(acc).for_each(|(d, a)| *d = a + 0.0),
-        }
-        // SAFETY: validated above; `drive` hands each row segment to one task only.
-        unsafe { ep.apply_segment(r, c0, dst) };
-    };
+    // SAFETY: `ep` validated above; `drive` hands each row segment to one task only.
+    let epilogue = |r: usize, c0: usize, acc: &[f32], dst: &mut [f32]| unsafe { bf16_finish(bias, ep, r, c0, acc, dst) };
     drive(par, kernel, a, m, kp, w.data, &[], n, ep, epilogue, y, ldy);
     Ok(())
+}
+
+/// The bf16 write-out of one row segment: `dst = acc + b`, then `ep`. Whole row segments, so
+/// that the loops vectorise (per element it cost a quarter of the AMX call's time).
+///
+/// # Safety
+/// As for [`Epilogue::apply_segment`]: `ep` validated for the shape, the segment this task's.
+#[inline]
+unsafe fn bf16_finish(bias: Option<&[f32]>, ep: &Epilogue<'_>, r: usize, c0: usize, acc: &[f32], dst: &mut [f32]) {
+    match bias {
+        Some(b) => dst.iter_mut().zip(acc).zip(&b[c0..]).for_each(|((d, a), b)| *d = a + b),
+        None => dst.iter_mut().zip(acc).for_each(|(d, a)| *d = a + 0.0),
+    }
+    // SAFETY: the caller's contract.
+    unsafe { ep.apply_segment(r, c0, dst) };
 }
 
 /// `y = quant(x) · Wᵀ + b` with int8 arithmetic on `kernel` (see the module docs).
