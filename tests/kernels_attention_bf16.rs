@@ -286,6 +286,7 @@ fn bf16_paths_are_within_the_derived_bound() {
         Case { nq: 20, heads: 2, d: 40, amp: 4.0 },  // not a multiple of 32
         Case { nq: 5, heads: 1, d: 128, amp: 4.0 },  // the camera trunk's
         Case { nq: 19, heads: 1, d: 96, amp: 4.0 },  // 6 output tiles: 4 + the single ones
+        Case { nq: 1170, heads: 1, d: 64, amp: 4.0 }, // 74 tiles: more than one work item holds
     ];
     let paths = paths();
     let mut rng = Rng(1);

@@ -8,7 +8,7 @@
 //! - `Oᵀ += Vᵀ·Pᵀ`: C = 16 output elements × 16 queries loaded from the accumulator, four at a
 //!   time; per 32 keys, B = the weights `[16 pairs][16][2]`, A = 16 rows of the transposed V.
 
-use super::bf16::{convert_rows, EXP2_W, transpose_v, Bufs, Ctx, Products, KT};
+use super::bf16::{convert_rows, EXP2_W, transpose_v, Ahead, Bufs, Ctx, Products, KT};
 use super::{KvBlock, KvBlocks, KvData, EXP2_MIN, LANES};
 use core::arch::asm;
 use core::arch::x86_64::*;
@@ -116,9 +116,9 @@ unsafe impl Products for Amx {
     }
 
     #[inline(always)]
-    unsafe fn softmax(s: &[f32], len: usize, m: &mut [f32], l: &mut [f32], pb: &mut [u32], ot: &mut [f32]) {
+    unsafe fn softmax(s: &[f32], len: usize, m: &mut [f32], l: &mut [f32], pb: &mut [u32], ot: &mut [f32], ahead: Ahead) {
         // SAFETY: AVX-512F/BW/BF16 present (the kernel's contract).
-        unsafe { softmax16(s, len, m, l, pb, ot) }
+        unsafe { softmax16(s, len, m, l, pb, ot, ahead) }
     }
 
     unsafe fn chunk(ctx: &Ctx<'_>, b: &mut Bufs<'_>, blk: &KvBlock<'_>, first: usize, len: usize, tiles: usize) -> bool {
@@ -216,7 +216,7 @@ static PAIR_IDX: [u16; 32] = {
 /// Sizes as for the portable step (`s`: `len·LANES`, `len ≤ KT`, `m`, `l`: `LANES`, `pb`:
 /// `KT/2·LANES`, `ot`: a multiple of `LANES`); AVX-512F/BW and AVX512-BF16.
 #[inline(always)]
-unsafe fn softmax16(s: &[f32], len: usize, m: &mut [f32], l: &mut [f32], pb: &mut [u32], ot: &mut [f32]) {
+unsafe fn softmax16(s: &[f32], len: usize, m: &mut [f32], l: &mut [f32], pb: &mut [u32], ot: &mut [f32], ahead: Ahead) {
     assert!(len <= KT && s.len() >= len * LANES && m.len() >= LANES && l.len() >= LANES && pb.len() >= KT / 2 * LANES);
     // SAFETY: every access is one row of LANES inside the slices asserted above (rows j < len
     // of s, pair rows < KT/2 of pb, whole rows of ot); the features are the caller's contract.
@@ -225,11 +225,22 @@ unsafe fn softmax16(s: &[f32], len: usize, m: &mut [f32], l: &mut [f32], pb: &mu
         // `v > mx ? v : mx`, as the definition's comparison (NaN scores are skipped), on four
         // chains: one would wait out `vmaxps`'s latency per key. The order cannot matter (a
         // maximum; a zero's sign cancels in `s − m`).
-        let mut mx4 = [_mm512_set1_ps(f32::NEG_INFINITY); 4];
-        for j in 0..len {
-            mx4[j % 4] = _mm512_max_ps(row(j), mx4[j % 4]);
+        // (Four named chains: an array indexed by `j % 4` was kept on the stack.)
+        let ninf = _mm512_set1_ps(f32::NEG_INFINITY);
+        let (mut m0, mut m1, mut m2, mut m3) = (ninf, ninf, ninf, ninf);
+        let mut j = 0;
+        while j + 4 <= len {
+            m0 = _mm512_max_ps(row(j), m0);
+            m1 = _mm512_max_ps(row(j + 1), m1);
+            m2 = _mm512_max_ps(row(j + 2), m2);
+            m3 = _mm512_max_ps(row(j + 3), m3);
+            j += 4;
         }
-        let mx = _mm512_max_ps(_mm512_max_ps(mx4[0], mx4[1]), _mm512_max_ps(mx4[2], mx4[3]));
+        while j < len {
+            m0 = _mm512_max_ps(row(j), m0);
+            j += 1;
+        }
+        let mx = _mm512_max_ps(_mm512_max_ps(m0, m1), _mm512_max_ps(m2, m3));
         let m_old = _mm512_loadu_ps(m.as_ptr());
         let m_new = _mm512_max_ps(mx, m_old);
         let corr = exp2_w512(_mm512_sub_ps(m_old, m_new));
@@ -238,6 +249,11 @@ unsafe fn softmax16(s: &[f32], len: usize, m: &mut [f32], l: &mut [f32], pb: &mu
         let (mut even, mut odd) = (_mm512_setzero_ps(), _mm512_setzero_ps());
         let pp = pb.as_mut_ptr();
         for pr in 0..len / 2 {
+            // One line of the next queries and two of the next accumulator per key pair: the
+            // L2 reads spread over the step instead of stalling the tile loads.
+            _mm_prefetch::<_MM_HINT_T0>(ahead.queries.wrapping_add(pr * 64).cast());
+            _mm_prefetch::<_MM_HINT_T0>(ahead.acc.wrapping_add(pr * 128).cast());
+            _mm_prefetch::<_MM_HINT_T0>(ahead.acc.wrapping_add(pr * 128 + 64).cast());
             let p0 = exp2_w512(_mm512_sub_ps(row(2 * pr), m_new));
             let p1 = exp2_w512(_mm512_sub_ps(row(2 * pr + 1), m_new));
             even = _mm512_add_ps(even, p0);

@@ -17,20 +17,27 @@
 //! f32 kernel: the softmax is plain vector code with no horizontal reductions. Buffers (the AMX
 //! tile operands; the portable path reads the same ones), `dp` = `head_dim` rounded up to 32
 //! (one tile row of bf16), padding zero:
-//! - queries `[tile][dp/2][LANES][2]` (the B operand of `Sᵀ`), once per group of 256,
+//! - queries `[tile][dp/2][LANES][2]` (the B operand of `Sᵀ`), once per work item (up to
+//!   [`MAX_TILES`] tiles of one head),
 //! - a K chunk `[KT][dp]` (A of `Sᵀ`) and a V chunk transposed `[dp][KT]` (A of `Oᵀ`), converted
-//!   once per chunk and read by all 16 tiles of the group,
+//!   once per chunk and read by every tile of the item,
 //! - the weights of one tile and chunk `[KT/2][LANES][2]` (B of `Oᵀ`),
 //! - the accumulator `[tile][dp][LANES]` f32 (C of `Oᵀ`) and one tile's scores `[KT][LANES]`.
 
-use super::{block_ok, check_rows, f16_bits_to_f32, EXP2_MIN, ROUND_MAGIC, write_group, Heads, KvBlock, KvBlocks, KvData, RawOut, LANES, TILES};
+use super::{block_ok, check_rows, f16_bits_to_f32, EXP2_MIN, ROUND_MAGIC, write_group, Heads, KvBlock, KvBlocks, KvData, RawOut, LANES};
 use crate::error::{Error, Result};
 use crate::kernels::cpu::Cpu;
 use crate::parallel::{split_range, Parallel};
 use core::sync::atomic::{AtomicBool, Ordering};
 
-/// Queries per work item (one head).
-const GROUP: usize = LANES * TILES;
+/// Most query tiles of one work item (one head): a published frame's 1041 tokens (66 tiles)
+/// fit one item, so each K/V chunk is read from the pages and converted once per head and
+/// call, not once per 256 queries (the pages are far bigger than L2: every extra pass over
+/// them was a pass over memory). Items get fewer tiles only where the heads alone are fewer
+/// than the threads.
+const MAX_TILES: usize = 72;
+/// Most queries of one work item.
+const GROUP: usize = LANES * MAX_TILES;
 /// Keys per step of the recurrence: four AMX tiles of 16 keys, two K steps of 32 for P·V.
 pub const KT: usize = 64;
 /// Head dimensions are padded to this (bf16 values in one 64-byte tile row).
@@ -114,7 +121,7 @@ const fn pad(d: usize) -> usize {
 }
 
 /// Scratch (f32 elements) of one task for heads of `d` (padded to `dp`), `None` on overflow:
-/// queries (bf16), accumulators, max and sum, two tiles' scores, one's weights (bf16), a K, a
+/// queries (bf16), accumulators, max and sum, two tiles' scores and weights (bf16), a K, a
 /// transposed V and a row-major V chunk (bf16), 64-byte alignment slack.
 const fn per_task(d: usize) -> Option<usize> {
     let Some(dp) = d.checked_add(DPAD - 1) else { return None };
@@ -124,7 +131,7 @@ const fn per_task(d: usize) -> Option<usize> {
     // kb, vt, vrow: KT·dp/2 f32 elements each.
     let Some(kd) = KT.checked_mul(dp) else { return None };
     let Some(v) = v.checked_add(kd / 2 * 3) else { return None };
-    v.checked_add(2 * GROUP + 2 * KT * LANES + KT * LANES / 2 + 16)
+    v.checked_add(2 * GROUP + 2 * KT * LANES + KT * LANES + 16)
 }
 
 /// Scratch (f32 elements) the bf16 kernel needs for `threads` tasks (saturating).
@@ -202,9 +209,17 @@ fn attention_bf16(
     if bad {
         return Err(Error::BadInput { what: "attention_bf16: KV block is int8 or shorter than its strides imply" });
     }
-    let groups = n.div_ceil(GROUP);
+    let threads = par.threads().max(1);
+    let all_tiles = n.div_ceil(LANES);
+    let mut groups = all_tiles.div_ceil(MAX_TILES);
+    if groups.saturating_mul(heads) < threads {
+        groups = threads.div_ceil(heads).min(all_tiles);
+    }
+    // Queries per item: the tiles spread evenly over the groups (at most MAX_TILES each).
+    let group = all_tiles.div_ceil(groups) * LANES;
+    let groups = n.div_ceil(group);
     let items = groups.checked_mul(heads).ok_or(Error::BadInput { what: "attention: shape overflows" })?;
-    let tasks = par.threads().max(1).min(items);
+    let tasks = threads.min(items);
     let per = per_task(d).ok_or(Error::BadInput { what: "attention: shape overflows" })?;
     let need = attention_bf16_scratch_len(tasks, d);
     if scratch.len() < need {
@@ -215,6 +230,7 @@ fn attention_bf16(
         heads,
         d,
         dp: pad(d),
+        group,
         q,
         q_stride,
         out: RawOut(out.as_mut_ptr()),
@@ -247,6 +263,8 @@ pub(super) struct Ctx<'a> {
     heads: usize,
     d: usize,
     dp: usize,
+    /// Queries per work item, a multiple of `LANES`, at most `GROUP`.
+    group: usize,
     q: &'a [f32],
     q_stride: usize,
     out: RawOut,
@@ -279,12 +297,15 @@ pub(super) unsafe trait Products {
     /// As for the products; `b` carved by `Ctx::item`.
     unsafe fn chunk(ctx: &Ctx<'_>, b: &mut Bufs<'_>, blk: &KvBlock<'_>, first: usize, len: usize, tiles: usize) -> bool;
 
-    /// The online-softmax step of one tile, as [`softmax`] defines it.
+    /// The online-softmax step of one tile, as [`softmax`] defines it; `ahead` names two
+    /// regions the next products read (`KT/2` and `KT` cache lines), which a path may
+    /// prefetch meanwhile (a hint: nothing is read from them).
     ///
     /// # Safety
     /// As for the products.
     #[inline(always)]
-    unsafe fn softmax(s: &[f32], len: usize, m: &mut [f32], l: &mut [f32], pb: &mut [u32], ot: &mut [f32]) {
+    unsafe fn softmax(s: &[f32], len: usize, m: &mut [f32], l: &mut [f32], pb: &mut [u32], ot: &mut [f32], ahead: Ahead) {
+        let _ = ahead;
         softmax(s, len, m, l, pb, ot)
     }
 
@@ -302,6 +323,15 @@ pub(super) unsafe trait Products {
         transpose_v(vrow, vt, d, dp);
         true
     }
+}
+
+/// What the products after a softmax step will read, for the step to prefetch: a tile's
+/// queries (`KT/2` lines: `LANES·dp` bf16 for dp = 64) and a tile's accumulator (`KT` lines).
+/// Each item's tiles (up to 400 kB) live in L2, and a tile load that misses L1 waits for it.
+#[derive(Clone, Copy)]
+pub(super) struct Ahead {
+    pub(super) queries: *const u8,
+    pub(super) acc: *const u8,
 }
 
 /// The plain-Rust products: f32 sums in key (element) order.
@@ -376,26 +406,27 @@ impl Ctx<'_> {
     /// Work items `range` (head-major: consecutive items share one head's keys and values).
     #[inline(always)]
     pub(super) fn items<P: Products>(&self, range: core::ops::Range<usize>, kv: &dyn KvBlocks, scratch: &mut [f32]) {
-        let groups = self.n.div_ceil(GROUP);
+        let groups = self.n.div_ceil(self.group);
         for item in range {
             self.item::<P>(item % groups, item / groups, kv, scratch);
         }
     }
 
-    /// Queries `[g*GROUP, ...)` of head `h` against every key, products on `P`.
+    /// Queries `[g*group, ...)` of head `h` against every key, products on `P`.
     #[inline(always)]
     pub(super) fn item<P: Products>(&self, g: usize, h: usize, kv: &dyn KvBlocks, scratch: &mut [f32]) {
-        let (d, dp) = (self.d, self.dp);
-        let q0 = g * GROUP;
-        let nq = GROUP.min(self.n - q0);
+        let (d, dp, group) = (self.d, self.dp, self.group);
+        let q0 = g * group;
+        let nq = group.min(self.n - q0);
         let tiles = nq.div_ceil(LANES);
         let off = scratch.as_ptr().align_offset(64).min(16);
-        let (qb, rest) = scratch[off..].split_at_mut(GROUP * dp / 2);
-        let (ot, rest) = rest.split_at_mut(GROUP * dp);
-        let (m, rest) = rest.split_at_mut(GROUP);
-        let (l, rest) = rest.split_at_mut(GROUP);
+        // Carved for this call's group (at most GROUP, which `per_task` counts).
+        let (qb, rest) = scratch[off..].split_at_mut(group * dp / 2);
+        let (ot, rest) = rest.split_at_mut(group * dp);
+        let (m, rest) = rest.split_at_mut(group);
+        let (l, rest) = rest.split_at_mut(group);
         let (s, rest) = rest.split_at_mut(2 * KT * LANES);
-        let (pb, rest) = rest.split_at_mut(KT * LANES / 2);
+        let (pb, rest) = rest.split_at_mut(KT * LANES);
         let (kb, rest) = rest.split_at_mut(KT * dp / 2);
         let (vt, rest) = rest.split_at_mut(KT * dp / 2);
         let b = Bufs {
@@ -413,6 +444,14 @@ impl Ctx<'_> {
         // (lanes past nq, elements past d) is zero, so it scores 0 and is never written out.
         b.qb.fill(0);
         for i in 0..nq {
+            // Rows are a whole stride apart (12 kB in the fused qkv buffer), which no hardware
+            // prefetcher follows: ask for the row eight ahead while this one is converted.
+            if i + 8 < nq {
+                let ahead = &self.q[(q0 + i + 8) * self.q_stride + h * d..][..d];
+                for o in (0..d).step_by(super::LINE) {
+                    super::prefetch(ahead[o..].as_ptr());
+                }
+            }
             let src = &self.q[(q0 + i) * self.q_stride + h * d..][..d];
             let dst = &mut b.qb[(i / LANES) * LANES * dp..][..LANES * dp];
             for (e, x) in src.iter().enumerate() {
@@ -462,23 +501,38 @@ impl Ctx<'_> {
         if !unsafe { P::convert(blk, first, len, self.d, dp, b.kb, b.vt, b.vrow) } {
             return false;
         }
-        // Scores of the next tile are issued before this tile's softmax, into the other
-        // buffer: the AMX unit computes them while the vector units take the exponentials.
+        // A software pipeline over the tiles: while the vector units take tile t's
+        // exponentials, the AMX unit computes tile t+1's scores and tile t-1's P·V, so each
+        // product reads a buffer stored one whole step earlier (a tile load or a vector load
+        // right after the store that feeds it waits for the store to reach L1).
         let (s0, s1) = b.s.split_at_mut(KT * LANES);
-        let bufs = [s0, s1];
+        let sb = [s0, s1];
+        let (p0, p1) = b.pb.split_at_mut(KT * LANES / 2);
+        let pbs = [p0, p1];
         // SAFETY (all products): the buffers have the sizes the contract names (`item`).
-        unsafe { P::scores(b.qb.as_ptr(), b.kb.as_ptr(), bufs[0].as_mut_ptr(), dp) };
+        unsafe { P::scores(b.qb.as_ptr(), b.kb.as_ptr(), sb[0].as_mut_ptr(), dp) };
         for t in 0..tiles {
             if t + 1 < tiles {
                 // SAFETY: as above.
-                unsafe { P::scores(b.qb[(t + 1) * LANES * dp..].as_ptr(), b.kb.as_ptr(), bufs[(t + 1) % 2].as_mut_ptr(), dp) };
+                unsafe { P::scores(b.qb[(t + 1) * LANES * dp..].as_ptr(), b.kb.as_ptr(), sb[(t + 1) % 2].as_mut_ptr(), dp) };
             }
+            if t > 0 {
+                // SAFETY: as above.
+                unsafe { P::weighted_values(b.vt.as_ptr(), pbs[(t - 1) % 2].as_ptr(), b.ot[(t - 1) * LANES * dp..].as_mut_ptr(), dp) };
+            }
+            // The queries of tile t+2 (scored next step) and the accumulator of tile t+1
+            // (rescaled and loaded next step); past the last tile, the first ones, which the
+            // next chunk starts with. Only addresses: never read through.
+            let ahead = Ahead {
+                queries: b.qb.as_ptr().wrapping_add(((t + 2) % tiles) * LANES * dp).cast(),
+                acc: b.ot.as_ptr().wrapping_add(((t + 1) % tiles) * LANES * dp).cast(),
+            };
             let ot = &mut b.ot[t * LANES * dp..(t + 1) * LANES * dp];
             // SAFETY: as above.
-            unsafe { P::softmax(bufs[t % 2], len, &mut b.m[t * LANES..][..LANES], &mut b.l[t * LANES..][..LANES], b.pb, ot) };
-            // SAFETY: as above.
-            unsafe { P::weighted_values(b.vt.as_ptr(), b.pb.as_ptr(), ot.as_mut_ptr(), dp) };
+            unsafe { P::softmax(sb[t % 2], len, &mut b.m[t * LANES..][..LANES], &mut b.l[t * LANES..][..LANES], pbs[t % 2], ot, ahead) };
         }
+        // SAFETY: as above.
+        unsafe { P::weighted_values(b.vt.as_ptr(), pbs[(tiles - 1) % 2].as_ptr(), b.ot[(tiles - 1) * LANES * dp..].as_mut_ptr(), dp) };
         true
     }
 }
