@@ -383,6 +383,27 @@ fn many_queries_and_peaky_scores() {
     }
 }
 
+/// More queries than one work item holds (74 tiles of 16: two items per head), on every
+/// instruction set and thread count: the groups split where they should and every query row
+/// is written once.
+#[test]
+fn queries_beyond_one_work_item() {
+    let mut rng = Rng(13);
+    let (nq, heads, d, nk) = (1170, 2, 16, 150);
+    let kv = Kv::new(&mut rng, nk, heads, d, 4.0, false);
+    let q = rng.vec(nq * heads * d, 4.0);
+    let refv = reference(&q, nq, &kv);
+    let blocks = Blocks::paged(&kv, &[64, 64, 22], 64, false);
+    let views = blocks.views();
+    for isa in isas() {
+        for par in executors() {
+            let c = Case { nq, heads, d, q_gap: 3, out_gap: 5 };
+            let err = run(isa, par.as_ref(), &c, &q, &&views[..], &refv);
+            assert!(err < TOL, "{isa:?} {} threads: error {err:e}", par.threads());
+        }
+    }
+}
+
 #[test]
 fn default_entry_point_matches_portable() {
     let mut rng = Rng(3);

@@ -18,7 +18,7 @@
 //! tile operands; the portable path reads the same ones), `dp` = `head_dim` rounded up to 32
 //! (one tile row of bf16), padding zero:
 //! - queries `[tile][dp/2][LANES][2]` (the B operand of `Sᵀ`), once per work item (up to
-//!   [`MAX_TILES`] tiles of one head),
+//!   [`super::TILES`] tiles of one head),
 //! - a K chunk `[KT][dp]` (A of `Sᵀ`) and a V chunk transposed `[dp][KT]` (A of `Oᵀ`), converted
 //!   once per chunk and read by every tile of the item,
 //! - the weights of one tile and chunk `[KT/2][LANES][2]` (B of `Oᵀ`),
@@ -30,14 +30,9 @@ use crate::kernels::cpu::Cpu;
 use crate::parallel::{split_range, Parallel};
 use core::sync::atomic::{AtomicBool, Ordering};
 
-/// Most query tiles of one work item (one head): a published frame's 1041 tokens (66 tiles)
-/// fit one item, so each K/V chunk is read from the pages and converted once per head and
-/// call, not once per 256 queries (the pages are far bigger than L2: every extra pass over
-/// them was a pass over memory). Items get fewer tiles only where the heads alone are fewer
-/// than the threads.
-const MAX_TILES: usize = 72;
-/// Most queries of one work item.
-const GROUP: usize = LANES * MAX_TILES;
+/// Most queries of one work item (one head): [`super::TILES`] tiles, as for the f32 kernel
+/// (and for the same reason: each K/V chunk read and converted once per head and call).
+const GROUP: usize = LANES * super::TILES;
 /// Keys per step of the recurrence: four AMX tiles of 16 keys, two K steps of 32 for P·V.
 pub const KT: usize = 64;
 /// Head dimensions are padded to this (bf16 values in one 64-byte tile row).
@@ -210,13 +205,7 @@ fn attention_bf16(
         return Err(Error::BadInput { what: "attention_bf16: KV block is int8 or shorter than its strides imply" });
     }
     let threads = par.threads().max(1);
-    let all_tiles = n.div_ceil(LANES);
-    let mut groups = all_tiles.div_ceil(MAX_TILES);
-    if groups.saturating_mul(heads) < threads {
-        groups = threads.div_ceil(heads).min(all_tiles);
-    }
-    // Queries per item: the tiles spread evenly over the groups (at most MAX_TILES each).
-    let group = all_tiles.div_ceil(groups) * LANES;
+    let group = super::item_queries(n, heads, threads);
     let groups = n.div_ceil(group);
     let items = groups.checked_mul(heads).ok_or(Error::BadInput { what: "attention: shape overflows" })?;
     let tasks = threads.min(items);

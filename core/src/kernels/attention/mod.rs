@@ -3,8 +3,8 @@
 //! matrix never exists and scratch is O(tile), whatever the cache length.
 //!
 //! How it is fast: queries are processed as tiles of [`LANES`] (one SIMD lane per query), and
-//! [`TILES`] tiles of one head (256 queries) share every K/V chunk, so a chunk comes from memory
-//! once and from L1/L2 for the rest of the group. The micro-kernel is register-blocked like a
+//! up to [`TILES`] tiles of one head (a whole 1041-token frame) share every K/V chunk, so a
+//! chunk comes from memory once and from L1/L2 for the rest of the group. The micro-kernel is register-blocked like a
 //! GEMM's, across up to `BLOCK_TILES` (4) tiles and several keys (or output elements) at once:
 //! each broadcast K or V element feeds one FMA per tile. Scores, the softmax statistics and the
 //! output accumulator all live "query-lane major", so the row max, the exponentials and the
@@ -92,13 +92,36 @@ impl<const N: usize> KvBlocks for [KvBlock<'_>; N] {
 
 /// Queries per tile: one vector lane each.
 pub const LANES: usize = 16;
-/// Tiles of one head that share each K/V chunk: the chunk is fetched from memory once and then
-/// read from L1/L2 by the others, so more tiles means fewer cache-miss stalls per FMA.
-pub const TILES: usize = 16;
+/// Most tiles of one head in a work item; all of an item's tiles share each K/V chunk, so the
+/// chunk comes from memory once and from L1/L2 for the rest. A published frame (1041 tokens, 66
+/// tiles) is one item per head: each chunk is read (and f16 widened) once per head and call,
+/// not once per 256 queries as before, when the pages, far bigger than L2, were swept from
+/// memory five times per head. Items get fewer tiles only where the heads alone are fewer
+/// than the threads ([`item_queries`]).
+pub const TILES: usize = 72;
 /// Most tiles the micro-kernel updates at once (its register block; see [`chunk_tiles`]).
 const BLOCK_TILES: usize = 4;
-/// Queries per work item (one head of `GROUP` consecutive queries).
+/// Most queries per work item (one head of at most `GROUP` consecutive queries).
 const GROUP: usize = LANES * TILES;
+
+/// Queries per work item for `n` queries of `heads` heads on `threads` threads: the query
+/// tiles spread evenly over as few items per head as [`TILES`] allows, or over enough for
+/// every thread to get one where the heads are fewer than the threads. A multiple of
+/// [`LANES`], at most `GROUP`, and at least 1 (for `n` ≥ 1).
+pub(crate) const fn item_queries(n: usize, heads: usize, threads: usize) -> usize {
+    let tiles = n.div_ceil(LANES);
+    let mut groups = tiles.div_ceil(TILES);
+    if groups.saturating_mul(heads) < threads {
+        groups = threads.div_ceil(if heads == 0 { 1 } else { heads });
+        if groups > tiles {
+            groups = tiles;
+        }
+    }
+    if groups == 0 {
+        return LANES;
+    }
+    tiles.div_ceil(groups) * LANES
+}
 /// Keys scored per step of the recurrence.
 const KT: usize = 64;
 /// Slack so each task's scratch can start on a 64-byte boundary.
@@ -318,7 +341,8 @@ pub fn attention_isa(
             what: "attention: KV block shorter than its strides imply",
         });
     }
-    let groups = n.div_ceil(GROUP);
+    let group = item_queries(n, heads, par.threads().max(1));
+    let groups = n.div_ceil(group);
     let items = groups.checked_mul(heads).ok_or(Error::BadInput {
         what: "attention: shape overflows",
     })?;
@@ -352,6 +376,7 @@ pub fn attention_isa(
         out_stride,
         // The scores are kept in base 2: exp(x) = 2^(x·log2 e).
         scale: core::f32::consts::LOG2_E / libm::sqrtf(d as f32),
+        group,
         kern: Kernels::for_isa(isa),
         failed: AtomicBool::new(false),
     };
@@ -439,6 +464,8 @@ struct Ctx<'a> {
     out: RawOut,
     out_stride: usize,
     scale: f32,
+    /// Queries per work item ([`item_queries`]).
+    group: usize,
     kern: Kernels,
     failed: AtomicBool,
 }
@@ -500,17 +527,18 @@ impl Kernels {
 }
 
 impl Ctx<'_> {
-    /// Queries `[g*GROUP, ...)` of head `h` against every key.
+    /// Queries `[g*group, ...)` of head `h` against every key.
     fn item(&self, g: usize, h: usize, kv: &dyn KvBlocks, scratch: &mut [f32]) {
-        let d = self.d;
-        let q0 = g * GROUP;
-        let nq = GROUP.min(self.n - q0);
+        let (d, group) = (self.d, self.group);
+        let q0 = g * group;
+        let nq = group.min(self.n - q0);
         let tiles = nq.div_ceil(LANES);
         let off = scratch.as_ptr().align_offset(64).min(ALIGN);
-        let (qt, rest) = scratch[off..].split_at_mut(GROUP * d);
-        let (ot, rest) = rest.split_at_mut(GROUP * d);
-        let (m, rest) = rest.split_at_mut(GROUP);
-        let (l, rest) = rest.split_at_mut(GROUP);
+        // Carved for this call's group (at most GROUP, which `per_task` counts).
+        let (qt, rest) = scratch[off..].split_at_mut(group * d);
+        let (ot, rest) = rest.split_at_mut(group * d);
+        let (m, rest) = rest.split_at_mut(group);
+        let (l, rest) = rest.split_at_mut(group);
         let (s, rest) = rest.split_at_mut(BLOCK_TILES * LANES * KT);
         let (kbuf, vbuf) = rest.split_at_mut(KT * d);
 
