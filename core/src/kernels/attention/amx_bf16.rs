@@ -121,6 +121,83 @@ unsafe impl Products for Amx {
         unsafe { softmax16(s, len, m, l, pb, ot, ahead) }
     }
 
+    /// [`Ctx::load_queries`] in zmm where the head is a multiple of 32 wide: per tile and 32
+    /// elements, 16 query rows scaled and rounded (the definition's integer rounding, so
+    /// subnormals and NaNs too give its bits), packed into element pairs and transposed.
+    #[inline(always)]
+    unsafe fn load_queries(ctx: &Ctx<'_>, q0: usize, nq: usize, h: usize, qb: &mut [u16]) {
+        let (d, dp) = ctx.head_dims();
+        if d != dp {
+            return ctx.load_queries(q0, nq, h, qb);
+        }
+        assert!(qb.len() >= nq.div_ceil(LANES) * LANES * dp);
+        // SAFETY: AVX-512F/BW (the kernel's contract); every load is 16 values inside a query
+        // row (`Ctx::query`, d = dp values), every store one 64-byte pair row of tile t inside
+        // qb (asserted above).
+        unsafe {
+            let scale = _mm512_set1_ps(ctx.scale());
+            let idx = _mm512_loadu_si512(HIGH_WORDS.as_ptr().cast());
+            for t in 0..nq.div_ceil(LANES) {
+                let lanes = LANES.min(nq - t * LANES);
+                let dst = qb.as_mut_ptr().add(t * LANES * dp);
+                for blk in 0..dp / 32 {
+                    let mut r = [_mm512_setzero_si512(); 16];
+                    for (i, ri) in r.iter_mut().enumerate().take(lanes) {
+                        let qi = t * LANES + i;
+                        if blk == 0 {
+                            ctx.prefetch_query(q0, nq, h, qi + 8);
+                        }
+                        let src = ctx.query(q0 + qi, h).as_ptr().add(blk * 32);
+                        let lo = bf16_round(_mm512_mul_ps(_mm512_loadu_ps(src), scale));
+                        let hi = bf16_round(_mm512_mul_ps(_mm512_loadu_ps(src.add(16)), scale));
+                        *ri = _mm512_permutex2var_epi16(lo, idx, hi);
+                    }
+                    let c = transpose16(r);
+                    for (p, cp) in c.iter().enumerate() {
+                        _mm512_storeu_si512(dst.add((blk * 16 + p) * 2 * LANES).cast(), *cp);
+                    }
+                }
+            }
+        }
+    }
+
+    /// [`Ctx::write_out`] in zmm where the head is a multiple of 16 wide: per tile and 16
+    /// elements, the accumulator rows scaled by the lanes' `1 / l` (the same product), then
+    /// transposed into 16 query rows.
+    #[inline(always)]
+    unsafe fn write_out(ctx: &Ctx<'_>, q0: usize, nq: usize, h: usize, ot: &[f32], l: &[f32]) {
+        let (d, dp) = ctx.head_dims();
+        if !d.is_multiple_of(16) {
+            // SAFETY: the caller's contract.
+            return unsafe { ctx.write_out(q0, nq, h, ot, l) };
+        }
+        let tiles = nq.div_ceil(LANES);
+        assert!(ot.len() >= tiles * LANES * dp && l.len() >= tiles * LANES);
+        // SAFETY: AVX-512F (the kernel's contract); loads inside ot / l (asserted), stores of
+        // 16 values at element eb < d of the rows of queries < nq, which the caller's contract
+        // gives this task.
+        unsafe {
+            for t in 0..tiles {
+                let lanes = LANES.min(nq - t * LANES);
+                let sum = _mm512_loadu_ps(l.as_ptr().add(t * LANES));
+                // `sum > 0 ? 1 / sum : 0`, as `write_group` (a NaN sum gives 0 too).
+                let pos = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(sum, _mm512_setzero_ps());
+                let inv = _mm512_maskz_div_ps(pos, _mm512_set1_ps(1.0), sum);
+                for eb in (0..d).step_by(16) {
+                    let mut r = [_mm512_setzero_si512(); 16];
+                    for (e, re) in r.iter_mut().enumerate() {
+                        let row = _mm512_loadu_ps(ot.as_ptr().add(t * LANES * dp + (eb + e) * LANES));
+                        *re = _mm512_castps_si512(_mm512_mul_ps(row, inv));
+                    }
+                    let c = transpose16(r);
+                    for (i, ci) in c.iter().enumerate().take(lanes) {
+                        _mm512_storeu_si512(ctx.out_row(q0 + t * LANES + i, h).add(eb).cast(), *ci);
+                    }
+                }
+            }
+        }
+    }
+
     unsafe fn chunk(ctx: &Ctx<'_>, b: &mut Bufs<'_>, blk: &KvBlock<'_>, first: usize, len: usize, tiles: usize) -> bool {
         // SAFETY: forwarded contract (AMX and AVX-512F present).
         unsafe { chunk(ctx, b, blk, first, len, tiles) }
@@ -167,6 +244,73 @@ unsafe impl Products for Amx {
             transpose_v(vrow, vt, d, dp);
         }
         true
+    }
+}
+
+/// `vpermt2w` indices of the high word of every dword of two registers: 32 rounded bf16 in
+/// element order, i.e. 16 element pairs.
+static HIGH_WORDS: [u16; 32] = {
+    let mut t = [0u16; 32];
+    let mut w = 0;
+    while w < 32 {
+        t[w] = (2 * w + 1) as u16;
+        w += 1;
+    }
+    t
+};
+
+/// [`super::bf16::bf16_bits`] on 16 lanes, the result in each dword's high word (the low word
+/// is not cleared): nearest even by the same integer addition, NaNs quieted the same way.
+///
+/// # Safety
+/// AVX-512F.
+#[inline(always)]
+unsafe fn bf16_round(x: __m512) -> __m512i {
+    // SAFETY: the caller's contract.
+    unsafe {
+        let b = _mm512_castps_si512(x);
+        let lsb = _mm512_and_si512(_mm512_srli_epi32::<16>(b), _mm512_set1_epi32(1));
+        let rounded = _mm512_add_epi32(b, _mm512_add_epi32(lsb, _mm512_set1_epi32(0x7fff)));
+        let abs = _mm512_and_si512(b, _mm512_set1_epi32(0x7fff_ffff));
+        let nan = _mm512_cmpgt_epi32_mask(abs, _mm512_set1_epi32(0x7f80_0000));
+        _mm512_mask_or_epi32(rounded, nan, b, _mm512_set1_epi32(0x0040_0000))
+    }
+}
+
+/// The 16 × 16 transpose of 32-bit lanes: `out[c]` lane `p` = `r[p]` lane `c` (unpack 32,
+/// unpack 64, two rounds of 128-bit shuffles: 64 shuffles).
+///
+/// # Safety
+/// AVX-512F.
+#[inline(always)]
+unsafe fn transpose16(r: [__m512i; 16]) -> [__m512i; 16] {
+    // SAFETY: the caller's contract.
+    unsafe {
+        let mut t = [_mm512_setzero_si512(); 16];
+        for i in 0..8 {
+            t[2 * i] = _mm512_unpacklo_epi32(r[2 * i], r[2 * i + 1]);
+            t[2 * i + 1] = _mm512_unpackhi_epi32(r[2 * i], r[2 * i + 1]);
+        }
+        let mut u = [_mm512_setzero_si512(); 16];
+        for i in 0..4 {
+            u[4 * i] = _mm512_unpacklo_epi64(t[4 * i], t[4 * i + 2]);
+            u[4 * i + 1] = _mm512_unpackhi_epi64(t[4 * i], t[4 * i + 2]);
+            u[4 * i + 2] = _mm512_unpacklo_epi64(t[4 * i + 1], t[4 * i + 3]);
+            u[4 * i + 3] = _mm512_unpackhi_epi64(t[4 * i + 1], t[4 * i + 3]);
+        }
+        // u[4i + k], 128-bit lane L: rows 4i..4i+3 at column 4L + k.
+        let mut out = [_mm512_setzero_si512(); 16];
+        for k in 0..4 {
+            let v0 = _mm512_shuffle_i32x4::<0x44>(u[k], u[4 + k]);
+            let v1 = _mm512_shuffle_i32x4::<0xEE>(u[k], u[4 + k]);
+            let w0 = _mm512_shuffle_i32x4::<0x44>(u[8 + k], u[12 + k]);
+            let w1 = _mm512_shuffle_i32x4::<0xEE>(u[8 + k], u[12 + k]);
+            out[k] = _mm512_shuffle_i32x4::<0x88>(v0, w0);
+            out[4 + k] = _mm512_shuffle_i32x4::<0xDD>(v0, w0);
+            out[8 + k] = _mm512_shuffle_i32x4::<0x88>(v1, w1);
+            out[12 + k] = _mm512_shuffle_i32x4::<0xDD>(v1, w1);
+        }
+        out
     }
 }
 
@@ -371,6 +515,41 @@ mod tests {
         }
         // SAFETY: AVX-512F checked above.
         unsafe { check() }
+    }
+
+    /// `bf16_round` (the vector query rounding) gives `bf16_bits`' bits in each high word:
+    /// ties both ways, subnormals, infinities and NaNs included.
+    #[test]
+    fn vector_rounding_is_the_definition() {
+        if !crate::kernels::cpu::Cpu::detect(false).avx512f {
+            return;
+        }
+        let special = [0u32, 0x8000_0000, 0x3f80_8000, 0x3f81_8000, 0x0000_0001, 0x807f_ffff, 0x7f80_0000, 0xff80_0000, 0x7f80_0001, 0xffc0_0000, 0x7f7f_ffff, 0x0080_8000, 0x0000_8000, 0x0001_8000, 0x7fff_ffff, 0x7f7f_8000];
+        let mut st = 0x2545_f491_4f6c_dd1du64;
+        for n in 0..6250 {
+            let c: [u32; 16] = if n == 0 {
+                special
+            } else {
+                core::array::from_fn(|_| {
+                    st ^= st << 13;
+                    st ^= st >> 7;
+                    st ^= st << 17;
+                    st as u32
+                })
+            };
+            let mut got = [0u32; 16];
+            // SAFETY: AVX-512F checked above; one 16-lane load and store.
+            unsafe { round16(&c, &mut got) };
+            for (x, g) in c.iter().zip(&got) {
+                assert_eq!((g >> 16) as u16, super::super::bf16::bf16_bits(f32::from_bits(*x)), "{x:#x}");
+            }
+        }
+    }
+
+    #[target_feature(enable = "avx512f")]
+    unsafe fn round16(x: &[u32; 16], out: &mut [u32; 16]) {
+        // SAFETY: AVX-512F (the caller checked); 16 values each.
+        unsafe { _mm512_storeu_si512(out.as_mut_ptr().cast(), bf16_round(_mm512_loadu_ps(x.as_ptr().cast()))) }
     }
 
     #[target_feature(enable = "avx512f")]

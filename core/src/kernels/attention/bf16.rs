@@ -298,6 +298,25 @@ pub(super) unsafe trait Products {
         softmax(s, len, m, l, pb, ot)
     }
 
+    /// [`Ctx::load_queries`] (the same bits).
+    ///
+    /// # Safety
+    /// As for the products.
+    #[inline(always)]
+    unsafe fn load_queries(ctx: &Ctx<'_>, q0: usize, nq: usize, h: usize, qb: &mut [u16]) {
+        ctx.load_queries(q0, nq, h, qb)
+    }
+
+    /// [`Ctx::write_out`] (the same bits).
+    ///
+    /// # Safety
+    /// As for the products and [`Ctx::write_out`].
+    #[inline(always)]
+    unsafe fn write_out(ctx: &Ctx<'_>, q0: usize, nq: usize, h: usize, ot: &[f32], l: &[f32]) {
+        // SAFETY: the caller's contract.
+        unsafe { ctx.write_out(q0, nq, h, ot, l) }
+    }
+
     /// One chunk's K rows into `kb` and V transposed into `vt` (through `vrow`), as
     /// [`convert_rows`] and [`transpose_v`] define them; false for a block that is not f32/f16.
     ///
@@ -431,22 +450,8 @@ impl Ctx<'_> {
         };
         // Scaled queries, rounded: tile t, element pair e/2, lane i, element parity. Padding
         // (lanes past nq, elements past d) is zero, so it scores 0 and is never written out.
-        b.qb.fill(0);
-        for i in 0..nq {
-            // Rows are a whole stride apart (12 kB in the fused qkv buffer), which no hardware
-            // prefetcher follows: ask for the row eight ahead while this one is converted.
-            if i + 8 < nq {
-                let ahead = &self.q[(q0 + i + 8) * self.q_stride + h * d..][..d];
-                for o in (0..d).step_by(super::LINE) {
-                    super::prefetch(ahead[o..].as_ptr());
-                }
-            }
-            let src = &self.q[(q0 + i) * self.q_stride + h * d..][..d];
-            let dst = &mut b.qb[(i / LANES) * LANES * dp..][..LANES * dp];
-            for (e, x) in src.iter().enumerate() {
-                dst[(e / 2) * 2 * LANES + 2 * (i % LANES) + e % 2] = bf16_bits(x * self.scale);
-            }
-        }
+        // SAFETY: `P` runs on this CPU (the caller's contract).
+        unsafe { P::load_queries(self, q0, nq, h, b.qb) };
         b.ot.fill(0.0);
         b.m.fill(f32::NEG_INFINITY);
         b.l.fill(0.0);
@@ -472,7 +477,71 @@ impl Ctx<'_> {
         });
         // SAFETY: the rows were checked against `out` (check_rows), and (query, head) pairs are
         // split among tasks without overlap.
-        unsafe { write_group(self.out, self.out_stride, q0, nq, h, d, dp, b.ot, b.l) };
+        unsafe { P::write_out(self, q0, nq, h, b.ot, b.l) };
+    }
+
+    /// The item's queries `q0..q0 + nq` of head `h`, scaled and rounded into `qb` (`[tile][dp/2]
+    /// [LANES][2]`): tile t, element pair e/2, lane i, element parity. Padding (lanes past
+    /// nq, elements past d) is zero, so it scores 0 and is never written out.
+    pub(super) fn load_queries(&self, q0: usize, nq: usize, h: usize, qb: &mut [u16]) {
+        let dp = self.dp;
+        qb[..nq.div_ceil(LANES) * LANES * dp].fill(0);
+        for i in 0..nq {
+            self.prefetch_query(q0, nq, h, i + 8);
+            let src = self.query(q0 + i, h);
+            let dst = &mut qb[(i / LANES) * LANES * dp..][..LANES * dp];
+            for (e, x) in src.iter().enumerate() {
+                dst[(e / 2) * 2 * LANES + 2 * (i % LANES) + e % 2] = bf16_bits(x * self.scale);
+            }
+        }
+    }
+
+    /// Query `i`, head `h`: `d` values.
+    #[inline(always)]
+    pub(super) fn query(&self, i: usize, h: usize) -> &[f32] {
+        &self.q[i * self.q_stride + h * self.d..][..self.d]
+    }
+
+    /// The query scale (log2 e / √d).
+    #[inline(always)]
+    pub(super) fn scale(&self) -> f32 {
+        self.scale
+    }
+
+    /// Asks for query `q0 + i` of head `h` (if `i < nq`) in L1: the rows are a whole stride
+    /// apart (12 kB in the fused qkv buffer), which no hardware prefetcher follows, so the
+    /// loaders ask for the row eight ahead of the one they convert.
+    #[inline(always)]
+    pub(super) fn prefetch_query(&self, q0: usize, nq: usize, h: usize, i: usize) {
+        if i < nq {
+            let ahead = self.query(q0 + i, h);
+            for o in (0..self.d).step_by(super::LINE) {
+                super::prefetch(ahead[o..].as_ptr());
+            }
+        }
+    }
+
+    /// Writes queries `q0..q0 + nq` of head `h`: the accumulator `ot` divided by the sums `l`
+    /// ([`write_group`]).
+    ///
+    /// # Safety
+    /// As for [`write_group`]: the rows were checked against `out`, and this task alone
+    /// writes them.
+    pub(super) unsafe fn write_out(&self, q0: usize, nq: usize, h: usize, ot: &[f32], l: &[f32]) {
+        // SAFETY: the caller's contract.
+        unsafe { write_group(self.out, self.out_stride, q0, nq, h, self.d, self.dp, ot, l) }
+    }
+
+    /// Output row of query `i`, head `h` (its element 0; an address only: the writers' callers
+    /// checked the rows).
+    #[inline(always)]
+    pub(super) fn out_row(&self, i: usize, h: usize) -> *mut f32 {
+        self.out.ptr().wrapping_add(i * self.out_stride + h * self.d)
+    }
+
+    /// (`head_dim`, `head_dim` padded to 32).
+    pub(super) fn head_dims(&self) -> (usize, usize) {
+        (self.d, self.dp)
     }
 }
 
