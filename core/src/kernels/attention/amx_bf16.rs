@@ -9,6 +9,7 @@
 //!   time; per 32 keys, B = the weights `[16 pairs][16][2]`, A = 16 rows of the transposed V.
 
 use super::bf16::{convert_rows, EXP2_W, transpose_v, Ahead, Bufs, Ctx, Products, KT};
+use super::x86::transpose16;
 use super::{KvBlock, KvBlocks, KvData, EXP2_MIN, LANES};
 use core::arch::asm;
 use core::arch::x86_64::*;
@@ -274,43 +275,6 @@ unsafe fn bf16_round(x: __m512) -> __m512i {
         let abs = _mm512_and_si512(b, _mm512_set1_epi32(0x7fff_ffff));
         let nan = _mm512_cmpgt_epi32_mask(abs, _mm512_set1_epi32(0x7f80_0000));
         _mm512_mask_or_epi32(rounded, nan, b, _mm512_set1_epi32(0x0040_0000))
-    }
-}
-
-/// The 16 × 16 transpose of 32-bit lanes: `out[c]` lane `p` = `r[p]` lane `c` (unpack 32,
-/// unpack 64, two rounds of 128-bit shuffles: 64 shuffles).
-///
-/// # Safety
-/// AVX-512F.
-#[inline(always)]
-unsafe fn transpose16(r: [__m512i; 16]) -> [__m512i; 16] {
-    // SAFETY: the caller's contract.
-    unsafe {
-        let mut t = [_mm512_setzero_si512(); 16];
-        for i in 0..8 {
-            t[2 * i] = _mm512_unpacklo_epi32(r[2 * i], r[2 * i + 1]);
-            t[2 * i + 1] = _mm512_unpackhi_epi32(r[2 * i], r[2 * i + 1]);
-        }
-        let mut u = [_mm512_setzero_si512(); 16];
-        for i in 0..4 {
-            u[4 * i] = _mm512_unpacklo_epi64(t[4 * i], t[4 * i + 2]);
-            u[4 * i + 1] = _mm512_unpackhi_epi64(t[4 * i], t[4 * i + 2]);
-            u[4 * i + 2] = _mm512_unpacklo_epi64(t[4 * i + 1], t[4 * i + 3]);
-            u[4 * i + 3] = _mm512_unpackhi_epi64(t[4 * i + 1], t[4 * i + 3]);
-        }
-        // u[4i + k], 128-bit lane L: rows 4i..4i+3 at column 4L + k.
-        let mut out = [_mm512_setzero_si512(); 16];
-        for k in 0..4 {
-            let v0 = _mm512_shuffle_i32x4::<0x44>(u[k], u[4 + k]);
-            let v1 = _mm512_shuffle_i32x4::<0xEE>(u[k], u[4 + k]);
-            let w0 = _mm512_shuffle_i32x4::<0x44>(u[8 + k], u[12 + k]);
-            let w1 = _mm512_shuffle_i32x4::<0xEE>(u[8 + k], u[12 + k]);
-            out[k] = _mm512_shuffle_i32x4::<0x88>(v0, w0);
-            out[4 + k] = _mm512_shuffle_i32x4::<0xDD>(v0, w0);
-            out[8 + k] = _mm512_shuffle_i32x4::<0x88>(v1, w1);
-            out[12 + k] = _mm512_shuffle_i32x4::<0xDD>(v1, w1);
-        }
-        out
     }
 }
 

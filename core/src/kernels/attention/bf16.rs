@@ -336,6 +336,8 @@ pub(super) unsafe trait Products {
 /// What the products after a softmax step will read, for the step to prefetch: a tile's
 /// queries (`KT/2` lines: `LANES·dp` bf16 for dp = 64) and a tile's accumulator (`KT` lines).
 /// Each item's tiles (up to 400 kB) live in L2, and a tile load that misses L1 waits for it.
+// Only the AMX path reads them (a hint; the portable step ignores it).
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 #[derive(Clone, Copy)]
 pub(super) struct Ahead {
     pub(super) queries: *const u8,
@@ -502,6 +504,8 @@ impl Ctx<'_> {
         &self.q[i * self.q_stride + h * self.d..][..self.d]
     }
 
+    // For the AMX path's loaders (x86-64 only).
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     /// The query scale (log2 e / √d).
     #[inline(always)]
     pub(super) fn scale(&self) -> f32 {
@@ -532,6 +536,8 @@ impl Ctx<'_> {
         unsafe { write_group(self.out, self.out_stride, q0, nq, h, self.d, self.dp, ot, l) }
     }
 
+    // For the AMX path's loaders (x86-64 only).
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     /// Output row of query `i`, head `h` (its element 0; an address only: the writers' callers
     /// checked the rows).
     #[inline(always)]
@@ -539,6 +545,8 @@ impl Ctx<'_> {
         self.out.ptr().wrapping_add(i * self.out_stride + h * self.d)
     }
 
+    // For the AMX path's loaders (x86-64 only).
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     /// (`head_dim`, `head_dim` padded to 32).
     pub(super) fn head_dims(&self) -> (usize, usize) {
         (self.d, self.dp)

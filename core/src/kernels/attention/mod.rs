@@ -498,7 +498,11 @@ struct Kernels {
     chunk: unsafe fn(&Bufs, usize, usize, Chunk),
     /// Widens `n` f16 values into f32.
     widen: unsafe fn(*const f16, *mut f32, usize),
+    /// Writes a group's outputs ([`write_group`]'s contract and bits).
+    write: WriteGroup,
 }
+
+type WriteGroup = unsafe fn(RawOut, usize, usize, usize, usize, usize, usize, &[f32], &[f32]);
 
 impl Kernels {
     fn for_isa(isa: Isa) -> Kernels {
@@ -507,20 +511,24 @@ impl Kernels {
             Isa::Avx512 => Kernels {
                 chunk: x86::chunk_avx512,
                 widen: x86::widen_avx512,
+                write: x86::write_group_avx512,
             },
             #[cfg(target_arch = "x86_64")]
             Isa::Avx2 => Kernels {
                 chunk: x86::chunk_avx2,
                 widen: x86::widen_f16c,
+                write: write_group,
             },
             #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
             Isa::Neon => Kernels {
                 chunk: arm::chunk_neon,
                 widen: widen_portable,
+                write: write_group,
             },
             _ => Kernels {
                 chunk: chunk_portable,
                 widen: widen_portable,
+                write: write_group,
             },
         }
     }
@@ -546,6 +554,14 @@ impl Ctx<'_> {
         // Padding lanes are zero, so they score 0 and stay finite; they are never written out.
         qt.fill(0.0);
         for i in 0..nq {
+            // Rows are a whole stride apart (12 kB in the fused qkv buffer), which no hardware
+            // prefetcher follows: ask for the row eight ahead while this one is transposed.
+            if i + 8 < nq {
+                let ahead = &self.q[(q0 + i + 8) * self.q_stride + h * d..][..d];
+                for o in (0..d).step_by(LINE) {
+                    prefetch(ahead[o..].as_ptr());
+                }
+            }
             let src = &self.q[(q0 + i) * self.q_stride + h * d..][..d];
             let dst = &mut qt[(i / LANES) * LANES * d + i % LANES..];
             for (e, x) in src.iter().enumerate() {
@@ -661,7 +677,8 @@ impl Ctx<'_> {
 
         // SAFETY: the rows were checked against `out` in attention_isa, and (query, head) pairs
         // are split among tasks without overlap.
-        unsafe { write_group(self.out, self.out_stride, q0, nq, h, d, d, ot, l) };
+        // (The kernel's writer: the vector one reads the same products.)
+        unsafe { (self.kern.write)(self.out, self.out_stride, q0, nq, h, d, d, ot, l) };
     }
 }
 

@@ -1,7 +1,7 @@
 //! AVX2 and AVX-512 instantiations, and run-time feature detection without std.
 
 use super::{
-    chunk_each_tile, chunk_tiles, widen_portable, Bufs, Chunk, Lanes, EXP2_C, EXP2_MIN, LANES,
+    chunk_each_tile, chunk_tiles, widen_portable, write_group, Bufs, Chunk, Lanes, RawOut, EXP2_C, EXP2_MIN, LANES,
     ROUND_MAGIC,
 };
 use core::arch::x86_64::*;
@@ -307,6 +307,84 @@ pub(super) unsafe fn widen_avx512(src: *const f16, dst: *mut f32, n: usize) {
             i += 16;
         }
         widen_f16c(src.add(i), dst.add(i), n - i);
+    }
+}
+
+/// The 16 × 16 transpose of 32-bit lanes: `out[c]` lane `p` = `r[p]` lane `c` (unpack 32,
+/// unpack 64, two rounds of 128-bit shuffles: 64 shuffles).
+///
+/// # Safety
+/// AVX-512F.
+#[inline(always)]
+pub(super) unsafe fn transpose16(r: [__m512i; 16]) -> [__m512i; 16] {
+    // SAFETY: the caller's contract.
+    unsafe {
+        let mut t = [_mm512_setzero_si512(); 16];
+        for i in 0..8 {
+            t[2 * i] = _mm512_unpacklo_epi32(r[2 * i], r[2 * i + 1]);
+            t[2 * i + 1] = _mm512_unpackhi_epi32(r[2 * i], r[2 * i + 1]);
+        }
+        let mut u = [_mm512_setzero_si512(); 16];
+        for i in 0..4 {
+            u[4 * i] = _mm512_unpacklo_epi64(t[4 * i], t[4 * i + 2]);
+            u[4 * i + 1] = _mm512_unpackhi_epi64(t[4 * i], t[4 * i + 2]);
+            u[4 * i + 2] = _mm512_unpacklo_epi64(t[4 * i + 1], t[4 * i + 3]);
+            u[4 * i + 3] = _mm512_unpackhi_epi64(t[4 * i + 1], t[4 * i + 3]);
+        }
+        // u[4i + k], 128-bit lane L: rows 4i..4i+3 at column 4L + k.
+        let mut out = [_mm512_setzero_si512(); 16];
+        for k in 0..4 {
+            let v0 = _mm512_shuffle_i32x4::<0x44>(u[k], u[4 + k]);
+            let v1 = _mm512_shuffle_i32x4::<0xEE>(u[k], u[4 + k]);
+            let w0 = _mm512_shuffle_i32x4::<0x44>(u[8 + k], u[12 + k]);
+            let w1 = _mm512_shuffle_i32x4::<0xEE>(u[8 + k], u[12 + k]);
+            out[k] = _mm512_shuffle_i32x4::<0x88>(v0, w0);
+            out[4 + k] = _mm512_shuffle_i32x4::<0xDD>(v0, w0);
+            out[8 + k] = _mm512_shuffle_i32x4::<0x88>(v1, w1);
+            out[12 + k] = _mm512_shuffle_i32x4::<0xDD>(v1, w1);
+        }
+        out
+    }
+}
+
+/// [`write_group`] in zmm for heads a multiple of 16 wide (the portable loop otherwise): per
+/// tile and 16 elements, the accumulator rows times the lanes' `1 / l` (the same products),
+/// transposed into 16 query rows. Bit-identical to `write_group`.
+///
+/// # Safety
+/// As for [`write_group`]; `ot` holds the group's tiles (`dt` rows of LANES each), `l` their
+/// sums; the CPU has AVX-512F.
+#[allow(clippy::too_many_arguments)]
+#[target_feature(enable = "avx512f")]
+pub(super) unsafe fn write_group_avx512(out: RawOut, out_stride: usize, q0: usize, nq: usize, h: usize, d: usize, dt: usize, ot: &[f32], l: &[f32]) {
+    if !d.is_multiple_of(16) {
+        // SAFETY: the caller's contract.
+        return unsafe { write_group(out, out_stride, q0, nq, h, d, dt, ot, l) };
+    }
+    let tiles = nq.div_ceil(LANES);
+    assert!(ot.len() >= tiles * LANES * dt && l.len() >= tiles * LANES && dt >= d);
+    // SAFETY: loads inside ot / l (asserted); stores of 16 values at element eb < d of the rows
+    // of queries < nq, which the caller's contract gives this task; AVX-512F (caller).
+    unsafe {
+        for t in 0..tiles {
+            let lanes = LANES.min(nq - t * LANES);
+            let sum = _mm512_loadu_ps(l.as_ptr().add(t * LANES));
+            // `sum > 0 ? 1 / sum : 0`, as `write_group` (a NaN sum gives 0 too).
+            let pos = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(sum, _mm512_setzero_ps());
+            let inv = _mm512_maskz_div_ps(pos, _mm512_set1_ps(1.0), sum);
+            for eb in (0..d).step_by(16) {
+                let mut r = [_mm512_setzero_si512(); 16];
+                for (e, re) in r.iter_mut().enumerate() {
+                    let row = _mm512_loadu_ps(ot.as_ptr().add(t * LANES * dt + (eb + e) * LANES));
+                    *re = _mm512_castps_si512(_mm512_mul_ps(row, inv));
+                }
+                let c = transpose16(r);
+                for (i, ci) in c.iter().enumerate().take(lanes) {
+                    let row = (q0 + t * LANES + i) * out_stride + h * d + eb;
+                    _mm512_storeu_si512(out.ptr().add(row).cast(), *ci);
+                }
+            }
+        }
     }
 }
 
