@@ -6,6 +6,9 @@
 //! a bf16 attention path beyond the portable one, the kernel bf16 compute runs
 //! (`ComputeContext::attention(Compute::Bf16)`, ids `amx-bf16_f32_…`, `amx-bf16_f16_…`).
 //!
+//! Then the frame attention (`frame_…`, `amx-bf16_frame_…`): the 1041 tokens against
+//! themselves, keys and values read from the fused qkv rows as the DINOv2 and frame blocks do.
+//!
 //! `IVGGT_BENCH_KEYS=1000,10000` limits the cache sizes. With `IVGGT_BENCH_CPU=1` (Linux)
 //! each call is timed by CPU time, as in `benches/gemm.rs` (wall time on a shared machine
 //! mostly measures the other tenants).
@@ -135,6 +138,37 @@ fn bench(c: &mut Criterion) {
                     });
                 }
             }
+        }
+    }
+    // Frame attention: the 1041 tokens against themselves, keys and values read in place from
+    // the fused qkv rows (3 x 1024 wide), as the DINOv2 and frame blocks call it.
+    let qkv = values(NQ * 3 * HEADS * D, 4);
+    let c = HEADS * D;
+    g.throughput(Throughput::Elements((4 * NQ * NQ * HEADS * D) as u64));
+    for par in &pars {
+        for (kname, kernel) in &kernels {
+            let mut scratch = vec![0.0f32; attention_scratch_len(par.threads(), D)];
+            let prefix = if kname.is_empty() { String::new() } else { format!("{kname}_") };
+            let id = BenchmarkId::new(format!("{prefix}frame_{}t", par.threads()), NQ);
+            let threads = par.threads();
+            let own = KvBlock { k: KvData::F32(&qkv[c..]), v: KvData::F32(&qkv[2 * c..]), len: NQ, token_stride: 3 * c, head_stride: D };
+            let mut call = || {
+                let shape = Heads { n: NQ, heads: HEADS, head_dim: D };
+                kernel.run(par.as_ref(), shape, &qkv, 3 * c, &own, &mut out, c, &mut scratch).unwrap();
+            };
+            g.bench_function(id, |b| {
+                if use_cpu {
+                    b.iter_custom(|iters| {
+                        let t0 = cpu_time(threads);
+                        for _ in 0..iters {
+                            call();
+                        }
+                        cpu_time(threads) - t0
+                    })
+                } else {
+                    b.iter(&mut call)
+                }
+            });
         }
     }
     g.finish();
