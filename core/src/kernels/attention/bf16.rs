@@ -21,8 +21,9 @@
 //!   [`super::TILES`] tiles of one head),
 //! - a K chunk `[KT][dp]` (A of `Sᵀ`) and a V chunk transposed `[dp][KT]` (A of `Oᵀ`), converted
 //!   once per chunk and read by every tile of the item,
-//! - the weights of one tile and chunk `[KT/2][LANES][2]` (B of `Oᵀ`),
-//! - the accumulator `[tile][dp][LANES]` f32 (C of `Oᵀ`) and one tile's scores `[KT][LANES]`.
+//! - the weights of a tile and chunk `[KT/2][LANES][2]` (B of `Oᵀ`) and its scores `[KT][LANES]`,
+//!   two of each: tile t's P·V runs one step after its softmax (`Ctx::chunk`'s pipeline),
+//! - the accumulator `[tile][dp][LANES]` f32 (C of `Oᵀ`).
 
 use super::{block_ok, check_rows, f16_bits_to_f32, EXP2_MIN, ROUND_MAGIC, write_group, Heads, KvBlock, KvBlocks, KvData, RawOut, LANES};
 use crate::error::{Error, Result};
