@@ -8,7 +8,8 @@
 //! - `Oᵀ += Vᵀ·Pᵀ`: C = 16 output elements × 16 queries loaded from the accumulator, four at a
 //!   time; per 32 keys, B = the weights `[16 pairs][16][2]`, A = 16 rows of the transposed V.
 
-use super::bf16::{convert_rows, EXP2_W, transpose_v, Bufs, Ctx, Products, KT};
+use super::bf16::{convert_rows, EXP2_W, transpose_v, Ahead, Bufs, Ctx, Products, KT};
+use super::x86::transpose16;
 use super::{KvBlock, KvBlocks, KvData, EXP2_MIN, LANES};
 use core::arch::asm;
 use core::arch::x86_64::*;
@@ -116,9 +117,86 @@ unsafe impl Products for Amx {
     }
 
     #[inline(always)]
-    unsafe fn softmax(s: &[f32], len: usize, m: &mut [f32], l: &mut [f32], pb: &mut [u32], ot: &mut [f32]) {
+    unsafe fn softmax(s: &[f32], len: usize, m: &mut [f32], l: &mut [f32], pb: &mut [u32], ot: &mut [f32], ahead: Ahead) {
         // SAFETY: AVX-512F/BW/BF16 present (the kernel's contract).
-        unsafe { softmax16(s, len, m, l, pb, ot) }
+        unsafe { softmax16(s, len, m, l, pb, ot, ahead) }
+    }
+
+    /// [`Ctx::load_queries`] in zmm where the head is a multiple of 32 wide: per tile and 32
+    /// elements, 16 query rows scaled and rounded (the definition's integer rounding, so
+    /// subnormals and NaNs too give its bits), packed into element pairs and transposed.
+    #[inline(always)]
+    unsafe fn load_queries(ctx: &Ctx<'_>, q0: usize, nq: usize, h: usize, qb: &mut [u16]) {
+        let (d, dp) = ctx.head_dims();
+        if d != dp {
+            return ctx.load_queries(q0, nq, h, qb);
+        }
+        assert!(qb.len() >= nq.div_ceil(LANES) * LANES * dp);
+        // SAFETY: AVX-512F/BW (the kernel's contract); every load is 16 values inside a query
+        // row (`Ctx::query`, d = dp values), every store one 64-byte pair row of tile t inside
+        // qb (asserted above).
+        unsafe {
+            let scale = _mm512_set1_ps(ctx.scale());
+            let idx = _mm512_loadu_si512(HIGH_WORDS.as_ptr().cast());
+            for t in 0..nq.div_ceil(LANES) {
+                let lanes = LANES.min(nq - t * LANES);
+                let dst = qb.as_mut_ptr().add(t * LANES * dp);
+                for blk in 0..dp / 32 {
+                    let mut r = [_mm512_setzero_si512(); 16];
+                    for (i, ri) in r.iter_mut().enumerate().take(lanes) {
+                        let qi = t * LANES + i;
+                        if blk == 0 {
+                            ctx.prefetch_query(q0, nq, h, qi + 8);
+                        }
+                        let src = ctx.query(q0 + qi, h).as_ptr().add(blk * 32);
+                        let lo = bf16_round(_mm512_mul_ps(_mm512_loadu_ps(src), scale));
+                        let hi = bf16_round(_mm512_mul_ps(_mm512_loadu_ps(src.add(16)), scale));
+                        *ri = _mm512_permutex2var_epi16(lo, idx, hi);
+                    }
+                    let c = transpose16(r);
+                    for (p, cp) in c.iter().enumerate() {
+                        _mm512_storeu_si512(dst.add((blk * 16 + p) * 2 * LANES).cast(), *cp);
+                    }
+                }
+            }
+        }
+    }
+
+    /// [`Ctx::write_out`] in zmm where the head is a multiple of 16 wide: per tile and 16
+    /// elements, the accumulator rows scaled by the lanes' `1 / l` (the same product), then
+    /// transposed into 16 query rows.
+    #[inline(always)]
+    unsafe fn write_out(ctx: &Ctx<'_>, q0: usize, nq: usize, h: usize, ot: &[f32], l: &[f32]) {
+        let (d, dp) = ctx.head_dims();
+        if !d.is_multiple_of(16) {
+            // SAFETY: the caller's contract.
+            return unsafe { ctx.write_out(q0, nq, h, ot, l) };
+        }
+        let tiles = nq.div_ceil(LANES);
+        assert!(ot.len() >= tiles * LANES * dp && l.len() >= tiles * LANES);
+        // SAFETY: AVX-512F (the kernel's contract); loads inside ot / l (asserted), stores of
+        // 16 values at element eb < d of the rows of queries < nq, which the caller's contract
+        // gives this task.
+        unsafe {
+            for t in 0..tiles {
+                let lanes = LANES.min(nq - t * LANES);
+                let sum = _mm512_loadu_ps(l.as_ptr().add(t * LANES));
+                // `sum > 0 ? 1 / sum : 0`, as `write_group` (a NaN sum gives 0 too).
+                let pos = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(sum, _mm512_setzero_ps());
+                let inv = _mm512_maskz_div_ps(pos, _mm512_set1_ps(1.0), sum);
+                for eb in (0..d).step_by(16) {
+                    let mut r = [_mm512_setzero_si512(); 16];
+                    for (e, re) in r.iter_mut().enumerate() {
+                        let row = _mm512_loadu_ps(ot.as_ptr().add(t * LANES * dp + (eb + e) * LANES));
+                        *re = _mm512_castps_si512(_mm512_mul_ps(row, inv));
+                    }
+                    let c = transpose16(r);
+                    for (i, ci) in c.iter().enumerate().take(lanes) {
+                        _mm512_storeu_si512(ctx.out_row(q0 + t * LANES + i, h).add(eb).cast(), *ci);
+                    }
+                }
+            }
+        }
     }
 
     unsafe fn chunk(ctx: &Ctx<'_>, b: &mut Bufs<'_>, blk: &KvBlock<'_>, first: usize, len: usize, tiles: usize) -> bool {
@@ -170,6 +248,36 @@ unsafe impl Products for Amx {
     }
 }
 
+/// `vpermt2w` indices of the high word of every dword of two registers: 32 rounded bf16 in
+/// element order, i.e. 16 element pairs.
+static HIGH_WORDS: [u16; 32] = {
+    let mut t = [0u16; 32];
+    let mut w = 0;
+    while w < 32 {
+        t[w] = (2 * w + 1) as u16;
+        w += 1;
+    }
+    t
+};
+
+/// [`super::bf16::bf16_bits`] on 16 lanes, the result in each dword's high word (the low word
+/// is not cleared): nearest even by the same integer addition, NaNs quieted the same way.
+///
+/// # Safety
+/// AVX-512F.
+#[inline(always)]
+unsafe fn bf16_round(x: __m512) -> __m512i {
+    // SAFETY: the caller's contract.
+    unsafe {
+        let b = _mm512_castps_si512(x);
+        let lsb = _mm512_and_si512(_mm512_srli_epi32::<16>(b), _mm512_set1_epi32(1));
+        let rounded = _mm512_add_epi32(b, _mm512_add_epi32(lsb, _mm512_set1_epi32(0x7fff)));
+        let abs = _mm512_and_si512(b, _mm512_set1_epi32(0x7fff_ffff));
+        let nan = _mm512_cmpgt_epi32_mask(abs, _mm512_set1_epi32(0x7f80_0000));
+        _mm512_mask_or_epi32(rounded, nan, b, _mm512_set1_epi32(0x0040_0000))
+    }
+}
+
 /// [`super::bf16::exp2_weight`] on 16 lanes, the polynomial in FMAs (its error bound holds
 /// with or without them).
 ///
@@ -216,7 +324,7 @@ static PAIR_IDX: [u16; 32] = {
 /// Sizes as for the portable step (`s`: `len·LANES`, `len ≤ KT`, `m`, `l`: `LANES`, `pb`:
 /// `KT/2·LANES`, `ot`: a multiple of `LANES`); AVX-512F/BW and AVX512-BF16.
 #[inline(always)]
-unsafe fn softmax16(s: &[f32], len: usize, m: &mut [f32], l: &mut [f32], pb: &mut [u32], ot: &mut [f32]) {
+unsafe fn softmax16(s: &[f32], len: usize, m: &mut [f32], l: &mut [f32], pb: &mut [u32], ot: &mut [f32], ahead: Ahead) {
     assert!(len <= KT && s.len() >= len * LANES && m.len() >= LANES && l.len() >= LANES && pb.len() >= KT / 2 * LANES);
     // SAFETY: every access is one row of LANES inside the slices asserted above (rows j < len
     // of s, pair rows < KT/2 of pb, whole rows of ot); the features are the caller's contract.
@@ -225,11 +333,22 @@ unsafe fn softmax16(s: &[f32], len: usize, m: &mut [f32], l: &mut [f32], pb: &mu
         // `v > mx ? v : mx`, as the definition's comparison (NaN scores are skipped), on four
         // chains: one would wait out `vmaxps`'s latency per key. The order cannot matter (a
         // maximum; a zero's sign cancels in `s − m`).
-        let mut mx4 = [_mm512_set1_ps(f32::NEG_INFINITY); 4];
-        for j in 0..len {
-            mx4[j % 4] = _mm512_max_ps(row(j), mx4[j % 4]);
+        // (Four named chains: an array indexed by `j % 4` was kept on the stack.)
+        let ninf = _mm512_set1_ps(f32::NEG_INFINITY);
+        let (mut m0, mut m1, mut m2, mut m3) = (ninf, ninf, ninf, ninf);
+        let mut j = 0;
+        while j + 4 <= len {
+            m0 = _mm512_max_ps(row(j), m0);
+            m1 = _mm512_max_ps(row(j + 1), m1);
+            m2 = _mm512_max_ps(row(j + 2), m2);
+            m3 = _mm512_max_ps(row(j + 3), m3);
+            j += 4;
         }
-        let mx = _mm512_max_ps(_mm512_max_ps(mx4[0], mx4[1]), _mm512_max_ps(mx4[2], mx4[3]));
+        while j < len {
+            m0 = _mm512_max_ps(row(j), m0);
+            j += 1;
+        }
+        let mx = _mm512_max_ps(_mm512_max_ps(m0, m1), _mm512_max_ps(m2, m3));
         let m_old = _mm512_loadu_ps(m.as_ptr());
         let m_new = _mm512_max_ps(mx, m_old);
         let corr = exp2_w512(_mm512_sub_ps(m_old, m_new));
@@ -238,6 +357,11 @@ unsafe fn softmax16(s: &[f32], len: usize, m: &mut [f32], l: &mut [f32], pb: &mu
         let (mut even, mut odd) = (_mm512_setzero_ps(), _mm512_setzero_ps());
         let pp = pb.as_mut_ptr();
         for pr in 0..len / 2 {
+            // One line of the next queries and two of the next accumulator per key pair: the
+            // L2 reads spread over the step instead of stalling the tile loads.
+            _mm_prefetch::<_MM_HINT_T0>(ahead.queries.wrapping_add(pr * 64).cast());
+            _mm_prefetch::<_MM_HINT_T0>(ahead.acc.wrapping_add(pr * 128).cast());
+            _mm_prefetch::<_MM_HINT_T0>(ahead.acc.wrapping_add(pr * 128 + 64).cast());
             let p0 = exp2_w512(_mm512_sub_ps(row(2 * pr), m_new));
             let p1 = exp2_w512(_mm512_sub_ps(row(2 * pr + 1), m_new));
             even = _mm512_add_ps(even, p0);
@@ -355,6 +479,41 @@ mod tests {
         }
         // SAFETY: AVX-512F checked above.
         unsafe { check() }
+    }
+
+    /// `bf16_round` (the vector query rounding) gives `bf16_bits`' bits in each high word:
+    /// ties both ways, subnormals, infinities and NaNs included.
+    #[test]
+    fn vector_rounding_is_the_definition() {
+        if !crate::kernels::cpu::Cpu::detect(false).avx512f {
+            return;
+        }
+        let special = [0u32, 0x8000_0000, 0x3f80_8000, 0x3f81_8000, 0x0000_0001, 0x807f_ffff, 0x7f80_0000, 0xff80_0000, 0x7f80_0001, 0xffc0_0000, 0x7f7f_ffff, 0x0080_8000, 0x0000_8000, 0x0001_8000, 0x7fff_ffff, 0x7f7f_8000];
+        let mut st = 0x2545_f491_4f6c_dd1du64;
+        for n in 0..6250 {
+            let c: [u32; 16] = if n == 0 {
+                special
+            } else {
+                core::array::from_fn(|_| {
+                    st ^= st << 13;
+                    st ^= st >> 7;
+                    st ^= st << 17;
+                    st as u32
+                })
+            };
+            let mut got = [0u32; 16];
+            // SAFETY: AVX-512F checked above; one 16-lane load and store.
+            unsafe { round16(&c, &mut got) };
+            for (x, g) in c.iter().zip(&got) {
+                assert_eq!((g >> 16) as u16, super::super::bf16::bf16_bits(f32::from_bits(*x)), "{x:#x}");
+            }
+        }
+    }
+
+    #[target_feature(enable = "avx512f")]
+    unsafe fn round16(x: &[u32; 16], out: &mut [u32; 16]) {
+        // SAFETY: AVX-512F (the caller checked); 16 values each.
+        unsafe { _mm512_storeu_si512(out.as_mut_ptr().cast(), bf16_round(_mm512_loadu_ps(x.as_ptr().cast()))) }
     }
 
     #[target_feature(enable = "avx512f")]
