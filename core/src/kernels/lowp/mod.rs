@@ -625,6 +625,9 @@ fn pack_segments<T: Copy + Default + Send>(
             for rr in 0..MR {
                 let mut done = 0;
                 row(b * MR + rr, &mut |k0: usize, vals: &[T]| {
+                    // Recomputed here, not captured: this closure is called through `dyn`, so a
+                    // captured `g` is a load and the 64-byte copies below became `memcpy` calls.
+                    let g = 64 / core::mem::size_of::<T>();
                     for (j, part) in vals.chunks(g).enumerate() {
                         let kk = k0 + j * g;
                         if kk >= kp {
