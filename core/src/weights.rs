@@ -63,6 +63,21 @@ pub enum WeightData<'a> {
     I8 { q: &'a [i8], scale: &'a [f32] },
 }
 
+/// The int8 weight rule (the model files' and the packed transposed convolutions'): one output
+/// row's scale from its largest magnitude (1 for an all-zero row, so `q = 0` decodes exactly).
+pub fn int8_weight_scale(amax: f32) -> f32 {
+    if amax > 0.0 {
+        amax / 127.0
+    } else {
+        1.0
+    }
+}
+
+/// One weight under [`int8_weight_scale`]'s `scale`: rounded half away from zero, clamped to ±127.
+pub fn int8_weight(v: f32, scale: f32) -> i8 {
+    libm::roundf(v / scale).clamp(-127.0, 127.0) as i8
+}
+
 /// A weight matrix `W` used as `y = x · Wᵀ`: `rows` outputs by `cols` inputs.
 ///
 /// Stored row-major `[rows, cols]` (torch `Linear` and `Conv2d` weights, flattened), or, when

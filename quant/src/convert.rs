@@ -12,6 +12,7 @@
 //! over the destination: a failed conversion never leaves a partial file.
 
 use crate::error::{Problem, QuantError};
+use ivggt_core::weights::{int8_weight, int8_weight_scale};
 use crate::model_file::{f16s, f32s, ModelFile, TensorView};
 use half::f16;
 use ivggt_core::model::{StreamVggt, TensorRole};
@@ -408,22 +409,13 @@ fn values(t: &TensorView<'_>) -> Vec<f32> {
 /// Per-row scales `max|w| / 127` (1 for an all-zero row, so nothing divides by zero).
 pub fn int8_scales(w: &[f32], rows: usize) -> Vec<f32> {
     let cols = w.len() / rows.max(1);
-    (0..rows)
-        .map(|r| {
-            let m = w[r * cols..(r + 1) * cols].iter().fold(0f32, |m, v| m.max(v.abs()));
-            if m > 0.0 {
-                m / 127.0
-            } else {
-                1.0
-            }
-        })
-        .collect()
+    (0..rows).map(|r| int8_weight_scale(w[r * cols..(r + 1) * cols].iter().fold(0f32, |m, v| m.max(v.abs())))).collect()
 }
 
-/// `round(w / scale)` clamped to `[-127, 127]`.
+/// `round(w / scale)` clamped to `[-127, 127]` (the core's rule, `weights::int8_weight`).
 pub fn int8_quantize(w: &[f32], scales: &[f32]) -> Vec<i8> {
     let cols = w.len() / scales.len().max(1);
-    w.iter().enumerate().map(|(i, v)| (v / scales[i / cols.max(1)]).round().clamp(-127.0, 127.0) as i8).collect()
+    w.iter().enumerate().map(|(i, v)| int8_weight(*v, scales[i / cols.max(1)])).collect()
 }
 
 fn encode(p: &Plan<'_>, input: &Path, stats: &mut BTreeMap<&'static str, Acc>) -> Result<Vec<u8>, QuantError> {

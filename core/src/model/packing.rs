@@ -18,7 +18,7 @@ use crate::config::ModelConfig;
 use crate::error::{Error, Result};
 use crate::kernels::dispatch::{Compute, ComputeContext};
 use crate::kernels::lowp::{self, PackedGemm};
-use crate::weights::{Linear, Matrix, WeightData};
+use crate::weights::{int8_weight, int8_weight_scale, Linear, Matrix, WeightData};
 
 /// Every packed piece starts on a cache line (and so is aligned for its u16 / i32 elements).
 const ALIGN: usize = 64;
@@ -190,9 +190,9 @@ pub fn quantise_per_output<'a>(w: &Matrix<'_>, q: &'a mut [i8], scale: &'a mut [
     let (n, k) = (w.rows, w.cols);
     for (r, (qr, s)) in q.chunks_exact_mut(k.max(1)).zip(scale.iter_mut()).take(n).enumerate() {
         let amax = (0..k).fold(0f32, |m, c| m.max(w.at(r, c).abs()));
-        *s = if amax > 0.0 { amax / 127.0 } else { 1.0 };
+        *s = int8_weight_scale(amax);
         for (c, v) in qr.iter_mut().enumerate() {
-            *v = libm::roundf(w.at(r, c) / *s).clamp(-127.0, 127.0) as i8;
+            *v = int8_weight(w.at(r, c), *s);
         }
     }
     Matrix { data: WeightData::I8 { q, scale }, rows: n, cols: k, k_major: false }
