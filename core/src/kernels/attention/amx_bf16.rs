@@ -172,31 +172,11 @@ unsafe impl Products for Amx {
             // SAFETY: the caller's contract.
             return unsafe { ctx.write_out(q0, nq, h, ot, l) };
         }
-        let tiles = nq.div_ceil(LANES);
-        assert!(ot.len() >= tiles * LANES * dp && l.len() >= tiles * LANES);
-        // SAFETY: AVX-512F (the kernel's contract); loads inside ot / l (asserted), stores of
-        // 16 values at element eb < d of the rows of queries < nq, which the caller's contract
-        // gives this task.
-        unsafe {
-            for t in 0..tiles {
-                let lanes = LANES.min(nq - t * LANES);
-                let sum = _mm512_loadu_ps(l.as_ptr().add(t * LANES));
-                // `sum > 0 ? 1 / sum : 0`, as `write_group` (a NaN sum gives 0 too).
-                let pos = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(sum, _mm512_setzero_ps());
-                let inv = _mm512_maskz_div_ps(pos, _mm512_set1_ps(1.0), sum);
-                for eb in (0..d).step_by(16) {
-                    let mut r = [_mm512_setzero_si512(); 16];
-                    for (e, re) in r.iter_mut().enumerate() {
-                        let row = _mm512_loadu_ps(ot.as_ptr().add(t * LANES * dp + (eb + e) * LANES));
-                        *re = _mm512_castps_si512(_mm512_mul_ps(row, inv));
-                    }
-                    let c = transpose16(r);
-                    for (i, ci) in c.iter().enumerate().take(lanes) {
-                        _mm512_storeu_si512(ctx.out_row(q0 + t * LANES + i, h).add(eb).cast(), *ci);
-                    }
-                }
-            }
-        }
+        let (out, out_stride) = ctx.out();
+        // SAFETY: the caller's contract (AVX-512F; `ot` / `l` the group's tiles and sums, the
+        // rows of queries q0.. q0+nq of head h this task's); the f32 kernel's writer is the
+        // same products and transposes.
+        unsafe { super::x86::write_group_avx512(out, out_stride, q0, nq, h, d, dp, ot, l) }
     }
 
     unsafe fn chunk(ctx: &Ctx<'_>, b: &mut Bufs<'_>, blk: &KvBlock<'_>, first: usize, len: usize, tiles: usize) -> bool {
@@ -408,34 +388,9 @@ unsafe fn transpose_v16(vrow: &[u16], vt: &mut [u16], d: usize, dp: usize) {
                     let b = _mm512_cvtepu16_epi32(_mm256_loadu_si256(vrow.as_ptr().add((j + 1) * dp + eb).cast()));
                     *rp = _mm512_or_si512(a, _mm512_slli_epi32::<16>(b));
                 }
-                let mut t = [_mm512_setzero_si512(); 16];
-                for i in 0..8 {
-                    t[2 * i] = _mm512_unpacklo_epi32(r[2 * i], r[2 * i + 1]);
-                    t[2 * i + 1] = _mm512_unpackhi_epi32(r[2 * i], r[2 * i + 1]);
-                }
-                let mut u = [_mm512_setzero_si512(); 16];
-                for i in 0..4 {
-                    u[4 * i] = _mm512_unpacklo_epi64(t[4 * i], t[4 * i + 2]);
-                    u[4 * i + 1] = _mm512_unpackhi_epi64(t[4 * i], t[4 * i + 2]);
-                    u[4 * i + 2] = _mm512_unpacklo_epi64(t[4 * i + 1], t[4 * i + 3]);
-                    u[4 * i + 3] = _mm512_unpackhi_epi64(t[4 * i + 1], t[4 * i + 3]);
-                }
-                // u[4i + k], 128-bit lane L: rows 4i..4i+3 at column 4L + k.
-                for k in 0..4 {
-                    let v0 = _mm512_shuffle_i32x4::<0x44>(u[k], u[4 + k]);
-                    let v1 = _mm512_shuffle_i32x4::<0xEE>(u[k], u[4 + k]);
-                    let w0 = _mm512_shuffle_i32x4::<0x44>(u[8 + k], u[12 + k]);
-                    let w1 = _mm512_shuffle_i32x4::<0xEE>(u[8 + k], u[12 + k]);
-                    let out = [
-                        _mm512_shuffle_i32x4::<0x88>(v0, w0),
-                        _mm512_shuffle_i32x4::<0xDD>(v0, w0),
-                        _mm512_shuffle_i32x4::<0x88>(v1, w1),
-                        _mm512_shuffle_i32x4::<0xDD>(v1, w1),
-                    ];
-                    for (l, o) in out.iter().enumerate() {
-                        let e = eb + 4 * l + k;
-                        _mm512_storeu_si512(vt.as_mut_ptr().add(e * KT + jb * 32).cast(), *o);
-                    }
+                // Row e of the transpose: element e of the 16 key pairs.
+                for (e, o) in transpose16(r).iter().enumerate() {
+                    _mm512_storeu_si512(vt.as_mut_ptr().add((eb + e) * KT + jb * 32).cast(), *o);
                 }
             }
         }

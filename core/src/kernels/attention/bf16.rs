@@ -537,13 +537,10 @@ impl Ctx<'_> {
         unsafe { write_group(self.out, self.out_stride, q0, nq, h, self.d, self.dp, ot, l) }
     }
 
-    // For the AMX path's loaders (x86-64 only).
+    /// The output and its row stride (for the AMX path's vector writer).
     #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
-    /// Output row of query `i`, head `h` (its element 0; an address only: the writers' callers
-    /// checked the rows).
-    #[inline(always)]
-    pub(super) fn out_row(&self, i: usize, h: usize) -> *mut f32 {
-        self.out.ptr().wrapping_add(i * self.out_stride + h * self.d)
+    pub(super) fn out(&self) -> (RawOut, usize) {
+        (self.out, self.out_stride)
     }
 
     // For the AMX path's loaders (x86-64 only).
