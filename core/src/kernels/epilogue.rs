@@ -24,7 +24,8 @@ pub enum Epilogue<'a> {
     /// (a packed layer): [`act::gelu_rounded`], relative error below 2⁻¹⁵, which that rounding
     /// (2⁻⁹ for bf16) hides. Picked by the caller, which knows the consumer: [`Epilogue::gelu_for`].
     GeluRounded,
-    /// `x[r * ld + j] += gamma[j] * y[r][j]`; `y` itself is left as it is.
+    /// `x[r * ld + j] += gamma[j] * y[r][j]`; `y` itself is left as it is (or, made by
+    /// [`Epilogue::residual_only`], not stored at all where the driver can skip it).
     ScaledResidual(Residual<'a>),
 }
 
@@ -34,13 +35,30 @@ pub struct Residual<'a> {
     len: usize,
     ld: usize,
     gamma: &'a [f32],
+    /// `y` is read afterwards: false lets a driver that finishes in its own buffer (the
+    /// low-precision write-out) skip the store of `y` (4 MB per block GEMM at 1000 tokens).
+    keep_output: bool,
 }
 
 impl<'a> Epilogue<'a> {
     /// `x[r * ld + j] += gamma[j] * y[r][j]` for every output element.
     pub fn scaled_residual(x: &'a mut [f32], ld: usize, gamma: &'a [f32]) -> Self {
         let len = x.len();
-        Epilogue::ScaledResidual(Residual { x: SharedMut::new(x), len, ld, gamma })
+        Epilogue::ScaledResidual(Residual { x: SharedMut::new(x), len, ld, gamma, keep_output: true })
+    }
+
+    /// [`Epilogue::scaled_residual`] for a caller that never reads `y` afterwards (a block's
+    /// `proj` and `fc2`): the residual is bit-identical, and `y`'s contents afterwards are
+    /// unspecified — the low-precision drivers never store it, the f32 GEMM (which
+    /// accumulates in `y`) leaves its product there.
+    pub fn residual_only(x: &'a mut [f32], ld: usize, gamma: &'a [f32]) -> Self {
+        let len = x.len();
+        Epilogue::ScaledResidual(Residual { x: SharedMut::new(x), len, ld, gamma, keep_output: false })
+    }
+
+    /// Whether the product `y` must be stored (false only for [`Epilogue::residual_only`]).
+    pub fn stores_output(&self) -> bool {
+        !matches!(self, Epilogue::ScaledResidual(r) if !r.keep_output)
     }
 
     /// The GELU for an output consumed by `next`: [`Epilogue::GeluRounded`] when `next` is
@@ -83,24 +101,40 @@ impl<'a> Epilogue<'a> {
     /// # Safety
     /// [`validate`](Self::validate) passed for a shape containing the segment, and no other
     /// thread finishes an overlapping segment (same row, overlapping columns) at the same time.
-    #[inline]
+    ///
+    /// Always inlined: a caller compiled for a wider ISA (`lowp::writeout`) gets the residual
+    /// loop at its width.
+    #[inline(always)]
     pub(crate) unsafe fn apply_segment(&self, row: usize, col0: usize, seg: &mut [f32]) {
         match self {
             Epilogue::None => {}
             Epilogue::Gelu => act::gelu(seg),
             Epilogue::GeluRounded => act::gelu_rounded(seg),
-            Epilogue::ScaledResidual(r) => {
-                let s = row * r.ld + col0;
-                // SAFETY: in bounds by `validate`; disjoint from other threads' segments by the
-                // caller's contract.
-                let x = unsafe { r.x.slice(s..s + seg.len()) };
+            Epilogue::ScaledResidual(_) => {
+                // SAFETY: the caller's contract.
+                let Some((x, gamma)) = (unsafe { self.residual_segment(row, col0, seg.len()) }) else { return };
                 // Multiply then add, not a fused multiply-add: the same rounding as the
                 // unfused residual pass this replaces.
-                for ((xv, yv), g) in x.iter_mut().zip(seg.iter()).zip(&r.gamma[col0..]) {
+                for ((xv, yv), g) in x.iter_mut().zip(seg.iter()).zip(gamma) {
                     *xv += g * yv;
                 }
             }
         }
+    }
+
+    /// For [`Epilogue::ScaledResidual`]: the residual's elements `col0 .. col0 + len` of `row`
+    /// and their LayerScale factors (a vector write-out's view of the same update).
+    ///
+    /// # Safety
+    /// As for [`apply_segment`](Self::apply_segment).
+    #[inline(always)]
+    #[allow(clippy::mut_from_ref)] // a view through `SharedMut`, disjointness the caller's contract
+    pub(crate) unsafe fn residual_segment(&self, row: usize, col0: usize, len: usize) -> Option<(&mut [f32], &[f32])> {
+        let Epilogue::ScaledResidual(r) = self else { return None };
+        let s = row * r.ld + col0;
+        // SAFETY: in bounds by `validate`; disjoint from other threads' segments by the
+        // caller's contract.
+        Some((unsafe { r.x.slice(s..s + len) }, &r.gamma[col0..col0 + len]))
     }
 
     /// Prefetches for writing what finishing the segment `col0 .. col0 + len` of `row` will

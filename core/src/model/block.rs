@@ -245,7 +245,7 @@ impl<'a> Block<'a> {
             }
         };
         // The LayerScaled residual adds and the GELU run inside the GEMMs (kernels::epilogue).
-        linear_then(par, att, n, &self.proj, &Epilogue::scaled_residual(x, c, self.ls1), h, c, s.gemm)?;
+        linear_then(par, att, n, &self.proj, &Epilogue::residual_only(x, c, self.ls1), h, c, s.gemm)?;
 
         let gelu = Epilogue::gelu_for(&self.fc2);
         match (&self.fc1.packed, &self.fc2.packed) {
@@ -257,17 +257,17 @@ impl<'a> Block<'a> {
             {
                 let a = pack_normed(par, p1, x, n, &self.norm2, s.gemm)?;
                 let a2 = p1.matmul_operand_into(par, &a, self.fc1.b, &gelu, p2, mlp, &mut h[..hidden])?;
-                p2.matmul_operand_then(par, &a2, self.fc2.b, &Epilogue::scaled_residual(x, c, self.ls2), h, c)?;
+                p2.matmul_operand_then(par, &a2, self.fc2.b, &Epilogue::residual_only(x, c, self.ls2), h, c)?;
             }
             (Some(p1), _) => {
                 let a = pack_normed(par, p1, x, n, &self.norm2, s.gemm)?;
                 p1.matmul_operand_then(par, &a, self.fc1.b, &gelu, mlp, hidden)?;
-                linear_then(par, mlp, n, &self.fc2, &Epilogue::scaled_residual(x, c, self.ls2), h, c, s.gemm)?;
+                linear_then(par, mlp, n, &self.fc2, &Epilogue::residual_only(x, c, self.ls2), h, c, s.gemm)?;
             }
             (None, _) => {
                 layer_norm_rows(par, x, h, &self.norm2)?;
                 linear_then(par, h, n, &self.fc1, &gelu, mlp, hidden, s.gemm)?;
-                linear_then(par, mlp, n, &self.fc2, &Epilogue::scaled_residual(x, c, self.ls2), h, c, s.gemm)?;
+                linear_then(par, mlp, n, &self.fc2, &Epilogue::residual_only(x, c, self.ls2), h, c, s.gemm)?;
             }
         }
         Ok(update)

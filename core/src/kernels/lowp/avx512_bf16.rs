@@ -9,7 +9,7 @@ use core::arch::x86_64::*;
 const MR: usize = 8;
 
 pub(super) const KERNEL: Bf16Kernel =
-    Bf16Kernel { name: "avx512-bf16", mr: MR, kgroup: 2, tile, begin: no_setup, end: no_setup, tiled: false, prefetches_out: false, kc_bytes: super::KC_BYTES, convert: super::convert::RowConverter::scalar() };
+    Bf16Kernel { name: "avx512-bf16", mr: MR, kgroup: 2, tile, begin: no_setup, end: no_setup, tiled: false, prefetches_out: false, kc_bytes: super::KC_BYTES, convert: super::convert::RowConverter::scalar(), writeout: super::writeout::WriteOut::scalar() };
 
 /// # Safety
 /// The [`Tile`] contract for `MR` rows; the CPU has AVX512-BF16 (checked by `Bf16Isa::kernel`).

@@ -12,7 +12,7 @@ const MR: usize = 4;
 const LANES: usize = 8;
 
 pub(super) const KERNEL: I8Kernel =
-    I8Kernel { name: "avx-vnni", mr: MR, kgroup: 4, tile, begin: no_setup, end: no_setup, tiled: false, prefetches_out: false, kc_bytes: super::KC_BYTES, convert: super::convert::RowConverter::scalar() };
+    I8Kernel { name: "avx-vnni", mr: MR, kgroup: 4, tile, begin: no_setup, end: no_setup, tiled: false, prefetches_out: false, kc_bytes: super::KC_BYTES, convert: super::convert::RowConverter::scalar(), writeout: super::writeout::WriteOut::scalar() };
 
 /// # Safety
 /// The [`Tile`] contract for `MR` rows, `wsum` non-null; the CPU has AVX2 and AVX-VNNI

@@ -33,6 +33,7 @@ pub mod convert;
 pub mod f16;
 pub mod operand;
 pub mod scalar;
+pub mod writeout;
 
 #[cfg(target_arch = "x86_64")]
 pub(crate) mod amx;
@@ -180,6 +181,8 @@ pub struct MicroKernel<T, C> {
     prefetches_out: bool,
     /// Converts the activations (the fastest the CPU runs; bit-identical to the scalar one).
     convert: convert::RowConverter,
+    /// Finishes each output segment (the widest the CPU runs; bit-identical to the scalar one).
+    writeout: writeout::WriteOut,
 }
 
 impl<T, C> MicroKernel<T, C> {
@@ -195,15 +198,25 @@ impl<T, C> MicroKernel<T, C> {
     pub fn kgroup(&self) -> usize {
         self.kgroup
     }
-    /// The same kernel converting activations with the fastest converter `cpu` runs.
     /// The row converter the driver converts this kernel's activations with (a caller that
     /// converts a whole map once, as the convolutions do, must round as the driver would).
     pub(crate) fn converter(&self) -> &convert::RowConverter {
         &self.convert
     }
 
+    /// The write-out this kernel's driver finishes its outputs with.
+    pub fn writeout(&self) -> &writeout::WriteOut {
+        &self.writeout
+    }
+
+    /// The same kernel with the fastest converter and write-out `cpu` runs.
     fn converting_on(self, cpu: &Cpu) -> Self {
-        MicroKernel { convert: convert::RowConverter::new(cpu), ..self }
+        MicroKernel { convert: convert::RowConverter::new(cpu), writeout: writeout::WriteOut::new(cpu), ..self }
+    }
+
+    /// The same kernel with the scalar write-out (the reference the tests compare against).
+    pub fn with_scalar_writeout(self) -> Self {
+        MicroKernel { writeout: writeout::WriteOut::scalar(), ..self }
     }
 }
 
@@ -747,8 +760,9 @@ fn bf16_rows(
             emit(k0, &out[..len]);
         }
     });
+    let wo = kernel.writeout;
     // SAFETY: `ep` validated above; `drive` hands each row segment to one task only.
-    let epilogue = |r: usize, c0: usize, acc: &[f32], dst: &mut [f32]| unsafe { bf16_finish(bias, ep, r, c0, acc, dst) };
+    let epilogue = |r: usize, c0: usize, acc: &[f32], dst: &mut [f32]| unsafe { wo.bf16(bias, ep, r, c0, acc, dst) };
     drive(par, kernel, a, m, kp, w.data, &[], n, ep, epilogue, y, ldy);
     Ok(())
 }
@@ -815,10 +829,9 @@ pub fn matmul_bf16_taps(
             }
         }
     });
-    let epilogue = |_r: usize, c0: usize, acc: &[f32], dst: &mut [f32]| match bias {
-        Some(b) => dst.iter_mut().zip(acc).zip(&b[c0..]).for_each(|((d, a), b)| *d = a + b),
-        None => dst.iter_mut().zip(acc).for_each(|(d, a)| *d = a + 0.0),
-    };
+    let wo = kernel.writeout;
+    // SAFETY: no epilogue; `drive` hands each row segment to one task only.
+    let epilogue = |r: usize, c0: usize, acc: &[f32], dst: &mut [f32]| unsafe { wo.bf16(bias, &Epilogue::None, r, c0, acc, dst) };
     drive(par, kernel, a, m, kp, w.data, &[], n, &Epilogue::None, epilogue, y, ldy);
     Ok(())
 }
@@ -864,21 +877,6 @@ pub fn matmul_i8_emitted(
     }
     i8_product(par, kernel, a, sa, m, w, bias, &Epilogue::None, y, ldy);
     Ok(())
-}
-
-/// The bf16 write-out of one row segment: `dst = acc + b`, then `ep`. Whole row segments, so
-/// that the loops vectorise (per element it cost a quarter of the AMX call's time).
-///
-/// # Safety
-/// As for [`Epilogue::apply_segment`]: `ep` validated for the shape, the segment this task's.
-#[inline]
-unsafe fn bf16_finish(bias: Option<&[f32]>, ep: &Epilogue<'_>, r: usize, c0: usize, acc: &[f32], dst: &mut [f32]) {
-    match bias {
-        Some(b) => dst.iter_mut().zip(acc).zip(&b[c0..]).for_each(|((d, a), b)| *d = a + b),
-        None => dst.iter_mut().zip(acc).for_each(|(d, a)| *d = a + 0.0),
-    }
-    // SAFETY: the caller's contract.
-    unsafe { ep.apply_segment(r, c0, dst) };
 }
 
 /// `y = quant(x) · Wᵀ + b` with int8 arithmetic on `kernel` (see the module docs).
@@ -1020,21 +1018,10 @@ fn i8_product(
     y: &mut [f32],
     ldy: usize,
 ) {
-    let sw = w.scale;
-    let epilogue = |r: usize, c0: usize, acc: &[i32], dst: &mut [f32]| {
-        let (s, sw) = (sa[r], &sw[c0..]);
-        match bias {
-            Some(b) => dst
-                .iter_mut()
-                .zip(acc)
-                .zip(sw.iter().zip(&b[c0..]))
-                .for_each(|((d, a), (w, b))| *d = *a as f32 * (s * w) + b),
-            None => dst.iter_mut().zip(acc).zip(sw).for_each(|((d, a), w)| *d = *a as f32 * (s * w) + 0.0),
-        }
-        // SAFETY: the caller validated `ep` for this shape; `drive` hands each row segment to
-        // one task only.
-        unsafe { ep.apply_segment(r, c0, dst) };
-    };
+    let (sw, wo) = (w.scale, kernel.writeout);
+    // SAFETY: the caller validated `ep` for this shape; `drive` hands each row segment to one
+    // task only.
+    let epilogue = |r: usize, c0: usize, acc: &[i32], dst: &mut [f32]| unsafe { wo.i8(bias, sw, sa[r], ep, r, c0, acc, dst) };
     drive(par, kernel, a, m, round_up(w.k, I8_KB), w.q, w.sums, w.n, ep, epilogue, y, ldy);
 }
 
@@ -1083,6 +1070,9 @@ fn drive<T: Sync, C: Copy + Default>(
     let tasks = par.threads().clamp(1, blocks);
     let out = SharedMut::new(y);
     let kernel = *kernel;
+    // `y` dead (`Epilogue::residual_only`): each segment is finished in a buffer in L1 and `y`
+    // is neither stored to nor prefetched.
+    let store = ep.stores_output();
     par.run(tasks, &|t| {
         let mut c = [C::default(); GROUP * MR * NR];
         let mine = split_range(blocks, tasks, t);
@@ -1090,9 +1080,14 @@ fn drive<T: Sync, C: Copy + Default>(
         let write_out = |c: &[C], r0: usize, cb: usize| {
             let c0 = cb * NR;
             let cols = NR.min(n - c0);
+            let mut sink = [0f32; NR];
             for r in r0..(r0 + MR).min(m) {
-                // SAFETY: columns c0..c0+cols of row r belong to this task only.
-                let dst = unsafe { out.slice(r * ldy + c0..r * ldy + c0 + cols) };
+                let dst = if store {
+                    // SAFETY: columns c0..c0+cols of row r belong to this task only.
+                    unsafe { out.slice(r * ldy + c0..r * ldy + c0 + cols) }
+                } else {
+                    &mut sink[..cols]
+                };
                 epilogue(r, c0, &c[(r - r0) * NR..][..cols], dst);
             }
         };
@@ -1102,7 +1097,7 @@ fn drive<T: Sync, C: Copy + Default>(
         // the stores were a quarter of the GEMM's time.
         let prefetch = |r0: usize, cols: core::ops::Range<usize>| {
             for r in r0..(r0 + MR).min(m) {
-                if r - r0 >= own {
+                if store && r - r0 >= own {
                     cache::prefetch_write_range(out.ptr_at(r * ldy + cols.start), cols.len());
                 }
                 ep.prefetch_segment(r, cols.start, cols.len());
@@ -1142,7 +1137,7 @@ fn drive<T: Sync, C: Copy + Default>(
                                     kc: kc.min(kp - k0),
                                     accumulate: k0 > 0,
                                     c: c[at + rr * NR..].as_mut_ptr(),
-                                    out: if kernel.prefetches_out && k0 + kc >= kp {
+                                    out: if kernel.prefetches_out && store && k0 + kc >= kp {
                                         out.ptr_at(r0 * ldy + cb * NR)
                                     } else {
                                         core::ptr::null()

@@ -10,7 +10,7 @@
 //! before (the second read of each 16 kB row, for its values after its maximum, hits L1).
 
 use super::{
-    bf16_finish, bf16_scratch_len, check_len, drive, i8_operands, i8_product, i8_scratch_len, pack_segments, round_up,
+    bf16_scratch_len, check_len, drive, i8_operands, i8_product, i8_scratch_len, pack_segments, round_up,
     row_scales, PackedGemm, BF16_KB, I8_KB, MR, NR, SEGMENT,
 };
 use crate::error::{Error, Result};
@@ -151,8 +151,9 @@ impl PackedGemm<'_> {
         }
         match (self, a) {
             (PackedGemm::Bf16(w, kernel), Operand::Bf16 { a, .. }) => {
+                let wo = kernel.writeout;
                 // SAFETY: `ep` validated above; `drive` hands each row segment to one task only.
-                let epilogue = |r: usize, c0: usize, acc: &[f32], dst: &mut [f32]| unsafe { bf16_finish(bias, ep, r, c0, acc, dst) };
+                let epilogue = |r: usize, c0: usize, acc: &[f32], dst: &mut [f32]| unsafe { wo.bf16(bias, ep, r, c0, acc, dst) };
                 drive(par, kernel, a, m, round_up(w.k, BF16_KB), w.data, &[], n, ep, epilogue, y, ldy);
             }
             (PackedGemm::I8(w, kernel), Operand::I8 { a, scales, .. }) => i8_product(par, kernel, a, scales, m, w, bias, ep, y, ldy),
@@ -203,14 +204,14 @@ impl PackedGemm<'_> {
             }
         }
         if m > 0 && n > 0 {
-            let conv = kernel2.convert;
+            let (conv, wo) = (kernel2.convert, kernel.writeout);
             let shared = SharedMut::new(&mut *out);
             // `line` with row stride 0: a segment's f32 values land in `line[c0 .. c0 + 32]`,
             // which only the task owning column block c0 / 32 touches (`drive` splits columns),
             // and stay in L1 until rounded.
             let epilogue = |r: usize, c0: usize, acc: &[f32], seg: &mut [f32]| {
                 // SAFETY: `ep` validated above; `drive` hands each row segment to one task only.
-                unsafe { bf16_finish(bias, ep, r, c0, acc, seg) };
+                unsafe { wo.bf16(bias, ep, r, c0, acc, seg) };
                 let mut q = [0u16; NR];
                 conv.bf16_segment(seg, &mut q);
                 // SAFETY: the 32 values at `at(r, c0)` lie within row block r / MR (c0 < kp2,

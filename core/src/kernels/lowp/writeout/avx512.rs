@@ -1,0 +1,106 @@
+//! The write-out in AVX-512F: 16 lanes at a time, the ragged end of a segment by mask (a
+//! segment is at most 32 outputs, too short for an autovectorised loop's main body at this
+//! width). The residual update is fused into the same pass; GELU runs after it, as in the
+//! scalar order (`act::gelu` is itself AVX-512 here).
+
+use super::WriteOut;
+use crate::kernels::epilogue::Epilogue;
+use core::arch::x86_64::*;
+
+pub(super) const WRITEOUT: WriteOut = WriteOut { name: "avx512f", bf16: bf16_entry, i8: i8_entry };
+
+/// Lanes `0..len` of a 16-lane block.
+#[inline(always)]
+fn lanes(len: usize) -> __mmask16 {
+    if len >= 16 { 0xffff } else { (1u16 << len) - 1 }
+}
+
+/// Stores `d` (lanes `m`) at `dst`, and adds `gamma ⊙ d` to the residual `x` if there is one:
+/// a multiply then an add, as the scalar epilogue.
+///
+/// # Safety
+/// AVX-512F; lanes `m` of `dst`, `x` and `g` valid.
+#[inline]
+#[target_feature(enable = "avx512f")]
+unsafe fn store(d: __m512, m: __mmask16, dst: *mut f32, res: Option<(*mut f32, *const f32)>) {
+    // SAFETY: the caller's contract (masked lanes are neither read nor written).
+    unsafe {
+        _mm512_mask_storeu_ps(dst, m, d);
+        if let Some((x, g)) = res {
+            let xv = _mm512_maskz_loadu_ps(m, x);
+            let gv = _mm512_maskz_loadu_ps(m, g);
+            _mm512_mask_storeu_ps(x, m, _mm512_add_ps(xv, _mm512_mul_ps(gv, d)));
+        }
+    }
+}
+
+/// # Safety
+/// As [`WriteOut::bf16`]; the CPU has AVX-512F (only [`WriteOut::new`] hands this out).
+unsafe fn bf16_entry(bias: Option<&[f32]>, ep: &Epilogue<'_>, r: usize, c0: usize, acc: &[f32], dst: &mut [f32]) {
+    // SAFETY: forwarded.
+    unsafe { bf16(bias, ep, r, c0, acc, dst) }
+}
+
+#[target_feature(enable = "avx512f")]
+unsafe fn bf16(bias: Option<&[f32]>, ep: &Epilogue<'_>, r: usize, c0: usize, acc: &[f32], dst: &mut [f32]) {
+    let n = dst.len();
+    let acc = &acc[..n];
+    let bias = bias.map(|b| &b[c0..c0 + n]);
+    // SAFETY: the caller's contract.
+    let res = unsafe { ep.residual_segment(r, c0, n) }.map(|(x, g)| (x.as_mut_ptr(), g.as_ptr()));
+    for i in (0..n).step_by(16) {
+        let m = lanes(n - i);
+        // SAFETY: lanes `m` from `i` lie within the `n`-long slices above.
+        unsafe {
+            let a = _mm512_maskz_loadu_ps(m, acc.as_ptr().add(i));
+            let b = match bias {
+                Some(b) => _mm512_maskz_loadu_ps(m, b.as_ptr().add(i)),
+                None => _mm512_setzero_ps(),
+            };
+            let res = res.map(|(x, g)| (x.add(i), g.add(i)));
+            store(_mm512_add_ps(a, b), m, dst.as_mut_ptr().add(i), res);
+        }
+    }
+    if !matches!(ep, Epilogue::ScaledResidual(_)) {
+        // SAFETY: the caller's contract.
+        unsafe { ep.apply_segment(r, c0, dst) };
+    }
+}
+
+/// # Safety
+/// As [`WriteOut::i8`]; the CPU has AVX-512F (only [`WriteOut::new`] hands this out).
+#[allow(clippy::too_many_arguments)]
+unsafe fn i8_entry(bias: Option<&[f32]>, sw: &[f32], s: f32, ep: &Epilogue<'_>, r: usize, c0: usize, acc: &[i32], dst: &mut [f32]) {
+    // SAFETY: forwarded.
+    unsafe { i8(bias, sw, s, ep, r, c0, acc, dst) }
+}
+
+#[allow(clippy::too_many_arguments)]
+#[target_feature(enable = "avx512f")]
+unsafe fn i8(bias: Option<&[f32]>, sw: &[f32], s: f32, ep: &Epilogue<'_>, r: usize, c0: usize, acc: &[i32], dst: &mut [f32]) {
+    let n = dst.len();
+    let (acc, sw) = (&acc[..n], &sw[c0..c0 + n]);
+    let bias = bias.map(|b| &b[c0..c0 + n]);
+    // SAFETY: the caller's contract.
+    let res = unsafe { ep.residual_segment(r, c0, n) }.map(|(x, g)| (x.as_mut_ptr(), g.as_ptr()));
+    let sv = _mm512_set1_ps(s);
+    for i in (0..n).step_by(16) {
+        let m = lanes(n - i);
+        // SAFETY: lanes `m` from `i` lie within the `n`-long slices above.
+        unsafe {
+            // `vcvtdq2ps` rounds to nearest (the default MXCSR), as `as f32` does.
+            let a = _mm512_cvtepi32_ps(_mm512_maskz_loadu_epi32(m, acc.as_ptr().add(i)));
+            let w = _mm512_maskz_loadu_ps(m, sw.as_ptr().add(i));
+            let b = match bias {
+                Some(b) => _mm512_maskz_loadu_ps(m, b.as_ptr().add(i)),
+                None => _mm512_setzero_ps(),
+            };
+            let res = res.map(|(x, g)| (x.add(i), g.add(i)));
+            store(_mm512_add_ps(_mm512_mul_ps(a, _mm512_mul_ps(sv, w)), b), m, dst.as_mut_ptr().add(i), res);
+        }
+    }
+    if !matches!(ep, Epilogue::ScaledResidual(_)) {
+        // SAFETY: the caller's contract.
+        unsafe { ep.apply_segment(r, c0, dst) };
+    }
+}
