@@ -15,22 +15,41 @@ fn lanes(len: usize) -> __mmask16 {
     if len >= 16 { 0xffff } else { (1u16 << len) - 1 }
 }
 
-/// Stores `d` (lanes `m`) at `dst`, and adds `gamma ⊙ d` to the residual `x` if there is one:
+/// Stores `d` (lanes `m`) at `dst`, and adds `g ⊙ d` to the residual `x` unless it is null:
 /// a multiply then an add, as the scalar epilogue.
 ///
 /// # Safety
-/// AVX-512F; lanes `m` of `dst`, `x` and `g` valid.
+/// AVX-512F; lanes `m` of `dst` (and of `x`, `g` unless null) valid.
 #[inline]
 #[target_feature(enable = "avx512f")]
-unsafe fn store(d: __m512, m: __mmask16, dst: *mut f32, res: Option<(*mut f32, *const f32)>) {
+unsafe fn store(d: __m512, m: __mmask16, dst: *mut f32, x: *mut f32, g: *const f32) {
     // SAFETY: the caller's contract (masked lanes are neither read nor written).
     unsafe {
         _mm512_mask_storeu_ps(dst, m, d);
-        if let Some((x, g)) = res {
+        if !x.is_null() {
             let xv = _mm512_maskz_loadu_ps(m, x);
             let gv = _mm512_maskz_loadu_ps(m, g);
             _mm512_mask_storeu_ps(x, m, _mm512_add_ps(xv, _mm512_mul_ps(gv, d)));
         }
+    }
+}
+
+/// The residual's and gamma's first elements for the segment, or nulls (no residual), and the
+/// bias from `col0`, or null: plain pointers, so the loops carry no `Option` (its closures
+/// were not inlined into these functions).
+///
+/// # Safety
+/// As [`Epilogue::residual_segment`]; `bias` (if any) holds `col0 + n` values.
+#[inline(always)]
+unsafe fn pointers(bias: Option<&[f32]>, ep: &Epilogue<'_>, r: usize, c0: usize, n: usize) -> (*const f32, *mut f32, *const f32) {
+    let b = match bias {
+        Some(b) => b[c0..c0 + n].as_ptr(),
+        None => core::ptr::null(),
+    };
+    // SAFETY: the caller's contract.
+    match unsafe { ep.residual_segment(r, c0, n) } {
+        Some((x, g)) => (b, x.as_mut_ptr(), g.as_ptr()),
+        None => (b, core::ptr::null_mut(), core::ptr::null()),
     }
 }
 
@@ -45,20 +64,16 @@ unsafe fn bf16_entry(bias: Option<&[f32]>, ep: &Epilogue<'_>, r: usize, c0: usiz
 unsafe fn bf16(bias: Option<&[f32]>, ep: &Epilogue<'_>, r: usize, c0: usize, acc: &[f32], dst: &mut [f32]) {
     let n = dst.len();
     let acc = &acc[..n];
-    let bias = bias.map(|b| &b[c0..c0 + n]);
     // SAFETY: the caller's contract.
-    let res = unsafe { ep.residual_segment(r, c0, n) }.map(|(x, g)| (x.as_mut_ptr(), g.as_ptr()));
+    let (bp, xp, gp) = unsafe { pointers(bias, ep, r, c0, n) };
     for i in (0..n).step_by(16) {
         let m = lanes(n - i);
         // SAFETY: lanes `m` from `i` lie within the `n`-long slices above.
         unsafe {
             let a = _mm512_maskz_loadu_ps(m, acc.as_ptr().add(i));
-            let b = match bias {
-                Some(b) => _mm512_maskz_loadu_ps(m, b.as_ptr().add(i)),
-                None => _mm512_setzero_ps(),
-            };
-            let res = res.map(|(x, g)| (x.add(i), g.add(i)));
-            store(_mm512_add_ps(a, b), m, dst.as_mut_ptr().add(i), res);
+            let b = if bp.is_null() { _mm512_setzero_ps() } else { _mm512_maskz_loadu_ps(m, bp.add(i)) };
+            let (x, g) = if xp.is_null() { (xp, gp) } else { (xp.add(i), gp.add(i)) };
+            store(_mm512_add_ps(a, b), m, dst.as_mut_ptr().add(i), x, g);
         }
     }
     if !matches!(ep, Epilogue::ScaledResidual(_)) {
@@ -80,9 +95,8 @@ unsafe fn i8_entry(bias: Option<&[f32]>, sw: &[f32], s: f32, ep: &Epilogue<'_>, 
 unsafe fn i8(bias: Option<&[f32]>, sw: &[f32], s: f32, ep: &Epilogue<'_>, r: usize, c0: usize, acc: &[i32], dst: &mut [f32]) {
     let n = dst.len();
     let (acc, sw) = (&acc[..n], &sw[c0..c0 + n]);
-    let bias = bias.map(|b| &b[c0..c0 + n]);
     // SAFETY: the caller's contract.
-    let res = unsafe { ep.residual_segment(r, c0, n) }.map(|(x, g)| (x.as_mut_ptr(), g.as_ptr()));
+    let (bp, xp, gp) = unsafe { pointers(bias, ep, r, c0, n) };
     let sv = _mm512_set1_ps(s);
     for i in (0..n).step_by(16) {
         let m = lanes(n - i);
@@ -91,12 +105,9 @@ unsafe fn i8(bias: Option<&[f32]>, sw: &[f32], s: f32, ep: &Epilogue<'_>, r: usi
             // `vcvtdq2ps` rounds to nearest (the default MXCSR), as `as f32` does.
             let a = _mm512_cvtepi32_ps(_mm512_maskz_loadu_epi32(m, acc.as_ptr().add(i)));
             let w = _mm512_maskz_loadu_ps(m, sw.as_ptr().add(i));
-            let b = match bias {
-                Some(b) => _mm512_maskz_loadu_ps(m, b.as_ptr().add(i)),
-                None => _mm512_setzero_ps(),
-            };
-            let res = res.map(|(x, g)| (x.add(i), g.add(i)));
-            store(_mm512_add_ps(_mm512_mul_ps(a, _mm512_mul_ps(sv, w)), b), m, dst.as_mut_ptr().add(i), res);
+            let b = if bp.is_null() { _mm512_setzero_ps() } else { _mm512_maskz_loadu_ps(m, bp.add(i)) };
+            let (x, g) = if xp.is_null() { (xp, gp) } else { (xp.add(i), gp.add(i)) };
+            store(_mm512_add_ps(_mm512_mul_ps(a, _mm512_mul_ps(sv, w)), b), m, dst.as_mut_ptr().add(i), x, g);
         }
     }
     if !matches!(ep, Epilogue::ScaledResidual(_)) {
