@@ -734,11 +734,7 @@ fn bf16_rows(
     let (n, k, m) = (w.n, w.k, src.rows());
     check_io(src, k, n, bias, y, ldy)?;
     ep.validate(m, n)?;
-    check_len("lowp::matmul_bf16: scratch", bf16_scratch_len(m, k), scratch.len())?;
-    if w.kgroup != kernel.kgroup {
-        return Err(Error::BadInput { what: "lowp::matmul_bf16: weights packed for another kernel's layout" });
-    }
-    if m == 0 || n == 0 {
+    if !bf16_ready(kernel, w, m, scratch)? {
         return Ok(());
     }
     let kp = round_up(k, BF16_KB);
@@ -792,11 +788,7 @@ pub fn matmul_bf16_taps(
         return Err(Error::BadInput { what: "lowp::matmul_bf16_taps: taps are not whole 64-byte runs of K" });
     }
     check_out(m, n, bias, y, ldy)?;
-    check_len("lowp::matmul_bf16: scratch", bf16_scratch_len(m, k), scratch.len())?;
-    if w.kgroup != kernel.kgroup {
-        return Err(Error::BadInput { what: "lowp::matmul_bf16: weights packed for another kernel's layout" });
-    }
-    if m == 0 || n == 0 {
+    if !bf16_ready(kernel, w, m, scratch)? {
         return Ok(());
     }
     const G: usize = 32; // bf16 values in 64 bytes
@@ -857,11 +849,7 @@ pub fn matmul_i8_emitted(
 ) -> Result<()> {
     let (n, k) = (w.n, w.k);
     check_out(m, n, bias, y, ldy)?;
-    check_len("lowp::matmul_i8: scratch", i8_scratch_len(m, k), scratch.len())?;
-    if w.kgroup != kernel.kgroup {
-        return Err(Error::BadInput { what: "lowp::matmul_i8: weights packed for another kernel's layout" });
-    }
-    if m == 0 || n == 0 {
+    if !i8_ready(kernel, w, m, scratch)? {
         return Ok(());
     }
     let (a, sa) = i8_operands(scratch, m, k);
@@ -913,11 +901,7 @@ pub fn matmul_i8_then(
     let (n, k) = (w.n, w.k);
     check_io(&Dense::new(x, m, k), k, n, bias, y, ldy)?;
     ep.validate(m, n)?;
-    check_len("lowp::matmul_i8: scratch", i8_scratch_len(m, k), scratch.len())?;
-    if w.kgroup != kernel.kgroup {
-        return Err(Error::BadInput { what: "lowp::matmul_i8: weights packed for another kernel's layout" });
-    }
-    if m == 0 || n == 0 {
+    if !i8_ready(kernel, w, m, scratch)? {
         return Ok(());
     }
     let (a, sa) = i8_operands(scratch, m, k);
@@ -958,11 +942,7 @@ pub fn matmul_i8_rows(
 ) -> Result<()> {
     let (n, k, m) = (w.n, w.k, src.rows());
     check_io(src, k, n, bias, y, ldy)?;
-    check_len("lowp::matmul_i8: scratch", i8_scratch_len(m, k), scratch.len())?;
-    if w.kgroup != kernel.kgroup {
-        return Err(Error::BadInput { what: "lowp::matmul_i8: weights packed for another kernel's layout" });
-    }
-    if m == 0 || n == 0 {
+    if !i8_ready(kernel, w, m, scratch)? {
         return Ok(());
     }
     let (a, sa) = i8_operands(scratch, m, k);
@@ -1173,6 +1153,25 @@ fn drive<T: Sync, C: Copy + Default>(
         // SAFETY: pairs with `begin` on this thread.
         unsafe { (kernel.end)() };
     });
+}
+
+/// What every bf16 entry checks after its shapes: the scratch for `m` rows, and weights packed
+/// in the kernel's layout. `Ok(false)`: nothing to compute (`m` or N is 0).
+fn bf16_ready(kernel: &Bf16Kernel, w: &PackedBf16<'_>, m: usize, scratch: &[f32]) -> Result<bool> {
+    check_len("lowp::matmul_bf16: scratch", bf16_scratch_len(m, w.k), scratch.len())?;
+    if w.kgroup != kernel.kgroup {
+        return Err(Error::BadInput { what: "lowp::matmul_bf16: weights packed for another kernel's layout" });
+    }
+    Ok(m > 0 && w.n > 0)
+}
+
+/// [`bf16_ready`] for the int8 entries.
+fn i8_ready(kernel: &I8Kernel, w: &PackedI8<'_>, m: usize, scratch: &[f32]) -> Result<bool> {
+    check_len("lowp::matmul_i8: scratch", i8_scratch_len(m, w.k), scratch.len())?;
+    if w.kgroup != kernel.kgroup {
+        return Err(Error::BadInput { what: "lowp::matmul_i8: weights packed for another kernel's layout" });
+    }
+    Ok(m > 0 && w.n > 0)
 }
 
 fn check_len(what: &'static str, needed: usize, got: usize) -> Result<()> {

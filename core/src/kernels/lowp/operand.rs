@@ -10,7 +10,7 @@
 //! before (the second read of each 16 kB row, for its values after its maximum, hits L1).
 
 use super::{
-    bf16_scratch_len, check_len, drive, i8_operands, i8_product, i8_scratch_len, pack_segments, round_up,
+    bf16_scratch_len, check_len, check_out, drive, i8_operands, i8_product, i8_scratch_len, pack_segments, round_up,
     row_scales, PackedGemm, BF16_KB, I8_KB, MR, NR, SEGMENT,
 };
 use crate::error::{Error, Result};
@@ -241,17 +241,4 @@ impl PackedGemm<'_> {
             Err(Error::BadInput { what: OTHER_LAYOUT })
         }
     }
-}
-
-fn check_out(m: usize, n: usize, bias: Option<&[f32]>, y: &[f32], ldy: usize) -> Result<()> {
-    if let Some(b) = bias {
-        check_len("lowp: bias", n, b.len())?;
-    }
-    if ldy < n {
-        return Err(Error::BadInput { what: "lowp: output stride below the output width" });
-    }
-    if m > 0 {
-        check_len("lowp: output", (m - 1) * ldy + n, y.len())?;
-    }
-    Ok(())
 }
