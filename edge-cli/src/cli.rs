@@ -58,6 +58,26 @@ impl KvArg {
     }
 }
 
+/// The worker pool the kernels fan out through.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum PoolArg {
+    /// rayon: idle workers sleep at once (the better neighbour on a shared machine).
+    Rayon,
+    /// Workers spin 2 ms for the next call before sleeping (fewer wake-ups: faster on a box
+    /// that runs only this).
+    Spin,
+}
+
+impl PoolArg {
+    /// The executor of this kind for `threads` workers (0 = one per core).
+    pub fn executor(self, threads: usize) -> Result<crate::exec::Executor, String> {
+        match self {
+            PoolArg::Rayon => crate::exec::pool(threads),
+            PoolArg::Spin => crate::exec::spinning_pool(threads),
+        }
+    }
+}
+
 /// How the KV arenas are sized.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum ArenaArg {
@@ -124,6 +144,9 @@ pub struct StreamArgs {
     /// Worker threads (0 = one per core).
     #[arg(long, value_name = "N", default_value_t = 0)]
     pub threads: usize,
+    /// Worker pool: rayon, or spin (workers wait 2 ms for the next call; for a dedicated box).
+    #[arg(long, value_enum, default_value_t = PoolArg::Rayon)]
+    pub pool: PoolArg,
     /// Arithmetic of the transformer's dense layers: auto, f32, bf16 (f32/f16 files) or int8 (int8 files).
     #[arg(long, value_enum, default_value_t = ComputeArg::Auto)]
     pub compute: ComputeArg,

@@ -157,7 +157,7 @@ pub fn stream(
 ) -> Result<Summary> {
     let cfg = *model.config();
     let (h, w) = source.frame_size();
-    let par = crate::exec::pool(a.threads).map_err(Error::new)?;
+    let par = a.pool.executor(a.threads).map_err(Error::new)?;
     let ctx = crate::compute::context();
     let compute = crate::compute::choose(a.compute, &ctx, model.int8_weights(), &label.name)?;
     let packed_bytes = ivggt_core::model::packing::packed_weights_bytes(&cfg, compute);

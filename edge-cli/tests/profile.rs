@@ -1,5 +1,6 @@
 //! `--profile`: `summary.json` gets `"stages"` (every stage, in frame order, shares adding up
 //! to one) and stdout a table; without the flag neither appears and the outputs are the same.
+//! `--pool`: the worker pool changes no output byte.
 
 mod common;
 use common::{ivggt, scratch};
@@ -59,4 +60,23 @@ fn profile_adds_stages_to_the_summary_and_a_table() {
     for f in ["depth/000002.npy", "points/000002.npy", "cameras.jsonl"] {
         assert_eq!(std::fs::read(on.join(f)).unwrap(), std::fs::read(off.join(f)).unwrap(), "{f}");
     }
+}
+
+/// `--pool spin` runs the same arithmetic on other workers: the same bytes as rayon's; an unknown
+/// pool is a usage error naming the choices.
+#[test]
+fn the_spinning_pool_writes_the_same_outputs_as_rayon() {
+    let d = scratch("pool");
+    let (spin, rayon) = (d.join("spin"), d.join("rayon"));
+    for (pool, out) in [("spin", &spin), ("rayon", &rayon)] {
+        let o = ivggt(&["demo", "--frames", "3", "--threads", "2", "--pool", pool, "--output", out.to_str().unwrap()]);
+        assert!(o.status.success(), "{pool}: {}", common::stderr(&o));
+    }
+    for f in ["depth/000002.npy", "points/000002.npy", "cameras.jsonl"] {
+        assert_eq!(std::fs::read(spin.join(f)).unwrap(), std::fs::read(rayon.join(f)).unwrap(), "{f}");
+    }
+    let o = ivggt(&["demo", "--frames", "1", "--pool", "fast", "--output", d.join("bad").to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    let e = common::stderr(&o);
+    assert!(e.contains("invalid value 'fast' for '--pool <POOL>'") && e.contains("[possible values: rayon, spin]"), "{e}");
 }
