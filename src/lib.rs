@@ -2,6 +2,7 @@
 //! golden vectors live, an owned tensor store to read them, and the parity comparison.
 
 pub mod accuracy;
+pub mod rng;
 pub mod threads;
 
 use ivggt_core::model::{StreamVggt, TensorRole};

@@ -15,19 +15,7 @@ use ivggt_core::model::packing::quantise_per_output;
 use ivggt_core::weights::{Linear, Matrix, WeightData};
 use ivggt_core::{Error, Parallel, Sequential};
 use ivggt_suite::threads::OsThreads;
-
-struct Rng(u64);
-impl Rng {
-    fn next(&mut self) -> f32 {
-        self.0 ^= self.0 << 13;
-        self.0 ^= self.0 >> 7;
-        self.0 ^= self.0 << 17;
-        ((self.0 >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-    }
-    fn vec(&mut self, n: usize, amp: f32) -> Vec<f32> {
-        (0..n).map(|_| self.next() * amp).collect()
-    }
-}
+use ivggt_suite::rng::Rng;
 
 fn bf16_kernels(cpu: &Cpu) -> Vec<Bf16Kernel> {
     Bf16Isa::ALL.iter().filter_map(|isa| isa.kernel(cpu)).collect()

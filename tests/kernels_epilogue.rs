@@ -11,19 +11,7 @@ use ivggt_core::kernels::gemm::{gemm_scratch_len, matmul_fused_with, matmul_with
 use ivggt_core::kernels::linear::{linear, linear_scratch_len};
 use ivggt_core::weights::{Linear, Matrix, WeightData};
 use ivggt_core::{Error, Parallel, Sequential};
-
-struct Rng(u64);
-impl Rng {
-    fn next(&mut self) -> f32 {
-        self.0 ^= self.0 << 13;
-        self.0 ^= self.0 >> 7;
-        self.0 ^= self.0 << 17;
-        ((self.0 >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-    }
-    fn vec(&mut self, n: usize, amp: f32) -> Vec<f32> {
-        (0..n).map(|_| self.next() * amp).collect()
-    }
-}
+use ivggt_suite::rng::Rng;
 
 /// Runs tasks in reverse order, so no result may depend on the order tasks finish in.
 struct Reverse(usize);

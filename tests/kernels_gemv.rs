@@ -9,19 +9,7 @@
 use ivggt_core::kernels::gemm::{gemm_scratch_len, matmul_with, Dense, GemmPath};
 use ivggt_core::weights::{Matrix, WeightData};
 use ivggt_core::Parallel;
-
-struct Rng(u64);
-impl Rng {
-    fn next(&mut self) -> f32 {
-        self.0 ^= self.0 << 13;
-        self.0 ^= self.0 >> 7;
-        self.0 ^= self.0 << 17;
-        ((self.0 >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-    }
-    fn vec(&mut self, n: usize, amp: f32) -> Vec<f32> {
-        (0..n).map(|_| self.next() * amp).collect()
-    }
-}
+use ivggt_suite::rng::Rng;
 
 #[test]
 fn few_row_products_match_reference_on_every_path() {
