@@ -25,20 +25,13 @@ use std::collections::HashMap;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;
 
-/// This thread's CPU time in microseconds.
+#[path = "../benches/support/cpu_time.rs"]
+#[allow(dead_code)] // only `cpu_time` is used here
+mod cpu_time;
+
+/// This thread's CPU time in microseconds (the benches' clock: `cpu_time(1)` is the thread's).
 fn thread_cpu_us() -> u64 {
-    #[repr(C)]
-    struct Timespec {
-        sec: i64,
-        nsec: i64,
-    }
-    extern "C" {
-        fn clock_gettime(clock: i32, t: *mut Timespec) -> i32;
-    }
-    let mut t = Timespec { sec: 0, nsec: 0 };
-    // SAFETY: clock_gettime writes one timespec through a valid pointer (3: this thread's CPU).
-    unsafe { clock_gettime(3, &mut t) };
-    t.sec as u64 * 1_000_000 + t.nsec as u64 / 1000
+    cpu_time::cpu_time(1).as_micros() as u64
 }
 
 thread_local! {
