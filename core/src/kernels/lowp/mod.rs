@@ -756,10 +756,7 @@ fn bf16_rows(
             emit(k0, &out[..len]);
         }
     });
-    let wo = kernel.writeout;
-    // SAFETY: `ep` validated above; `drive` hands each row segment to one task only.
-    let epilogue = |r: usize, c0: usize, acc: &[f32], dst: &mut [f32]| unsafe { wo.bf16(bias, ep, r, c0, acc, dst) };
-    drive(par, kernel, a, m, kp, w.data, &[], n, ep, epilogue, y, ldy);
+    bf16_product(par, kernel, a, m, w, bias, ep, y, ldy);
     Ok(())
 }
 
@@ -768,8 +765,7 @@ pub type TapRows<'a> = dyn Fn(usize, usize) -> Option<&'a [u16]> + Sync + 'a;
 
 /// [`matmul_bf16_rows`] on `m` im2col rows of `taps` runs of `cin` (a multiple of 32) bf16
 /// values each, `tap(r, t)` (from a map converted once): the runs are copied into the operand
-/// layout 64 bytes at a time, with no per-segment call (through [`pack_segments`] the copies
-/// were calls to `memcpy`).
+/// layout as they are, with no conversion per tap.
 #[allow(clippy::too_many_arguments)]
 pub fn matmul_bf16_taps(
     par: &dyn Parallel,
@@ -791,40 +787,23 @@ pub fn matmul_bf16_taps(
     if !bf16_ready(kernel, w, m, scratch)? {
         return Ok(());
     }
-    const G: usize = 32; // bf16 values in 64 bytes
-    let (kp, mp, taps, tiled) = (round_up(k, BF16_KB), round_up(m, MR), k / cin, kernel.tiled);
+    // A padding tap is `cin` zeros, emitted 64 bytes at a time (`pack_segments` zero-fills only
+    // after a row's last run, so the gap must be written).
+    const ZEROS: [u16; BF16_KB] = [0; BF16_KB];
+    let (kp, mp, taps) = (round_up(k, BF16_KB), round_up(m, MR), k / cin);
     let a: &mut [u16] = &mut bytemuck::cast_slice_mut(scratch)[..mp * kp];
-    let at = |rr: usize, kk: usize| if tiled { kk * MR + rr * G } else { rr * kp + kk };
-    let nb = mp / MR;
-    let blocks = SharedMut::new(a);
-    let tasks = par.threads().clamp(1, nb);
-    par.run(tasks, &|t| {
-        for b in split_range(nb, tasks, t) {
-            // SAFETY: task `t` owns blocks `split_range(.., t)`, disjoint across tasks.
-            let blk = unsafe { blocks.slice(b * MR * kp..(b + 1) * MR * kp) };
-            for rr in 0..MR {
-                let r = b * MR + rr;
-                for tp in 0..taps {
-                    let run = if r < m { tap(r, tp) } else { None };
-                    for c in (0..cin).step_by(G) {
-                        // Both lengths the constant G: one 64-byte move, not a `memcpy` call.
-                        let dst = &mut blk[at(rr, tp * cin + c)..][..G];
-                        match run {
-                            Some(v) => dst.copy_from_slice(&v[c..c + G]),
-                            None => dst.fill(0),
-                        }
-                    }
-                }
-                for kk in (k..kp).step_by(G) {
-                    blk[at(rr, kk)..][..G].fill(0);
-                }
+    pack_segments(par, a, mp, kp, kernel.tiled, &|r, emit| {
+        if r >= m {
+            return;
+        }
+        for tp in 0..taps {
+            match tap(r, tp) {
+                Some(run) => emit(tp * cin, &run[..cin]),
+                None => (0..cin).step_by(BF16_KB).for_each(|c| emit(tp * cin + c, &ZEROS)),
             }
         }
     });
-    let wo = kernel.writeout;
-    // SAFETY: no epilogue; `drive` hands each row segment to one task only.
-    let epilogue = |r: usize, c0: usize, acc: &[f32], dst: &mut [f32]| unsafe { wo.bf16(bias, &Epilogue::None, r, c0, acc, dst) };
-    drive(par, kernel, a, m, kp, w.data, &[], n, &Epilogue::None, epilogue, y, ldy);
+    bf16_product(par, kernel, a, m, w, bias, &Epilogue::None, y, ldy);
     Ok(())
 }
 
@@ -981,6 +960,27 @@ fn i8_operands(scratch: &mut [f32], m: usize, k: usize) -> (&mut [i8], &mut [f32
     let (kp, mp) = (round_up(k, I8_KB), round_up(m, MR));
     let (qa, sa) = scratch.split_at_mut((mp * kp).div_ceil(4));
     (&mut bytemuck::cast_slice_mut(qa)[..mp * kp], &mut sa[..m])
+}
+
+/// The product of packed bf16 activations with `w`, each finished segment written by the
+/// kernel's write-out (bias, then `ep`).
+#[allow(clippy::too_many_arguments)]
+fn bf16_product(
+    par: &dyn Parallel,
+    kernel: &Bf16Kernel,
+    a: &[u16],
+    m: usize,
+    w: &PackedBf16<'_>,
+    bias: Option<&[f32]>,
+    ep: &Epilogue<'_>,
+    y: &mut [f32],
+    ldy: usize,
+) {
+    let wo = kernel.writeout;
+    // SAFETY: the caller validated `ep` for this shape; `drive` hands each row segment to one
+    // task only.
+    let epilogue = |r: usize, c0: usize, acc: &[f32], dst: &mut [f32]| unsafe { wo.bf16(bias, ep, r, c0, acc, dst) };
+    drive(par, kernel, a, m, round_up(w.k, BF16_KB), w.data, &[], w.n, ep, epilogue, y, ldy);
 }
 
 /// The int8 loop nest and its epilogue `y = acc · (s_r · s_w) + b`, then `ep` (validated by

@@ -10,7 +10,7 @@
 //! before (the second read of each 16 kB row, for its values after its maximum, hits L1).
 
 use super::{
-    bf16_scratch_len, check_len, check_out, drive, i8_operands, i8_product, i8_scratch_len, pack_segments, round_up,
+    bf16_product, bf16_scratch_len, check_len, check_out, drive, i8_operands, i8_product, i8_scratch_len, pack_segments, round_up,
     row_scales, PackedGemm, BF16_KB, I8_KB, MR, NR, SEGMENT,
 };
 use crate::error::{Error, Result};
@@ -150,12 +150,7 @@ impl PackedGemm<'_> {
             return Ok(());
         }
         match (self, a) {
-            (PackedGemm::Bf16(w, kernel), Operand::Bf16 { a, .. }) => {
-                let wo = kernel.writeout;
-                // SAFETY: `ep` validated above; `drive` hands each row segment to one task only.
-                let epilogue = |r: usize, c0: usize, acc: &[f32], dst: &mut [f32]| unsafe { wo.bf16(bias, ep, r, c0, acc, dst) };
-                drive(par, kernel, a, m, round_up(w.k, BF16_KB), w.data, &[], n, ep, epilogue, y, ldy);
-            }
+            (PackedGemm::Bf16(w, kernel), Operand::Bf16 { a, .. }) => bf16_product(par, kernel, a, m, w, bias, ep, y, ldy),
             (PackedGemm::I8(w, kernel), Operand::I8 { a, scales, .. }) => i8_product(par, kernel, a, scales, m, w, bias, ep, y, ldy),
             _ => return Err(Error::BadInput { what: OTHER_LAYOUT }),
         }
