@@ -51,7 +51,7 @@ pub fn gelu_rounded_isa(isa: Isa, x: &mut [f32]) {
 }
 
 #[cfg(target_arch = "x86_64")]
-mod avx512;
+pub(crate) mod avx512;
 
 /// The two polynomials of a GELU, highest degree first: `P(t)` of the erfc, and `2^f` on
 /// `[-1/2, 1/2]`.
@@ -64,7 +64,7 @@ pub(crate) struct GeluPoly {
 /// [`gelu`]'s: Numerical Recipes' `P`, and a degree-6 Chebyshev fit of `2^f` (relative error
 /// 2.6e-9, far below f32's rounding).
 #[cfg(target_arch = "x86_64")]
-const EXACT: GeluPoly = GeluPoly {
+pub(crate) const EXACT: GeluPoly = GeluPoly {
     erfc: &ERFC_P,
     exp2: &[0.000_154_697_32, 0.001_340_043_3, 0.009_618_025, 0.055_503_27, 0.240_226_5, core::f32::consts::LN_2, 1.0],
 };
@@ -72,7 +72,7 @@ const EXACT: GeluPoly = GeluPoly {
 /// [`gelu_rounded`]'s: `P` a degree-5 Chebyshev fit of `ln(erfc(z)/t) + z²` over t in [1/6, 1]
 /// (z ≤ 10; error 8.2e-6 in the log), `2^f` of degree 4 (relative error 3.6e-6).
 #[cfg(target_arch = "x86_64")]
-const ROUNDED: GeluPoly = GeluPoly {
+pub(crate) const ROUNDED: GeluPoly = GeluPoly {
     erfc: &[0.230_585_74, -0.714_845_84, 0.481_269_12, 0.250_623_9, 1.019_012_3, -1.266_637_1],
     exp2: &[0.009_676_037, 0.055_922_035, 0.240_221_07, 0.693_121, 1.000_000_1],
 };

@@ -11,13 +11,14 @@ fn lanes(len: usize) -> __mmask16 {
     if len >= 16 { 0xffff } else { (1u16 << len) - 1 }
 }
 
-/// GELU of 16 lanes with the polynomials of `p`.
+/// GELU of 16 lanes with the polynomials of `p` (also the low-precision write-out's, on its
+/// registers: `lowp::writeout`).
 ///
 /// # Safety
 /// The CPU has AVX-512F.
 #[inline]
 #[target_feature(enable = "avx512f")]
-unsafe fn gelu16(x: __m512, p: &GeluPoly) -> __m512 {
+pub(crate) unsafe fn gelu16(x: __m512, p: &GeluPoly) -> __m512 {
     // z ≤ 1e4: keeps the Newton step finite for infinite x (t = 0, then exp2 underflows to 0
     // as it would have), and changes no finite result (erfc(1e4) is 0 in f32 either way).
     let z = _mm512_min_ps(_mm512_mul_ps(_mm512_abs_ps(x), _mm512_set1_ps(core::f32::consts::FRAC_1_SQRT_2)), _mm512_set1_ps(1e4));

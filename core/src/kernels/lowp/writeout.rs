@@ -33,8 +33,10 @@ impl core::fmt::Debug for WriteOut {
 impl WriteOut {
     /// The widest write-out `cpu` runs.
     pub fn new(cpu: &Cpu) -> WriteOut {
+        // The AVX-512 write-out runs `act`'s AVX-512 GELU itself: only where `act::gelu` would
+        // (its test also wants AVX2, FMA and F16C), so both write-outs stay bit-identical.
         #[cfg(target_arch = "x86_64")]
-        if cpu.avx512f {
+        if cpu.avx512f && crate::kernels::attention::Isa::Avx512.is_available() {
             return avx512::WRITEOUT;
         }
         let _ = cpu;

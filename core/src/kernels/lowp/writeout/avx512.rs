@@ -1,9 +1,12 @@
 //! The write-out in AVX-512F: 16 lanes at a time, the ragged end of a segment by mask (a
 //! segment is at most 32 outputs, too short for an autovectorised loop's main body at this
-//! width). The residual update is fused into the same pass; GELU runs after it, as in the
-//! scalar order (`act::gelu` is itself AVX-512 here).
+//! width). The residual update and the GELU are fused into the same pass, on the registers:
+//! the GELU is `act`'s AVX-512 one (what `act::gelu` runs on this CPU, `WriteOut::new` checks),
+//! so the values are those of the scalar order (store, then GELU the segment) bit for bit,
+//! without the second pass and its per-segment dispatch (5 % of an int8 frame).
 
 use super::WriteOut;
+use crate::kernels::act::{avx512::gelu16, EXACT, ROUNDED};
 use crate::kernels::epilogue::Epilogue;
 use core::arch::x86_64::*;
 
@@ -53,6 +56,24 @@ unsafe fn pointers(bias: Option<&[f32]>, ep: &Epilogue<'_>, r: usize, c0: usize,
     }
 }
 
+/// `d` after `ep`'s GELU, if it is one (the residual is [`store`]'s): a match per vector, so
+/// each arm inlines [`gelu16`] with its polynomials as constants.
+///
+/// # Safety
+/// AVX-512F.
+#[inline]
+#[target_feature(enable = "avx512f")]
+unsafe fn gelu(d: __m512, ep: &Epilogue<'_>) -> __m512 {
+    // SAFETY: the caller's contract.
+    unsafe {
+        match ep {
+            Epilogue::Gelu => gelu16(d, &EXACT),
+            Epilogue::GeluRounded => gelu16(d, &ROUNDED),
+            _ => d,
+        }
+    }
+}
+
 /// # Safety
 /// As [`WriteOut::bf16`]; the CPU has AVX-512F (only [`WriteOut::new`] hands this out).
 unsafe fn bf16_entry(bias: Option<&[f32]>, ep: &Epilogue<'_>, r: usize, c0: usize, acc: &[f32], dst: &mut [f32]) {
@@ -73,12 +94,8 @@ unsafe fn bf16(bias: Option<&[f32]>, ep: &Epilogue<'_>, r: usize, c0: usize, acc
             let a = _mm512_maskz_loadu_ps(m, acc.as_ptr().add(i));
             let b = if bp.is_null() { _mm512_setzero_ps() } else { _mm512_maskz_loadu_ps(m, bp.add(i)) };
             let (x, g) = if xp.is_null() { (xp, gp) } else { (xp.add(i), gp.add(i)) };
-            store(_mm512_add_ps(a, b), m, dst.as_mut_ptr().add(i), x, g);
+            store(gelu(_mm512_add_ps(a, b), ep), m, dst.as_mut_ptr().add(i), x, g);
         }
-    }
-    if !matches!(ep, Epilogue::ScaledResidual(_)) {
-        // SAFETY: the caller's contract.
-        unsafe { ep.apply_segment(r, c0, dst) };
     }
 }
 
@@ -107,11 +124,7 @@ unsafe fn i8(bias: Option<&[f32]>, sw: &[f32], s: f32, ep: &Epilogue<'_>, r: usi
             let w = _mm512_maskz_loadu_ps(m, sw.as_ptr().add(i));
             let b = if bp.is_null() { _mm512_setzero_ps() } else { _mm512_maskz_loadu_ps(m, bp.add(i)) };
             let (x, g) = if xp.is_null() { (xp, gp) } else { (xp.add(i), gp.add(i)) };
-            store(_mm512_add_ps(_mm512_mul_ps(a, _mm512_mul_ps(sv, w)), b), m, dst.as_mut_ptr().add(i), x, g);
+            store(gelu(_mm512_add_ps(_mm512_mul_ps(a, _mm512_mul_ps(sv, w)), b), ep), m, dst.as_mut_ptr().add(i), x, g);
         }
-    }
-    if !matches!(ep, Epilogue::ScaledResidual(_)) {
-        // SAFETY: the caller's contract.
-        unsafe { ep.apply_segment(r, c0, dst) };
     }
 }
