@@ -65,8 +65,10 @@ fn assert_bits(got: &[f32], want: &[f32], what: &str) {
     }
 }
 
-/// (M, K = the LayerNorm width, N).
-const LN_SHAPES: [(usize, usize, usize); 6] = [(1, 64, 1), (17, 96, 47), (33, 100, 65), (65, 160, 161), (70, 130, 33), (5, 1024, 40)];
+/// (M, K = the LayerNorm width, N); int8 quantises rows up to 1024 from one production, longer
+/// ones from two (the maximum, then the values).
+const LN_SHAPES: [(usize, usize, usize); 7] =
+    [(1, 64, 1), (17, 96, 47), (33, 100, 65), (65, 160, 161), (70, 130, 33), (5, 1024, 40), (3, 1100, 20)];
 
 /// norm → GEMM: the LayerNorm's segments converted straight into the operand give the products
 /// of `layer_norm_into` followed by `matmul_then`, bit for bit, with each of the four affine
@@ -164,6 +166,71 @@ fn gemm_written_operands_give_the_products_of_the_f32_round_trip() {
     assert!(runs >= MLP_SHAPES.len() * 2, "the scalar kernel must always run");
 }
 
+/// fc1 → fc2 in int8: fc1's write-out recording each row's maximum, and fc2's operand
+/// quantised from fc1's f32 rows in one pass with those maxima, give fc1's rows, fc2's products
+/// and its LayerScale residual of the old flow (fc1 into f32 rows, fc2's driver taking each
+/// row's maximum and then quantising), bit for bit, for every pair of int8 kernels this CPU
+/// runs; the recorded maxima are the rows' own. Input rows with a NaN, an infinity (fc1 then
+/// quantises the row to zeros), all zeros and only negative GELU outputs are among them.
+#[test]
+fn int8_rows_with_recorded_maxima_give_the_products_of_the_two_pass_quantiser() {
+    let cpu = ivggt_cli::cpu::detect();
+    let mut rng = Rng(0x18_fc1_fc2);
+    let mut runs = 0;
+    for (m, k, n1, n2) in MLP_SHAPES {
+        let mut x = rng.vec(m * k, 2.0);
+        if m > 5 {
+            x[k..2 * k].fill(0.0);
+            x[2 * k..3 * k].iter_mut().for_each(|v| *v = -v.abs() - 20.0);
+            x[3 * k + k / 2] = f32::NAN;
+            x[4 * k] = f32::INFINITY;
+        }
+        let (b1, b2, gamma) = (rng.vec(n1, 1.0), rng.vec(n2, 1.0), rng.vec(n2, 0.3));
+        let x0 = rng.vec(m * (n2 + 2), 1.0);
+        let ldy = n2 + 1;
+        let (mut l1, mut l2) = (Layer::new(&mut rng, n1, k), Layer::new(&mut rng, n2, n1));
+        let rows = |r: usize, emit: &mut dyn FnMut(usize, &[f32])| {
+            for (j, seg) in x[r * k..(r + 1) * k].chunks(64).enumerate() {
+                emit(64 * j, seg);
+            }
+        };
+        let kernels = i8_kernels(&cpu);
+        for par in [&Sequential as &dyn Parallel, &OsThreads(2)] {
+            for k1 in &kernels {
+                for k2 in &kernels {
+                    let (p1, p2) = (l1.i8(k1), l2.i8(k2));
+                    let scratch_len = p1.operand_scratch_len(m).max(p2.operand_scratch_len(m));
+                    // The old flow: fc1 into f32 rows, fc2 quantising them itself.
+                    let mut want_mid = vec![0f32; m * n1];
+                    let mut s1 = vec![f32::NAN; scratch_len];
+                    p1.matmul_then(par, &x, m, Some(&b1), &Epilogue::GeluRounded, &mut want_mid, n1, &mut s1).unwrap();
+                    let (mut want_x, mut want_y) = (x0.clone(), vec![-7.0f32; m * ldy]);
+                    p2.matmul_then(par, &want_mid, m, Some(&b2), &Epilogue::scaled_residual(&mut want_x, n2 + 2, &gamma), &mut want_y, ldy, &mut s1).unwrap();
+                    // The new one.
+                    let mut s = vec![f32::NAN; scratch_len];
+                    let a = p1.pack_operand(par, m, k, &rows, &mut s).unwrap();
+                    let (mut mid, mut amax) = (vec![f32::NAN; m * n1], vec![f32::NAN; m]);
+                    p1.matmul_operand_then_amax(par, &a, Some(&b1), &Epilogue::GeluRounded, &mut mid, n1, &mut amax).unwrap();
+                    let what = format!("{} -> {} ({m}, {k}, {n1}, {n2})", k1.name(), k2.name());
+                    assert_bits(&mid, &want_mid, &what);
+                    for (r, row) in want_mid.chunks(n1).enumerate() {
+                        let own = row.iter().fold(0f32, |a, v| a.max(v.abs()));
+                        assert_eq!(amax[r].to_bits(), own.to_bits(), "{what}: row {r}'s maximum");
+                    }
+                    let a2 = p2.pack_rows_with_max(par, &mid, m, &amax, &mut s).unwrap();
+                    assert_eq!(a2.shape(), (m, n1));
+                    let (mut got_x, mut got_y) = (x0.clone(), vec![-7.0f32; m * ldy]);
+                    p2.matmul_operand_then(par, &a2, Some(&b2), &Epilogue::scaled_residual(&mut got_x, n2 + 2, &gamma), &mut got_y, ldy).unwrap();
+                    assert_bits(&got_y, &want_y, &what);
+                    assert_bits(&got_x, &want_x, &what);
+                    runs += 1;
+                }
+            }
+        }
+    }
+    assert!(runs >= MLP_SHAPES.len() * 2, "the scalar kernel must always run");
+}
+
 #[test]
 fn mismatched_operands_and_short_buffers_are_refused_with_clear_errors() {
     let mut rng = Rng(3);
@@ -211,6 +278,22 @@ fn mismatched_operands_and_short_buffers_are_refused_with_clear_errors() {
     let need = next.operand_scratch_len(3);
     let e = pb.matmul_operand_into(&Sequential, &ab, None, &Epilogue::Gelu, &next, &mut dst[..need - 1], &mut line).unwrap_err();
     assert_eq!(e, Error::BufferTooSmall { what: "lowp::operand: next operand", needed: need as u64, got: need as u64 - 1 });
+    // Row maxima: int8 only, and room for every row.
+    let mut amax = vec![0f32; 3];
+    let e = pb.matmul_operand_then_amax(&Sequential, &ab, None, &Epilogue::None, &mut y, 40, &mut amax).unwrap_err();
+    assert_eq!(e.to_string(), "bad input: lowp::operand: row maxima are recorded for int8 layers only");
+    let e = pi.matmul_operand_then_amax(&Sequential, &ai, None, &Epilogue::None, &mut y, 40, &mut amax[..2]).unwrap_err();
+    assert_eq!(e.to_string(), "lowp::operand: row maxima too small: needs 3, got 2");
+    let e = pb.pack_rows_with_max(&Sequential, &x, 3, &amax, &mut vec![0f32; pb.operand_scratch_len(3)]).unwrap_err();
+    assert_eq!(e.to_string(), "bad input: lowp::operand: rows with known maxima are quantised for int8 layers only");
+    let mut si2 = vec![0f32; pi.operand_scratch_len(3)];
+    let e = pi.pack_rows_with_max(&Sequential, &x[..209], 3, &amax, &mut si2).unwrap_err();
+    assert_eq!(e.to_string(), "lowp: input rows too small: needs 210, got 209");
+    let e = pi.pack_rows_with_max(&Sequential, &x, 3, &amax[..2], &mut si2).unwrap_err();
+    assert_eq!(e.to_string(), "lowp::operand: row maxima too small: needs 3, got 2");
+    let short = pi.operand_scratch_len(3) - 1;
+    let e = pi.pack_rows_with_max(&Sequential, &x, 3, &amax, &mut si2[..short]).unwrap_err();
+    assert_eq!(e, Error::BufferTooSmall { what: "lowp::operand: scratch", needed: short as u64 + 1, got: short as u64 });
     // An operand of another layout (row-major for the scalar kernel) is refused by a tiled one.
     if let Some(amx) = Bf16Isa::AmxBf16.kernel(&ivggt_cli::cpu::detect()) {
         let mut l5 = Layer::new(&mut rng, 40, 70);

@@ -259,6 +259,14 @@ impl<'a> Block<'a> {
                 let a2 = p1.matmul_operand_into(par, &a, self.fc1.b, &gelu, p2, mlp, &mut h[..hidden])?;
                 p2.matmul_operand_then(par, &a2, self.fc2.b, &Epilogue::residual_only(x, c, self.ls2), h, c)?;
             }
+            // int8 throughout: fc1's write-out records each row's maximum (in `h`, free until
+            // fc2 writes it), so fc2's operand is quantised from fc1's rows in one pass.
+            (Some(p1 @ PackedGemm::I8(..)), Some(p2 @ PackedGemm::I8(..))) if n <= h.len() => {
+                let a = pack_normed(par, p1, x, n, &self.norm2, s.gemm)?;
+                p1.matmul_operand_then_amax(par, &a, self.fc1.b, &gelu, mlp, hidden, &mut h[..n])?;
+                let a2 = p2.pack_rows_with_max(par, mlp, n, &h[..n], s.gemm)?;
+                p2.matmul_operand_then(par, &a2, self.fc2.b, &Epilogue::residual_only(x, c, self.ls2), h, c)?;
+            }
             (Some(p1), _) => {
                 let a = pack_normed(par, p1, x, n, &self.norm2, s.gemm)?;
                 p1.matmul_operand_then(par, &a, self.fc1.b, &gelu, mlp, hidden)?;

@@ -6,8 +6,13 @@
 //! rows (`tests/lowp_operand.rs`).
 //!
 //! int8 has no GEMM-to-GEMM form: a row's scale needs its maximum over all of K, which the
-//! write-out finishes 32 columns at a time across tasks; its fc2 quantises fc1's f32 rows as
-//! before (the second read of each 16 kB row, for its values after its maximum, hits L1).
+//! write-out finishes 32 columns at a time across tasks, so no value can be quantised before
+//! the whole product is done. Instead fc1's write-out records each row's maximum as it
+//! finishes the segments ([`PackedGemm::matmul_operand_then_amax`], a relaxed atomic max per
+//! segment: the maximum of the partial maxima is the row's, exactly), and fc2's operand is one
+//! quantising pass over fc1's f32 rows ([`PackedGemm::pack_rows_with_max`]) instead of a pass
+//! for the maximum and one for the values. (Writing fc1's output in bf16 or f16 to halve that
+//! traffic is not exact: a value rounded first can quantise to its neighbour.)
 
 use super::{
     bf16_product, bf16_scratch_len, check_len, check_out, drive, i8_operands, i8_product, i8_scratch_len, pack_segments, round_up,
@@ -16,12 +21,13 @@ use super::{
 use crate::error::{Error, Result};
 use crate::kernels::epilogue::Epilogue;
 use crate::parallel::{Parallel, SharedMut};
-use core::sync::atomic::{AtomicBool, Ordering};
+use core::sync::atomic::{AtomicBool, AtomicU32, Ordering};
 
 /// A producer of activation rows: `row(r, emit)` hands the `k` f32 values of row `r` by
 /// `emit(k0, values)`, in consecutive segments from `k0 = 0`, each starting at a multiple of 64
-/// values (any length; a row's values not handed are zeros). It may be called more than once per row (int8 reads a row twice: its maximum,
-/// then its values), and from several threads for different rows.
+/// values (any length; a row's values not handed are zeros). It may be called more than once
+/// per row (int8 rows longer than 1024 are read twice: their maximum, then their values), and
+/// from several threads for different rows.
 pub type RowProducer<'a> = dyn Fn(usize, &mut dyn FnMut(usize, &[f32])) + Sync + 'a;
 
 /// `m` rows of `k` activations converted for one kernel's layout (row-major, or the AMX tile
@@ -52,6 +58,10 @@ fn aligned(k0: usize, len: usize, k: usize, bad: &AtomicBool) -> bool {
     }
     ok
 }
+
+/// Longest row [`PackedGemm::pack_operand`] quantises from one production (4 kB on the
+/// stack: the model's width, 1024, the LayerNorm rows of every block).
+const ROW_BUF: usize = 1024;
 
 const OTHER_LAYOUT: &str = "lowp::operand: activations converted for another kernel's precision or layout";
 
@@ -109,21 +119,39 @@ impl PackedGemm<'_> {
                         }
                         // The maximum of the partial maxima (NaN-free) is the row's, exactly.
                         let mut amax = 0f32;
-                        row(r, &mut |k0, vals| {
-                            if aligned(k0, vals.len(), k, &bad) {
-                                amax = amax.max(conv.amax(vals));
-                            }
-                        });
-                        let (s, inv) = row_scales(amax);
                         let mut out = [0i8; SEGMENT];
-                        row(r, &mut |k0, vals| {
-                            if aligned(k0, vals.len(), k, &bad) {
-                                for (j, part) in vals.chunks(SEGMENT).enumerate() {
-                                    conv.quantise_segment(part, inv, &mut out);
-                                    emit(k0 + j * SEGMENT, &out[..part.len()]);
+                        if k <= ROW_BUF {
+                            // A row this short is produced once, into L1 (a LayerNorm's
+                            // moments and values are not computed twice), and read back.
+                            let mut buf = [0f32; ROW_BUF];
+                            row(r, &mut |k0, vals| {
+                                if aligned(k0, vals.len(), k, &bad) {
+                                    amax = amax.max(conv.amax(vals));
+                                    buf[k0..k0 + vals.len()].copy_from_slice(vals);
                                 }
+                            });
+                            let inv = row_scales(amax).1;
+                            for (j, part) in buf[..k].chunks(SEGMENT).enumerate() {
+                                conv.quantise_segment(part, inv, &mut out);
+                                emit(j * SEGMENT, &out[..part.len()]);
                             }
-                        });
+                        } else {
+                            row(r, &mut |k0, vals| {
+                                if aligned(k0, vals.len(), k, &bad) {
+                                    amax = amax.max(conv.amax(vals));
+                                }
+                            });
+                            let inv = row_scales(amax).1;
+                            row(r, &mut |k0, vals| {
+                                if aligned(k0, vals.len(), k, &bad) {
+                                    for (j, part) in vals.chunks(SEGMENT).enumerate() {
+                                        conv.quantise_segment(part, inv, &mut out);
+                                        emit(k0 + j * SEGMENT, &out[..part.len()]);
+                                    }
+                                }
+                            });
+                        }
+                        let s = row_scales(amax).0;
                         // SAFETY: `pack_segments` hands each row `r` to exactly one call.
                         unsafe { scales.slice(r..r + 1)[0] = s };
                     });
@@ -216,6 +244,82 @@ impl PackedGemm<'_> {
             drive(par, kernel, a, m, round_up(w.k, BF16_KB), w.data, &[], n, ep, epilogue, line, 0);
         }
         Ok(Operand::Bf16 { a: &*out, m, k: n, tiled })
+    }
+
+    /// [`Self::matmul_operand_then`] (int8 layers only) that also leaves in `amax[r]` the
+    /// largest `|y[r][j]|` of each of the `m` output rows after `ep` (NaNs skipped, as the
+    /// quantiser takes it): what [`Self::pack_rows_with_max`] needs to quantise `y` for the
+    /// next int8 layer without a pass for the maxima.
+    #[allow(clippy::too_many_arguments)]
+    pub fn matmul_operand_then_amax(
+        &self,
+        par: &dyn Parallel,
+        a: &Operand<'_>,
+        bias: Option<&[f32]>,
+        ep: &Epilogue<'_>,
+        y: &mut [f32],
+        ldy: usize,
+        amax: &mut [f32],
+    ) -> Result<()> {
+        let (PackedGemm::I8(w, kernel), Operand::I8 { a: qa, scales, .. }) = (self, a) else {
+            return Err(Error::BadInput { what: "lowp::operand: row maxima are recorded for int8 layers only" });
+        };
+        let (m, n) = (a.shape().0, w.n);
+        self.check_operand(a)?;
+        check_out(m, n, bias, y, ldy)?;
+        check_len("lowp::operand: row maxima", m, amax.len())?;
+        ep.validate(m, n)?;
+        let amax = &mut amax[..m];
+        amax.fill(0.0);
+        if m == 0 || n == 0 {
+            return Ok(());
+        }
+        // SAFETY: `AtomicU32` has the size of `u32`, hence of `f32`, and an alignment (its size,
+        // 4) that every `f32` has; the exclusive borrow makes this view the only access. A
+        // maximum of non-negative, non-NaN floats is the maximum of their bits, so the slots
+        // hold each row's maximum as f32 bits when the product is done.
+        let slots: &[AtomicU32] = unsafe { core::slice::from_raw_parts(amax.as_mut_ptr().cast::<AtomicU32>(), m) };
+        let (sw, wo, conv) = (w.scale, kernel.writeout, kernel.convert);
+        let epilogue = |r: usize, c0: usize, acc: &[i32], dst: &mut [f32]| {
+            // SAFETY: `ep` validated above; `drive` hands each row segment to one task only.
+            unsafe { wo.i8(bias, sw, scales[r], ep, r, c0, acc, dst) };
+            slots[r].fetch_max(conv.amax(dst).to_bits(), Ordering::Relaxed);
+        };
+        drive(par, kernel, qa, m, round_up(w.k, I8_KB), w.q, w.sums, n, ep, epilogue, y, ldy);
+        Ok(())
+    }
+
+    /// The int8 operand of the `m` dense f32 rows of `x` (each the weights' K values), whose
+    /// largest magnitudes `amax` are already known (from [`Self::matmul_operand_then_amax`]):
+    /// one quantising pass, the same values and scales as [`Self::pack_operand`] and the
+    /// driver's own conversion give when `amax` is each row's true maximum.
+    pub fn pack_rows_with_max<'s>(&self, par: &dyn Parallel, x: &[f32], m: usize, amax: &[f32], scratch: &'s mut [f32]) -> Result<Operand<'s>> {
+        let PackedGemm::I8(w, kernel) = self else {
+            return Err(Error::BadInput { what: "lowp::operand: rows with known maxima are quantised for int8 layers only" });
+        };
+        let k = w.k;
+        check_len("lowp: input rows", m * k, x.len())?;
+        check_len("lowp::operand: row maxima", m, amax.len())?;
+        check_len("lowp::operand: scratch", self.operand_scratch_len(m), scratch.len())?;
+        let (a, sa) = i8_operands(scratch, m, k);
+        if m > 0 {
+            let scales = SharedMut::new(&mut *sa);
+            let conv = kernel.convert;
+            pack_segments(par, a, round_up(m, MR), round_up(k, I8_KB), kernel.tiled, &|r, emit| {
+                if r >= m {
+                    return;
+                }
+                let (s, inv) = row_scales(amax[r]);
+                let mut out = [0i8; SEGMENT];
+                for (j, seg) in x[r * k..(r + 1) * k].chunks(SEGMENT).enumerate() {
+                    conv.quantise_segment(seg, inv, &mut out);
+                    emit(j * SEGMENT, &out[..seg.len()]);
+                }
+                // SAFETY: `pack_segments` hands each row `r` to exactly one call.
+                unsafe { scales.slice(r..r + 1)[0] = s };
+            });
+        }
+        Ok(Operand::I8 { a: &*a, scales: &*sa, m, k, tiled: kernel.tiled })
     }
 
     /// Refuses an operand of another precision, layout or width, or too short for its rows.
