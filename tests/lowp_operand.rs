@@ -7,7 +7,7 @@
 
 use ivggt_core::kernels::cpu::Cpu;
 use ivggt_core::kernels::epilogue::Epilogue;
-use ivggt_core::kernels::lowp::operand::Operand;
+use ivggt_core::kernels::lowp::operand::{row_max_scratch_len, Operand};
 use ivggt_core::kernels::lowp::{
     pack_bf16_for, pack_i8_for, packed_bf16_len, packed_i8_len, Bf16Isa, Bf16Kernel, I8Isa, I8Kernel, PackedGemm,
 };
@@ -209,7 +209,7 @@ fn int8_rows_with_recorded_maxima_give_the_products_of_the_two_pass_quantiser() 
                     // The new one.
                     let mut s = vec![f32::NAN; scratch_len];
                     let a = p1.pack_operand(par, m, k, &rows, &mut s).unwrap();
-                    let (mut mid, mut amax) = (vec![f32::NAN; m * n1], vec![f32::NAN; m]);
+                    let (mut mid, mut amax) = (vec![f32::NAN; m * n1], vec![f32::NAN; row_max_scratch_len(m, n1)]);
                     p1.matmul_operand_then_amax(par, &a, Some(&b1), &Epilogue::GeluRounded, &mut mid, n1, &mut amax).unwrap();
                     let what = format!("{} -> {} ({m}, {k}, {n1}, {n2})", k1.name(), k2.name());
                     assert_bits(&mid, &want_mid, &what);
@@ -278,12 +278,13 @@ fn mismatched_operands_and_short_buffers_are_refused_with_clear_errors() {
     let need = next.operand_scratch_len(3);
     let e = pb.matmul_operand_into(&Sequential, &ab, None, &Epilogue::Gelu, &next, &mut dst[..need - 1], &mut line).unwrap_err();
     assert_eq!(e, Error::BufferTooSmall { what: "lowp::operand: next operand", needed: need as u64, got: need as u64 - 1 });
-    // Row maxima: int8 only, and room for every row.
-    let mut amax = vec![0f32; 3];
+    // Row maxima: int8 only, and a slot for each row's every 32-column segment.
+    let mut amax = vec![0f32; row_max_scratch_len(3, 40)];
+    assert_eq!(amax.len(), 6);
     let e = pb.matmul_operand_then_amax(&Sequential, &ab, None, &Epilogue::None, &mut y, 40, &mut amax).unwrap_err();
     assert_eq!(e.to_string(), "bad input: lowp::operand: row maxima are recorded for int8 layers only");
-    let e = pi.matmul_operand_then_amax(&Sequential, &ai, None, &Epilogue::None, &mut y, 40, &mut amax[..2]).unwrap_err();
-    assert_eq!(e.to_string(), "lowp::operand: row maxima too small: needs 3, got 2");
+    let e = pi.matmul_operand_then_amax(&Sequential, &ai, None, &Epilogue::None, &mut y, 40, &mut amax[..5]).unwrap_err();
+    assert_eq!(e.to_string(), "lowp::operand: row maxima too small: needs 6, got 5");
     let e = pb.pack_rows_with_max(&Sequential, &x, 3, &amax, &mut vec![0f32; pb.operand_scratch_len(3)]).unwrap_err();
     assert_eq!(e.to_string(), "bad input: lowp::operand: rows with known maxima are quantised for int8 layers only");
     let mut si2 = vec![0f32; pi.operand_scratch_len(3)];

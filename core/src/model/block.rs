@@ -8,7 +8,7 @@ use crate::error::Result;
 use crate::kernels::attention::{attention_scratch_len, AttentionKernel, Heads, KvBlock, KvData};
 use crate::kernels::linear::{linear, linear_scratch_len};
 use crate::kernels::epilogue::{linear_then, Epilogue};
-use crate::kernels::lowp::operand::Operand;
+use crate::kernels::lowp::operand::{row_max_scratch_len, Operand};
 use crate::kernels::lowp::PackedGemm;
 use crate::kernels::{norm, rope};
 use crate::kv::arena::KvArena;
@@ -261,9 +261,9 @@ impl<'a> Block<'a> {
             }
             // int8 throughout: fc1's write-out records each row's maximum (in `h`, free until
             // fc2 writes it), so fc2's operand is quantised from fc1's rows in one pass.
-            (Some(p1 @ PackedGemm::I8(..)), Some(p2 @ PackedGemm::I8(..))) if n <= h.len() => {
+            (Some(p1 @ PackedGemm::I8(..)), Some(p2 @ PackedGemm::I8(..))) if row_max_scratch_len(n, hidden) <= h.len() => {
                 let a = pack_normed(par, p1, x, n, &self.norm2, s.gemm)?;
-                p1.matmul_operand_then_amax(par, &a, self.fc1.b, &gelu, mlp, hidden, &mut h[..n])?;
+                p1.matmul_operand_then_amax(par, &a, self.fc1.b, &gelu, mlp, hidden, h)?;
                 let a2 = p2.pack_rows_with_max(par, mlp, n, &h[..n], s.gemm)?;
                 p2.matmul_operand_then(par, &a2, self.fc2.b, &Epilogue::residual_only(x, c, self.ls2), h, c)?;
             }

@@ -8,8 +8,9 @@
 //! int8 has no GEMM-to-GEMM form: a row's scale needs its maximum over all of K, which the
 //! write-out finishes 32 columns at a time across tasks, so no value can be quantised before
 //! the whole product is done. Instead fc1's write-out records each row's maximum as it
-//! finishes the segments ([`PackedGemm::matmul_operand_then_amax`], a relaxed atomic max per
-//! segment: the maximum of the partial maxima is the row's, exactly), and fc2's operand is one
+//! finishes the segments ([`PackedGemm::matmul_operand_then_amax`]: each segment's maximum,
+//! taken on the registers, into a slot of its own; the maximum of the partial maxima is the
+//! row's, exactly), and fc2's operand is one
 //! quantising pass over fc1's f32 rows ([`PackedGemm::pack_rows_with_max`]) instead of a pass
 //! for the maximum and one for the values. (Writing fc1's output in bf16 or f16 to halve that
 //! traffic is not exact: a value rounded first can quantise to its neighbour.)
@@ -21,7 +22,7 @@ use super::{
 use crate::error::{Error, Result};
 use crate::kernels::epilogue::Epilogue;
 use crate::parallel::{Parallel, SharedMut};
-use core::sync::atomic::{AtomicBool, AtomicU32, Ordering};
+use core::sync::atomic::{AtomicBool, Ordering};
 
 /// A producer of activation rows: `row(r, emit)` hands the `k` f32 values of row `r` by
 /// `emit(k0, values)`, in consecutive segments from `k0 = 0`, each starting at a multiple of 64
@@ -64,6 +65,12 @@ fn aligned(k0: usize, len: usize, k: usize, bad: &AtomicBool) -> bool {
 const ROW_BUF: usize = 1024;
 
 const OTHER_LAYOUT: &str = "lowp::operand: activations converted for another kernel's precision or layout";
+
+/// Scratch (f32 values) of [`PackedGemm::matmul_operand_then_amax`]'s row maxima for an
+/// `m × n` output: one per row and 32-column segment.
+pub const fn row_max_scratch_len(m: usize, n: usize) -> usize {
+    m * n.div_ceil(NR)
+}
 
 impl PackedGemm<'_> {
     /// Scratch (f32 elements) of [`Self::pack_operand`] for `m` rows.
@@ -249,7 +256,9 @@ impl PackedGemm<'_> {
     /// [`Self::matmul_operand_then`] (int8 layers only) that also leaves in `amax[r]` the
     /// largest `|y[r][j]|` of each of the `m` output rows after `ep` (NaNs skipped, as the
     /// quantiser takes it): what [`Self::pack_rows_with_max`] needs to quantise `y` for the
-    /// next int8 layer without a pass for the maxima.
+    /// next int8 layer without a pass for the maxima. `amax` holds at least
+    /// [`row_max_scratch_len`] values: first one maximum per finished segment (each written by
+    /// the one task finishing it: no atomics), then reduced per row into `amax[..m]`.
     #[allow(clippy::too_many_arguments)]
     pub fn matmul_operand_then_amax(
         &self,
@@ -267,25 +276,31 @@ impl PackedGemm<'_> {
         let (m, n) = (a.shape().0, w.n);
         self.check_operand(a)?;
         check_out(m, n, bias, y, ldy)?;
-        check_len("lowp::operand: row maxima", m, amax.len())?;
+        check_len("lowp::operand: row maxima", row_max_scratch_len(m, n), amax.len())?;
         ep.validate(m, n)?;
-        let amax = &mut amax[..m];
-        amax.fill(0.0);
+        let blocks = n.div_ceil(NR);
         if m == 0 || n == 0 {
+            amax[..m].fill(0.0);
             return Ok(());
         }
-        // SAFETY: `AtomicU32` has the size of `u32`, hence of `f32`, and an alignment (its size,
-        // 4) that every `f32` has; the exclusive borrow makes this view the only access. A
-        // maximum of non-negative, non-NaN floats is the maximum of their bits, so the slots
-        // hold each row's maximum as f32 bits when the product is done.
-        let slots: &[AtomicU32] = unsafe { core::slice::from_raw_parts(amax.as_mut_ptr().cast::<AtomicU32>(), m) };
-        let (sw, wo, conv) = (w.scale, kernel.writeout, kernel.convert);
-        let epilogue = |r: usize, c0: usize, acc: &[i32], dst: &mut [f32]| {
-            // SAFETY: `ep` validated above; `drive` hands each row segment to one task only.
-            unsafe { wo.i8(bias, sw, scales[r], ep, r, c0, acc, dst) };
-            slots[r].fetch_max(conv.amax(dst).to_bits(), Ordering::Relaxed);
-        };
-        drive(par, kernel, qa, m, round_up(w.k, I8_KB), w.q, w.sums, n, ep, epilogue, y, ldy);
+        {
+            let slots = SharedMut::new(&mut amax[..m * blocks]);
+            let (sw, wo) = (w.scale, kernel.writeout);
+            let epilogue = |r: usize, c0: usize, acc: &[i32], dst: &mut [f32]| {
+                // SAFETY: `ep` validated above; `drive` hands each row segment (`c0` a multiple of
+                // NR, at most NR wide) to one task only, so its slot too.
+                unsafe {
+                    let mx = wo.i8_max(bias, sw, scales[r], ep, r, c0, acc, dst);
+                    slots.slice(r * blocks + c0 / NR..r * blocks + c0 / NR + 1)[0] = mx;
+                }
+            };
+            drive(par, kernel, qa, m, round_up(w.k, I8_KB), w.q, w.sums, n, ep, epilogue, y, ldy);
+        }
+        // In place, rows in order: row r's slots start at r · blocks >= r, past every maximum
+        // written so far.
+        for r in 0..m {
+            amax[r] = amax[r * blocks..(r + 1) * blocks].iter().fold(0f32, |a, v| a.max(*v));
+        }
         Ok(())
     }
 

@@ -16,12 +16,17 @@ pub(crate) type Bf16Finish = unsafe fn(Option<&[f32]>, &Epilogue<'_>, usize, usi
 /// `(bias, s_w, s_r, ep, row, col0, acc, dst)`: see [`WriteOut::i8`].
 pub(crate) type I8Finish = unsafe fn(Option<&[f32]>, &[f32], f32, &Epilogue<'_>, usize, usize, &[i32], &mut [f32]);
 
+/// [`I8Finish`] that also returns the segment's largest `|dst|` (NaNs skipped): see
+/// [`WriteOut::i8_max`].
+pub(crate) type I8FinishMax = unsafe fn(Option<&[f32]>, &[f32], f32, &Epilogue<'_>, usize, usize, &[i32], &mut [f32]) -> f32;
+
 /// The write-out functions for one CPU.
 #[derive(Clone, Copy)]
 pub struct WriteOut {
     name: &'static str,
     bf16: Bf16Finish,
     i8: I8Finish,
+    i8_max: I8FinishMax,
 }
 
 impl core::fmt::Debug for WriteOut {
@@ -45,7 +50,7 @@ impl WriteOut {
 
     /// Plain Rust, any target: the definition the others are tested against.
     pub const fn scalar() -> WriteOut {
-        WriteOut { name: "scalar", bf16: bf16_scalar, i8: i8_scalar }
+        WriteOut { name: "scalar", bf16: bf16_scalar, i8: i8_scalar, i8_max: i8_max_scalar }
     }
 
     /// `"avx512f"` or `"scalar"`.
@@ -77,6 +82,27 @@ impl WriteOut {
         // SAFETY: the caller's contract; `new` checked the CPU.
         unsafe { (self.i8)(bias, s_w, s_r, ep, row, col0, acc, dst) }
     }
+
+    /// [`Self::i8`], returning the largest `|dst[j]|` it wrote (NaNs skipped, as the int8
+    /// quantiser's maximum: the next layer's row scale, gathered while the values are in
+    /// registers).
+    ///
+    /// # Safety
+    /// As for [`Self::i8`].
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    pub(crate) unsafe fn i8_max(&self, bias: Option<&[f32]>, s_w: &[f32], s_r: f32, ep: &Epilogue<'_>, row: usize, col0: usize, acc: &[i32], dst: &mut [f32]) -> f32 {
+        // SAFETY: the caller's contract; `new` checked the CPU.
+        unsafe { (self.i8_max)(bias, s_w, s_r, ep, row, col0, acc, dst) }
+    }
+}
+
+/// [`WriteOut::i8`] in plain Rust, returning the segment's maximum magnitude.
+#[allow(clippy::too_many_arguments)]
+unsafe fn i8_max_scalar(bias: Option<&[f32]>, sw: &[f32], s: f32, ep: &Epilogue<'_>, r: usize, c0: usize, acc: &[i32], dst: &mut [f32]) -> f32 {
+    // SAFETY: the caller's contract.
+    unsafe { i8_scalar(bias, sw, s, ep, r, c0, acc, dst) };
+    dst.iter().fold(0f32, |m, v| m.max(v.abs()))
 }
 
 /// [`WriteOut::bf16`] in plain Rust.

@@ -10,7 +10,7 @@ use crate::kernels::act::{avx512::gelu16, EXACT, ROUNDED};
 use crate::kernels::epilogue::Epilogue;
 use core::arch::x86_64::*;
 
-pub(super) const WRITEOUT: WriteOut = WriteOut { name: "avx512f", bf16: bf16_entry, i8: i8_entry };
+pub(super) const WRITEOUT: WriteOut = WriteOut { name: "avx512f", bf16: bf16_entry, i8: i8_entry, i8_max: i8_max_entry };
 
 /// Lanes `0..len` of a 16-lane block.
 #[inline(always)]
@@ -104,17 +104,27 @@ unsafe fn bf16(bias: Option<&[f32]>, ep: &Epilogue<'_>, r: usize, c0: usize, acc
 #[allow(clippy::too_many_arguments)]
 unsafe fn i8_entry(bias: Option<&[f32]>, sw: &[f32], s: f32, ep: &Epilogue<'_>, r: usize, c0: usize, acc: &[i32], dst: &mut [f32]) {
     // SAFETY: forwarded.
-    unsafe { i8(bias, sw, s, ep, r, c0, acc, dst) }
+    unsafe { i8::<false>(bias, sw, s, ep, r, c0, acc, dst) };
 }
 
+/// # Safety
+/// As [`WriteOut::i8_max`]; the CPU has AVX-512F (only [`WriteOut::new`] hands this out).
+#[allow(clippy::too_many_arguments)]
+unsafe fn i8_max_entry(bias: Option<&[f32]>, sw: &[f32], s: f32, ep: &Epilogue<'_>, r: usize, c0: usize, acc: &[i32], dst: &mut [f32]) -> f32 {
+    // SAFETY: forwarded.
+    unsafe { i8::<true>(bias, sw, s, ep, r, c0, acc, dst) }
+}
+
+/// The int8 write-out; with `MAX`, also the largest `|dst|` (else 0).
 #[allow(clippy::too_many_arguments)]
 #[target_feature(enable = "avx512f")]
-unsafe fn i8(bias: Option<&[f32]>, sw: &[f32], s: f32, ep: &Epilogue<'_>, r: usize, c0: usize, acc: &[i32], dst: &mut [f32]) {
+unsafe fn i8<const MAX: bool>(bias: Option<&[f32]>, sw: &[f32], s: f32, ep: &Epilogue<'_>, r: usize, c0: usize, acc: &[i32], dst: &mut [f32]) -> f32 {
     let n = dst.len();
     let (acc, sw) = (&acc[..n], &sw[c0..c0 + n]);
     // SAFETY: the caller's contract.
     let (bp, xp, gp) = unsafe { pointers(bias, ep, r, c0, n) };
     let sv = _mm512_set1_ps(s);
+    let mut mx = _mm512_setzero_ps();
     for i in (0..n).step_by(16) {
         let m = lanes(n - i);
         // SAFETY: lanes `m` from `i` lie within the `n`-long slices above.
@@ -124,7 +134,15 @@ unsafe fn i8(bias: Option<&[f32]>, sw: &[f32], s: f32, ep: &Epilogue<'_>, r: usi
             let w = _mm512_maskz_loadu_ps(m, sw.as_ptr().add(i));
             let b = if bp.is_null() { _mm512_setzero_ps() } else { _mm512_maskz_loadu_ps(m, bp.add(i)) };
             let (x, g) = if xp.is_null() { (xp, gp) } else { (xp.add(i), gp.add(i)) };
-            store(gelu(_mm512_add_ps(_mm512_mul_ps(a, _mm512_mul_ps(sv, w)), b), ep), m, dst.as_mut_ptr().add(i), x, g);
+            let d = gelu(_mm512_add_ps(_mm512_mul_ps(a, _mm512_mul_ps(sv, w)), b), ep);
+            store(d, m, dst.as_mut_ptr().add(i), x, g);
+            if MAX {
+                // max(|d|, mx): `vmaxps` returns its second operand for a NaN first, so NaNs
+                // are skipped as the quantiser's maximum skips them. Masked-off lanes hold
+                // 0 · (s · 0) + 0, through the GELU 0 (or NaN, skipped): no effect.
+                mx = _mm512_max_ps(_mm512_abs_ps(d), mx);
+            }
         }
     }
+    if MAX { _mm512_reduce_max_ps(mx) } else { 0.0 }
 }
