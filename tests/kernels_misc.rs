@@ -713,6 +713,13 @@ fn rope_2d_matches_reference() {
             }
         }
         close(&got, &want, 1e-5, &format!("rope heads {heads} d {d}"));
+        // Every instruction set's build gives the portable one's values, bit for bit.
+        for isa in Isa::ALL {
+            let mut other = x.clone();
+            rope::try_apply_rope_2d_isa(isa, &mut other, tokens, stride, heads, d, &table, &pos).unwrap();
+            let same = other.iter().zip(&got).all(|(a, b)| a.to_bits() == b.to_bits());
+            assert!(same, "rope {isa:?} heads {heads} d {d} differs from the default build");
+        }
         // Gaps between rows are untouched.
         for t in 0..tokens - 1 {
             for g in heads * d..stride {

@@ -2,6 +2,7 @@
 //! head rotates by the token's row, the second half by its column; within a half, element `j`
 //! pairs with `j + half/2` at frequency `base^(-2j/half)`.
 
+use super::attention::Isa;
 use crate::error::{Error, Result};
 
 /// Length of the cos/sin table for positions `0..=max_pos` and `head_dim`.
@@ -67,10 +68,49 @@ pub fn try_apply_rope_2d(
     table: &[f32],
     pos: &dyn Fn(usize) -> (usize, usize),
 ) -> Result<()> {
+    try_apply_rope_2d_isa(Isa::best(), x, tokens, stride, heads, head_dim, table, pos)
+}
+
+/// [`try_apply_rope_2d`] compiled for `isa` (AVX-512: the same loops at 16 lanes, bit-identical,
+/// as no multiply and add are fused); the portable build when the CPU lacks it or for any other.
+#[allow(clippy::too_many_arguments)]
+pub fn try_apply_rope_2d_isa(
+    isa: Isa,
+    x: &mut [f32],
+    tokens: usize,
+    stride: usize,
+    heads: usize,
+    head_dim: usize,
+    table: &[f32],
+    pos: &dyn Fn(usize) -> (usize, usize),
+) -> Result<()> {
     check_rope_2d(x.len(), tokens, stride, heads, head_dim, table, pos)?;
     if tokens == 0 {
         return Ok(());
     }
+    #[cfg(target_arch = "x86_64")]
+    if isa == Isa::Avx512 && isa.is_available() {
+        // SAFETY: the CPU has AVX-512F (checked just above).
+        unsafe { rotate_avx512(x, tokens, stride, heads, head_dim, table, pos) };
+        return Ok(());
+    }
+    let _ = isa;
+    rotate(x, tokens, stride, heads, head_dim, table, pos);
+    Ok(())
+}
+
+/// # Safety
+/// The CPU has AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn rotate_avx512(x: &mut [f32], tokens: usize, stride: usize, heads: usize, head_dim: usize, table: &[f32], pos: &dyn Fn(usize) -> (usize, usize)) {
+    rotate(x, tokens, stride, heads, head_dim, table, pos)
+}
+
+/// The rotation of checked shapes (the caller ran [`check_rope_2d`]); inlined into each
+/// instruction set's build.
+#[inline(always)]
+fn rotate(x: &mut [f32], tokens: usize, stride: usize, heads: usize, head_dim: usize, table: &[f32], pos: &dyn Fn(usize) -> (usize, usize)) {
     let rows = if head_dim == 0 { usize::MAX } else { table.len() / (head_dim / 2) };
     let nf = head_dim / 4;
     let half = head_dim / 2;
@@ -86,15 +126,15 @@ pub fn try_apply_rope_2d(
                 let cos = &table[2 * p * nf..2 * p * nf + nf];
                 let sin = &table[2 * p * nf + nf..2 * p * nf + 2 * nf];
                 let seg = &mut head[part..part + half];
-                for j in 0..nf {
-                    let (a, b) = (seg[j], seg[j + nf]);
-                    seg[j] = a * cos[j] - b * sin[j];
-                    seg[j + nf] = b * cos[j] + a * sin[j];
+                let (lo, hi) = seg.split_at_mut(nf);
+                for (((a, b), c), s) in lo.iter_mut().zip(hi.iter_mut()).zip(cos).zip(sin) {
+                    let (x0, x1) = (*a, *b);
+                    *a = x0 * c - x1 * s;
+                    *b = x1 * c + x0 * s;
                 }
             }
         }
     }
-    Ok(())
 }
 
 /// The checks of [`try_apply_rope_2d`] on an `x` of `x_len` elements, without rotating: a
