@@ -175,6 +175,32 @@ fn packed_layers_take_linear_then_the_pass() {
     }
 }
 
+/// The GELU before a layer is picked by that consumer: the bounded one (< 2⁻¹⁵ relative) when
+/// it is packed for int8 (its quantisation step is at least 2⁻⁸ of the row's maximum) or bf16
+/// (rounding 2⁻⁹), the exact one when the f32 GEMM reads the values as they are.
+#[test]
+fn the_gelu_before_a_layer_is_the_bounded_one_only_when_that_layer_is_packed() {
+    let mut rng = Rng(8);
+    let (k, n) = (64, 32);
+    let q: Vec<i8> = (0..n * k).map(|_| (rng.next() * 127.0) as i8).collect();
+    let scale = vec![0.004f32; n];
+    let wf = rng.vec(n * k, 0.5);
+    let wi = Matrix { data: WeightData::I8 { q: &q, scale: &scale }, rows: n, cols: k, k_major: false };
+    let wb = Matrix { data: WeightData::F32(&wf), rows: n, cols: k, k_major: false };
+    let ctx = ComputeContext::scalar();
+    let (qn, sn) = lowp::packed_i8_len(n, k);
+    let (mut pq, mut ps) = (vec![0i8; qn], vec![0i32; sn]);
+    let pi = lowp::pack_i8_for(ctx.gemm_i8(), &wi, &mut pq, &mut ps).unwrap();
+    let mut pb = vec![0u16; lowp::packed_bf16_len(n, k)];
+    let pb = lowp::pack_bf16_for(ctx.gemm_bf16(), &wb, &mut pb).unwrap();
+    let int8 = Linear { packed: Some(PackedGemm::I8(pi, *ctx.gemm_i8())), ..Linear::new(wi, None) };
+    let bf16 = Linear { packed: Some(PackedGemm::Bf16(pb, *ctx.gemm_bf16())), ..Linear::new(wb, None) };
+    assert!(matches!(Epilogue::gelu_for(&int8), Epilogue::GeluRounded));
+    assert!(matches!(Epilogue::gelu_for(&bf16), Epilogue::GeluRounded));
+    assert!(matches!(Epilogue::gelu_for(&Linear::new(wb, None)), Epilogue::Gelu));
+    assert!(matches!(Epilogue::gelu_for(&Linear::new(wi, None)), Epilogue::Gelu));
+}
+
 #[test]
 fn short_gamma_or_residual_is_an_error_before_any_write() {
     let (m, k, n) = (4, 8, 6);

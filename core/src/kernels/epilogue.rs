@@ -22,7 +22,7 @@ pub enum Epilogue<'a> {
     Gelu,
     /// `y = gelu(y)` for an output whose consumer rounds it to bf16 or quantises it to int8
     /// (a packed layer): [`act::gelu_rounded`], relative error below 2⁻¹⁵, which that rounding
-    /// (2⁻⁹ for bf16) hides. Picked by the caller, which knows the consumer: [`Epilogue::gelu_for`].
+    /// (2⁻⁹ for bf16, a 1/127 step of the row's maximum for int8) hides. Picked by the caller, which knows the consumer: [`Epilogue::gelu_for`].
     GeluRounded,
     /// `x[r * ld + j] += gamma[j] * y[r][j]`; `y` itself is left as it is (or, made by
     /// [`Epilogue::residual_only`], not stored at all where the driver can skip it).
@@ -62,7 +62,9 @@ impl<'a> Epilogue<'a> {
     }
 
     /// The GELU for an output consumed by `next`: [`Epilogue::GeluRounded`] when `next` is
-    /// packed for a low-precision kernel (its operand is rounded anyway), else the exact one.
+    /// packed for a low-precision kernel, whose operand is rounded anyway — bf16 to 2⁻⁹
+    /// relative, int8 to a step of 1/127 of its row's maximum — far coarser than the bounded
+    /// GELU's 2⁻¹⁵; else (the f32 GEMM reads the values as they are) the exact one.
     pub fn gelu_for(next: &Linear<'_>) -> Self {
         if next.packed.is_some() {
             Epilogue::GeluRounded
