@@ -8,7 +8,7 @@
 //! - `Oᵀ += Vᵀ·Pᵀ`: C = 16 output elements × 16 queries loaded from the accumulator, four at a
 //!   time; per 32 keys, B = the weights `[16 pairs][16][2]`, A = 16 rows of the transposed V.
 
-use super::bf16::{convert_rows, EXP2_W, transpose_v, Ahead, Bufs, Ctx, Products, KT};
+use super::bf16::{convert_rows, EXP2_W, transpose_v, Ahead, Bufs, Ctx, Next, Products, KT};
 use super::x86::transpose16;
 use super::{KvBlock, KvBlocks, KvData, EXP2_MIN, LANES};
 use core::arch::asm;
@@ -179,9 +179,9 @@ unsafe impl Products for Amx {
         unsafe { super::x86::write_group_avx512(out, out_stride, q0, nq, h, d, dp, ot, l) }
     }
 
-    unsafe fn chunk(ctx: &Ctx<'_>, b: &mut Bufs<'_>, blk: &KvBlock<'_>, first: usize, len: usize, tiles: usize) -> bool {
+    unsafe fn chunk(ctx: &Ctx<'_>, b: &mut Bufs<'_>, pending: usize, next: Option<Next<'_, '_>>, tiles: usize) -> bool {
         // SAFETY: forwarded contract (AMX and AVX-512F present).
-        unsafe { chunk(ctx, b, blk, first, len, tiles) }
+        unsafe { chunk(ctx, b, pending, next, tiles) }
     }
 
     /// The definition's conversion, with f16 pages widened and rounded by `vcvtph2ps` /
@@ -400,9 +400,9 @@ unsafe fn transpose_v16(vrow: &[u16], vt: &mut [u16], d: usize, dp: usize) {
 /// # Safety
 /// As for `Products::chunk` on [`Amx`].
 #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512bf16,avx2,fma,f16c")]
-unsafe fn chunk(ctx: &Ctx<'_>, b: &mut Bufs<'_>, blk: &KvBlock<'_>, first: usize, len: usize, tiles: usize) -> bool {
+unsafe fn chunk(ctx: &Ctx<'_>, b: &mut Bufs<'_>, pending: usize, next: Option<Next<'_, '_>>, tiles: usize) -> bool {
     // SAFETY: the caller's contract.
-    unsafe { ctx.chunk::<Amx>(b, blk, first, len, tiles) }
+    unsafe { ctx.chunk::<Amx>(b, pending, next, tiles) }
 }
 
 /// Runs work items `range` of one task on AMX, configuring the tiles for this thread first and

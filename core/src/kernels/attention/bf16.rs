@@ -285,7 +285,7 @@ pub(super) unsafe trait Products {
     ///
     /// # Safety
     /// As for the products; `b` carved by `Ctx::item`.
-    unsafe fn chunk(ctx: &Ctx<'_>, b: &mut Bufs<'_>, blk: &KvBlock<'_>, first: usize, len: usize, tiles: usize) -> bool;
+    unsafe fn chunk(ctx: &Ctx<'_>, b: &mut Bufs<'_>, pending: usize, next: Option<Next<'_, '_>>, tiles: usize) -> bool;
 
     /// The online-softmax step of one tile, as [`softmax`] defines it; `ahead` names two
     /// regions the next products read (`KT/2` and `KT` cache lines), which a path may
@@ -390,9 +390,9 @@ unsafe impl Products for Portable {
         }
     }
 
-    unsafe fn chunk(ctx: &Ctx<'_>, b: &mut Bufs<'_>, blk: &KvBlock<'_>, first: usize, len: usize, tiles: usize) -> bool {
+    unsafe fn chunk(ctx: &Ctx<'_>, b: &mut Bufs<'_>, pending: usize, next: Option<Next<'_, '_>>, tiles: usize) -> bool {
         // SAFETY: forwarded contract.
-        unsafe { ctx.chunk::<Portable>(b, blk, first, len, tiles) }
+        unsafe { ctx.chunk::<Portable>(b, pending, next, tiles) }
     }
 }
 
@@ -461,6 +461,11 @@ impl Ctx<'_> {
         b.kb.fill(0);
         b.vt.fill(0);
         let mut b = b;
+        // Each chunk is converted one step before its tiles run: the tiles of the chunk before
+        // it ask its rows into L1 meanwhile (`Ctx::chunk`), which the conversion then finds
+        // there instead of waiting for memory (the pages are 8 kB apart, or one qkv row apart
+        // for the frame attention: strides no hardware prefetcher follows).
+        let mut pending = 0;
         kv.for_each_block(&mut |blk| {
             if !block_ok(blk, self.heads, d) {
                 self.failed.store(true, Ordering::Relaxed);
@@ -470,14 +475,18 @@ impl Ctx<'_> {
             while t0 < blk.len {
                 let len = KT.min(blk.len - t0);
                 let first = h * blk.head_stride + t0 * blk.token_stride;
+                let next = Next { blk, first, len };
                 // SAFETY: `P` was chosen for this CPU (the caller's contract); b as carved.
-                if !unsafe { P::chunk(self, &mut b, blk, first, len, tiles) } {
+                if !unsafe { P::chunk(self, &mut b, pending, Some(next), tiles) } {
                     self.failed.store(true, Ordering::Relaxed);
                     return;
                 }
+                pending = len;
                 t0 += len;
             }
         });
+        // SAFETY: as above (no conversion: it cannot fail).
+        unsafe { P::chunk(self, &mut b, pending, None, tiles) };
         // SAFETY: the rows were checked against `out` (check_rows), and (query, head) pairs are
         // split among tasks without overlap.
         unsafe { P::write_out(self, q0, nq, h, b.ot, b.l) };
@@ -551,20 +560,61 @@ impl Ctx<'_> {
     }
 }
 
+/// The chunk [`Ctx::chunk`] converts after running the pending one: `len` keys of `blk`
+/// from element `first`.
+#[derive(Clone, Copy)]
+pub(super) struct Next<'r, 'a> {
+    pub(super) blk: &'r KvBlock<'a>,
+    pub(super) first: usize,
+    pub(super) len: usize,
+}
+
+impl Next<'_, '_> {
+    /// Its K and V rows as cache lines: (K start, V start, row stride, lines per row), all in
+    /// bytes but the count; the starts rounded down to a line.
+    fn lines(&self, d: usize) -> (*const u8, *const u8, usize, usize) {
+        let (k, v, size): (*const u8, *const u8, usize) = match (self.blk.k, self.blk.v) {
+            (KvData::F32(k), KvData::F32(v)) => (k.as_ptr().cast(), v.as_ptr().cast(), 4),
+            (KvData::F16(k), KvData::F16(v)) => (k.as_ptr().cast(), v.as_ptr().cast(), 2),
+            _ => (core::ptr::null(), core::ptr::null(), 0),
+        };
+        let (k, v) = (k.wrapping_add(self.first * size), v.wrapping_add(self.first * size));
+        let off = (k as usize) % 64;
+        let lines = (off + d * size).div_ceil(64);
+        (k.wrapping_sub(off), v.wrapping_sub((v as usize) % 64), self.blk.token_stride * size, if size == 0 { 0 } else { lines })
+    }
+}
+
 impl Ctx<'_> {
-    /// One chunk of `len` keys starting at element `first` of `blk`, for the group's `tiles`
-    /// tiles: convert K and V once, then per tile scores, softmax step, P·V. False if the
-    /// block is not f32 or f16.
+    /// The `pending` keys converted last call (none if 0), for the group's `tiles` tiles: per
+    /// tile scores, softmax step, P·V, while asking `next`'s rows into L1 a few lines per tile;
+    /// then `next` converted (K and V once per chunk). False if its block is not f32 or f16.
     ///
     /// # Safety
     /// `P`'s products run on this CPU; `b` carved by `Ctx::item`.
     #[inline(always)]
-    pub(super) unsafe fn chunk<P: Products>(&self, b: &mut Bufs<'_>, blk: &KvBlock<'_>, first: usize, len: usize, tiles: usize) -> bool {
-        let dp = self.dp;
-        // SAFETY: `P` runs on this CPU (the caller's contract).
-        if !unsafe { P::convert(blk, first, len, self.d, dp, b.kb, b.vt, b.vrow) } {
-            return false;
+    pub(super) unsafe fn chunk<P: Products>(&self, b: &mut Bufs<'_>, pending: usize, next: Option<Next<'_, '_>>, tiles: usize) -> bool {
+        if pending > 0 {
+            // SAFETY: the caller's contract.
+            unsafe { self.run_tiles::<P>(b, pending, next, tiles) };
         }
+        match next {
+            // SAFETY: `P` runs on this CPU (the caller's contract).
+            Some(n) => unsafe { P::convert(n.blk, n.first, n.len, self.d, self.dp, b.kb, b.vt, b.vrow) },
+            None => true,
+        }
+    }
+
+    /// [`Ctx::chunk`]'s tile loop over the converted chunk of `len` keys.
+    ///
+    /// # Safety
+    /// As for [`Ctx::chunk`].
+    #[inline(always)]
+    unsafe fn run_tiles<P: Products>(&self, b: &mut Bufs<'_>, len: usize, next: Option<Next<'_, '_>>, tiles: usize) {
+        let dp = self.dp;
+        let (kl, vl, stride, per_row) = next.map_or((core::ptr::null(), core::ptr::null(), 0, 0), |n| n.lines(self.d));
+        let rows = next.map_or(0, |n| n.len);
+        let total = 2 * rows * per_row;
         // A software pipeline over the tiles: while the vector units take tile t's
         // exponentials, the AMX unit computes tile t+1's scores and tile t-1's P·V, so each
         // product reads a buffer stored one whole step earlier (a tile load or a vector load
@@ -591,13 +641,18 @@ impl Ctx<'_> {
                 queries: b.qb.as_ptr().wrapping_add(((t + 2) % tiles) * LANES * dp).cast(),
                 acc: b.ot.as_ptr().wrapping_add(((t + 1) % tiles) * LANES * dp).cast(),
             };
+            // This tile's share of the next chunk's lines (addresses only: a prefetch never
+            // faults).
+            for i in t * total / tiles..(t + 1) * total / tiles {
+                let (base, i) = if i < rows * per_row { (kl, i) } else { (vl, i - rows * per_row) };
+                super::prefetch(base.wrapping_add((i / per_row) * stride + (i % per_row) * 64).cast());
+            }
             let ot = &mut b.ot[t * LANES * dp..(t + 1) * LANES * dp];
             // SAFETY: as above.
             unsafe { P::softmax(sb[t % 2], len, &mut b.m[t * LANES..][..LANES], &mut b.l[t * LANES..][..LANES], pbs[t % 2], ot, ahead) };
         }
         // SAFETY: as above.
         unsafe { P::weighted_values(b.vt.as_ptr(), pbs[(tiles - 1) % 2].as_ptr(), b.ot[(tiles - 1) * LANES * dp..].as_mut_ptr(), dp) };
-        true
     }
 }
 
