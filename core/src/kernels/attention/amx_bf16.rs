@@ -8,7 +8,7 @@
 //! - `Oᵀ += Vᵀ·Pᵀ`: C = 16 output elements × 16 queries loaded from the accumulator, four at a
 //!   time; per 32 keys, B = the weights `[16 pairs][16][2]`, A = 16 rows of the transposed V.
 
-use super::bf16::{convert_rows, EXP2_W, transpose_v, Ahead, Bufs, Ctx, Products, KT};
+use super::bf16::{convert_rows, EXP2_W, transpose_v, Ahead, Bufs, Ctx, Next, Products, KT};
 use super::x86::transpose16;
 use super::{KvBlock, KvBlocks, KvData, EXP2_MIN, LANES};
 use core::arch::asm;
@@ -179,9 +179,9 @@ unsafe impl Products for Amx {
         unsafe { super::x86::write_group_avx512(out, out_stride, q0, nq, h, d, dp, ot, l) }
     }
 
-    unsafe fn chunk(ctx: &Ctx<'_>, b: &mut Bufs<'_>, blk: &KvBlock<'_>, first: usize, len: usize, tiles: usize) -> bool {
+    unsafe fn chunk(ctx: &Ctx<'_>, b: &mut Bufs<'_>, pending: usize, next: Option<Next<'_, '_>>, tiles: usize) -> bool {
         // SAFETY: forwarded contract (AMX and AVX-512F present).
-        unsafe { chunk(ctx, b, blk, first, len, tiles) }
+        unsafe { chunk(ctx, b, pending, next, tiles) }
     }
 
     /// The definition's conversion, with f16 pages widened and rounded by `vcvtph2ps` /
@@ -273,8 +273,8 @@ unsafe fn exp2_w512(x: __m512) -> __m512 {
         // normal for n ≥ -100), in one instruction instead of four.
         let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(x);
         let f = _mm512_sub_ps(x, n);
-        let mut p = _mm512_set1_ps(EXP2_W[4]);
-        for c in EXP2_W[..4].iter().rev() {
+        let mut p = _mm512_set1_ps(EXP2_W[EXP2_W.len() - 1]);
+        for c in EXP2_W[..EXP2_W.len() - 1].iter().rev() {
             p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(*c));
         }
         p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.0));
@@ -400,9 +400,9 @@ unsafe fn transpose_v16(vrow: &[u16], vt: &mut [u16], d: usize, dp: usize) {
 /// # Safety
 /// As for `Products::chunk` on [`Amx`].
 #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512bf16,avx2,fma,f16c")]
-unsafe fn chunk(ctx: &Ctx<'_>, b: &mut Bufs<'_>, blk: &KvBlock<'_>, first: usize, len: usize, tiles: usize) -> bool {
+unsafe fn chunk(ctx: &Ctx<'_>, b: &mut Bufs<'_>, pending: usize, next: Option<Next<'_, '_>>, tiles: usize) -> bool {
     // SAFETY: the caller's contract.
-    unsafe { ctx.chunk::<Amx>(b, blk, first, len, tiles) }
+    unsafe { ctx.chunk::<Amx>(b, pending, next, tiles) }
 }
 
 /// Runs work items `range` of one task on AMX, configuring the tiles for this thread first and
@@ -483,8 +483,8 @@ mod tests {
                 let x = _mm512_max_ps(x, _mm512_set1_ps(EXP2_MIN));
                 let t = _mm512_add_ps(x, _mm512_set1_ps(ROUND_MAGIC));
                 let f = _mm512_sub_ps(x, _mm512_sub_ps(t, _mm512_set1_ps(ROUND_MAGIC)));
-                let mut p = _mm512_set1_ps(EXP2_W[4]);
-                for c in EXP2_W[..4].iter().rev() {
+                let mut p = _mm512_set1_ps(EXP2_W[EXP2_W.len() - 1]);
+                for c in EXP2_W[..EXP2_W.len() - 1].iter().rev() {
                     p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(*c));
                 }
                 p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.0));
