@@ -351,3 +351,134 @@ fn transposed_convolution_scatter_is_split_without_changing_a_bit() {
         }
     }
 }
+
+/// `conv2d_tap_outputs` (a narrow 3×3 packed with its taps as output rows, each input pixel
+/// converted once): int8 bit for bit against its definition (each pixel quantised with its own
+/// scale, exact i32 sums per tap scaled by `s_pixel · s_w`, then `((b + P₀) + P₁) + …` in tap
+/// order), bf16 within `γ_m · (Σ|a·b| + |b|)` of the exact sum of the bf16 operands (`m`: the
+/// padded `cin`, plus one addition per tap and the bias); every kernel this CPU runs, with and
+/// without the input ReLU, padding 1 and 0, rows wider than a row block, 1 and 2 threads, a
+/// stage for fewer threads than asked for; and the errors.
+#[test]
+fn tap_output_convolutions_match_their_definition() {
+    use ivggt_core::kernels::conv::{conv2d_tap_outputs, packed_as_tap_outputs, tap_outputs_stage_len, ConvShape};
+    use ivggt_core::model::packing::{tap_outputs_f32, tap_outputs_i8};
+    let cpu = ivggt_cli::cpu::detect();
+    let mut rng = Rng(0x7a0);
+    let rb = |v: f32| bf16::from_f32(v).to_f32() as f64;
+    // (h, w, cin, cout, pad)
+    for &(h, w, cin, cout, pad) in &[(7, 9, 64, 32, 1), (5, 6, 128, 4, 1), (1, 1, 64, 3, 1), (12, 10, 40, 17, 1), (3, 40, 32, 32, 1), (6, 7, 32, 8, 0)] {
+        let s = ConvShape { h, w, cin, k: 3, stride: 1, pad };
+        let (oh, ow) = s.out_hw();
+        let (kk, nn) = (cin * 9, cout * 9);
+        let mut x = rng.vec(h * w * cin, 1.0);
+        x[cin - 1] = 3.0; // one pixel with a larger maximum than its neighbours
+        let wf = rng.vec(cout * kk, 0.5);
+        let bias = rng.vec(cout, 1.0);
+        let wm = Matrix { data: WeightData::F32(&wf), rows: cout, cols: kk, k_major: false };
+        let sw: Vec<f32> = (0..cout).map(|c| wf[c * kk..(c + 1) * kk].iter().fold(0f32, |m, v| m.max(v.abs())) / 127.0).collect();
+        let q: Vec<i8> = wf.iter().enumerate().map(|(i, v)| (v / sw[i / kk]).round() as i8).collect();
+        let wq = Matrix { data: WeightData::I8 { q: &q, scale: &sw }, rows: cout, cols: kk, k_major: false };
+        let mut tf = vec![0f32; nn * cin];
+        tap_outputs_f32(&wm, 3, &mut tf);
+        let (mut tq, mut tsw) = (vec![0i8; nn * cin], vec![0f32; nn]);
+        tap_outputs_i8(&q, &sw, cout, cin, 3, &mut tq, &mut tsw);
+        // Row t·cout + co, column ci: torch's w[co][ci][t]; each row keeps its output's scale.
+        for (t, co, ci) in (0..9).flat_map(|t| (0..cout).flat_map(move |co| (0..cin).map(move |ci| (t, co, ci)))) {
+            let (at, from) = ((t * cout + co) * cin + ci, co * kk + ci * 9 + t);
+            assert!(tf[at] == wf[from] && tq[at] == q[from] && tsw[t * cout + co] == sw[co], "tap {t} of output {co}, input {ci}");
+        }
+        let tm = Matrix { data: WeightData::F32(&tf), rows: nn, cols: cin, k_major: false };
+        let tqm = Matrix { data: WeightData::I8 { q: &tq, scale: &tsw }, rows: nn, cols: cin, k_major: false };
+        // Output (oy, ox)'s taps: (tap, input pixel) in tap order.
+        let taps = |oy: usize, ox: usize| -> Vec<(usize, usize)> {
+            (0..9)
+                .filter_map(|t| {
+                    let (iy, ix) = (oy + t / 3, ox + t % 3);
+                    (iy >= pad && iy - pad < h && ix >= pad && ix - pad < w).then(|| (t, (iy - pad) * w + ix - pad))
+                })
+                .collect()
+        };
+        for relu in [false, true] {
+            let xr: Vec<f32> = x.iter().map(|v| if relu { v.max(0.0) } else { *v }).collect();
+            // int8: each pixel's tap products by the definition, then the sum in tap order.
+            let mut prod = vec![0f32; h * w * nn];
+            for p in 0..h * w {
+                int8_row(&xr[p * cin..(p + 1) * cin], &tq, &tsw, None, &mut prod[p * nn..(p + 1) * nn]);
+            }
+            let mut want = vec![0f32; oh * ow * cout];
+            for (o, px) in want.chunks_exact_mut(cout).enumerate() {
+                px.copy_from_slice(&bias);
+                for (t, p) in taps(o / ow, o % ow) {
+                    for (c, v) in px.iter_mut().enumerate() {
+                        *v += prod[p * nn + t * cout + c];
+                    }
+                }
+            }
+            for kernel in i8_kernels(&cpu) {
+                let (ql, sl) = packed_i8_len(nn, cin);
+                let (mut qp, mut sums) = (vec![0i8; ql], vec![0i32; sl]);
+                let lin = Linear { w: wq, b: Some(&bias), packed: Some(PackedGemm::I8(pack_i8_taps(&kernel, &tqm, 1, &mut qp, &mut sums).unwrap(), kernel)) };
+                assert!(packed_as_tap_outputs(&lin, 3));
+                for (par, stage_threads) in [(&OsThreads(1) as &dyn Parallel, 1), (&OsThreads(2), 2), (&OsThreads(2), 1)] {
+                    let mut stage = vec![f32::NAN; tap_outputs_stage_len(stage_threads, s, cout)];
+                    let mut got = vec![f32::NAN; oh * ow * cout];
+                    conv2d_tap_outputs(par, &x, s, &lin, &mut got, &mut stage, relu).unwrap();
+                    for (i, (g, e)) in got.iter().zip(&want).enumerate() {
+                        assert_eq!(g.to_bits(), e.to_bits(), "int8 {} tap outputs {h}x{w} cin {cin} -> {cout} pad {pad} relu {relu} at {i}: {g} vs {e}", kernel.name());
+                    }
+                }
+            }
+            // bf16: the exact sum of the rounded operands, and its bound.
+            let m = cin.div_ceil(32) * 32 + 9 + 1;
+            let u = (-24f64).exp2();
+            let gamma = m as f64 * u / (1.0 - m as f64 * u);
+            let mut exact = vec![0f64; oh * ow * cout];
+            let mut bound = vec![0f64; oh * ow * cout];
+            for o in 0..oh * ow {
+                for c in 0..cout {
+                    let (mut e, mut a) = (bias[c] as f64, (bias[c] as f64).abs());
+                    for (t, p) in taps(o / ow, o % ow) {
+                        for ci in 0..cin {
+                            let v = rb(xr[p * cin + ci]) * rb(wf[c * kk + ci * 9 + t]);
+                            e += v;
+                            a += v.abs();
+                        }
+                    }
+                    exact[o * cout + c] = e;
+                    bound[o * cout + c] = gamma * a;
+                }
+            }
+            for kernel in bf16_kernels(&cpu) {
+                let mut wp = vec![0u16; packed_bf16_len(nn, cin)];
+                let lin = Linear { w: wm, b: Some(&bias), packed: Some(PackedGemm::Bf16(pack_bf16_taps(&kernel, &tm, 1, &mut wp).unwrap(), kernel)) };
+                assert!(packed_as_tap_outputs(&lin, 3));
+                for par in [&OsThreads(1) as &dyn Parallel, &OsThreads(2)] {
+                    let mut stage = vec![f32::NAN; tap_outputs_stage_len(2, s, cout)];
+                    let mut got = vec![f32::NAN; oh * ow * cout];
+                    conv2d_tap_outputs(par, &x, s, &lin, &mut got, &mut stage, relu).unwrap();
+                    for (i, g) in got.iter().enumerate() {
+                        let err = (*g as f64 - exact[i]).abs();
+                        assert!(err <= bound[i], "bf16 {} tap outputs {h}x{w} cin {cin} -> {cout} pad {pad} relu {relu} at {i}: {g} vs {} (bound {:.2e})", kernel.name(), exact[i], bound[i]);
+                    }
+                }
+            }
+        }
+        // Errors: a stage for no thread, stride 2, a layer packed the im2col way.
+        let kernel = Bf16Isa::Scalar.kernel(&Cpu::SCALAR).unwrap();
+        let mut wp = vec![0u16; packed_bf16_len(nn, cin)];
+        let lin = Linear { w: wm, b: Some(&bias), packed: Some(PackedGemm::Bf16(pack_bf16_taps(&kernel, &tm, 1, &mut wp).unwrap(), kernel)) };
+        let mut out = vec![0f32; oh * ow * cout];
+        let need = tap_outputs_stage_len(1, s, cout);
+        let e = conv2d_tap_outputs(&Sequential, &x, s, &lin, &mut out, &mut vec![0f32; need - 1], false).unwrap_err();
+        assert_eq!(e.to_string(), format!("conv: tap-output stage too small: needs {need}, got {}", need - 1));
+        let s2 = ConvShape { stride: 2, ..s };
+        let e = conv2d_tap_outputs(&Sequential, &x, s2, &lin, &mut out, &mut vec![0f32; need], false).unwrap_err();
+        assert_eq!(e.to_string(), "bad input: conv2d_tap_outputs: needs stride 1, k <= 8 and weights packed with their taps as outputs");
+        let mut wp2 = vec![0u16; packed_bf16_len(cout, kk)];
+        let im2col = Linear { w: wm, b: Some(&bias), packed: Some(PackedGemm::Bf16(pack_bf16_taps(&kernel, &wm, 9, &mut wp2).unwrap(), kernel)) };
+        assert!(!packed_as_tap_outputs(&im2col, 3));
+        let e = conv2d_tap_outputs(&Sequential, &x, s, &im2col, &mut out, &mut vec![0f32; need], false).unwrap_err();
+        assert_eq!(e.to_string(), "bad input: conv2d_tap_outputs: needs stride 1, k <= 8 and weights packed with their taps as outputs");
+    }
+}

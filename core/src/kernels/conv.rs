@@ -19,6 +19,12 @@
 //! takes each pixel's maximum once and reads each row once (not twice); products narrower than
 //! a column block per thread split their rows over the threads instead. Both bit-identical to
 //! [`conv2d`].
+//!
+//! A narrow stride-1 layer (outputs at most one column block, the DPT's 128 → 32 at full
+//! resolution) is packed with its taps as output rows instead, `[tap][cout] × cin`
+//! ([`packs_taps_as_outputs`]): [`conv2d_tap_outputs`] converts each input pixel once into a
+//! 1×1 product of `k·k·cout` columns and adds each output's taps from its neighbours' columns,
+//! where the im2col mapping converted `k·k·cin` values per output row for one column block.
 
 use super::gemm::{gemm_scratch_len, matmul, matmul_tap_major, Dense, RowSource};
 use super::lowp::{self, PackedGemm, MR, NR};
@@ -328,18 +334,18 @@ pub fn conv2d_staged(par: &dyn Parallel, x: &[f32], s: ConvShape, conv: &Linear<
             let row = |r: usize, emit: &mut dyn FnMut(usize, &[i8])| -> f32 {
                 let a = (0..kk).fold(0f32, |a, t| a.max(pixel(r, t).map_or(0.0, |p| amax[p])));
                 let (scale, inv) = lowp::row_scales(a);
-                let (mut seg, mut q) = ([0f32; 64], [0i8; 64]);
+                let mut q = [0i8; 64];
                 for t in 0..kk {
                     match pixel(r, t) {
                         Some(p) => {
                             for (j, src) in x[p * cin..(p + 1) * cin].chunks(64).enumerate() {
-                                let seg = &mut seg[..src.len()];
-                                seg.copy_from_slice(src);
+                                // Quantised from the map itself, the ReLU after: `inv >= 0`, so
+                                // q(max(x, 0)) = max(q(x), 0) (NaN: both 0), without a copy.
+                                cv.quantise_segment(src, inv, &mut q);
                                 if relu {
-                                    super::act::relu(seg);
+                                    q.iter_mut().for_each(|v| *v = (*v).max(0));
                                 }
-                                cv.quantise_segment(seg, inv, &mut q);
-                                emit(t * cin + 64 * j, &q[..seg.len()]);
+                                emit(t * cin + 64 * j, &q[..src.len()]);
                             }
                         }
                         None => (0..cin).step_by(64).for_each(|c| emit(t * cin + c, &ZEROS)),
@@ -352,6 +358,136 @@ pub fn conv2d_staged(par: &dyn Parallel, x: &[f32], s: ConvShape, conv: &Linear<
             })
         }
         _ => conv2d_impl(par, x, s, conv, out, scratch, relu),
+    }
+}
+
+/// Whether a stride-1 `k × k` convolution to `cout` channels is packed with its taps as output
+/// rows (see [`conv2d_tap_outputs`]): outputs of at most one column block, on which the im2col
+/// mapping converts `k·k·cin` values per row for a single block of the tile unit's N.
+pub const fn packs_taps_as_outputs(cout: usize, k: usize) -> bool {
+    k > 1 && cout <= NR
+}
+
+/// Whether `conv` (a `k × k` layer) carries weights packed with its taps as output rows: its
+/// packed shape is `k·k·cout × cin`.
+pub fn packed_as_tap_outputs(conv: &Linear<'_>, k: usize) -> bool {
+    let kk = k * k;
+    kk > 1 && conv.packed.as_ref().is_some_and(|p| p.shape() == (kk * conv.out_dim(), conv.in_dim() / kk))
+}
+
+/// Stage (f32 elements) that [`conv2d_tap_outputs`] needs on `threads` threads for `s` (stride
+/// 1) to `cout` channels: per thread, `k` input rows of tap products and one row's operand.
+pub const fn tap_outputs_stage_len(threads: usize, s: ConvShape, cout: usize) -> usize {
+    let per_mr = max_usize(lowp::bf16_scratch_len(MR, s.cin), lowp::i8_scratch_len(MR, s.cin));
+    threads * (s.k * s.w * s.k * s.k * cout + s.w.div_ceil(MR) * per_mr)
+}
+
+const fn max_usize(a: usize, b: usize) -> usize {
+    if a > b {
+        a
+    } else {
+        b
+    }
+}
+
+/// A stride-1 convolution (of `relu(x)` if `relu`) whose packed weights hold its taps as output
+/// rows, `W'[t·cout + co][ci] = W[co][ci][t]` ([`packed_as_tap_outputs`]): per input image row,
+/// the product `P = x_row · W'ᵀ` (each pixel converted once, `k·k·cout` columns), then
+/// `out[oy, ox] = ((b + P₀) + P₁) + …` over the taps `t = (ky, kx)` in order, `P_t` read at
+/// input pixel `(oy + ky − pad, ox + kx − pad)` when it is in the image (zero padding adds
+/// nothing). The image rows of the output are split over the threads, each keeping the last `k`
+/// input rows' products in its part of `stage` ([`tap_outputs_stage_len`]).
+///
+/// Not bit-identical to [`conv2d_staged`]: bf16 sums each tap's `cin` products on the tile
+/// unit, then the taps in f32 (within the same `γ · Σ|a·b|` bound, with `cin + k·k + 1` terms
+/// for `k·k·cin`); int8 quantises each input pixel with its own scale instead of each im2col
+/// row with its window's largest one (a finer grid: a pixel's maximum is at most its window's).
+/// Largest kernel [`conv2d_tap_outputs`] takes (its per-row table of input rows is on the stack).
+const MAX_K: usize = 8;
+
+#[allow(clippy::too_many_arguments)] // conv2d's operands plus the stage and the input ReLU
+pub fn conv2d_tap_outputs(par: &dyn Parallel, x: &[f32], s: ConvShape, conv: &Linear<'_>, out: &mut [f32], stage: &mut [f32], relu: bool) -> Result<()> {
+    check_conv(x, s, conv)?;
+    let (k, kk, cin, n) = (s.k, s.k * s.k, s.cin, conv.out_dim());
+    let p = match &conv.packed {
+        Some(p) if s.stride == 1 && k <= MAX_K && packed_as_tap_outputs(conv, k) => p,
+        _ => return Err(Error::BadInput { what: "conv2d_tap_outputs: needs stride 1, k <= 8 and weights packed with their taps as outputs" }),
+    };
+    if conv.b.is_some_and(|b| b.len() < n) {
+        return Err(Error::BadInput { what: "conv2d_tap_outputs: bias shorter than the outputs" });
+    }
+    let (oh, ow) = s.out_hw();
+    if out.len() < oh * ow * n {
+        return Err(Error::BufferTooSmall { what: "conv output", needed: (oh * ow * n) as u64, got: out.len() as u64 });
+    }
+    let per_task = tap_outputs_stage_len(1, s, n);
+    if stage.len() < per_task {
+        return Err(Error::BufferTooSmall { what: "conv: tap-output stage", needed: per_task as u64, got: stage.len() as u64 });
+    }
+    const MAX_TASKS: usize = 8;
+    let tasks = par.threads().min(oh).min(stage.len() / per_task).clamp(1, MAX_TASKS);
+    let (nn, w) = (kk * n, s.w);
+    let row_len = w * nn;
+    let (outs, parts) = (SharedMut::new(&mut out[..oh * ow * n]), SharedMut::new(stage));
+    let mut errs: [Option<Error>; MAX_TASKS] = [const { None }; MAX_TASKS];
+    let errors = SharedMut::new(&mut errs[..]);
+    par.run(tasks, &|t| {
+        let rows = split_range(oh, tasks, t);
+        // SAFETY: task `t` owns its output rows, its part of the stage and its error slot.
+        let (out, part, err) = unsafe { (outs.slice(rows.start * ow * n..rows.end * ow * n), parts.slice(t * per_task..(t + 1) * per_task), errors.slice(t..t + 1)) };
+        let (ring, gs) = part.split_at_mut(k * row_len);
+        // Input row `iy`'s products, in ring slot `iy % k`: `k` consecutive rows are live.
+        let product = |iy: usize, ring: &mut [f32], gs: &mut [f32]| -> Result<()> {
+            let xs = &x[iy * w * cin..(iy + 1) * w * cin];
+            let dst = &mut ring[(iy % k) * row_len..][..row_len];
+            if relu {
+                p.matmul_rows(&Sequential, &Relu(Dense::new(xs, w, cin)), None, dst, nn, gs)
+            } else {
+                p.matmul(&Sequential, xs, w, None, dst, nn, gs)
+            }
+        };
+        let mut run = || -> Result<()> {
+            // Padded input rows `oy .. oy + k` feed output row `oy`; `next`: the first image row
+            // without products yet.
+            let mut next = rows.start.saturating_sub(s.pad);
+            for (oy, orow) in rows.clone().zip(out.chunks_exact_mut(ow * n)) {
+                while next < (oy + k).saturating_sub(s.pad).min(s.h) {
+                    product(next, ring, gs)?;
+                    next += 1;
+                }
+                // Ring offsets of kernel row ky's input row (None: padding), once per output
+                // row rather than a division per tap.
+                let mut base = [None; MAX_K];
+                for (ky, b) in base.iter_mut().enumerate().take(k) {
+                    let iy = oy + ky;
+                    *b = (iy >= s.pad && iy - s.pad < s.h).then(|| ((iy - s.pad) % k) * row_len + ky * k * n);
+                }
+                for (ox, o) in orow.chunks_exact_mut(n).enumerate() {
+                    match conv.b {
+                        Some(b) => o.copy_from_slice(&b[..n]),
+                        None => o.fill(0.0),
+                    }
+                    // Taps in order: kernel rows, then columns in the image.
+                    let (kx0, kx1) = (s.pad.saturating_sub(ox), (s.w + s.pad).saturating_sub(ox).min(k));
+                    for b in base[..k].iter().flatten() {
+                        for kx in kx0..kx1 {
+                            let at = b + (ox + kx - s.pad) * nn + kx * n;
+                            for (o, v) in o.iter_mut().zip(&ring[at..at + n]) {
+                                *o += *v;
+                            }
+                        }
+                    }
+                }
+            }
+            Ok(())
+        };
+        if let Err(e) = run() {
+            err[0] = Some(e);
+        }
+    });
+    match errs.into_iter().flatten().next() {
+        Some(e) => Err(e),
+        None => Ok(()),
     }
 }
 

@@ -14,7 +14,7 @@
 use super::workspace::{max, total, Bump};
 use crate::config::ModelConfig;
 use crate::error::Result;
-use crate::kernels::conv::{conv1x1, conv1x1_relu_in, conv2d_staged, conv_stage_len, conv_transpose, conv_transpose_scratch_len, ConvShape};
+use crate::kernels::conv::{conv1x1, conv1x1_relu_in, conv2d_staged, conv2d_tap_outputs, conv_stage_len, conv_transpose, conv_transpose_scratch_len, packed_as_tap_outputs, tap_outputs_stage_len, ConvShape};
 use crate::kernels::gemm::gemm_scratch_len;
 use crate::kernels::resize;
 use crate::parallel::{for_row_chunks, Parallel};
@@ -90,6 +90,8 @@ const fn scratch_lens(cfg: &ModelConfig, h: usize, w: usize, threads: usize) -> 
         j += 1;
     }
     let out_stage = max(conv_stage_len(2 * l[0].0, 2 * l[0].1, f), conv_stage_len(h, w, f / 2));
+    // output_conv2's 3x3 with its taps as outputs (`conv2d_tap_outputs`).
+    let out_stage = max(out_stage, tap_outputs_stage_len(threads, ConvShape { h, w, cin: f / 2, k: 3, stride: 1, pad: 1 }, HEAD_FEATURES_2));
     [
         g * cfg.head_in_dim(),               // normalised tokens
         g * max(max(oc[0], oc[1]), max(oc[2], oc[3])), // projected tokens
@@ -118,17 +120,18 @@ impl<'a> DptHead<'a> {
     }
 
     /// Every convolution with its kernel size (1 for the transposed ones, whose K is not
-    /// permuted), for packing (`model::packing`).
-    pub(crate) fn convs_mut(&mut self) -> impl Iterator<Item = (&mut Linear<'a>, usize)> {
+    /// permuted) and whether it is packed with its taps as outputs (the full-resolution
+    /// output_conv2 3x3, run by `conv2d_tap_outputs`), for packing (`model::packing`).
+    pub(crate) fn convs_mut(&mut self) -> impl Iterator<Item = (&mut Linear<'a>, usize, bool)> {
         let fusion = self.fusion.iter_mut().flat_map(|f| {
-            let rcu = f.rcu1.iter_mut().chain([&mut f.rcu2]).flat_map(|r| [(&mut r.conv1, 3), (&mut r.conv2, 3)]);
-            rcu.chain([(&mut f.out_conv, 1)])
+            let rcu = f.rcu1.iter_mut().chain([&mut f.rcu2]).flat_map(|r| [(&mut r.conv1, 3, false), (&mut r.conv2, 3, false)]);
+            rcu.chain([(&mut f.out_conv, 1, false)])
         });
-        self.projects.iter_mut().map(|l| (l, 1))
-            .chain([(&mut self.up4, 1), (&mut self.up2, 1), (&mut self.down2, 3)])
-            .chain(self.rn.iter_mut().map(|l| (l, 3)))
+        self.projects.iter_mut().map(|l| (l, 1, false))
+            .chain([(&mut self.up4, 1, false), (&mut self.up2, 1, false), (&mut self.down2, 3, false)])
+            .chain(self.rn.iter_mut().map(|l| (l, 3, false)))
             .chain(fusion)
-            .chain([(&mut self.out_conv1, 3), (&mut self.out_conv2a, 3), (&mut self.out_conv2b, 1)])
+            .chain([(&mut self.out_conv1, 3, false), (&mut self.out_conv2a, 3, true), (&mut self.out_conv2b, 1, false)])
     }
 
     pub fn load(l: &Loader<'_, 'a>, cfg: &ModelConfig, main: usize, activation: Activation) -> Result<Self> {
@@ -278,7 +281,12 @@ impl<'a> DptHead<'a> {
         resize::try_bilinear_align_corners_par(par, &big_a[..fh * fw * half], fh, fw, half, &mut big_b[..h * w * half], h, w)?;
         add_uv_pos_embed(par, &mut big_b[..h * w * half], h, w, half, w as f64 / h as f64);
         let s = ConvShape { h, w, cin: half, k: 3, stride: 1, pad: 1 };
-        conv2d_staged(par, &big_b[..h * w * half], s, &self.out_conv2a, &mut big_a[..h * w * HEAD_FEATURES_2], gemm, tmp, false)?;
+        let (x2, y2) = (&big_b[..h * w * half], &mut big_a[..h * w * HEAD_FEATURES_2]);
+        if packed_as_tap_outputs(&self.out_conv2a, 3) {
+            conv2d_tap_outputs(par, x2, s, &self.out_conv2a, y2, tmp, false)?;
+        } else {
+            conv2d_staged(par, x2, s, &self.out_conv2a, y2, gemm, tmp, false)?;
+        }
         let oc = self.main + 1;
         let res = &mut big_b[..h * w * oc];
         conv1x1_relu_in(par, &big_a[..h * w * HEAD_FEATURES_2], h * w, &self.out_conv2b, res, gemm)?;

@@ -66,6 +66,18 @@ const fn conv_bytes(cin: usize, cout: usize, k: usize, compute: Measure) -> usiz
 /// they are quantised at packing, per output, into an int8 copy (`n·k` bytes and `n` scales)
 /// that is then packed; their source bytes are not counted (f32 or f16, the size function
 /// cannot know which), so the forecast keeps their mapped pages: an over-estimate of a few MB.
+/// A convolution packed with its taps as output rows (`pack_tap_outputs`): its weights
+/// rearranged once (bf16: as f32; int8: values and per-row scales), then packed.
+const fn tap_outputs_bytes(cin: usize, cout: usize, k: usize, m: Measure) -> usize {
+    let nn = cout * k * k;
+    match m {
+        Measure::Source(..) => conv_bytes(cin, cout, k, m),
+        Measure::Packed(Compute::F32) => 0,
+        Measure::Packed(Compute::Bf16) => round_up(4 * nn * cin) + layer_bytes(nn, cin, m),
+        Measure::Packed(Compute::Int8) => round_up(nn * cin) + round_up(4 * nn) + layer_bytes(nn, cin, m),
+    }
+}
+
 const fn transposed_bytes(n: usize, k: usize, m: Measure) -> usize {
     match m {
         Measure::Packed(Compute::Int8) => layer_bytes(n, k, m) + round_up(n * k) + round_up(4 * n),
@@ -90,7 +102,7 @@ const fn dpt_bytes(cfg: &ModelConfig, main: usize, compute: Measure) -> usize {
     b += transposed_bytes(oc[0] * 16, oc[0], compute) + transposed_bytes(oc[1] * 4, oc[1], compute);
     b + conv_bytes(oc[3], oc[3], 3, compute)
         + conv_bytes(f, f / 2, 3, compute)
-        + conv_bytes(f / 2, HEAD_FEATURES_2, 3, compute)
+        + tap_outputs_bytes(f / 2, HEAD_FEATURES_2, 3, compute)
         + conv_bytes(HEAD_FEATURES_2, main + 1, 1, compute)
 }
 
@@ -186,6 +198,59 @@ fn pack_layer<'a>(lin: &mut Linear<'a>, taps: usize, compute: Compute, ctx: &Com
 /// `w` (any orientation, f32 or f16) quantised as `ivggt convert` quantises int8 matrices:
 /// per output `n`, `scale = max|w_n| / 127` (1 for an all-zero output), `q = round(w / scale)`
 /// (half away from zero) clamped to ±127, into the row-major `q` (`n·k`) and `scale` (`n`).
+/// A `k × k` convolution's weights (`cout × cin·k·k`, torch's `(ci, tap)` columns) with their
+/// taps as output rows, `dst[(t·cout + co)·cin + ci] = w[co][ci·k·k + t]`, as f32.
+pub fn tap_outputs_f32(w: &Matrix<'_>, k: usize, dst: &mut [f32]) {
+    let (cout, kk) = (w.rows, k * k);
+    let cin = w.cols / kk.max(1);
+    for (i, d) in dst.iter_mut().take(kk * cout * cin).enumerate() {
+        let (row, ci) = (i / cin, i % cin);
+        *d = w.at(row % cout, ci * kk + row / cout);
+    }
+}
+
+/// [`tap_outputs_f32`] of int8 weights, `q` row-major `cout × cin·k·k`: the values moved, each
+/// row keeping its output's scale.
+pub fn tap_outputs_i8(q: &[i8], scale: &[f32], cout: usize, cin: usize, k: usize, dq: &mut [i8], dscale: &mut [f32]) {
+    let kk = k * k;
+    for (i, d) in dq.iter_mut().take(kk * cout * cin).enumerate() {
+        let (row, ci) = (i / cin, i % cin);
+        *d = q[(row % cout) * cin * kk + ci * kk + row / cout];
+    }
+    for (row, d) in dscale.iter_mut().take(kk * cout).enumerate() {
+        *d = scale[row % cout];
+    }
+}
+
+/// Packs a `k × k` convolution with its taps as output rows (`conv::conv2d_tap_outputs`).
+fn pack_tap_outputs<'a>(lin: &mut Linear<'a>, k: usize, compute: Compute, ctx: &ComputeContext, carver: &mut Carver<'a>) -> Result<u64> {
+    let (cout, kk) = (lin.w.rows, k * k);
+    let (cin, nn) = (lin.w.cols / kk, cout * kk);
+    lin.packed = match (compute, lin.w.data) {
+        (Compute::F32, _) => None,
+        (Compute::Bf16, WeightData::I8 { .. }) => return Err(Error::Config { what: "bf16 compute needs f32 or f16 weights (this model's are int8: use int8 or f32 compute)" }),
+        (Compute::Bf16, _) => {
+            let wf = cast::<f32>(carver.take(4 * nn * cin)?)?;
+            tap_outputs_f32(&lin.w, k, wf);
+            let m = Matrix { data: WeightData::F32(wf), rows: nn, cols: cin, k_major: false };
+            let dst = cast::<u16>(carver.take(2 * lowp::packed_bf16_len(nn, cin))?)?;
+            Some(PackedGemm::Bf16(lowp::pack_bf16_for(ctx.gemm_bf16(), &m, dst)?, *ctx.gemm_bf16()))
+        }
+        (Compute::Int8, WeightData::I8 { q, scale }) if !lin.w.k_major => {
+            let dq = cast::<i8>(carver.take(nn * cin)?)?;
+            let ds = cast::<f32>(carver.take(4 * nn)?)?;
+            tap_outputs_i8(q, scale, cout, cin, k, dq, ds);
+            let m = Matrix { data: WeightData::I8 { q: dq, scale: ds }, rows: nn, cols: cin, k_major: false };
+            let (pq, sums) = lowp::packed_i8_len(nn, cin);
+            let pq = cast::<i8>(carver.take(pq)?)?;
+            let sums = cast::<i32>(carver.take(4 * sums)?)?;
+            Some(PackedGemm::I8(lowp::pack_i8_for(ctx.gemm_i8(), &m, pq, sums)?, *ctx.gemm_i8()))
+        }
+        (Compute::Int8, _) => return Err(Error::Config { what: "int8 compute needs int8 weights (this model's are f32 or f16: use bf16 or f32 compute)" }),
+    };
+    Ok(if lin.packed.is_some() { lin.w.bytes() as u64 } else { 0 })
+}
+
 pub fn quantise_per_output<'a>(w: &Matrix<'_>, q: &'a mut [i8], scale: &'a mut [f32]) -> Matrix<'a> {
     let (n, k) = (w.rows, w.cols);
     for (r, (qr, s)) in q.chunks_exact_mut(k.max(1)).zip(scale.iter_mut()).take(n).enumerate() {
@@ -220,7 +285,11 @@ impl<'a> StreamVggt<'a> {
             // Attention follows the precision too (the context says on which path).
             block.set_attention_kernel(ctx.attention(compute));
         }
-        for (lin, k) in self.depth.convs_mut().chain(self.points.convs_mut()) {
+        for (lin, k, tap_outputs) in self.depth.convs_mut().chain(self.points.convs_mut()) {
+            if tap_outputs {
+                from += pack_tap_outputs(lin, k, compute, ctx, &mut carver)?;
+                continue;
+            }
             let taps = if lin.w.k_major { 1 } else { conv_taps(lin.w.cols / (k * k), k) };
             from += pack_layer(lin, taps, compute, ctx, &mut carver)?;
         }
