@@ -351,9 +351,18 @@ pub fn conv2d_staged(par: &dyn Parallel, x: &[f32], s: ConvShape, conv: &Linear<
                 lowp::matmul_i8_emitted(par, kern, rows, &|r, emit| row(r0 + r, emit), w, conv.b, y, n, scratch)
             })
         }
+        // f32, stride 1: Winograd F(2×2, 3×3) in the stage (its weights transformed there),
+        // when it holds them and a block of tiles.
+        None if super::winograd::applies(&s, conv) && stage.len() >= super::winograd::work_len(cin, n, WINOGRAD_MIN_TILES) => {
+            super::winograd::conv2d(par, x, s, conv, relu, out, stage, scratch)
+        }
         _ => conv2d_impl(par, x, s, conv, out, scratch, relu),
     }
 }
+
+/// The fewest tiles a Winograd block may have: below this its 16 GEMMs are too short to
+/// amortise their packing.
+const WINOGRAD_MIN_TILES: usize = 64;
 
 /// A product's `m` rows of `n` outputs into `out` (stride `n`) by `run(par, r0, rows, y,
 /// scratch)` on blocks of as many rows as `scratch` holds (`per_mr` per [`MR`] rows). The

@@ -15,3 +15,4 @@ pub mod kv_int8;
 pub mod norm;
 pub mod resize;
 pub mod rope;
+pub mod winograd;
