@@ -158,41 +158,44 @@ fn winograd_is_the_convolution_within_its_rounding_bound() {
     }
 }
 
-/// The DPT's call site: an f32 layer whose stage holds the work runs Winograd (within the
-/// bound), one whose stage does not runs the direct convolution (bit for bit `conv2d`).
+/// The DPT's call site: an f32 layer with channels enough (128 → 128: cin·cout ≥ 64·(cin +
+/// cout)) whose stage holds the work runs Winograd (within the bound); with a stage one short,
+/// or too few channels (64 → 32) whatever the stage, the direct convolution (bit for bit
+/// `conv2d`).
 #[test]
 fn staged_f32_convolutions_run_winograd_when_the_stage_holds_it() {
-    use ivggt_core::kernels::conv::{conv2d, conv2d_relu_in};
+    use ivggt_core::kernels::conv::{conv2d as direct_conv, conv2d_relu_in};
     let mut rng = Rng(0x77);
-    let (h, w, cin, cout) = (20, 18, 24, 40);
-    let s = ConvShape { h, w, cin, k: 3, stride: 1, pad: 1 };
-    let (oh, ow) = s.out_hw();
-    let x = rng.vec(h * w * cin, 1.0);
-    let wv = rng.vec(cout * cin * 9, 0.5);
-    let b = rng.vec(cout, 0.2);
-    let lin = Linear::new(Matrix { data: WeightData::F32(&wv), rows: cout, cols: cin * 9, k_major: false }, Some(&b));
     let par = OsThreads(2);
     let mut gemm = vec![0f32; gemm_scratch_len(2)];
-    for relu in [false, true] {
-        let (want, e) = reference(&x, s, &wv, &b, cout, relu);
-        let mut direct = vec![0f32; oh * ow * cout];
-        if relu {
-            conv2d_relu_in(&par, &x, s, &lin, &mut direct, &mut gemm).unwrap();
-        } else {
-            conv2d(&par, &x, s, &lin, &mut direct, &mut gemm).unwrap();
+    for (h, w, cin, cout, winograd) in [(9, 11, 128, 128, true), (9, 11, 64, 32, false)] {
+        let s = ConvShape { h, w, cin, k: 3, stride: 1, pad: 1 };
+        let (oh, ow) = s.out_hw();
+        let x = rng.vec(h * w * cin, 1.0);
+        let wv = rng.vec(cout * cin * 9, 0.5);
+        let b = rng.vec(cout, 0.2);
+        let lin = Linear::new(Matrix { data: WeightData::F32(&wv), rows: cout, cols: cin * 9, k_major: false }, Some(&b));
+        for relu in [false, true] {
+            let (want, e) = reference(&x, s, &wv, &b, cout, relu);
+            let mut direct = vec![0f32; oh * ow * cout];
+            if relu {
+                conv2d_relu_in(&par, &x, s, &lin, &mut direct, &mut gemm).unwrap();
+            } else {
+                direct_conv(&par, &x, s, &lin, &mut direct, &mut gemm).unwrap();
+            }
+            // 64 tiles: the call site's smallest block.
+            let need = work_len(cin, cout, 64);
+            for (stage_len, wino) in [(need, winograd), (need - 1, false)] {
+                let mut stage = vec![f32::NAN; stage_len];
+                let mut got = vec![f32::NAN; oh * ow * cout];
+                conv2d_staged(&par, &x, s, &lin, &mut got, &mut gemm, &mut stage, relu).unwrap();
+                let same = got.iter().zip(&direct).all(|(a, b)| a.to_bits() == b.to_bits());
+                assert_eq!(same, !wino, "{cin}->{cout} relu {relu} stage {stage_len}: Winograd expected {wino}");
+                for (i, ((gv, r), ev)) in got.iter().zip(&want).zip(&e).enumerate().filter(|_| wino) {
+                    assert!((*gv as f64 - r).abs() <= gamma(cin) * ev, "staged {cin}->{cout} relu {relu} at {i}: {gv} vs {r}");
+                }
+            }
         }
-        // 64 tiles: the call site's smallest block.
-        let need = work_len(cin, cout, 64);
-        let mut stage = vec![f32::NAN; need];
-        let mut got = vec![f32::NAN; oh * ow * cout];
-        conv2d_staged(&par, &x, s, &lin, &mut got, &mut gemm, &mut stage, relu).unwrap();
-        assert!(got.iter().zip(&direct).any(|(a, b)| a.to_bits() != b.to_bits()), "the stage held the work: Winograd, not the direct form");
-        for (i, ((gv, r), ev)) in got.iter().zip(&want).zip(&e).enumerate() {
-            assert!((*gv as f64 - r).abs() <= gamma(cin) * ev, "staged relu {relu} at {i}: {gv} vs {r}");
-        }
-        let mut stage = vec![f32::NAN; need - 1];
-        conv2d_staged(&par, &x, s, &lin, &mut got, &mut gemm, &mut stage, relu).unwrap();
-        assert!(got.iter().zip(&direct).all(|(a, b)| a.to_bits() == b.to_bits()), "a stage one short: the direct form");
     }
 }
 

@@ -352,8 +352,9 @@ pub fn conv2d_staged(par: &dyn Parallel, x: &[f32], s: ConvShape, conv: &Linear<
             })
         }
         // f32, stride 1: Winograd F(2×2, 3×3) in the stage (its weights transformed there),
-        // when it holds them and a block of tiles.
-        None if super::winograd::applies(&s, conv) && stage.len() >= super::winograd::work_len(cin, n, WINOGRAD_MIN_TILES) => {
+        // when it holds them and a block of tiles, and the channels are enough that the
+        // products it saves (∝ cin·cout a tile) outweigh its transforms (∝ cin + cout).
+        None if super::winograd::applies(&s, conv) && cin * n >= WINOGRAD_MIN_CHANNELS * (cin + n) && stage.len() >= super::winograd::work_len(cin, n, WINOGRAD_MIN_TILES) => {
             super::winograd::conv2d(par, x, s, conv, relu, out, stage, scratch)
         }
         _ => conv2d_impl(par, x, s, conv, out, scratch, relu),
@@ -363,6 +364,11 @@ pub fn conv2d_staged(par: &dyn Parallel, x: &[f32], s: ConvShape, conv: &Linear<
 /// The fewest tiles a Winograd block may have: below this its 16 GEMMs are too short to
 /// amortise their packing.
 const WINOGRAD_MIN_TILES: usize = 64;
+
+/// The least `cin·cout / (cin + cout)` for which Winograd beats the direct convolution: on
+/// Sapphire Rapids 256→256 and 256→128 gain 1.3-1.5×, 128→32 (518x392, the output conv)
+/// loses 1.4× (`benches/winograd.rs`).
+const WINOGRAD_MIN_CHANNELS: usize = 64;
 
 /// A product's `m` rows of `n` outputs into `out` (stride `n`) by `run(par, r0, rows, y,
 /// scratch)` on blocks of as many rows as `scratch` holds (`per_mr` per [`MR`] rows). The

@@ -56,16 +56,27 @@ pub fn transform_weights(par: &dyn Parallel, w: &Matrix<'_>, u: &mut [f32]) -> R
     par.run(tasks, &|t| {
         let rows = split_range(cout, tasks, t);
         // SAFETY: task `t` writes rows `rows` of every plane only.
-        let planes: [&mut [f32]; 16] = core::array::from_fn(|x| unsafe { us.slice(x * plane + rows.start * cin..x * plane + rows.end * cin) });
+        let mut planes: [&mut [f32]; 16] = core::array::from_fn(|x| unsafe { us.slice(x * plane + rows.start * cin..x * plane + rows.end * cin) });
+        // A block of channels at a time, so each plane is written in runs of `CB`, not one
+        // value in every plane per channel (16 streams 4·cout·cin bytes apart).
+        const CB: usize = 16;
+        let mut tile = [[0f32; CB]; 16];
         for (r, co) in rows.clone().enumerate() {
-            for ci in 0..cin {
-                let mut g = [0f32; 9];
-                match w.data {
-                    WeightData::F32(d) => g.copy_from_slice(&d[co * k + ci * 9..co * k + ci * 9 + 9]),
-                    _ => g.iter_mut().enumerate().for_each(|(i, v)| *v = w.at(co, ci * 9 + i)),
+            for c0 in (0..cin).step_by(CB) {
+                let c = CB.min(cin - c0);
+                for i in 0..c {
+                    let ci = c0 + i;
+                    let mut g = [0f32; 9];
+                    match w.data {
+                        WeightData::F32(d) => g.copy_from_slice(&d[co * k + ci * 9..co * k + ci * 9 + 9]),
+                        _ => g.iter_mut().enumerate().for_each(|(t, v)| *v = w.at(co, ci * 9 + t)),
+                    }
+                    for (x, v) in weight_tile(&g).into_iter().enumerate() {
+                        tile[x][i] = v;
+                    }
                 }
-                for (x, v) in weight_tile(&g).into_iter().enumerate() {
-                    planes[x][r * cin + ci] = v;
+                for (pl, t) in planes.iter_mut().zip(&tile) {
+                    pl[r * cin + c0..r * cin + c0 + c].copy_from_slice(&t[..c]);
                 }
             }
         }
