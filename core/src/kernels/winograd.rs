@@ -64,8 +64,7 @@ pub fn transform_weights(par: &dyn Parallel, w: &Matrix<'_>, u: &mut [f32]) -> R
         for (r, co) in rows.clone().enumerate() {
             for c0 in (0..cin).step_by(CB) {
                 let c = CB.min(cin - c0);
-                for i in 0..c {
-                    let ci = c0 + i;
+                for (i, ci) in (c0..c0 + c).enumerate() {
                     let mut g = [0f32; 9];
                     match w.data {
                         WeightData::F32(d) => g.copy_from_slice(&d[co * k + ci * 9..co * k + ci * 9 + 9]),
@@ -151,9 +150,10 @@ fn input_transform(par: &dyn Parallel, x: &[f32], s: &ConvShape, tw: usize, t0: 
         let mine = split_range(n, tasks, task);
         // SAFETY: task `task` writes rows `mine` of every plane only.
         let mut planes: [&mut [f32]; 16] = core::array::from_fn(|p| unsafe { vs.slice(p * plane + mine.start * cin..p * plane + mine.end * cin) });
-        let mut d = [[0f32; CH]; 16];
-        for (r, t) in mine.clone().enumerate() {
-            let (ty, tx) = ((t0 + t) / tw, (t0 + t) % tw);
+        // Patch, half-transformed and transformed values, on the stack once per task.
+        let (mut d, mut t, mut o) = ([[0f32; CH]; 16], [[0f32; CH]; 16], [[0f32; CH]; 16]);
+        for (r, tile) in mine.clone().enumerate() {
+            let (ty, tx) = ((t0 + tile) / tw, (t0 + tile) % tw);
             // Padded coordinates of the patch's corner: the image pixel is (iy - pad, ix - pad).
             let (y0, x0) = (2 * ty, 2 * tx);
             let pix = |i: usize, j: usize| -> Option<usize> {
@@ -165,30 +165,29 @@ fn input_transform(par: &dyn Parallel, x: &[f32], s: &ConvShape, tw: usize, t0: 
                 let c = CH.min(cin - c0);
                 for (dp, a) in d.iter_mut().zip(&at) {
                     match a {
-                        Some(p) => dp[..c].copy_from_slice(&x[p * cin + c0..p * cin + c0 + c]),
-                        None => dp[..c].fill(0.0),
+                        Some(p) => load(dp, &x[p * cin + c0..p * cin + c0 + c]),
+                        None => dp.iter_mut().for_each(|v| *v = 0.0),
                     }
                     if relu {
-                        super::act::relu(&mut dp[..c]);
+                        dp.iter_mut().for_each(|v| *v = v.max(0.0));
                     }
                 }
-                let o = transform_in(&d, c);
+                transform_in(&d, &mut t, &mut o);
                 for (pl, op) in planes.iter_mut().zip(&o) {
-                    pl[r * cin + c0..r * cin + c0 + c].copy_from_slice(&op[..c]);
+                    store(&mut pl[r * cin + c0..r * cin + c0 + c], op);
                 }
             }
         }
     });
 }
 
-/// `Bᵀ d B` for `c` channels of a 4×4 patch (d[4i + j]), Bᵀ = [[1,0,−1,0],[0,1,1,0],[0,−1,1,0],
+/// `Bᵀ d B` for `CH` channels of a 4×4 patch (d[4i + j]), Bᵀ = [[1,0,−1,0],[0,1,1,0],[0,−1,1,0],
 /// [0,1,0,−1]].
 #[inline(always)]
-fn transform_in(d: &[[f32; CH]; 16], c: usize) -> [[f32; CH]; 16] {
-    let mut t = [[0f32; CH]; 16];
+fn transform_in(d: &[[f32; CH]; 16], t: &mut [[f32; CH]; 16], o: &mut [[f32; CH]; 16]) {
     // Over the rows i (for each column j), then the columns.
     for j in 0..4 {
-        for k in 0..c.min(CH) {
+        for k in 0..CH {
             let (a, b, e, f) = (d[j][k], d[4 + j][k], d[8 + j][k], d[12 + j][k]);
             t[j][k] = a - e;
             t[4 + j][k] = b + e;
@@ -196,9 +195,8 @@ fn transform_in(d: &[[f32; CH]; 16], c: usize) -> [[f32; CH]; 16] {
             t[12 + j][k] = b - f;
         }
     }
-    let mut o = [[0f32; CH]; 16];
     for i in 0..4 {
-        for k in 0..c.min(CH) {
+        for k in 0..CH {
             let (a, b, e, f) = (t[4 * i][k], t[4 * i + 1][k], t[4 * i + 2][k], t[4 * i + 3][k]);
             o[4 * i][k] = a - e;
             o[4 * i + 1][k] = b + e;
@@ -206,7 +204,6 @@ fn transform_in(d: &[[f32; CH]; 16], c: usize) -> [[f32; CH]; 16] {
             o[4 * i + 3][k] = b - f;
         }
     }
-    o
 }
 
 /// The block's products `m` (16 planes of `n × cout`) to output tiles: `Aᵀ M A + bias`, with
@@ -217,25 +214,29 @@ fn output_transform(par: &dyn Parallel, m: &[f32], (oh, ow): (usize, usize), tw:
     let outs = SharedMut::new(&mut out[..oh * ow * cout]);
     let tasks = par.threads().clamp(1, n);
     par.run(tasks, &|task| {
+        let (mut mt, mut s, mut y, mut bv) = ([[0f32; CH]; 16], [[0f32; CH]; 8], [[0f32; CH]; 4], [0f32; CH]);
         for t in split_range(n, tasks, task) {
             let (ty, tx) = ((t0 + t) / tw, (t0 + t) % tw);
             for c0 in (0..cout).step_by(CH) {
                 let c = CH.min(cout - c0);
-                let mp = |p: usize| &m[p * plane + t * cout + c0..p * plane + t * cout + c0 + c];
-                let mut y = [[0f32; CH]; 4];
-                let mut s = [[0f32; CH]; 8]; // s[4a + j] = (Aᵀ M)[a][j]
+                for (p, mv) in mt.iter_mut().enumerate() {
+                    load(mv, &m[p * plane + t * cout + c0..p * plane + t * cout + c0 + c]);
+                }
+                if let Some(b) = bias {
+                    load(&mut bv, &b[c0..c0 + c]);
+                }
+                // s[4a + j] = (Aᵀ M)[a][j]
                 for j in 0..4 {
-                    let (a, b, e, f) = (mp(j), mp(4 + j), mp(8 + j), mp(12 + j));
-                    for k in 0..c {
-                        s[j][k] = a[k] + b[k] + e[k];
-                        s[4 + j][k] = b[k] - e[k] - f[k];
+                    for k in 0..CH {
+                        let (a, b, e, f) = (mt[j][k], mt[4 + j][k], mt[8 + j][k], mt[12 + j][k]);
+                        s[j][k] = a + b + e;
+                        s[4 + j][k] = b - e - f;
                     }
                 }
                 for a in 0..2 {
-                    for k in 0..c {
-                        let bv = bias.map_or(0.0, |b| b[c0 + k]);
-                        y[2 * a][k] = s[4 * a][k] + s[4 * a + 1][k] + s[4 * a + 2][k] + bv;
-                        y[2 * a + 1][k] = s[4 * a + 1][k] - s[4 * a + 2][k] - s[4 * a + 3][k] + bv;
+                    for k in 0..CH {
+                        y[2 * a][k] = s[4 * a][k] + s[4 * a + 1][k] + s[4 * a + 2][k] + bv[k];
+                        y[2 * a + 1][k] = s[4 * a + 1][k] - s[4 * a + 2][k] - s[4 * a + 3][k] + bv[k];
                     }
                 }
                 for (q, yq) in y.iter().enumerate() {
@@ -243,10 +244,31 @@ fn output_transform(par: &dyn Parallel, m: &[f32], (oh, ow): (usize, usize), tw:
                     if oy < oh && ox < ow {
                         let at = (oy * ow + ox) * cout + c0;
                         // SAFETY: each output pixel belongs to one tile, each tile to one task.
-                        unsafe { outs.slice(at..at + c) }.copy_from_slice(&yq[..c]);
+                        store(unsafe { outs.slice(at..at + c) }, yq);
                     }
                 }
             }
         }
     });
+}
+
+/// `src` (at most `CH` values) into the front of `dst`; a whole chunk as one fixed-size copy
+/// (inlined vector moves, not a `memmove` call per 256 bytes).
+#[inline(always)]
+fn load(dst: &mut [f32; CH], src: &[f32]) {
+    match <&[f32; CH]>::try_from(src) {
+        // Element-wise: an aggregate copy this size is lowered to a `memmove` call.
+        Ok(full) => dst.iter_mut().zip(full).for_each(|(d, s)| *d = *s),
+        Err(_) => dst[..src.len()].copy_from_slice(src),
+    }
+}
+
+/// The front of `src` into `dst` (at most `CH` values), as [`load`].
+#[inline(always)]
+fn store(dst: &mut [f32], src: &[f32; CH]) {
+    let n = dst.len();
+    match <&mut [f32; CH]>::try_from(&mut *dst) {
+        Ok(full) => full.iter_mut().zip(src).for_each(|(d, s)| *d = *s),
+        Err(_) => dst.copy_from_slice(&src[..n]),
+    }
 }
