@@ -263,7 +263,10 @@ pub const fn conv_stage_len(h: usize, w: usize, cin: usize) -> usize {
 /// fewer than two column blocks wide (32 channels) split their rows over the threads, since
 /// the driver splits columns. Bit-identical to [`conv2d`] / [`conv2d_relu_in`]; a layer that
 /// is not packed, gathers in torch's order, has channels that are not whole 64-byte segments,
-/// or a `stage` shorter than [`conv_stage_len`] runs as they do.
+/// or a `stage` shorter than [`conv_stage_len`] runs as they do. An f32 (unpacked) stride-1
+/// layer with channels enough runs Winograd F(2×2, 3×3) in the stage when it holds
+/// `winograd::work_len(cin, cout, 64)` ([`super::winograd`]: not bit-identical, within the
+/// bound `tests/winograd.rs` derives).
 #[allow(clippy::too_many_arguments)] // conv2d's operands plus the stage and the input ReLU
 pub fn conv2d_staged(par: &dyn Parallel, x: &[f32], s: ConvShape, conv: &Linear<'_>, out: &mut [f32], scratch: &mut [f32], stage: &mut [f32], relu: bool) -> Result<()> {
     check_conv(x, s, conv)?;
