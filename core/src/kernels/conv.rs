@@ -269,7 +269,10 @@ pub const fn conv_stage_len(h: usize, w: usize, cin: usize) -> usize {
 /// fewer than two column blocks wide (32 channels) split their rows over the threads, since
 /// the driver splits columns. Bit-identical to [`conv2d`] / [`conv2d_relu_in`]; a layer that
 /// is not packed, gathers in torch's order, has channels that are not whole 64-byte segments,
-/// or a `stage` shorter than [`conv_stage_len`] runs as they do.
+/// or a `stage` shorter than [`conv_stage_len`] runs as they do. An f32 (unpacked) stride-1
+/// layer with channels enough runs Winograd F(2×2, 3×3) in the stage when it holds
+/// `winograd::work_len(cin, cout, 64)` ([`super::winograd`]: not bit-identical, within the
+/// bound `tests/winograd.rs` derives).
 #[allow(clippy::too_many_arguments)] // conv2d's operands plus the stage and the input ReLU
 pub fn conv2d_staged(par: &dyn Parallel, x: &[f32], s: ConvShape, conv: &Linear<'_>, out: &mut [f32], scratch: &mut [f32], stage: &mut [f32], relu: bool) -> Result<()> {
     check_conv(x, s, conv)?;
@@ -357,9 +360,24 @@ pub fn conv2d_staged(par: &dyn Parallel, x: &[f32], s: ConvShape, conv: &Linear<
                 lowp::matmul_i8_emitted(par, kern, rows, &|r, emit| row(r0 + r, emit), w, conv.b, y, n, scratch)
             })
         }
+        // f32, stride 1: Winograd F(2×2, 3×3) in the stage (its weights transformed there),
+        // when it holds them and a block of tiles, and the channels are enough that the
+        // products it saves (∝ cin·cout a tile) outweigh its transforms (∝ cin + cout).
+        None if super::winograd::applies(&s, conv) && cin * n >= WINOGRAD_MIN_CHANNELS * (cin + n) && stage.len() >= super::winograd::work_len(cin, n, WINOGRAD_MIN_TILES) => {
+            super::winograd::conv2d(par, x, s, conv, relu, out, stage, scratch)
+        }
         _ => conv2d_impl(par, x, s, conv, out, scratch, relu),
     }
 }
+
+/// The fewest tiles a Winograd block may have: below this its 16 GEMMs are too short to
+/// amortise their packing.
+const WINOGRAD_MIN_TILES: usize = 64;
+
+/// The least `cin·cout / (cin + cout)` for which Winograd beats the direct convolution: on
+/// Sapphire Rapids 256→256 and 256→128 gain 1.3-1.5×, 128→32 (518x392, the output conv)
+/// loses 1.4× (`benches/winograd.rs`).
+const WINOGRAD_MIN_CHANNELS: usize = 64;
 
 /// Whether a stride-1 `k × k` convolution to `cout` channels is packed with its taps as output
 /// rows (see [`conv2d_tap_outputs`]): outputs of at most one column block, on which the im2col
@@ -390,6 +408,9 @@ const fn max_usize(a: usize, b: usize) -> usize {
     }
 }
 
+/// Largest kernel [`conv2d_tap_outputs`] takes (its per-row table of input rows is on the stack).
+const MAX_K: usize = 8;
+
 /// A stride-1 convolution (of `relu(x)` if `relu`) whose packed weights hold its taps as output
 /// rows, `W'[t·cout + co][ci] = W[co][ci][t]` ([`packed_as_tap_outputs`]): per input image row,
 /// the product `P = x_row · W'ᵀ` (each pixel converted once, `k·k·cout` columns), then
@@ -402,9 +423,6 @@ const fn max_usize(a: usize, b: usize) -> usize {
 /// unit, then the taps in f32 (within the same `γ · Σ|a·b|` bound, with `cin + k·k + 1` terms
 /// for `k·k·cin`); int8 quantises each input pixel with its own scale instead of each im2col
 /// row with its window's largest one (a finer grid: a pixel's maximum is at most its window's).
-/// Largest kernel [`conv2d_tap_outputs`] takes (its per-row table of input rows is on the stack).
-const MAX_K: usize = 8;
-
 #[allow(clippy::too_many_arguments)] // conv2d's operands plus the stage and the input ReLU
 pub fn conv2d_tap_outputs(par: &dyn Parallel, x: &[f32], s: ConvShape, conv: &Linear<'_>, out: &mut [f32], stage: &mut [f32], relu: bool) -> Result<()> {
     check_conv(x, s, conv)?;
