@@ -153,18 +153,15 @@ fn gamma(n: usize) -> f64 {
 /// - the score sum: `|ŝ_j − s*_j| ≤ E_j = γ_dp · Σ_e |q̃_e k̃_je|` (any order of dp terms);
 /// - `s − m` in f32: ≤ u·|s − m| ≤ 100u while `2^{s−m}` is not clamped (clamped weights are
 ///   below 2⁻¹⁰⁰ and go into the absolute term `N · 2⁻¹⁰⁰ · max|v|`);
-/// - the exp2 polynomial (degree 4): relative η < 3e-6 with its f32 steps (checked by
-///   `the_softmax_exponential_is_within_eta`), in the numerator and in the sum;
-/// - the bf16 rounding of the numerator's weight (nearest, 8 significant bits): relative
-///   2⁻⁸/(1 + 2⁻⁸) (the sum `l` keeps the f32 weights);
-/// - the two together: `(1 + η)² (1 + 2⁻⁸/(1 + 2⁻⁸)) ≤ (1 + 10⁻⁶)² (1 + 2⁻⁸)` (checked there
-///   too), the form `R` below writes them in;
+/// - the exp2 polynomial (degree 5): relative η ≤ 1e-6 (< 3e-7 with its f32 steps, checked by
+///   `the_softmax_exponential_is_within_eta`);
+/// - the bf16 rounding of the numerator's weight: 2⁻⁸ (the sum `l` keeps the f32 weights);
 /// - the f32 sums of `l` and of `Σ p̃ ṽ` over N keys, with one rescale per chunk (the same
 ///   factor multiplies both, so only its rounding counts): γ_{N + chunks} each;
 /// - `out = acc · (1 / l)`: two roundings.
 ///
 /// Numerator and denominator each move by these factors, so `ŵ_j / w*_j ≤ R` with
-/// `R = 2^{2(E + 100u)} (1 + 10⁻⁶)² (1 + 2⁻⁸) (1 + γ)² / (1 − γ) (1 + u)²`, and
+/// `R = 2^{2(E + 100u)} (1 + η)² (1 + 2⁻⁸) (1 + γ)² / (1 − γ) (1 + u)²`, and
 /// `|o − o*| ≤ (R − 1) · Σ_j w*_j |ṽ_j| + N · 2⁻¹⁰⁰ · max|v| + 1e-30` (the AMX unit flushes
 /// subnormal results).
 fn reference(q: &[f32], nq: usize, kv: &Kv) -> (Vec<f64>, Vec<f64>) {
@@ -262,8 +259,7 @@ fn rounding_matches_half_bit_for_bit() {
 /// The η of [`reference`]'s bound: `exp2_weight` against f64 `exp2` over [-100, 0] (every f32
 /// in [-1, 0] at a step of 2⁻¹⁶, whose reduced arguments cover [-1/2, 1/2] densely, then a
 /// coarser sweep to -100; below, the clamp's 2⁻¹⁰⁰ is the bound's absolute term), and exactly
-/// 1 at 0 (the rescale is skipped on that); with the bf16 rounding after it, inside the
-/// factor the bound allots to both.
+/// 1 at 0 (the rescale is skipped on that).
 #[test]
 fn the_softmax_exponential_is_within_eta() {
     assert_eq!(exp2_weight(0.0), 1.0);
@@ -276,10 +272,7 @@ fn the_softmax_exponential_is_within_eta() {
         worst = worst.max((got / want - 1.0).abs());
     }
     eprintln!("exp2_weight: worst relative error {worst:e}");
-    assert!(worst < 3e-6, "exp2_weight off by {worst:e} relative");
-    let ub = 2f64.powi(-8);
-    let (used, allotted) = ((1.0 + 3e-6f64).powi(2) * (1.0 + ub / (1.0 + ub)), (1.0 + 1e-6f64).powi(2) * (1.0 + ub));
-    assert!(used <= allotted, "exponential and rounding {used} exceed the bound's factor {allotted}");
+    assert!(worst < 3e-7, "exp2_weight off by {worst:e} relative");
 }
 
 #[test]

@@ -273,8 +273,8 @@ unsafe fn exp2_w512(x: __m512) -> __m512 {
         // normal for n ≥ -100), in one instruction instead of four.
         let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(x);
         let f = _mm512_sub_ps(x, n);
-        let mut p = _mm512_set1_ps(EXP2_W[EXP2_W.len() - 1]);
-        for c in EXP2_W[..EXP2_W.len() - 1].iter().rev() {
+        let mut p = _mm512_set1_ps(EXP2_W[4]);
+        for c in EXP2_W[..4].iter().rev() {
             p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(*c));
         }
         p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.0));
@@ -483,8 +483,8 @@ mod tests {
                 let x = _mm512_max_ps(x, _mm512_set1_ps(EXP2_MIN));
                 let t = _mm512_add_ps(x, _mm512_set1_ps(ROUND_MAGIC));
                 let f = _mm512_sub_ps(x, _mm512_sub_ps(t, _mm512_set1_ps(ROUND_MAGIC)));
-                let mut p = _mm512_set1_ps(EXP2_W[EXP2_W.len() - 1]);
-                for c in EXP2_W[..EXP2_W.len() - 1].iter().rev() {
+                let mut p = _mm512_set1_ps(EXP2_W[4]);
+                for c in EXP2_W[..4].iter().rev() {
                     p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(*c));
                 }
                 p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.0));

@@ -1,8 +1,8 @@
 //! Attention with bf16 operands and f32 sums (issue 12): `S = Q·Kᵀ` and `O += P·V` with the
 //! pre-scaled queries, the keys, the softmax weights P and the values rounded to bf16 (nearest
 //! even), every product summed in f32; the online softmax (running max and sum, the rescale)
-//! is the f32 kernel's, in f32, with a shorter exponential ([`exp2_weight`]: degree 4,
-//! relative error < 2.9e-6). Reads f32 and f16 KV pages; int8 pages stay with `int8_dot` (the
+//! is the f32 kernel's, in f32, with a shorter exponential ([`exp2_weight`]: degree 5,
+//! relative error < 3e-7). Reads f32 and f16 KV pages; int8 pages stay with `int8_dot` (the
 //! dispatch in [`super::AttentionKernel`] sends them there).
 //!
 //! The definition every path computes (the portable one in plain Rust, the tests' reference):
@@ -152,13 +152,12 @@ pub fn bf16_bits(x: f32) -> u16 {
     }
 }
 
-/// Coefficients c₁..c₄ of the softmax's `2^f = 1 + f(c₁ + f(c₂ + …))` on [-1/2, 1/2]
-/// (the minimax fit of the relative error with the constant term held at 1, rounded to f32):
-/// relative error below 2.9e-6 in f32 Horner steps, with or without FMA (2.88e-6 and 2.87e-6
-/// over every 2⁻¹⁶ of the interval), against the 2⁻⁸ of the bf16 rounding that follows. Three
-/// terms fewer than the f32 kernel's degree-7 polynomial; why it fits the derived bound is
-/// in `tests/kernels_attention_bf16.rs` (`the_softmax_exponential_is_within_eta`).
-pub(super) const EXP2_W: [f32; 4] = [0.693_124_2, 0.240_241, 0.055_906_467, 0.009_582_856];
+/// Coefficients c₁..c₅ of the softmax's `2^f = 1 + f(c₁ + f(c₂ + …))` on [-1/2, 1/2]
+/// (interpolation at the Chebyshev nodes, rounded to f32; c₁ comes out as ln 2): relative error below 3e-7 in f32
+/// Horner steps, with or without FMA (2.8e-7 measured on a 400k-point grid), inside the
+/// η = 1e-6 the derived bound allows. Two terms fewer than the f32 kernel's degree-7
+/// polynomial: the weights are rounded to bf16 (2⁻⁸) right after.
+pub(super) const EXP2_W: [f32; 5] = [core::f32::consts::LN_2, 0.240_223_5, 0.055_503_81, 0.009_666_368, 0.001_338_130_2];
 
 /// The softmax's base-2 exponential: [`EXP2_W`] after the f32 kernel's range reduction
 /// (`x` rounded to the nearest integer n, `2^n` built in the exponent field, inputs below
@@ -169,8 +168,8 @@ pub fn exp2_weight(x: f32) -> f32 {
     let x = x.max(EXP2_MIN);
     let t = x + ROUND_MAGIC;
     let f = x - (t - ROUND_MAGIC);
-    let mut p = EXP2_W[EXP2_W.len() - 1];
-    for c in EXP2_W[..EXP2_W.len() - 1].iter().rev() {
+    let mut p = EXP2_W[4];
+    for c in EXP2_W[..4].iter().rev() {
         p = p * f + c;
     }
     p = p * f + 1.0;
