@@ -14,7 +14,7 @@
 //! mostly measures the other tenants).
 
 #[path = "support/cpu_time.rs"]
-#[allow(dead_code)] // only `cpu_time` is used here
+#[allow(dead_code)] // only `timed` is used here
 mod support;
 
 use criterion::{
@@ -24,7 +24,7 @@ use half::f16;
 use ivggt_core::kernels::attention::{attention_scratch_len, AttentionKernel, AttentionPath, Heads, KvBlock, KvData, KvStorage};
 use ivggt_core::kernels::dispatch::{Compute, ComputeContext};
 use std::time::Duration;
-use support::cpu_time;
+use support::timed;
 
 const NQ: usize = 1041;
 const HEADS: usize = 16;
@@ -124,17 +124,7 @@ fn bench(c: &mut Criterion) {
                         kernel.run(par.as_ref(), shape, &q, HEADS * D, &&blocks[..], &mut out, HEADS * D, &mut scratch).unwrap();
                     };
                     g.bench_function(id, |b| {
-                        if use_cpu {
-                            b.iter_custom(|iters| {
-                                let t0 = cpu_time(threads);
-                                for _ in 0..iters {
-                                    call();
-                                }
-                                cpu_time(threads) - t0
-                            })
-                        } else {
-                            b.iter(&mut call)
-                        }
+                        timed(b, use_cpu, threads, &mut call)
                     });
                 }
             }
@@ -157,17 +147,7 @@ fn bench(c: &mut Criterion) {
                 kernel.run(par.as_ref(), shape, &qkv, 3 * c, &own, &mut out, c, &mut scratch).unwrap();
             };
             g.bench_function(id, |b| {
-                if use_cpu {
-                    b.iter_custom(|iters| {
-                        let t0 = cpu_time(threads);
-                        for _ in 0..iters {
-                            call();
-                        }
-                        cpu_time(threads) - t0
-                    })
-                } else {
-                    b.iter(&mut call)
-                }
+                timed(b, use_cpu, threads, &mut call)
             });
         }
     }

@@ -17,7 +17,7 @@ use half::f16;
 use ivggt_core::kernels::gemm::{gemm_scratch_len, matmul, Dense};
 use ivggt_core::weights::{Matrix, WeightData};
 use std::time::Duration;
-use support::{cpu_time, rand_vec};
+use support::{rand_vec, timed};
 
 fn bench(c: &mut Criterion) {
     let use_cpu = std::env::var_os("IVGGT_BENCH_CPU").is_some_and(|v| v != "0");
@@ -56,17 +56,7 @@ fn bench(c: &mut Criterion) {
                 g.bench_function(
                     BenchmarkId::new(format!("{name}/t{threads}"), format!("{M}x{k}x{n}")),
                     |b| {
-                        if use_cpu {
-                            b.iter_custom(|iters| {
-                                let t0 = cpu_time(threads);
-                                for _ in 0..iters {
-                                    call();
-                                }
-                                cpu_time(threads) - t0
-                            })
-                        } else {
-                            b.iter(&mut call)
-                        }
+                        timed(b, use_cpu, threads, &mut call)
                     },
                 );
             }

@@ -19,21 +19,7 @@ use ivggt_core::kernels::lowp::{
 };
 use ivggt_core::weights::{Matrix, WeightData};
 use std::time::Duration;
-use support::{cpu_time, rand_vec};
-
-fn timed(b: &mut criterion::Bencher<'_>, use_cpu: bool, threads: usize, call: &mut dyn FnMut()) {
-    if use_cpu {
-        b.iter_custom(|iters| {
-            let t0 = cpu_time(threads);
-            for _ in 0..iters {
-                call();
-            }
-            cpu_time(threads) - t0
-        })
-    } else {
-        b.iter(&mut *call)
-    }
-}
+use support::{rand_vec, timed};
 
 fn bench(c: &mut Criterion) {
     let use_cpu = std::env::var_os("IVGGT_BENCH_CPU").is_some_and(|v| v != "0");

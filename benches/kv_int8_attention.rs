@@ -15,7 +15,7 @@ use ivggt_core::kernels::attention::int8_dot::{attention_i8, DotIsa, Pv};
 use ivggt_core::kernels::kv_int8::quantise_row;
 use ivggt_core::Sequential;
 use std::time::Duration;
-use support::{cpu_time, rand_vec};
+use support::rand_vec;
 
 const NQ: usize = 1041;
 const HEADS: usize = 16;
@@ -30,17 +30,7 @@ fn values(n: usize, seed: u64) -> Vec<f32> {
 
 /// Times `call` by wall clock, or by this thread's CPU time with `IVGGT_BENCH_CPU=1`.
 fn timed(b: &mut criterion::Bencher<'_>, call: &mut dyn FnMut()) {
-    if std::env::var_os("IVGGT_BENCH_CPU").is_some_and(|v| v != "0") {
-        b.iter_custom(|iters| {
-            let t0 = cpu_time(1);
-            for _ in 0..iters {
-                call();
-            }
-            cpu_time(1) - t0
-        })
-    } else {
-        b.iter(&mut *call)
-    }
+    support::timed(b, std::env::var_os("IVGGT_BENCH_CPU").is_some_and(|v| v != "0"), 1, call)
 }
 
 fn int8(x: &[f32]) -> (Vec<i8>, Vec<f32>) {

@@ -16,7 +16,7 @@ use ivggt_core::kernels::gemm::gemm_scratch_len;
 use ivggt_core::kernels::winograd::{self, work_len, TILES};
 use ivggt_core::weights::{Linear, Matrix, WeightData};
 use std::time::Duration;
-use support::{cpu_time, rand_vec};
+use support::{rand_vec, timed};
 
 fn bench(c: &mut Criterion) {
     let use_cpu = std::env::var_os("IVGGT_BENCH_CPU").is_some_and(|v| v != "0");
@@ -42,17 +42,7 @@ fn bench(c: &mut Criterion) {
                 }
             };
             g.bench_function(BenchmarkId::new(name, format!("{h}x{w}x{cin}->{cout}")), |bch| {
-                if use_cpu {
-                    bch.iter_custom(|iters| {
-                        let t0 = cpu_time(threads);
-                        for _ in 0..iters {
-                            call();
-                        }
-                        cpu_time(threads) - t0
-                    })
-                } else {
-                    bch.iter(&mut call)
-                }
+                timed(bch, use_cpu, threads, &mut call)
             });
         }
     }
@@ -63,17 +53,7 @@ fn bench(c: &mut Criterion) {
         let mut u = vec![0f32; winograd::weights_len(cin, cout)];
         g.bench_function(BenchmarkId::new("weights", format!("{cin}->{cout}")), |bch| {
             let mut call = || winograd::transform_weights(par.as_ref(), &w, &mut u).unwrap();
-            if use_cpu {
-                bch.iter_custom(|iters| {
-                    let t0 = cpu_time(threads);
-                    for _ in 0..iters {
-                        call();
-                    }
-                    cpu_time(threads) - t0
-                })
-            } else {
-                bch.iter(&mut call)
-            }
+            timed(bch, use_cpu, threads, &mut call)
         });
     }
     g.finish();

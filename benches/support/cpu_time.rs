@@ -27,6 +27,22 @@ pub fn cpu_time(_threads: usize) -> Duration {
     unimplemented!("IVGGT_BENCH_CPU needs Linux")
 }
 
+/// Times `call` for criterion: by [`cpu_time`] over `threads` when `use_cpu` (`IVGGT_BENCH_CPU`,
+/// for a shared machine), else by criterion's own wall clock.
+pub fn timed(b: &mut criterion::Bencher<'_>, use_cpu: bool, threads: usize, call: &mut dyn FnMut()) {
+    if use_cpu {
+        b.iter_custom(|iters| {
+            let t0 = cpu_time(threads);
+            for _ in 0..iters {
+                call();
+            }
+            cpu_time(threads) - t0
+        })
+    } else {
+        b.iter(&mut *call)
+    }
+}
+
 /// `n` values in [-0.5, 0.5) from a seeded xorshift, the same on every run.
 pub fn rand_vec(n: usize, seed: u64) -> Vec<f32> {
     let mut s = seed | 1;
