@@ -884,26 +884,41 @@ pub fn matmul_i8_then(
         return Ok(());
     }
     let (a, sa) = i8_operands(scratch, m, k);
-    {
-        let scales = SharedMut::new(&mut *sa);
-        let conv = kernel.convert;
-        pack_segments(par, a, round_up(m, MR), round_up(k, I8_KB), kernel.tiled, &|r, emit| {
-            if r >= m {
-                return;
-            }
-            let row = &x[r * k..(r + 1) * k];
-            let (s, inv) = row_scales(conv.amax(row));
-            let mut out = [0i8; SEGMENT];
-            for (j, seg) in row.chunks(SEGMENT).enumerate() {
-                conv.quantise_segment(seg, inv, &mut out);
-                emit(j * SEGMENT, &out[..seg.len()]);
-            }
-            // SAFETY: `pack_segments` hands each row `r` to exactly one call, so scale `r` too.
-            unsafe { scales.slice(r..r + 1)[0] = s };
-        });
-    }
+    quantise_dense_rows(par, kernel, x, m, k, a, sa, &|_, row| kernel.convert.amax(row));
     i8_product(par, kernel, a, sa, m, w, bias, ep, y, ldy);
     Ok(())
+}
+
+/// Quantises `m` dense rows of `k` values (`x`) into the operand `a`, in `kernel`'s layout, and
+/// their scales into `sa`; row `r`'s quantiser maximum is `row_max(r, row)` (the row's own
+/// maximum, or one its producer recorded).
+#[allow(clippy::too_many_arguments)]
+pub(super) fn quantise_dense_rows(
+    par: &dyn Parallel,
+    kernel: &I8Kernel,
+    x: &[f32],
+    m: usize,
+    k: usize,
+    a: &mut [i8],
+    sa: &mut [f32],
+    row_max: &(dyn Fn(usize, &[f32]) -> f32 + Sync),
+) {
+    let scales = SharedMut::new(sa);
+    let conv = kernel.convert;
+    pack_segments(par, a, round_up(m, MR), round_up(k, I8_KB), kernel.tiled, &|r, emit| {
+        if r >= m {
+            return;
+        }
+        let row = &x[r * k..(r + 1) * k];
+        let (s, inv) = row_scales(row_max(r, row));
+        let mut out = [0i8; SEGMENT];
+        for (j, seg) in row.chunks(SEGMENT).enumerate() {
+            conv.quantise_segment(seg, inv, &mut out);
+            emit(j * SEGMENT, &out[..seg.len()]);
+        }
+        // SAFETY: `pack_segments` hands each row `r` to exactly one call, so scale `r` too.
+        unsafe { scales.slice(r..r + 1)[0] = s };
+    });
 }
 
 /// [`matmul_i8`] on the rows of `src`: each row read twice in segments (its maximum, then its

@@ -16,7 +16,7 @@
 //! traffic is not exact: a value rounded first can quantise to its neighbour.)
 
 use super::{
-    bf16_product, bf16_scratch_len, check_len, check_out, drive, i8_operands, i8_product, i8_scratch_len, pack_segments, round_up,
+    bf16_product, bf16_scratch_len, check_len, check_out, drive, i8_operands, i8_product, i8_scratch_len, pack_segments, quantise_dense_rows, round_up,
     row_scales, PackedGemm, BF16_KB, I8_KB, MR, NR, SEGMENT,
 };
 use crate::error::{Error, Result};
@@ -318,21 +318,7 @@ impl PackedGemm<'_> {
         check_len("lowp::operand: scratch", self.operand_scratch_len(m), scratch.len())?;
         let (a, sa) = i8_operands(scratch, m, k);
         if m > 0 {
-            let scales = SharedMut::new(&mut *sa);
-            let conv = kernel.convert;
-            pack_segments(par, a, round_up(m, MR), round_up(k, I8_KB), kernel.tiled, &|r, emit| {
-                if r >= m {
-                    return;
-                }
-                let (s, inv) = row_scales(amax[r]);
-                let mut out = [0i8; SEGMENT];
-                for (j, seg) in x[r * k..(r + 1) * k].chunks(SEGMENT).enumerate() {
-                    conv.quantise_segment(seg, inv, &mut out);
-                    emit(j * SEGMENT, &out[..seg.len()]);
-                }
-                // SAFETY: `pack_segments` hands each row `r` to exactly one call.
-                unsafe { scales.slice(r..r + 1)[0] = s };
-            });
+            quantise_dense_rows(par, kernel, x, m, k, a, sa, &|r, _| amax[r]);
         }
         Ok(Operand::I8 { a: &*a, scales: &*sa, m, k, tiled: kernel.tiled })
     }
