@@ -268,14 +268,19 @@ fn int8_paths_are_bit_identical_to_the_reference() {
     let cpu = cpu();
     let kernels = i8_kernels(&cpu);
     let mut rng = Rng(0x1234_5678_9abc_def1);
-    let extremes = [(40, 4096, 33)];
+    let extremes = [(40, 4096, 33), (24, 1000, 40)];
     for shape @ (m, k, n) in SHAPES.into_iter().chain(extremes) {
-        let extreme = k == 4096;
+        let extreme = extremes.contains(&shape);
         // Extremes: every activation quantises to ±127 and every weight is ±127, the largest
-        // sums `vpdpbusd`'s offset form must wrap back from.
+        // sums `vpdpbusd`'s offset form must wrap back from; in the second, weights of −128
+        // too (the AVX2 kernel's `vpabsb` and the largest pairs its `vpmaddubsw` adds).
         let x: Vec<f32> = if extreme { rng.vec(m * k, 1.0).iter().map(|v| v.signum()).collect() } else { rng.vec(m * k, 3.0) };
         let q: Vec<i8> = (0..n * k)
-            .map(|_| if extreme { (rng.next().signum() * 127.0) as i8 } else { (rng.next() * 127.4).round() as i8 })
+            .map(|_| match shape {
+                (40, ..) => (rng.next().signum() * 127.0) as i8,
+                (24, ..) => [-128, -127, 127][(rng.next().abs() * 2.99) as usize],
+                _ => (rng.next() * 127.4).round() as i8,
+            })
             .collect();
         let sw = rng.vec(n, 0.01);
         let b = rng.vec(n, 1.0);
@@ -314,6 +319,8 @@ fn the_context_names_the_fastest_kernel_this_cpu_runs() {
         "avx512-vnni"
     } else if cpu.avx_vnni {
         "avx-vnni"
+    } else if cpu.avx2 {
+        "avx2"
     } else if cpu.i8mm {
         "neon-i8mm"
     } else if cpu.dotprod {
@@ -327,6 +334,8 @@ fn the_context_names_the_fastest_kernel_this_cpu_runs() {
         "avx512-bf16"
     } else if cpu.avx512f {
         "avx512f"
+    } else if cpu.avx2 {
+        "avx2"
     } else {
         "scalar"
     };
@@ -346,6 +355,10 @@ fn the_context_names_the_fastest_kernel_this_cpu_runs() {
         "scalar"
     };
     assert_eq!(alder.gemm_i8().name(), want);
+    // A CPU with AVX2 and nothing newer (Zen 1–3, Skylake) gets the AVX2 kernel and converter.
+    let zen2 = ComputeContext::new(cpu.intersect(Cpu { avx2: true, ..Cpu::SCALAR }));
+    let want = if cpu.avx2 { "avx2" } else { "scalar" };
+    assert_eq!((zen2.gemm_i8().name(), zen2.convert().name()), (want, want));
     eprintln!("lowp: this CPU: {cpu:?}; context: gemm bf16 `{bf16}`, gemm int8 `{i8}`");
 }
 
@@ -548,7 +561,11 @@ fn the_emulated_arm_cpu_runs_every_aarch64_kernel() {
 
 /// The converters this CPU runs, besides the scalar one (which is the definition).
 fn converters(cpu: &Cpu) -> Vec<RowConverter> {
-    let all = [Cpu { avx512f: true, ..Cpu::SCALAR }, Cpu { avx512f: true, avx512_bf16: true, ..Cpu::SCALAR }];
+    let all = [
+        Cpu { avx2: true, ..Cpu::SCALAR },
+        Cpu { avx512f: true, ..Cpu::SCALAR },
+        Cpu { avx512f: true, avx512_bf16: true, ..Cpu::SCALAR },
+    ];
     let mut out: Vec<RowConverter> = vec![];
     for want in all {
         let c = RowConverter::new(&cpu.intersect(want));

@@ -13,6 +13,9 @@
 /// The instruction sets the low-precision kernels can use on this CPU.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct Cpu {
+    /// AVX2 with FMA and F16C, the OS saving ymm state (the base of every x86 SIMD path here;
+    /// the int8 kernel of CPUs without VNNI).
+    pub avx2: bool,
     /// AVX-512F with the OS saving zmm and mask state (the base of every AVX-512 path).
     pub avx512f: bool,
     /// AVX512-BF16 (`vdpbf16ps`): Zen 4, Sapphire Rapids and later.
@@ -41,6 +44,7 @@ pub struct Cpu {
 impl Cpu {
     /// No optional instruction set: only the scalar kernels.
     pub const SCALAR: Cpu = Cpu {
+        avx2: false,
         avx512f: false,
         avx512_bf16: false,
         avx512_vnni: false,
@@ -84,6 +88,7 @@ impl Cpu {
     /// The features both `self` and `other` have (to run a test or bench on a weaker path).
     pub fn intersect(self, other: Cpu) -> Cpu {
         Cpu {
+            avx2: self.avx2 && other.avx2,
             avx512f: self.avx512f && other.avx512f,
             avx512_bf16: self.avx512_bf16 && other.avx512_bf16,
             avx512_vnni: self.avx512_vnni && other.avx512_vnni,
@@ -127,6 +132,7 @@ mod x86 {
         let avx512bw = avx512f && bit(l7.ebx, 30);
         let amx_tile = tiles_saved && bit(l7.edx, 24);
         Cpu {
+            avx2: ymm_saved && bit(l7.ebx, 5) && bit(l1.ecx, 12) && bit(l1.ecx, 29),
             avx512f,
             avx512_bf16: avx512bw && bit(l7_1.eax, 5),
             avx512_vnni: avx512bw && bit(l7.ecx, 11),

@@ -39,6 +39,9 @@ impl RowConverter {
             if cpu.avx512f {
                 return x86::AVX512F;
             }
+            if cpu.avx2 {
+                return x86::AVX2;
+            }
         }
         let _ = cpu;
         RowConverter::scalar()
@@ -55,7 +58,7 @@ impl RowConverter {
         }
     }
 
-    /// `"avx512-bf16"`, `"avx512f"` or `"scalar"`.
+    /// `"avx512-bf16"`, `"avx512f"`, `"avx2"` or `"scalar"`.
     pub fn name(&self) -> &'static str {
         self.name
     }
@@ -139,6 +142,18 @@ mod x86 {
         i8: |s, d| unsafe { quantise(s, d) },
         amax: |s| unsafe { amax(s) },
         quantise: |s, inv, d| unsafe { quantise_with(s, inv, d) },
+    };
+
+    pub(super) const AVX2: RowConverter = RowConverter {
+        name: "avx2",
+        bf16: |s, d| unsafe { avx2::bf16_integer(s, d) },
+        i8: |s, d| {
+            let (scale, inv) = row_scales(unsafe { avx2::amax(s) });
+            unsafe { avx2::quantise_with(s, inv, d) };
+            scale
+        },
+        amax: |s| unsafe { avx2::amax(s) },
+        quantise: |s, inv, d| unsafe { avx2::quantise_with(s, inv, d) },
     };
 
     /// Lanes `0..len` of a 16-lane block (the row's tail is a partial block).
@@ -237,5 +252,86 @@ mod x86 {
         // SAFETY: the caller's contract.
         unsafe { quantise_with(src, inv, dst) };
         scale
+    }
+
+    /// The same conversions on ymm, 8 lanes at a time; a row's last `len % 8` values go
+    /// through the scalar definitions (AVX2 has no byte- or word-masked stores).
+    mod avx2 {
+        use core::arch::x86_64::*;
+
+        /// # Safety
+        /// The CPU has AVX2; `dst.len() == src.len()`.
+        #[target_feature(enable = "avx2")]
+        pub(super) unsafe fn bf16_integer(src: &[f32], dst: &mut [u16]) {
+            let (body, tail) = src.split_at(src.len() / 8 * 8);
+            let (one, half, abs, inf, quiet) = (
+                _mm256_set1_epi32(1),
+                _mm256_set1_epi32(0x7fff),
+                _mm256_set1_epi32(0x7fff_ffff),
+                _mm256_set1_epi32(0x7f80_0000),
+                _mm256_set1_epi32(0x40),
+            );
+            for (i, s) in body.chunks_exact(8).enumerate() {
+                // SAFETY: 8 values in `s`, 8 destinations at `8 i` (`dst.len() == src.len()`).
+                unsafe {
+                    let x = _mm256_loadu_si256(s.as_ptr() as *const _);
+                    // `half`'s rounding, as the AVX-512F converter does it: see `rne_integer`.
+                    let lsb = _mm256_and_si256(_mm256_srli_epi32::<16>(x), one);
+                    let rounded = _mm256_srli_epi32::<16>(_mm256_add_epi32(x, _mm256_add_epi32(lsb, half)));
+                    let nan = _mm256_cmpgt_epi32(_mm256_and_si256(x, abs), inf);
+                    let r = _mm256_blendv_epi8(rounded, _mm256_or_si256(_mm256_srli_epi32::<16>(x), quiet), nan);
+                    // Every lane is below 2^16: the unsigned pack keeps it; qwords 0 and 2 hold lanes 0..8.
+                    let packed = _mm256_permute4x64_epi64::<0b1000>(_mm256_packus_epi32(r, r));
+                    _mm_storeu_si128(dst.as_mut_ptr().add(8 * i) as *mut _, _mm256_castsi256_si128(packed));
+                }
+            }
+            super::super::bf16_row_scalar(tail, &mut dst[body.len()..]);
+        }
+
+        /// # Safety
+        /// The CPU has AVX2.
+        #[target_feature(enable = "avx2")]
+        pub(super) unsafe fn amax(src: &[f32]) -> f32 {
+            let (body, tail) = src.split_at(src.len() / 8 * 8);
+            let abs = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fff_ffff));
+            let mut mx = _mm256_setzero_ps();
+            for s in body.chunks_exact(8) {
+                // SAFETY: 8 values in `s`. `vmaxps` returns its second operand when the first
+                // is NaN: NaNs are skipped, as `f32::max` skips them.
+                let x = unsafe { _mm256_loadu_ps(s.as_ptr()) };
+                mx = _mm256_max_ps(_mm256_and_ps(x, abs), mx);
+            }
+            let mut lanes = [0f32; 8];
+            // SAFETY: 8 values.
+            unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), mx) };
+            lanes.iter().fold(super::super::amax_scalar(tail), |m, v| m.max(*v))
+        }
+
+        /// # Safety
+        /// The CPU has AVX2; `dst.len() == src.len()`.
+        #[target_feature(enable = "avx2")]
+        pub(super) unsafe fn quantise_with(src: &[f32], inv: f32, dst: &mut [i8]) {
+            let (body, tail) = src.split_at(src.len() / 8 * 8);
+            // `lowp::quantise` per lane: the same adds of the same magic number (round to
+            // nearest even), clamped to ±127 (before the conversion, which would turn ±∞ into
+            // i32::MIN), NaN → 0.
+            let (vinv, magic) = (_mm256_set1_ps(inv), _mm256_set1_ps(12_582_912.0));
+            let (lo, hi) = (_mm256_set1_ps(-127.0), _mm256_set1_ps(127.0));
+            for (i, s) in body.chunks_exact(8).enumerate() {
+                // SAFETY: 8 values in `s`, 8 destinations at `8 i`.
+                unsafe {
+                    let v = _mm256_mul_ps(_mm256_loadu_ps(s.as_ptr()), vinv);
+                    let r = _mm256_sub_ps(_mm256_add_ps(v, magic), magic);
+                    let ordered = _mm256_castps_si256(_mm256_cmp_ps::<_CMP_ORD_Q>(v, v));
+                    let q = _mm256_and_si256(_mm256_cvttps_epi32(_mm256_min_ps(_mm256_max_ps(r, lo), hi)), ordered);
+                    // i32 → i8 within each 128-bit lane (values fit), then lanes 0 and 1's
+                    // first four bytes side by side.
+                    let b = _mm256_packs_epi16(_mm256_packs_epi32(q, q), _mm256_setzero_si256());
+                    let out = _mm_unpacklo_epi32(_mm256_castsi256_si128(b), _mm256_extracti128_si256::<1>(b));
+                    _mm_storel_epi64(dst.as_mut_ptr().add(8 * i) as *mut _, out);
+                }
+            }
+            super::super::quantise_with_scalar(tail, inv, &mut dst[body.len()..]);
+        }
     }
 }

@@ -42,6 +42,8 @@ mod amx_bf16;
 #[cfg(target_arch = "x86_64")]
 mod amx_int8;
 #[cfg(target_arch = "x86_64")]
+mod avx2;
+#[cfg(target_arch = "x86_64")]
 mod avx512_bf16;
 #[cfg(target_arch = "x86_64")]
 mod avx512_vnni;
@@ -288,6 +290,8 @@ impl Bf16Isa {
 pub enum I8Isa {
     /// Plain Rust, the reference (exact i32 sums).
     Scalar,
+    /// AVX2 `vpmaddubsw` with the weights' signs moved onto the activations (CPUs without VNNI).
+    Avx2,
     /// AVX512-VNNI `vpdpbusd` (activations offset to unsigned, corrected by the weight sums).
     Avx512Vnni,
     /// AMX-INT8 `tdpbssd` tiles.
@@ -302,12 +306,13 @@ pub enum I8Isa {
 
 impl I8Isa {
     /// Fastest last within each architecture.
-    pub const ALL: [I8Isa; 6] =
-        [I8Isa::Scalar, I8Isa::AvxVnni, I8Isa::Avx512Vnni, I8Isa::AmxInt8, I8Isa::NeonSdot, I8Isa::NeonI8mm];
+    pub const ALL: [I8Isa; 7] =
+        [I8Isa::Scalar, I8Isa::Avx2, I8Isa::AvxVnni, I8Isa::Avx512Vnni, I8Isa::AmxInt8, I8Isa::NeonSdot, I8Isa::NeonI8mm];
 
     pub fn name(self) -> &'static str {
         match self {
             I8Isa::Scalar => "scalar",
+            I8Isa::Avx2 => "avx2",
             I8Isa::Avx512Vnni => "avx512-vnni",
             I8Isa::AmxInt8 => "amx-int8",
             I8Isa::AvxVnni => "avx-vnni",
@@ -320,6 +325,8 @@ impl I8Isa {
     pub fn kernel(self, cpu: &Cpu) -> Option<I8Kernel> {
         let kernel = match self {
             I8Isa::Scalar => Some(scalar::I8),
+            #[cfg(target_arch = "x86_64")]
+            I8Isa::Avx2 if cpu.avx2 => Some(avx2::KERNEL),
             #[cfg(target_arch = "x86_64")]
             I8Isa::Avx512Vnni if cpu.avx512_vnni => Some(avx512_vnni::KERNEL),
             #[cfg(target_arch = "x86_64")]
