@@ -30,7 +30,7 @@ use half::{bf16, f16};
 use ivggt_core::kernels::cpu::Cpu;
 use ivggt_core::kernels::lowp::convert::RowConverter;
 use ivggt_core::kernels::lowp::f16::{f16_scratch_len, matmul_f16, pack_f16, packed_f16_len, F16Isa};
-use ivggt_core::kernels::dispatch::ComputeContext;
+use ivggt_core::kernels::dispatch::{Compute, ComputeContext};
 use ivggt_core::kernels::epilogue::Epilogue;
 use ivggt_core::kernels::lowp::{
     bf16_scratch_len, i8_scratch_len, matmul_bf16, matmul_bf16_then, matmul_i8, matmul_i8_then, pack_bf16,
@@ -359,6 +359,12 @@ fn the_context_names_the_fastest_kernel_this_cpu_runs() {
     let zen2 = ComputeContext::new(cpu.intersect(Cpu { avx2: true, ..Cpu::SCALAR }));
     let want = if cpu.avx2 { "avx2" } else { "scalar" };
     assert_eq!((zen2.gemm_i8().name(), zen2.convert().name()), (want, want));
+    // ... but `auto` keeps an int8 file in f32 there (no faster, measured), as without SIMD.
+    assert_eq!(Compute::auto(&zen2, true), Compute::F32);
+    assert_eq!(Compute::auto(&ComputeContext::scalar(), true), Compute::F32);
+    if ctx.gemm_i8().name() != "scalar" && ctx.gemm_i8().name() != "avx2" {
+        assert_eq!(Compute::auto(&ctx, true), Compute::Int8);
+    }
     eprintln!("lowp: this CPU: {cpu:?}; context: gemm bf16 `{bf16}`, gemm int8 `{i8}`");
 }
 

@@ -1,6 +1,6 @@
-"""oneDNN's rate on the ViT-L GEMM shapes, for comparison with `benches/gemm_lowp.rs`.
+"""torch's rate on the ViT-L GEMM shapes, for comparison with `benches/gemm.rs` and `benches/gemm_lowp.rs`.
 
-Runs `a @ w.T` (bf16, torch's oneDNN/AMX path) and `torch._int_mm` (int8 x int8 -> int32) on
+Runs `a @ w.T` in f32 (MKL's sgemm) and in bf16 (oneDNN: AMX tiles where the CPU has them), and `torch._int_mm` (int8 x int8 -> int32) on
 M = 1041 tokens, 1 and 2 threads; prints GFLOP/s (GOPS) per call and per core, by thread CPU
 time (1 thread) / process CPU time / threads (2), median of repeats, so that a shared machine
 does not count others' time. Usage: /tmp/venv/bin/python benches/support/torch_gemm.py
@@ -38,6 +38,10 @@ def main():
         torch.set_num_threads(threads)
         for k, n in SHAPES:
             flop = 2 * M * n * k
+            a, w = torch.randn(M, k), torch.randn(n, k)
+            t = measure(lambda: a @ w.T, threads)
+            print(f"torch f32  t{threads} {M}x{k}x{n}: {flop / t / 1e9:7.0f} GFLOP/s"
+                  f" ({flop / t / 1e9 / threads:6.0f} per core)", flush=True)
             a = torch.randn(M, k).bfloat16()
             w = torch.randn(n, k).bfloat16()
             t = measure(lambda: a @ w.T, threads)

@@ -35,6 +35,24 @@ pub fn choose(arg: ComputeArg, ctx: &ComputeContext, int8: bool, file: &str) -> 
     }
 }
 
+/// A note for a precision this CPU has no unit for: its dense layers would run the portable
+/// reference kernel (plain Rust, written to be checked against, not for speed), far slower
+/// than f32 SIMD. `None` where a SIMD kernel runs it, and for f32 (always SIMD where the CPU has it).
+pub fn portable_note(compute: Compute, ctx: &ComputeContext) -> Option<String> {
+    let (kernel, units) = match compute {
+        Compute::F32 => return None,
+        Compute::Bf16 => (ctx.gemm_bf16().name(), "AMX-BF16, AVX512-BF16 or aarch64 BF16"),
+        Compute::Int8 => (ctx.gemm_i8().name(), "AMX-INT8, VNNI, AVX2 or aarch64 SDOT / I8MM"),
+    };
+    (kernel == "scalar").then(|| {
+        format!(
+            "this CPU has no {} unit ({units}): --compute {} runs the portable reference kernel, many times slower than f32 (--compute auto picks f32 here)",
+            compute.name(),
+            compute.name()
+        )
+    })
+}
+
 /// The kernels that ran each operation (`summary.json`'s `"kernels"`).
 #[derive(Debug, Clone, Serialize, PartialEq, Eq)]
 pub struct Kernels {

@@ -135,6 +135,9 @@ pub fn report(a: &InfoArgs) -> Result<String> {
         compute.name(),
         crate::compute::Kernels::planned(compute, &ctx, a.kv.dtype()).line()
     );
+    if let Some(n) = crate::compute::portable_note(compute, &ctx) {
+        let _ = writeln!(s, "  note: {n}");
+    }
 
     let anchor = cfg.depth as u64 * z.frame_tokens as u64;
     let _ = writeln!(

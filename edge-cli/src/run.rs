@@ -160,6 +160,9 @@ pub fn stream(
     let par = a.pool.executor(a.threads).map_err(Error::new)?;
     let ctx = crate::compute::context();
     let compute = crate::compute::choose(a.compute, &ctx, model.int8_weights(), &label.name)?;
+    if let Some(n) = crate::compute::portable_note(compute, &ctx) {
+        progress.note(&n);
+    }
     let packed_bytes = ivggt_core::model::packing::packed_weights_bytes(&cfg, compute);
     let threads = par.threads().max(1);
     let known = match (source.len_hint(), a.max_frames) {

@@ -84,6 +84,9 @@ fn each_precision_runs_and_names_its_kernels() {
         let out = d.join(format!("out-{arg}-{}", model.file_stem().unwrap().to_string_lossy()));
         let o = run(model, &out, arg);
         assert!(o.status.success(), "{}", common::stderr(&o));
+        // A precision without a unit on this CPU says that it runs the portable kernel.
+        let note = format!("ivggt: note: this CPU has no {arg} unit");
+        assert_eq!(common::stderr(&o).contains(&note), gemm == "scalar", "{arg}: {}", common::stderr(&o));
         let s = summary(&out);
         assert_eq!(s["compute"], compute.name(), "{arg} on {}", model.display());
         assert_eq!(s["kernels"]["gemm"], gemm.as_str(), "{arg} on {}", model.display());
@@ -123,4 +126,21 @@ fn each_precision_runs_and_names_its_kernels() {
         assert!(String::from_utf8_lossy(&info.stdout).contains(&line), "info lacks `{line}`:\n{}", String::from_utf8_lossy(&info.stdout));
         eprintln!("auto on {}: {}", model.display(), want.name());
     }
+}
+
+#[test]
+fn a_precision_without_a_unit_on_this_cpu_is_noted() {
+    use ivggt_cli::compute::portable_note;
+    let scalar = ivggt_core::kernels::dispatch::ComputeContext::scalar();
+    assert_eq!(
+        portable_note(Compute::Bf16, &scalar).unwrap(),
+        "this CPU has no bf16 unit (AMX-BF16, AVX512-BF16 or aarch64 BF16): --compute bf16 runs the portable reference kernel, many times slower than f32 (--compute auto picks f32 here)"
+    );
+    assert_eq!(
+        portable_note(Compute::Int8, &scalar).unwrap(),
+        "this CPU has no int8 unit (AMX-INT8, VNNI, AVX2 or aarch64 SDOT / I8MM): --compute int8 runs the portable reference kernel, many times slower than f32 (--compute auto picks f32 here)"
+    );
+    assert_eq!(portable_note(Compute::F32, &scalar), None);
+    let ctx = ivggt_cli::compute::context();
+    assert_eq!(portable_note(Compute::Int8, &ctx).is_some(), ctx.gemm_i8().name() == "scalar");
 }

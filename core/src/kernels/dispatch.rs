@@ -109,10 +109,15 @@ impl Compute {
     }
 
     /// The fastest precision `ctx` offers for weights stored as int8 (`int8_weights`) or as
-    /// f32/f16: int8 or bf16 where the CPU has a kernel faster than the portable one, else f32.
+    /// f32/f16: int8 or bf16 where the CPU has a kernel for it faster than f32, else f32. The
+    /// AVX2 int8 kernel is not counted: on a Zen 1 core (one vector-integer multiply pipe
+    /// beside two FMA pipes) it runs at the f32 GEMM's rate, and a whole int8 frame was within
+    /// −2% … +8% of an f32 one (README, "Measured speed") for less accuracy, so an int8 file
+    /// computes in f32 there unless `--compute int8` asks.
     pub fn auto(ctx: &ComputeContext, int8_weights: bool) -> Compute {
         if int8_weights {
-            if ctx.gemm_i8().name() != I8Isa::Scalar.name() {
+            let kernel = ctx.gemm_i8().name();
+            if kernel != I8Isa::Scalar.name() && kernel != I8Isa::Avx2.name() {
                 return Compute::Int8;
             }
         } else if ctx.gemm_bf16().name() != Bf16Isa::Scalar.name() {
