@@ -9,8 +9,9 @@
 //! 32512 < 2¹⁵, exact; `vpmaddwd` by ones then adds the pairs into the quad's i32. Exact for
 //! every weight byte (−128 included: `vpabsb` gives 128 as unsigned) and for activations in
 //! ±127, which is what the driver's quantiser produces (`lowp::quantise`: clamped to ±127);
-//! so the result is the exact signed sum, identical to the scalar kernel. Twice the f32 FMA's
-//! multiply-accumulates per instruction on these CPUs (`benches/gemm_lowp.rs`).
+//! so the result is the exact signed sum, identical to the scalar kernel. 16 products per
+//! multiply instruction against an FMA's 8: up to twice f32's rate on cores with two
+//! vector-integer multiply ports, but on Zen 1 (one, beside two FMA pipes) about f32's (`benches/gemm_lowp.rs`; the lowp README).
 
 use super::{no_setup, I8Kernel, Tile, NR, PANEL};
 use core::arch::x86_64::*;
