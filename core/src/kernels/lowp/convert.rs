@@ -2,7 +2,7 @@
 //! f32 → bf16 (round to nearest even) and the per-row symmetric int8 quantisation
 //! (`s = max|x| / 127`). A [`RowConverter`] is picked once per CPU, like a micro-kernel; every
 //! converter gives bit-identical results to the scalar one (`half::bf16::from_f32` and
-//! `lowp::quantise_row`, the drivers'), so swapping them changes no output.
+//! `lowp::quantise` after `max|x|`, the drivers'), so swapping them changes no output.
 //!
 //! `vcvtneps2bf16` (AVX512-BF16) rounds to nearest even and quiets NaNs exactly as `half`
 //! does, but treats subnormal inputs as zero (Intel's pseudocode: DAZ, no MXCSR), where `half`
@@ -11,7 +11,7 @@
 //! exact for every non-NaN input), so it matches `half` bit for bit; plain AVX-512F CPUs use
 //! that integer rounding for every lane.
 
-use super::quantise_row;
+use super::row_scales;
 use super::check_len;
 use crate::error::Result;
 use crate::kernels::cpu::Cpu;
@@ -22,8 +22,8 @@ use half::bf16;
 pub struct RowConverter {
     name: &'static str,
     bf16: fn(&[f32], &mut [u16]),
-    i8: fn(&[f32], &mut [i8]) -> f32,
-    // The two halves of `i8`, for drivers that quantise a row in segments.
+    // A row's quantisation in two halves (`i8_row` runs both; drivers that quantise a row in
+    // segments call them apart).
     amax: fn(&[f32]) -> f32,
     quantise: fn(&[f32], f32, &mut [i8]),
 }
@@ -52,7 +52,6 @@ impl RowConverter {
         RowConverter {
             name: "scalar",
             bf16: bf16_row_scalar,
-            i8: quantise_row_scalar,
             amax: amax_scalar,
             quantise: quantise_with_scalar,
         }
@@ -77,7 +76,8 @@ impl RowConverter {
     /// zeros and scale 0.
     pub fn i8_row(&self, src: &[f32], dst: &mut [i8]) -> Result<f32> {
         check_len("lowp::convert: int8 row", src.len(), dst.len())?;
-        let s = (self.i8)(src, &mut dst[..src.len()]);
+        let (s, inv) = row_scales((self.amax)(src));
+        (self.quantise)(src, inv, &mut dst[..src.len()]);
         dst[src.len()..].fill(0);
         Ok(s)
     }
@@ -118,28 +118,21 @@ fn bf16_row_scalar(src: &[f32], dst: &mut [u16]) {
     }
 }
 
-fn quantise_row_scalar(src: &[f32], dst: &mut [i8]) -> f32 {
-    quantise_row(src, dst)
-}
-
 #[cfg(target_arch = "x86_64")]
 mod x86 {
     use super::RowConverter;
-    use crate::kernels::lowp::row_scales;
     use core::arch::x86_64::*;
 
     // SAFETY (every closure): these converters are picked only for CPUs with the features.
     pub(super) const AVX512_BF16: RowConverter = RowConverter {
         name: "avx512-bf16",
         bf16: |s, d| unsafe { bf16_cvtne(s, d) },
-        i8: |s, d| unsafe { quantise(s, d) },
         amax: |s| unsafe { amax(s) },
         quantise: |s, inv, d| unsafe { quantise_with(s, inv, d) },
     };
     pub(super) const AVX512F: RowConverter = RowConverter {
         name: "avx512f",
         bf16: |s, d| unsafe { bf16_integer(s, d) },
-        i8: |s, d| unsafe { quantise(s, d) },
         amax: |s| unsafe { amax(s) },
         quantise: |s, inv, d| unsafe { quantise_with(s, inv, d) },
     };
@@ -147,11 +140,6 @@ mod x86 {
     pub(super) const AVX2: RowConverter = RowConverter {
         name: "avx2",
         bf16: |s, d| unsafe { avx2::bf16_integer(s, d) },
-        i8: |s, d| {
-            let (scale, inv) = row_scales(unsafe { avx2::amax(s) });
-            unsafe { avx2::quantise_with(s, inv, d) };
-            scale
-        },
         amax: |s| unsafe { avx2::amax(s) },
         quantise: |s, inv, d| unsafe { avx2::quantise_with(s, inv, d) },
     };
@@ -241,17 +229,6 @@ mod x86 {
                 _mm512_mask_cvtepi32_storeu_epi8(dst.as_mut_ptr().add(16 * i) as *mut _, m, q);
             }
         }
-    }
-
-    /// # Safety
-    /// The CPU has AVX-512F; `dst.len() == src.len()`.
-    #[target_feature(enable = "avx512f")]
-    unsafe fn quantise(src: &[f32], dst: &mut [i8]) -> f32 {
-        // SAFETY: the caller's contract.
-        let (scale, inv) = row_scales(unsafe { amax(src) });
-        // SAFETY: the caller's contract.
-        unsafe { quantise_with(src, inv, dst) };
-        scale
     }
 
     /// The same conversions on ymm, 8 lanes at a time; a row's last `len % 8` values go

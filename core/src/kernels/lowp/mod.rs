@@ -115,17 +115,6 @@ fn quantise(x: f32, inv: f32) -> i8 {
     (((v + MAGIC) - MAGIC) as i32).clamp(-127, 127) as i8
 }
 
-/// Quantises one row into `dst` (at least `src.len()` bytes; the rest zero-filled), symmetric
-/// with `s = max|x| / 127`; returns `s`.
-pub(crate) fn quantise_row(src: &[f32], dst: &mut [i8]) -> f32 {
-    let (scale, inv) = row_scales(src.iter().fold(0.0f32, |m, x| m.max(x.abs())));
-    for (d, x) in dst.iter_mut().zip(src) {
-        *d = quantise(*x, inv);
-    }
-    dst[src.len()..].fill(0);
-    scale
-}
-
 const fn round_up(x: usize, to: usize) -> usize {
     x.div_ceil(to) * to
 }
