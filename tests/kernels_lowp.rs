@@ -300,6 +300,22 @@ fn int8_paths_are_bit_identical_to_the_reference() {
     }
 }
 
+/// `Cpu::dual_imul` is read off the vendor and family: checked against what Linux reads.
+#[test]
+#[cfg(all(target_arch = "x86_64", target_os = "linux"))]
+fn two_integer_multiply_pipes_follow_the_amd_family() {
+    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap();
+    let field = |name: &str| {
+        let line = info.lines().find(|l| l.split(':').next().is_some_and(|k| k.trim() == name)).unwrap();
+        line.split(':').nth(1).unwrap().trim().to_string()
+    };
+    let amd = field("vendor_id") == "AuthenticAMD";
+    let family: u32 = field("cpu family").parse().unwrap();
+    let cpu = cpu();
+    assert_eq!(cpu.dual_imul, cpu.avx2 && amd && family >= 0x19, "vendor {} family {family:#x}", field("vendor_id"));
+    eprintln!("lowp: {} family {family:#x}: dual_imul {}", field("vendor_id"), cpu.dual_imul);
+}
+
 #[test]
 fn the_context_names_the_fastest_kernel_this_cpu_runs() {
     let cpu = cpu();
@@ -359,10 +375,14 @@ fn the_context_names_the_fastest_kernel_this_cpu_runs() {
     let zen2 = ComputeContext::new(cpu.intersect(Cpu { avx2: true, ..Cpu::SCALAR }));
     let want = if cpu.avx2 { "avx2" } else { "scalar" };
     assert_eq!((zen2.gemm_i8().name(), zen2.convert().name()), (want, want));
-    // ... but `auto` keeps an int8 file in f32 there (no faster, measured), as without SIMD.
+    // ... but `auto` keeps an int8 file in f32 there (no faster on Zen 1, measured), as without
+    // SIMD, unless the cores multiply vector integers on two pipes (Zen 3: measured faster).
     assert_eq!(Compute::auto(&zen2, true), Compute::F32);
+    let zen3 = ComputeContext::new(cpu.intersect(Cpu { avx2: true, dual_imul: true, ..Cpu::SCALAR }));
+    let want = if cpu.avx2 && cpu.dual_imul { Compute::Int8 } else { Compute::F32 };
+    assert_eq!(Compute::auto(&zen3, true), want);
     assert_eq!(Compute::auto(&ComputeContext::scalar(), true), Compute::F32);
-    if ctx.gemm_i8().name() != "scalar" && ctx.gemm_i8().name() != "avx2" {
+    if ctx.gemm_i8().name() != "scalar" && (ctx.gemm_i8().name() != "avx2" || cpu.dual_imul) {
         assert_eq!(Compute::auto(&ctx, true), Compute::Int8);
     }
     eprintln!("lowp: this CPU: {cpu:?}; context: gemm bf16 `{bf16}`, gemm int8 `{i8}`");

@@ -5,12 +5,14 @@
 //! computation on magnitudes: `|A|ᵀ [(|G| |g| |G|ᵀ) ⊙ (|B|ᵀ |d| |B|)] |A| + |b|`. The
 //! reference and `E` are computed in f64. Ragged maps (odd sizes: clipped tiles), padding 0,
 //! 1 and 2, channel counts not multiples of 16 or of the transforms' 64-channel chunks, the
-//! input ReLU, blocks of a few tiles (a short `work`), 1 and 2 threads. Also the DPT's call
-//! site (`conv2d_staged` with an f32 layer and a stage that holds the work) and the errors.
+//! input ReLU, blocks of a few tiles (a short `work`), 1 and 2 threads; f32 weights and int8
+//! ones computing in f32. Also the DPT's call site (`conv2d_staged` with an unpacked layer and
+//! a stage that holds the work) and the errors.
 
 use ivggt_core::kernels::conv::{conv2d_staged, ConvShape};
 use ivggt_core::kernels::gemm::gemm_scratch_len;
 use ivggt_core::kernels::winograd::{conv2d, work_len};
+use ivggt_core::model::packing::quantise_per_output;
 use ivggt_core::weights::{Linear, Matrix, WeightData};
 use ivggt_core::{Parallel, Sequential};
 use ivggt_suite::rng::Rng;
@@ -136,21 +138,26 @@ fn winograd_is_the_convolution_within_its_rounding_bound() {
         let x = rng.vec(h * w * cin, 1.0);
         let wv = rng.vec(cout * cin * 9, 0.5);
         let b = rng.vec(cout, 0.2);
-        let lin = Linear::new(Matrix { data: WeightData::F32(&wv), rows: cout, cols: cin * 9, k_major: false }, Some(&b));
+        let (q, scale, wdq) = int8_weights(&wv, cout, cin * 9);
         let tiles = oh.div_ceil(2) * ow.div_ceil(2);
-        for relu in [false, true] {
-            let (want, e) = reference(&x, s, &wv, &b, cout, relu);
-            let g = gamma(cin);
-            // Blocks of 1 tile, of 3 (ragged last block), and all tiles in one.
-            for block in [1, 3, tiles] {
-                for par in [&Sequential as &dyn Parallel, &OsThreads(2)] {
-                    let mut work = vec![f32::NAN; work_len(cin, cout, block)];
-                    let mut gemm = vec![0f32; gemm_scratch_len(par.threads())];
-                    let mut got = vec![f32::NAN; oh * ow * cout];
-                    conv2d(par, &x, s, &lin, relu, &mut got, &mut work, &mut gemm).unwrap();
-                    for (i, ((gv, r), ev)) in got.iter().zip(&want).zip(&e).enumerate() {
-                        let err = (*gv as f64 - r).abs();
-                        assert!(err <= g * ev, "{h}x{w} {cin}->{cout} pad {pad} relu {relu} block {block} at {i}: {gv} vs {r} (err {err:e}, bound {:e})", g * ev);
+        // f32 weights, and int8 ones computing in f32 (against their dequantised values).
+        for (wref, data) in [(&wv, WeightData::F32(&wv)), (&wdq, WeightData::I8 { q: &q, scale: &scale })] {
+            let lin = Linear::new(Matrix { data, rows: cout, cols: cin * 9, k_major: false }, Some(&b));
+            for relu in [false, true] {
+                let (want, e) = reference(&x, s, wref, &b, cout, relu);
+                let g = gamma(cin);
+                // Blocks of 1 tile, of 3 (ragged last block), and all tiles in one.
+                for block in [1, 3, tiles] {
+                    for par in [&Sequential as &dyn Parallel, &OsThreads(2)] {
+                        let mut work = vec![f32::NAN; work_len(cin, cout, block)];
+                        let mut gemm = vec![0f32; gemm_scratch_len(par.threads())];
+                        let mut got = vec![f32::NAN; oh * ow * cout];
+                        conv2d(par, &x, s, &lin, relu, &mut got, &mut work, &mut gemm).unwrap();
+                        let dtype = lin.w.dtype();
+                        for (i, ((gv, r), ev)) in got.iter().zip(&want).zip(&e).enumerate() {
+                            let err = (*gv as f64 - r).abs();
+                            assert!(err <= g * ev, "{dtype:?} {h}x{w} {cin}->{cout} pad {pad} relu {relu} block {block} at {i}: {gv} vs {r} (err {err:e}, bound {:e})", g * ev);
+                        }
                     }
                 }
             }
@@ -158,7 +165,16 @@ fn winograd_is_the_convolution_within_its_rounding_bound() {
     }
 }
 
-/// The DPT's call site: an f32 layer with channels enough (128 → 128: cin·cout ≥ 64·(cin +
+/// `w` (`n × k`) quantised per output as an int8 file stores it, and its dequantised values
+/// (`q · scale` in f32, as the weights are read when they compute in f32).
+fn int8_weights(w: &[f32], n: usize, k: usize) -> (Vec<i8>, Vec<f32>, Vec<f32>) {
+    let (mut q, mut scale) = (vec![0i8; n * k], vec![0f32; n]);
+    quantise_per_output(&Matrix { data: WeightData::F32(w), rows: n, cols: k, k_major: false }, &mut q, &mut scale);
+    let dq = q.iter().enumerate().map(|(i, &v)| v as f32 * scale[i / k]).collect();
+    (q, scale, dq)
+}
+
+/// The DPT's call site: an f32 layer (or an int8 one computing in f32) with channels enough (128 → 128: cin·cout ≥ 64·(cin +
 /// cout)) whose stage holds the work runs Winograd (within the bound); with a stage one short,
 /// or too few channels (64 → 32) whatever the stage, the direct convolution (bit for bit
 /// `conv2d`).
@@ -174,25 +190,29 @@ fn staged_f32_convolutions_run_winograd_when_the_stage_holds_it() {
         let x = rng.vec(h * w * cin, 1.0);
         let wv = rng.vec(cout * cin * 9, 0.5);
         let b = rng.vec(cout, 0.2);
-        let lin = Linear::new(Matrix { data: WeightData::F32(&wv), rows: cout, cols: cin * 9, k_major: false }, Some(&b));
-        for relu in [false, true] {
-            let (want, e) = reference(&x, s, &wv, &b, cout, relu);
-            let mut direct = vec![0f32; oh * ow * cout];
-            if relu {
-                conv2d_relu_in(&par, &x, s, &lin, &mut direct, &mut gemm).unwrap();
-            } else {
-                direct_conv(&par, &x, s, &lin, &mut direct, &mut gemm).unwrap();
-            }
-            // 64 tiles: the call site's smallest block.
-            let need = work_len(cin, cout, 64);
-            for (stage_len, wino) in [(need, winograd), (need - 1, false)] {
-                let mut stage = vec![f32::NAN; stage_len];
-                let mut got = vec![f32::NAN; oh * ow * cout];
-                conv2d_staged(&par, &x, s, &lin, &mut got, &mut gemm, &mut stage, relu).unwrap();
-                let same = got.iter().zip(&direct).all(|(a, b)| a.to_bits() == b.to_bits());
-                assert_eq!(same, !wino, "{cin}->{cout} relu {relu} stage {stage_len}: Winograd expected {wino}");
-                for (i, ((gv, r), ev)) in got.iter().zip(&want).zip(&e).enumerate().filter(|_| wino) {
-                    assert!((*gv as f64 - r).abs() <= gamma(cin) * ev, "staged {cin}->{cout} relu {relu} at {i}: {gv} vs {r}");
+        let (q, scale, wdq) = int8_weights(&wv, cout, cin * 9);
+        for (wref, data) in [(&wv, WeightData::F32(&wv)), (&wdq, WeightData::I8 { q: &q, scale: &scale })] {
+            let lin = Linear::new(Matrix { data, rows: cout, cols: cin * 9, k_major: false }, Some(&b));
+            let dtype = lin.w.dtype();
+            for relu in [false, true] {
+                let (want, e) = reference(&x, s, wref, &b, cout, relu);
+                let mut direct = vec![0f32; oh * ow * cout];
+                if relu {
+                    conv2d_relu_in(&par, &x, s, &lin, &mut direct, &mut gemm).unwrap();
+                } else {
+                    direct_conv(&par, &x, s, &lin, &mut direct, &mut gemm).unwrap();
+                }
+                // 64 tiles: the call site's smallest block.
+                let need = work_len(cin, cout, 64);
+                for (stage_len, wino) in [(need, winograd), (need - 1, false)] {
+                    let mut stage = vec![f32::NAN; stage_len];
+                    let mut got = vec![f32::NAN; oh * ow * cout];
+                    conv2d_staged(&par, &x, s, &lin, &mut got, &mut gemm, &mut stage, relu).unwrap();
+                    let same = got.iter().zip(&direct).all(|(a, b)| a.to_bits() == b.to_bits());
+                    assert_eq!(same, !wino, "{dtype:?} {cin}->{cout} relu {relu} stage {stage_len}: Winograd expected {wino}");
+                    for (i, ((gv, r), ev)) in got.iter().zip(&want).zip(&e).enumerate().filter(|_| wino) {
+                        assert!((*gv as f64 - r).abs() <= gamma(cin) * ev, "staged {dtype:?} {cin}->{cout} relu {relu} at {i}: {gv} vs {r}");
+                    }
                 }
             }
         }

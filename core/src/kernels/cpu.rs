@@ -16,6 +16,13 @@ pub struct Cpu {
     /// AVX2 with FMA and F16C, the OS saving ymm state (the base of every x86 SIMD path here;
     /// the int8 kernel of CPUs without VNNI).
     pub avx2: bool,
+    /// The CPU issues vector integer multiplies (`vpmaddubsw`, `vpmaddwd`) on two pipes, so the
+    /// AVX2 int8 kernel outruns f32 FMAs. No CPUID bit says so: it is read off the vendor and
+    /// family, for the cores measured. AMD family 19h and later (Zen 3 on): the AVX2 int8 GEMM
+    /// at 1.46x the f32 one; Zen 1 and 2 (family 17h) have one such pipe (Zen 1 measured at
+    /// f32's rate). Intel's AVX2 cores are not counted until one is measured (Haswell has one
+    /// pipe, Skylake two).
+    pub dual_imul: bool,
     /// AVX-512F with the OS saving zmm and mask state (the base of every AVX-512 path).
     pub avx512f: bool,
     /// AVX512-BF16 (`vdpbf16ps`): Zen 4, Sapphire Rapids and later.
@@ -45,6 +52,7 @@ impl Cpu {
     /// No optional instruction set: only the scalar kernels.
     pub const SCALAR: Cpu = Cpu {
         avx2: false,
+        dual_imul: false,
         avx512f: false,
         avx512_bf16: false,
         avx512_vnni: false,
@@ -89,6 +97,7 @@ impl Cpu {
     pub fn intersect(self, other: Cpu) -> Cpu {
         Cpu {
             avx2: self.avx2 && other.avx2,
+            dual_imul: self.dual_imul && other.dual_imul,
             avx512f: self.avx512f && other.avx512f,
             avx512_bf16: self.avx512_bf16 && other.avx512_bf16,
             avx512_vnni: self.avx512_vnni && other.avx512_vnni,
@@ -114,7 +123,8 @@ mod x86 {
         // `cpuid` exists on every x86_64 CPU; leaf 7 is read only when leaf 0 reports it.
         // SAFETY (all cpuid calls, `unsafe` before Rust 1.94): see above.
         #[allow(unused_unsafe)]
-        let (max_leaf, l1) = unsafe { (__cpuid(0).eax, __cpuid(1)) };
+        let (l0, l1) = unsafe { (__cpuid(0), __cpuid(1)) };
+        let (max_leaf, vendor) = (l0.eax, [l0.ebx, l0.edx, l0.ecx]);
         // Without OSXSAVE, xgetbv faults and the OS saves no vector state: scalar only.
         if !bit(l1.ecx, 27) || max_leaf < 7 {
             return Cpu::SCALAR;
@@ -131,8 +141,10 @@ mod x86 {
         let avx512f = zmm_saved && bit(l7.ebx, 16);
         let avx512bw = avx512f && bit(l7.ebx, 30);
         let amx_tile = tiles_saved && bit(l7.edx, 24);
+        let avx2 = ymm_saved && bit(l7.ebx, 5) && bit(l1.ecx, 12) && bit(l1.ecx, 29);
         Cpu {
-            avx2: ymm_saved && bit(l7.ebx, 5) && bit(l1.ecx, 12) && bit(l1.ecx, 29),
+            avx2,
+            dual_imul: avx2 && amd_family(vendor, l1.eax) >= 0x19,
             avx512f,
             avx512_bf16: avx512bw && bit(l7_1.eax, 5),
             avx512_vnni: avx512bw && bit(l7.ecx, 11),
@@ -143,6 +155,18 @@ mod x86 {
             amx_hardware: amx_tile && (bit(l7.edx, 22) || bit(l7.edx, 25)),
             ..Cpu::SCALAR
         }
+    }
+
+    /// The CPU family of an AMD CPU (base plus extended family, from CPUID leaf 1's EAX), 0 for
+    /// any other vendor.
+    pub(super) fn amd_family(vendor: [u32; 3], eax1: u32) -> u32 {
+        // "AuthenticAMD" as CPUID leaf 0 returns it in EBX, EDX, ECX.
+        const AMD: [u32; 3] = [u32::from_le_bytes(*b"Auth"), u32::from_le_bytes(*b"enti"), u32::from_le_bytes(*b"cAMD")];
+        if vendor != AMD {
+            return 0;
+        }
+        let base = eax1 >> 8 & 0xf;
+        if base == 0xf { base + (eax1 >> 20 & 0xff) } else { base }
     }
 
     /// # Safety

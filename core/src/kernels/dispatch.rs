@@ -110,14 +110,18 @@ impl Compute {
 
     /// The fastest precision `ctx` offers for weights stored as int8 (`int8_weights`) or as
     /// f32/f16: int8 or bf16 where the CPU has a kernel for it faster than f32, else f32. The
-    /// AVX2 int8 kernel is not counted: on a Zen 1 core (one vector-integer multiply pipe
-    /// beside two FMA pipes) it runs at the f32 GEMM's rate, and a whole int8 frame was within
-    /// −2% … +8% of an f32 one (README, "Measured speed") for less accuracy, so an int8 file
-    /// computes in f32 there unless `--compute int8` asks.
+    /// AVX2 int8 kernel counts only on a CPU with two vector-integer multiply pipes
+    /// ([`Cpu::dual_imul`]): on a Zen 1 core (one, beside two FMA pipes) it runs at the f32
+    /// GEMM's rate and a whole int8 frame was within −2% … +8% of an f32 one, so an int8 file
+    /// computes in f32 there unless `--compute int8` asks; on Zen 3 the GEMM runs at 1.46× and
+    /// the frame ahead of f32 (README, "Measured speed").
+    ///
+    /// [`Cpu::dual_imul`]: super::cpu::Cpu::dual_imul
     pub fn auto(ctx: &ComputeContext, int8_weights: bool) -> Compute {
         if int8_weights {
             let kernel = ctx.gemm_i8().name();
-            if kernel != I8Isa::Scalar.name() && kernel != I8Isa::Avx2.name() {
+            let slow_avx2 = kernel == I8Isa::Avx2.name() && !ctx.cpu().dual_imul;
+            if kernel != I8Isa::Scalar.name() && !slow_avx2 {
                 return Compute::Int8;
             }
         } else if ctx.gemm_bf16().name() != Bf16Isa::Scalar.name() {

@@ -36,10 +36,11 @@ pub const fn work_len(cin: usize, cout: usize, tiles: usize) -> usize {
     weights_len(cin, cout) + 16 * tiles * (cin + cout)
 }
 
-/// Whether [`conv2d`] computes this convolution: 3×3, stride 1, f32 weights in torch's
-/// `[cout][cin][3][3]` row-major layout (or f16), not packed for a low-precision kernel.
+/// Whether [`conv2d`] computes this convolution: 3×3, stride 1, weights in torch's
+/// `[cout][cin][3][3]` row-major layout (f32, f16, or int8 computing in f32: the transform
+/// reads them dequantised), not packed for a low-precision kernel.
 pub fn applies(s: &ConvShape, conv: &Linear<'_>) -> bool {
-    s.k == 3 && s.stride == 1 && s.pad <= 2 && !conv.w.k_major && conv.packed.is_none() && conv.w.cols == 9 * s.cin && !matches!(conv.w.data, WeightData::I8 { .. })
+    s.k == 3 && s.stride == 1 && s.pad <= 2 && !conv.w.k_major && conv.packed.is_none() && conv.w.cols == 9 * s.cin
 }
 
 /// `U_ξ[co][ci] = (G g Gᵀ)_ξ` for every output `co` and input `ci` of `w` (`cout × 9·cin`, K in

@@ -11,7 +11,8 @@
 //! ±127, which is what the driver's quantiser produces (`lowp::quantise`: clamped to ±127);
 //! so the result is the exact signed sum, identical to the scalar kernel. 16 products per
 //! multiply instruction against an FMA's 8: up to twice f32's rate on cores with two
-//! vector-integer multiply ports, but on Zen 1 (one, beside two FMA pipes) about f32's (`benches/gemm_lowp.rs`; the lowp README).
+//! vector-integer multiply pipes (Zen 3: 1.46× measured), but on Zen 1 (one, beside two FMA
+//! pipes) about f32's (`benches/gemm_lowp.rs`; the lowp README; `Cpu::dual_imul`).
 
 use super::{no_setup, I8Kernel, Tile, NR, PANEL};
 use core::arch::x86_64::*;
