@@ -19,9 +19,9 @@ pub struct Cpu {
     /// The CPU issues vector integer multiplies (`vpmaddubsw`, `vpmaddwd`) on two pipes, so the
     /// AVX2 int8 kernel outruns f32 FMAs. No CPUID bit says so: it is read off the vendor and
     /// family, for the cores measured. AMD family 19h and later (Zen 3 on): the AVX2 int8 GEMM
-    /// at 1.46x the f32 one; Zen 1 and 2 (family 17h) have one such pipe (Zen 1 measured at
-    /// f32's rate). Intel's AVX2 cores are not counted until one is measured (Haswell has one
-    /// pipe, Skylake two).
+    /// at 1.46x the f32 one. Family 17h is left out: Zen 1 measured at f32's rate (one such
+    /// pipe), Zen 2 not measured. Intel's AVX2 cores are not counted until one is measured
+    /// (Haswell issues these multiplies on one port, Skylake on two).
     pub dual_imul: bool,
     /// AVX-512F with the OS saving zmm and mask state (the base of every AVX-512 path).
     pub avx512f: bool,
@@ -159,7 +159,7 @@ mod x86 {
 
     /// The CPU family of an AMD CPU (base plus extended family, from CPUID leaf 1's EAX), 0 for
     /// any other vendor.
-    pub(super) fn amd_family(vendor: [u32; 3], eax1: u32) -> u32 {
+    fn amd_family(vendor: [u32; 3], eax1: u32) -> u32 {
         // "AuthenticAMD" as CPUID leaf 0 returns it in EBX, EDX, ECX.
         const AMD: [u32; 3] = [u32::from_le_bytes(*b"Auth"), u32::from_le_bytes(*b"enti"), u32::from_le_bytes(*b"cAMD")];
         if vendor != AMD {
