@@ -1,5 +1,5 @@
 //! The bf16 attention (`kernels::attention::bf16`) on every path this CPU runs (the portable
-//! definition, AMX-BF16), against an exact (f64) softmax attention over the same bf16-rounded
+//! definition, AVX512-BF16, AMX-BF16), against an exact (f64) softmax attention over the same bf16-rounded
 //! operands, within a bound derived from the kernel's arithmetic (see [`bound`]); ragged shapes
 //! (queries not a multiple of 16 or 256, keys not a multiple of the 64-key chunk, several
 //! blocks, head dimensions that are not a multiple of 32), f32 and f16 pages, the fused-qkv row
@@ -320,46 +320,45 @@ fn bf16_paths_are_within_the_derived_bound() {
     }
 }
 
-/// The AMX path against the portable definition on the model's shape (1041 queries, 16 heads
-/// of 64, 64-token f16 pages): the scores differ only by the order of f32 sums, so the outputs
-/// agree far inside the bound (reported); and bit for bit where no order can matter: equal
-/// keys (every weight exactly 1) and values in multiples of 1/8 (every sum exact).
+/// Each vector path (AVX512-BF16, AMX) against the portable definition on the model's shape
+/// (1041 queries, 16 heads of 64, 64-token f16 pages): the scores differ only by the order of
+/// f32 sums, so the outputs agree far inside the bound (reported); and bit for bit where no
+/// order can matter: equal keys (every weight exactly 1) and values in multiples of 1/8
+/// (every sum exact).
 #[test]
-fn amx_agrees_with_the_portable_definition() {
-    let Some(amx) = Bf16AttnIsa::Amx.kernel(&cpu()) else {
-        eprintln!("amx-bf16 attention not run: this CPU lacks AMX-BF16 (or the tile permission)");
-        return;
-    };
+fn vector_paths_agree_with_the_portable_definition() {
     let portable = Bf16AttnIsa::Portable.kernel(&cpu()).unwrap();
     let (nq, h, d, nk) = (1041, 16, 64, 1000);
-    let mut rng = Rng(3);
-    let q = rng.vec(nq * h * d, 1.0);
-    for constant in [false, true] {
-        let k = if constant { vec![0.5; nk * h * d] } else { rng.vec(nk * h * d, 4.0) };
-        let v = if constant { rng.vec(nk * h * d, 8.0).into_iter().map(|x| x.round() / 8.0).collect() } else { rng.vec(nk * h * d, 1.0) };
-        let kv = Kv { k, v, heads: h, d };
-        let sizes: Vec<usize> = (0..nk.div_ceil(64)).map(|p| 64.min(nk - 64 * p)).collect();
-        let blocks = Blocks::paged(&kv, &sizes, 64, true);
-        let views = blocks.views();
-        let shape = Heads { n: nq, heads: h, head_dim: d };
-        let mut outs = Vec::new();
-        for k in [&amx, &portable] {
-            let mut out = vec![0.0f32; nq * h * d];
-            let mut s = vec![f32::NAN; attention_scratch_len(2, d)];
-            k.run(&OsThreads(2), shape, &q, h * d, &&views[..], &mut out, h * d, &mut s).unwrap();
-            outs.push(out);
-        }
-        let (mut max, mut sum) = (0.0f64, 0.0f64);
-        for (a, b) in outs[0].iter().zip(&outs[1]) {
-            let e = (a - b).abs() as f64;
-            max = max.max(e);
-            sum += e;
-        }
-        eprintln!("amx vs portable, constant keys {constant}: max |diff| {max:e}, mean {:e}", sum / outs[0].len() as f64);
-        if constant {
-            assert_eq!(outs[0], outs[1], "exact sums must give identical outputs");
-        } else {
-            assert!(max < 2e-2, "amx and portable differ by {max:e}");
+    for fast in paths().into_iter().filter(|k| k.isa() != Bf16AttnIsa::Portable) {
+        let mut rng = Rng(3);
+        let q = rng.vec(nq * h * d, 1.0);
+        for constant in [false, true] {
+            let k = if constant { vec![0.5; nk * h * d] } else { rng.vec(nk * h * d, 4.0) };
+            let v = if constant { rng.vec(nk * h * d, 8.0).into_iter().map(|x| x.round() / 8.0).collect() } else { rng.vec(nk * h * d, 1.0) };
+            let kv = Kv { k, v, heads: h, d };
+            let sizes: Vec<usize> = (0..nk.div_ceil(64)).map(|p| 64.min(nk - 64 * p)).collect();
+            let blocks = Blocks::paged(&kv, &sizes, 64, true);
+            let views = blocks.views();
+            let shape = Heads { n: nq, heads: h, head_dim: d };
+            let mut outs = Vec::new();
+            for k in [&fast, &portable] {
+                let mut out = vec![0.0f32; nq * h * d];
+                let mut s = vec![f32::NAN; attention_scratch_len(2, d)];
+                k.run(&OsThreads(2), shape, &q, h * d, &&views[..], &mut out, h * d, &mut s).unwrap();
+                outs.push(out);
+            }
+            let (mut max, mut sum) = (0.0f64, 0.0f64);
+            for (a, b) in outs[0].iter().zip(&outs[1]) {
+                let e = (a - b).abs() as f64;
+                max = max.max(e);
+                sum += e;
+            }
+            eprintln!("{} vs portable, constant keys {constant}: max |diff| {max:e}, mean {:e}", fast.name(), sum / outs[0].len() as f64);
+            if constant {
+                assert_eq!(outs[0], outs[1], "{}: exact sums must give identical outputs", fast.name());
+            } else {
+                assert!(max < 2e-2, "{} and portable differ by {max:e}", fast.name());
+            }
         }
     }
 }
@@ -403,9 +402,15 @@ fn dispatch_names_one_path_and_keeps_f32_bit_identical() {
             AttentionPath::Int8Dot(_) => panic!("int8 path for float pages"),
         }
     }
-    // Which path: AMX where the CPU has it; the portable definition in the scalar context;
-    // int8 pages on the int8 dot products whatever the precision.
-    let want_bf16 = if cpu().amx_bf16 && cpu().avx512f && cpu().avx512_bf16 { "amx-bf16" } else { "avx512-f32" };
+    // Which path: AMX where the CPU has it, else `vdpbf16ps` where it has AVX512-BF16; the
+    // portable definition in the scalar context; int8 pages on the int8 dot products whatever
+    // the precision.
+    let c = cpu();
+    let want_bf16 = match (c.amx_bf16, c.avx512f && c.avx512_bf16) {
+        (true, true) => "amx-bf16",
+        (false, true) => "avx512-bf16",
+        _ => "avx512-f32",
+    };
     if Isa::best() == Isa::Avx512 {
         assert_eq!(ctx.attention(Compute::Bf16).path(KvStorage::Float).name(), want_bf16);
     }

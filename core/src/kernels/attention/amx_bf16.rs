@@ -1,6 +1,5 @@
 //! The bf16 attention's products on AMX-BF16 (`tdpbf16ps`), one tile of 16 queries at a time;
-//! the conversions and the softmax are the portable code of [`super::bf16`], compiled here with
-//! AVX-512F so they run on zmm. Tiles (the configuration of `lowp::amx`: eight 16 × 64-byte
+//! the conversions and the softmax are the zmm steps of [`super::avx512_bf16`]. Tiles (the configuration of `lowp::amx`: eight 16 × 64-byte
 //! tiles): C = tmm0..3, B = tmm4, A = tmm5..7.
 //!
 //! - Scores `Sᵀ = K·Qᵀ`: C_kt = 16 keys × 16 queries (f32) for the chunk's four key tiles; per 32
@@ -8,11 +7,10 @@
 //! - `Oᵀ += Vᵀ·Pᵀ`: C = 16 output elements × 16 queries loaded from the accumulator, four at a
 //!   time; per 32 keys, B = the weights `[16 pairs][16][2]`, A = 16 rows of the transposed V.
 
-use super::bf16::{convert_rows, EXP2_W, transpose_v, Ahead, Bufs, Ctx, Next, Products, KT};
-use super::x86::transpose16;
-use super::{KvBlock, KvBlocks, KvData, EXP2_MIN, LANES};
+use super::avx512_bf16 as vector;
+use super::bf16::{Ahead, Bufs, Ctx, Next, Products, KT};
+use super::{KvBlock, KvBlocks, LANES};
 use core::arch::asm;
-use core::arch::x86_64::*;
 
 macro_rules! tload {
     ($t:literal, $p:expr, $stride:expr) => {
@@ -119,281 +117,30 @@ unsafe impl Products for Amx {
     #[inline(always)]
     unsafe fn softmax(s: &[f32], len: usize, m: &mut [f32], l: &mut [f32], pb: &mut [u32], ot: &mut [f32], ahead: Ahead) {
         // SAFETY: AVX-512F/BW/BF16 present (the kernel's contract).
-        unsafe { softmax16(s, len, m, l, pb, ot, ahead) }
+        unsafe { vector::softmax16(s, len, m, l, pb, ot, ahead) }
     }
 
-    /// [`Ctx::load_queries`] in zmm where the head is a multiple of 32 wide: per tile and 32
-    /// elements, 16 query rows scaled and rounded (the definition's integer rounding, so
-    /// subnormals and NaNs too give its bits), packed into element pairs and transposed.
     #[inline(always)]
     unsafe fn load_queries(ctx: &Ctx<'_>, q0: usize, nq: usize, h: usize, qb: &mut [u16]) {
-        let (d, dp) = ctx.head_dims();
-        if d != dp {
-            return ctx.load_queries(q0, nq, h, qb);
-        }
-        assert!(qb.len() >= nq.div_ceil(LANES) * LANES * dp);
-        // SAFETY: AVX-512F/BW (the kernel's contract); every load is 16 values inside a query
-        // row (`Ctx::query`, d = dp values), every store one 64-byte pair row of tile t inside
-        // qb (asserted above).
-        unsafe {
-            let scale = _mm512_set1_ps(ctx.scale());
-            let idx = _mm512_loadu_si512(HIGH_WORDS.as_ptr().cast());
-            for t in 0..nq.div_ceil(LANES) {
-                let lanes = LANES.min(nq - t * LANES);
-                let dst = qb.as_mut_ptr().add(t * LANES * dp);
-                for blk in 0..dp / 32 {
-                    let mut r = [_mm512_setzero_si512(); 16];
-                    for (i, ri) in r.iter_mut().enumerate().take(lanes) {
-                        let qi = t * LANES + i;
-                        if blk == 0 {
-                            ctx.prefetch_query(q0, nq, h, qi + 8);
-                        }
-                        let src = ctx.query(q0 + qi, h).as_ptr().add(blk * 32);
-                        let lo = bf16_round(_mm512_mul_ps(_mm512_loadu_ps(src), scale));
-                        let hi = bf16_round(_mm512_mul_ps(_mm512_loadu_ps(src.add(16)), scale));
-                        *ri = _mm512_permutex2var_epi16(lo, idx, hi);
-                    }
-                    let c = transpose16(r);
-                    for (p, cp) in c.iter().enumerate() {
-                        _mm512_storeu_si512(dst.add((blk * 16 + p) * 2 * LANES).cast(), *cp);
-                    }
-                }
-            }
-        }
+        // SAFETY: as above.
+        unsafe { vector::load_queries(ctx, q0, nq, h, qb) }
     }
 
-    /// [`Ctx::write_out`] in zmm where the head is a multiple of 16 wide: per tile and 16
-    /// elements, the accumulator rows scaled by the lanes' `1 / l` (the same product), then
-    /// transposed into 16 query rows.
     #[inline(always)]
     unsafe fn write_out(ctx: &Ctx<'_>, q0: usize, nq: usize, h: usize, ot: &[f32], l: &[f32]) {
-        let (d, dp) = ctx.head_dims();
-        if !d.is_multiple_of(16) {
-            // SAFETY: the caller's contract.
-            return unsafe { ctx.write_out(q0, nq, h, ot, l) };
-        }
-        let (out, out_stride) = ctx.out();
-        // SAFETY: the caller's contract (AVX-512F; `ot` / `l` the group's tiles and sums, the
-        // rows of queries q0.. q0+nq of head h this task's); the f32 kernel's writer is the
-        // same products and transposes.
-        unsafe { super::x86::write_group_avx512(out, out_stride, q0, nq, h, d, dp, ot, l) }
+        // SAFETY: the caller's contract.
+        unsafe { vector::write_out(ctx, q0, nq, h, ot, l) }
+    }
+
+    #[inline(always)]
+    unsafe fn convert(blk: &KvBlock<'_>, first: usize, len: usize, d: usize, dp: usize, kb: &mut [u16], vt: &mut [u16], vrow: &mut [u16]) -> bool {
+        // SAFETY: as above.
+        unsafe { vector::convert(blk, first, len, d, dp, kb, vt, vrow) }
     }
 
     unsafe fn chunk(ctx: &Ctx<'_>, b: &mut Bufs<'_>, pending: usize, next: Option<Next<'_, '_>>, tiles: usize) -> bool {
         // SAFETY: forwarded contract (AMX and AVX-512F present).
         unsafe { chunk(ctx, b, pending, next, tiles) }
-    }
-
-    /// The definition's conversion, with f16 pages widened and rounded by `vcvtph2ps` /
-    /// `vcvtneps2bf16` (identical: widened f16 values are never f32 subnormals, the one input
-    /// the instruction rounds differently) and V transposed in registers, where the head is a
-    /// multiple of 16 wide; the portable code otherwise.
-    #[inline(always)]
-    unsafe fn convert(blk: &KvBlock<'_>, first: usize, len: usize, d: usize, dp: usize, kb: &mut [u16], vt: &mut [u16], vrow: &mut [u16]) -> bool {
-        let ok = match (blk.k, blk.v) {
-            (KvData::F16(k), KvData::F16(v)) if d.is_multiple_of(16) => {
-                for j in 0..len {
-                    let o = first + j * blk.token_stride;
-                    let (kr, vr) = (&k[o..o + d], &v[o..o + d]);
-                    let (kd, vd) = (&mut kb[j * dp..j * dp + d], &mut vrow[j * dp..j * dp + d]);
-                    for e in (0..d).step_by(16) {
-                        // SAFETY: 16 values at e < d of each row and destination (sliced above);
-                        // AVX-512F/BF16 present (the kernel's contract).
-                        unsafe {
-                            let kx = _mm512_cvtph_ps(_mm256_loadu_si256(kr.as_ptr().add(e).cast()));
-                            let vx = _mm512_cvtph_ps(_mm256_loadu_si256(vr.as_ptr().add(e).cast()));
-                            _mm256_storeu_si256(kd.as_mut_ptr().add(e).cast(), core::mem::transmute::<__m256bh, __m256i>(_mm512_cvtneps_pbh(kx)));
-                            _mm256_storeu_si256(vd.as_mut_ptr().add(e).cast(), core::mem::transmute::<__m256bh, __m256i>(_mm512_cvtneps_pbh(vx)));
-                        }
-                    }
-                }
-                if len < KT {
-                    kb[len * dp..KT * dp].fill(0);
-                    vrow[len * dp..KT * dp].fill(0);
-                }
-                true
-            }
-            _ => convert_rows(blk, first, len, d, dp, kb, vrow),
-        };
-        if !ok {
-            return false;
-        }
-        if d.is_multiple_of(16) {
-            // SAFETY: vrow holds KT rows of dp >= d values, vt dp rows of KT; AVX-512F present.
-            unsafe { transpose_v16(vrow, vt, d, dp) };
-        } else {
-            transpose_v(vrow, vt, d, dp);
-        }
-        true
-    }
-}
-
-/// `vpermt2w` indices of the high word of every dword of two registers: 32 rounded bf16 in
-/// element order, i.e. 16 element pairs.
-static HIGH_WORDS: [u16; 32] = {
-    let mut t = [0u16; 32];
-    let mut w = 0;
-    while w < 32 {
-        t[w] = (2 * w + 1) as u16;
-        w += 1;
-    }
-    t
-};
-
-/// [`super::bf16::bf16_bits`] on 16 lanes, the result in each dword's high word (the low word
-/// is not cleared): nearest even by the same integer addition, NaNs quieted the same way.
-///
-/// # Safety
-/// AVX-512F.
-#[inline(always)]
-unsafe fn bf16_round(x: __m512) -> __m512i {
-    // SAFETY: the caller's contract.
-    unsafe {
-        let b = _mm512_castps_si512(x);
-        let lsb = _mm512_and_si512(_mm512_srli_epi32::<16>(b), _mm512_set1_epi32(1));
-        let rounded = _mm512_add_epi32(b, _mm512_add_epi32(lsb, _mm512_set1_epi32(0x7fff)));
-        let abs = _mm512_and_si512(b, _mm512_set1_epi32(0x7fff_ffff));
-        let nan = _mm512_cmpgt_epi32_mask(abs, _mm512_set1_epi32(0x7f80_0000));
-        _mm512_mask_or_epi32(rounded, nan, b, _mm512_set1_epi32(0x0040_0000))
-    }
-}
-
-/// [`super::bf16::exp2_weight`] on 16 lanes, the polynomial in FMAs (its error bound holds
-/// with or without them).
-///
-/// # Safety
-/// AVX-512F.
-#[inline(always)]
-unsafe fn exp2_w512(x: __m512) -> __m512 {
-    // SAFETY: the caller's contract.
-    unsafe {
-        let x = _mm512_max_ps(x, _mm512_set1_ps(EXP2_MIN));
-        // n = x rounded to nearest even, as the portable code's magic-number addition; p·2ⁿ
-        // by `vscalefps` is the same exact scaling as its exponent-field multiply (p·2ⁿ is
-        // normal for n ≥ -100), in one instruction instead of four.
-        let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(x);
-        let f = _mm512_sub_ps(x, n);
-        let mut p = _mm512_set1_ps(EXP2_W[4]);
-        for c in EXP2_W[..4].iter().rev() {
-            p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(*c));
-        }
-        p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.0));
-        _mm512_scalef_ps(p, n)
-    }
-}
-
-/// Word `w` of a pair row takes word `w / 2` of the even keys' weights (`w` even) or of the odd
-/// keys' (`16 + w / 2`): `vcvtne2ps2bf16` puts the two rows side by side, `vpermw` interleaves.
-static PAIR_IDX: [u16; 32] = {
-    let mut t = [0u16; 32];
-    let mut w = 0;
-    while w < 32 {
-        t[w] = (w / 2 + (w % 2) * 16) as u16;
-        w += 1;
-    }
-    t
-};
-
-/// [`super::bf16::softmax`] on one zmm per key row: the running state and sums stay in
-/// registers (the portable loops over `[f32; 16]` spill them), the exponential is
-/// [`exp2_w512`], and the weights are
-/// rounded by `vcvtne2ps2bf16` (the same nearest-even rounding: the weights are normal, at
-/// least 2⁻¹⁰⁰ by the exponential's clamp, so its flushing of subnormals never applies).
-///
-/// # Safety
-/// Sizes as for the portable step (`s`: `len·LANES`, `len ≤ KT`, `m`, `l`: `LANES`, `pb`:
-/// `KT/2·LANES`, `ot`: a multiple of `LANES`); AVX-512F/BW and AVX512-BF16.
-#[inline(always)]
-unsafe fn softmax16(s: &[f32], len: usize, m: &mut [f32], l: &mut [f32], pb: &mut [u32], ot: &mut [f32], ahead: Ahead) {
-    assert!(len <= KT && s.len() >= len * LANES && m.len() >= LANES && l.len() >= LANES && pb.len() >= KT / 2 * LANES);
-    // SAFETY: every access is one row of LANES inside the slices asserted above (rows j < len
-    // of s, pair rows < KT/2 of pb, whole rows of ot); the features are the caller's contract.
-    unsafe {
-        let row = |j: usize| _mm512_loadu_ps(s.as_ptr().add(j * LANES));
-        // `v > mx ? v : mx`, as the definition's comparison (NaN scores are skipped), on four
-        // chains: one would wait out `vmaxps`'s latency per key. The order cannot matter (a
-        // maximum; a zero's sign cancels in `s − m`).
-        // (Four named chains: an array indexed by `j % 4` was kept on the stack.)
-        let ninf = _mm512_set1_ps(f32::NEG_INFINITY);
-        let (mut m0, mut m1, mut m2, mut m3) = (ninf, ninf, ninf, ninf);
-        let mut j = 0;
-        while j + 4 <= len {
-            m0 = _mm512_max_ps(row(j), m0);
-            m1 = _mm512_max_ps(row(j + 1), m1);
-            m2 = _mm512_max_ps(row(j + 2), m2);
-            m3 = _mm512_max_ps(row(j + 3), m3);
-            j += 4;
-        }
-        while j < len {
-            m0 = _mm512_max_ps(row(j), m0);
-            j += 1;
-        }
-        let mx = _mm512_max_ps(_mm512_max_ps(m0, m1), _mm512_max_ps(m2, m3));
-        let m_old = _mm512_loadu_ps(m.as_ptr());
-        let m_new = _mm512_max_ps(mx, m_old);
-        let corr = exp2_w512(_mm512_sub_ps(m_old, m_new));
-        let moved = _mm512_cmp_ps_mask::<_CMP_NEQ_UQ>(corr, _mm512_set1_ps(1.0)) != 0;
-        let idx = _mm512_loadu_si512(PAIR_IDX.as_ptr().cast());
-        let (mut even, mut odd) = (_mm512_setzero_ps(), _mm512_setzero_ps());
-        let pp = pb.as_mut_ptr();
-        for pr in 0..len / 2 {
-            // One line of the next queries and two of the next accumulator per key pair: the
-            // L2 reads spread over the step instead of stalling the tile loads.
-            _mm_prefetch::<_MM_HINT_T0>(ahead.queries.wrapping_add(pr * 64).cast());
-            _mm_prefetch::<_MM_HINT_T0>(ahead.acc.wrapping_add(pr * 128).cast());
-            _mm_prefetch::<_MM_HINT_T0>(ahead.acc.wrapping_add(pr * 128 + 64).cast());
-            let p0 = exp2_w512(_mm512_sub_ps(row(2 * pr), m_new));
-            let p1 = exp2_w512(_mm512_sub_ps(row(2 * pr + 1), m_new));
-            even = _mm512_add_ps(even, p0);
-            odd = _mm512_add_ps(odd, p1);
-            let w: __m512i = core::mem::transmute(_mm512_cvtne2ps_pbh(p1, p0));
-            _mm512_storeu_si512(pp.add(pr * LANES).cast(), _mm512_permutexvar_epi16(idx, w));
-        }
-        pb[len / 2 * LANES..KT / 2 * LANES].fill(0);
-        if len % 2 == 1 {
-            let p0 = exp2_w512(_mm512_sub_ps(row(len - 1), m_new));
-            even = _mm512_add_ps(even, p0);
-            let w: __m256i = core::mem::transmute(_mm512_cvtneps_pbh(p0));
-            _mm512_storeu_si512(pp.add(len / 2 * LANES).cast(), _mm512_cvtepu16_epi32(w));
-        }
-        let l_new = _mm512_add_ps(_mm512_mul_ps(_mm512_loadu_ps(l.as_ptr()), corr), _mm512_add_ps(even, odd));
-        _mm512_storeu_ps(l.as_mut_ptr(), l_new);
-        _mm512_storeu_ps(m.as_mut_ptr(), m_new);
-        if moved {
-            for oe in ot.chunks_exact_mut(LANES) {
-                _mm512_storeu_ps(oe.as_mut_ptr(), _mm512_mul_ps(_mm512_loadu_ps(oe.as_ptr()), corr));
-            }
-        }
-    }
-}
-
-/// [`transpose_v`] for `d` a multiple of 16: per 16 elements and 16 key pairs, the pairs are
-/// packed into 32-bit lanes (`vrow[2p][e] | vrow[2p+1][e] << 16`) and the 16 × 16 block of
-/// lanes transposed (unpack 32, unpack 64, two 128-bit shuffles: 64 shuffles).
-///
-/// # Safety
-/// `vrow`: `KT·dp`, `vt`: at least `d·KT` values, `d % 16 == 0`; AVX-512F.
-#[inline(always)]
-unsafe fn transpose_v16(vrow: &[u16], vt: &mut [u16], d: usize, dp: usize) {
-    debug_assert!(vrow.len() >= KT * dp && vt.len() >= d * KT && d <= dp);
-    // SAFETY: every load is 16 u16 at a row start + e < d of vrow, every store 16 u32 inside
-    // row e < d of vt (asserted sizes); AVX-512F (the caller's contract).
-    unsafe {
-        for eb in (0..d).step_by(16) {
-            for jb in 0..KT / 32 {
-                let mut r = [_mm512_setzero_si512(); 16];
-                for (p, rp) in r.iter_mut().enumerate() {
-                    let j = 2 * (jb * 16 + p);
-                    let a = _mm512_cvtepu16_epi32(_mm256_loadu_si256(vrow.as_ptr().add(j * dp + eb).cast()));
-                    let b = _mm512_cvtepu16_epi32(_mm256_loadu_si256(vrow.as_ptr().add((j + 1) * dp + eb).cast()));
-                    *rp = _mm512_or_si512(a, _mm512_slli_epi32::<16>(b));
-                }
-                // Row e of the transpose: element e of the 16 key pairs.
-                for (e, o) in transpose16(r).iter().enumerate() {
-                    _mm512_storeu_si512(vt.as_mut_ptr().add((eb + e) * KT + jb * 32).cast(), *o);
-                }
-            }
-        }
     }
 }
 
@@ -417,83 +164,4 @@ pub(super) unsafe fn items(ctx: &Ctx<'_>, range: core::ops::Range<usize>, kv: &d
     ctx.items::<Amx>(range, kv, scratch);
     // SAFETY: as above.
     unsafe { crate::kernels::lowp::amx::end() };
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::kernels::attention::ROUND_MAGIC;
-
-    /// `exp2_w512`'s `vroundscaleps`/`vscalefps` reduction gives the same bits as the portable
-    /// code's magic-number rounding and exponent-field multiply (with the same FMA polynomial),
-    /// over [-110, 0] at a step of 2⁻¹² (the clamp at -100 included).
-    #[test]
-    fn scalef_reduction_is_the_exponent_field_multiply() {
-        if !crate::kernels::cpu::Cpu::detect(false).avx512f {
-            return;
-        }
-        // SAFETY: AVX-512F checked above.
-        unsafe { check() }
-    }
-
-    /// `bf16_round` (the vector query rounding) gives `bf16_bits`' bits in each high word:
-    /// ties both ways, subnormals, infinities and NaNs included.
-    #[test]
-    fn vector_rounding_is_the_definition() {
-        if !crate::kernels::cpu::Cpu::detect(false).avx512f {
-            return;
-        }
-        let special = [0u32, 0x8000_0000, 0x3f80_8000, 0x3f81_8000, 0x0000_0001, 0x807f_ffff, 0x7f80_0000, 0xff80_0000, 0x7f80_0001, 0xffc0_0000, 0x7f7f_ffff, 0x0080_8000, 0x0000_8000, 0x0001_8000, 0x7fff_ffff, 0x7f7f_8000];
-        let mut st = 0x2545_f491_4f6c_dd1du64;
-        for n in 0..6250 {
-            let c: [u32; 16] = if n == 0 {
-                special
-            } else {
-                core::array::from_fn(|_| {
-                    st ^= st << 13;
-                    st ^= st >> 7;
-                    st ^= st << 17;
-                    st as u32
-                })
-            };
-            let mut got = [0u32; 16];
-            // SAFETY: AVX-512F checked above; one 16-lane load and store.
-            unsafe { round16(&c, &mut got) };
-            for (x, g) in c.iter().zip(&got) {
-                assert_eq!((g >> 16) as u16, super::super::bf16::bf16_bits(f32::from_bits(*x)), "{x:#x}");
-            }
-        }
-    }
-
-    #[target_feature(enable = "avx512f")]
-    unsafe fn round16(x: &[u32; 16], out: &mut [u32; 16]) {
-        // SAFETY: AVX-512F (the caller checked); 16 values each.
-        unsafe { _mm512_storeu_si512(out.as_mut_ptr().cast(), bf16_round(_mm512_loadu_ps(x.as_ptr().cast()))) }
-    }
-
-    #[target_feature(enable = "avx512f")]
-    unsafe fn check() {
-        // SAFETY: AVX-512F (the caller checked); loads and stores of 16-lane arrays.
-        unsafe {
-            let (mut got, mut want) = ([0f32; 16], [0f32; 16]);
-            for i in 0..110 * 4096 / 16 {
-                let xs: [f32; 16] = core::array::from_fn(|l| -((i * 16 + l) as f32) / 4096.0);
-                let x = _mm512_loadu_ps(xs.as_ptr());
-                _mm512_storeu_ps(got.as_mut_ptr(), exp2_w512(x));
-                let x = _mm512_max_ps(x, _mm512_set1_ps(EXP2_MIN));
-                let t = _mm512_add_ps(x, _mm512_set1_ps(ROUND_MAGIC));
-                let f = _mm512_sub_ps(x, _mm512_sub_ps(t, _mm512_set1_ps(ROUND_MAGIC)));
-                let mut p = _mm512_set1_ps(EXP2_W[4]);
-                for c in EXP2_W[..4].iter().rev() {
-                    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(*c));
-                }
-                p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.0));
-                let e = _mm512_slli_epi32::<23>(_mm512_add_epi32(_mm512_castps_si512(t), _mm512_set1_epi32(127 - ROUND_MAGIC.to_bits() as i32)));
-                _mm512_storeu_ps(want.as_mut_ptr(), _mm512_mul_ps(p, _mm512_castsi512_ps(e)));
-                for l in 0..16 {
-                    assert_eq!(got[l].to_bits(), want[l].to_bits(), "x = {}", xs[l]);
-                }
-            }
-        }
-    }
 }

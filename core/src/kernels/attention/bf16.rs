@@ -44,28 +44,34 @@ const DPAD: usize = 32;
 pub enum Bf16AttnIsa {
     /// Plain Rust on the same buffers: the definition the others are tested against.
     Portable,
+    /// x86-64 AVX512-BF16 `vdpbf16ps` for both products (Zen 4, Zen 5; Sapphire Rapids prefers
+    /// AMX), the conversions and softmax in AVX-512F.
+    Avx512,
     /// x86-64 AMX-BF16 `tdpbf16ps` for both products, the softmax in AVX-512F, f16 pages
     /// converted by AVX512-BF16.
     Amx,
 }
 
 impl Bf16AttnIsa {
-    /// Every path, the reference first.
-    pub const ALL: [Bf16AttnIsa; 2] = [Bf16AttnIsa::Portable, Bf16AttnIsa::Amx];
+    /// Every path, the reference first, the fastest last.
+    pub const ALL: [Bf16AttnIsa; 3] = [Bf16AttnIsa::Portable, Bf16AttnIsa::Avx512, Bf16AttnIsa::Amx];
 
     /// The kernel's name, as `info` and `summary.json` print it.
     pub fn name(self) -> &'static str {
         match self {
             Bf16AttnIsa::Portable => "bf16-portable",
+            Bf16AttnIsa::Avx512 => "avx512-bf16",
             Bf16AttnIsa::Amx => "amx-bf16",
         }
     }
 
-    /// The kernel, if `cpu` runs it (AMX: the tile state granted, AVX-512F for the softmax and
-    /// AVX512-BF16 for the conversions).
+    /// The kernel, if `cpu` runs it (AVX-512F/BW/VL and AVX512-BF16 for both vector paths; AMX
+    /// also needs the tile state granted).
     pub fn kernel(self, cpu: &Cpu) -> Option<Bf16Attention> {
         match self {
             Bf16AttnIsa::Portable => Some(Bf16Attention { isa: self }),
+            #[cfg(target_arch = "x86_64")]
+            Bf16AttnIsa::Avx512 if cpu.avx512f && cpu.avx512_bf16 => Some(Bf16Attention { isa: self }),
             #[cfg(target_arch = "x86_64")]
             Bf16AttnIsa::Amx if cpu.amx_bf16 && cpu.avx512f && cpu.avx512_bf16 => Some(Bf16Attention { isa: self }),
             _ => {
@@ -239,6 +245,9 @@ fn attention_bf16(
             // state granted, and AVX-512F.
             #[cfg(target_arch = "x86_64")]
             Bf16AttnIsa::Amx => unsafe { super::amx_bf16::items(&ctx, range, kv, s) },
+            // SAFETY: offered only where the CPU has AVX-512F and AVX512-BF16.
+            #[cfg(target_arch = "x86_64")]
+            Bf16AttnIsa::Avx512 => unsafe { super::avx512_bf16::items(&ctx, range, kv, s) },
             _ => ctx.items::<Portable>(range, kv, s),
         }
     });

@@ -19,7 +19,7 @@
 //! One file per instruction set: `portable.rs`, `x86.rs` (AVX2, AVX-512), `arm.rs` (NEON);
 //! int8 KV pages on int8 dot products (VNNI, SDOT) in `int8_dot.rs`; bf16 operands with f32
 //! sums (for bf16 and int8 compute) in `bf16.rs` (the driver and portable definition) and
-//! `amx_bf16.rs` (AMX-BF16). [`AttentionKernel`], named per precision by the compute context,
+//! `avx512_bf16.rs` (`vdpbf16ps`, and the zmm steps both x86 bf16 paths share) and `amx_bf16.rs` (AMX-BF16). [`AttentionKernel`], named per precision by the compute context,
 //! is the one place that picks the path of a call (and what the reports name).
 
 use crate::error::{Error, Result};
@@ -1011,6 +1011,9 @@ mod x86;
 pub mod int8_dot;
 
 pub mod bf16;
+
+#[cfg(target_arch = "x86_64")]
+mod avx512_bf16;
 
 #[cfg(target_arch = "x86_64")]
 mod amx_bf16;
