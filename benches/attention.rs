@@ -4,9 +4,10 @@
 //!
 //! Each case runs the f32 kernel (`f32_…`, `f16_…`: the pages' storage) and, where this CPU has
 //! a bf16 attention path beyond the portable one, the kernel bf16 compute runs
-//! (`ComputeContext::attention(Compute::Bf16)`, ids `amx-bf16_f32_…`, `amx-bf16_f16_…`).
+//! (`ComputeContext::attention(Compute::Bf16)`, ids `amx-bf16_f32_…` or, without AMX but with
+//! AVX512-BF16, `avx512-bf16_f32_…`; likewise `_f16_…`).
 //!
-//! Then the frame attention (`frame_…`, `amx-bf16_frame_…`): the 1041 tokens against
+//! Then the frame attention (`frame_…`, `amx-bf16_frame_…` / `avx512-bf16_frame_…`): the 1041 tokens against
 //! themselves, keys and values read from the fused qkv rows as the DINOv2 and frame blocks do.
 //!
 //! `IVGGT_BENCH_KEYS=1000,10000` limits the cache sizes. With `IVGGT_BENCH_CPU=1` (Linux)

@@ -18,8 +18,9 @@
 //! x86-64) and, on x86-64, for AVX2+FMA+F16C and AVX-512F, picked at run time via CPUID.
 //! One file per instruction set: `portable.rs`, `x86.rs` (AVX2, AVX-512), `arm.rs` (NEON);
 //! int8 KV pages on int8 dot products (VNNI, SDOT) in `int8_dot.rs`; bf16 operands with f32
-//! sums (for bf16 and int8 compute) in `bf16.rs` (the driver and portable definition) and
-//! `avx512_bf16.rs` (`vdpbf16ps`, and the zmm steps both x86 bf16 paths share) and `amx_bf16.rs` (AMX-BF16). [`AttentionKernel`], named per precision by the compute context,
+//! sums (for bf16 and int8 compute) in `bf16.rs` (the driver and portable definition),
+//! `avx512_bf16.rs` (`vdpbf16ps`, and the zmm steps both x86 bf16 paths share) and
+//! `amx_bf16.rs` (AMX-BF16). [`AttentionKernel`], named per precision by the compute context,
 //! is the one place that picks the path of a call (and what the reports name).
 
 use crate::error::{Error, Result};
