@@ -1,6 +1,6 @@
 //! The bf16 attention's products on AMX-BF16 (`tdpbf16ps`), one tile of 16 queries at a time;
-//! the conversions and the softmax are the zmm steps of [`super::avx512_bf16`]. Tiles (the configuration of `lowp::amx`: eight 16 × 64-byte
-//! tiles): C = tmm0..3, B = tmm4, A = tmm5..7.
+//! the conversions and the softmax are the zmm steps of [`super::avx512_bf16`]. Tiles (the
+//! configuration of `lowp::amx`: eight 16 × 64-byte tiles): C = tmm0..3, B = tmm4, A = tmm5..7.
 //!
 //! - Scores `Sᵀ = K·Qᵀ`: C_kt = 16 keys × 16 queries (f32) for the chunk's four key tiles; per 32
 //!   elements of the head, B = the tile's queries `[16 pairs][16][2]`, A = 16 key rows.

@@ -1,7 +1,8 @@
-//! The bf16 attention on AVX512-BF16 (Zen 4, Zen 5, Sapphire Rapids): both products on
-//! `vdpbf16ps`, and the vector steps every x86 bf16 path shares (the AMX products in
-//! `amx_bf16` use them too): queries scaled and rounded in zmm, f16 pages converted by
-//! `vcvtneps2bf16`, V transposed in registers, the online-softmax step on one zmm per key row.
+//! The bf16 attention on AVX512-BF16 without AMX (Zen 4, Zen 5; Sapphire Rapids runs AMX):
+//! both products on `vdpbf16ps`, and the vector steps every x86 bf16 path shares (the AMX
+//! products in `amx_bf16` use them too): queries scaled and rounded in zmm, f16 pages
+//! converted by `vcvtneps2bf16`, V transposed in registers, the online-softmax step on one zmm
+//! per key row.
 //!
 //! Products, one tile of 16 queries (the lanes) at a time, as [`super::bf16`] lays them out:
 //! - scores: per 32-element pair row of the queries (one zmm: 16 lanes × a pair), each of 16
