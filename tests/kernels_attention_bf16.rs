@@ -328,36 +328,38 @@ fn bf16_paths_are_within_the_derived_bound() {
 #[test]
 fn vector_paths_agree_with_the_portable_definition() {
     let portable = Bf16AttnIsa::Portable.kernel(&cpu()).unwrap();
+    let fast: Vec<Bf16Attention> = paths().into_iter().filter(|k| k.isa() != Bf16AttnIsa::Portable).collect();
     let (nq, h, d, nk) = (1041, 16, 64, 1000);
-    for fast in paths().into_iter().filter(|k| k.isa() != Bf16AttnIsa::Portable) {
-        let mut rng = Rng(3);
-        let q = rng.vec(nq * h * d, 1.0);
-        for constant in [false, true] {
-            let k = if constant { vec![0.5; nk * h * d] } else { rng.vec(nk * h * d, 4.0) };
-            let v = if constant { rng.vec(nk * h * d, 8.0).into_iter().map(|x| x.round() / 8.0).collect() } else { rng.vec(nk * h * d, 1.0) };
-            let kv = Kv { k, v, heads: h, d };
-            let sizes: Vec<usize> = (0..nk.div_ceil(64)).map(|p| 64.min(nk - 64 * p)).collect();
-            let blocks = Blocks::paged(&kv, &sizes, 64, true);
-            let views = blocks.views();
-            let shape = Heads { n: nq, heads: h, head_dim: d };
-            let mut outs = Vec::new();
-            for k in [&fast, &portable] {
-                let mut out = vec![0.0f32; nq * h * d];
-                let mut s = vec![f32::NAN; attention_scratch_len(2, d)];
-                k.run(&OsThreads(2), shape, &q, h * d, &&views[..], &mut out, h * d, &mut s).unwrap();
-                outs.push(out);
-            }
+    let mut rng = Rng(3);
+    let q = rng.vec(nq * h * d, 1.0);
+    let shape = Heads { n: nq, heads: h, head_dim: d };
+    for constant in [false, true] {
+        let k = if constant { vec![0.5; nk * h * d] } else { rng.vec(nk * h * d, 4.0) };
+        let v = if constant { rng.vec(nk * h * d, 8.0).into_iter().map(|x| x.round() / 8.0).collect() } else { rng.vec(nk * h * d, 1.0) };
+        let kv = Kv { k, v, heads: h, d };
+        let sizes: Vec<usize> = (0..nk.div_ceil(64)).map(|p| 64.min(nk - 64 * p)).collect();
+        let blocks = Blocks::paged(&kv, &sizes, 64, true);
+        let views = blocks.views();
+        let run = |k: &Bf16Attention| {
+            let mut out = vec![0.0f32; nq * h * d];
+            let mut s = vec![f32::NAN; attention_scratch_len(2, d)];
+            k.run(&OsThreads(2), shape, &q, h * d, &&views[..], &mut out, h * d, &mut s).unwrap();
+            out
+        };
+        let want = run(&portable);
+        for k in &fast {
+            let got = run(k);
             let (mut max, mut sum) = (0.0f64, 0.0f64);
-            for (a, b) in outs[0].iter().zip(&outs[1]) {
+            for (a, b) in got.iter().zip(&want) {
                 let e = (a - b).abs() as f64;
                 max = max.max(e);
                 sum += e;
             }
-            eprintln!("{} vs portable, constant keys {constant}: max |diff| {max:e}, mean {:e}", fast.name(), sum / outs[0].len() as f64);
+            eprintln!("{} vs portable, constant keys {constant}: max |diff| {max:e}, mean {:e}", k.name(), sum / got.len() as f64);
             if constant {
-                assert_eq!(outs[0], outs[1], "{}: exact sums must give identical outputs", fast.name());
+                assert_eq!(got, want, "{}: exact sums must give identical outputs", k.name());
             } else {
-                assert!(max < 2e-2, "{} and portable differ by {max:e}", fast.name());
+                assert!(max < 2e-2, "{} and portable differ by {max:e}", k.name());
             }
         }
     }

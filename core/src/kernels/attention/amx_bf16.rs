@@ -140,16 +140,8 @@ unsafe impl Products for Amx {
 
     unsafe fn chunk(ctx: &Ctx<'_>, b: &mut Bufs<'_>, pending: usize, next: Option<Next<'_, '_>>, tiles: usize) -> bool {
         // SAFETY: forwarded contract (AMX and AVX-512F present).
-        unsafe { chunk(ctx, b, pending, next, tiles) }
+        unsafe { vector::chunk::<Amx>(ctx, b, pending, next, tiles) }
     }
-}
-
-/// # Safety
-/// As for `Products::chunk` on [`Amx`].
-#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512bf16,avx2,fma,f16c")]
-unsafe fn chunk(ctx: &Ctx<'_>, b: &mut Bufs<'_>, pending: usize, next: Option<Next<'_, '_>>, tiles: usize) -> bool {
-    // SAFETY: the caller's contract.
-    unsafe { ctx.chunk::<Amx>(b, pending, next, tiles) }
 }
 
 /// Runs work items `range` of one task on AMX, configuring the tiles for this thread first and

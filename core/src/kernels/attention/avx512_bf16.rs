@@ -105,16 +105,21 @@ unsafe impl Products for Dpbf16 {
 
     unsafe fn chunk(ctx: &Ctx<'_>, b: &mut Bufs<'_>, pending: usize, next: Option<Next<'_, '_>>, tiles: usize) -> bool {
         // SAFETY: forwarded contract.
-        unsafe { chunk(ctx, b, pending, next, tiles) }
+        unsafe { chunk::<Dpbf16>(ctx, b, pending, next, tiles) }
     }
 }
 
+/// [`Ctx::chunk`] on `P`'s products, compiled with AVX-512 and AVX512-BF16 (the chunk loop runs
+/// inside a closure over the blocks, which would not inherit the features): the entry of both
+/// x86 bf16 paths.
+///
 /// # Safety
-/// As for `Products::chunk` on [`Dpbf16`].
+/// As for `Products::chunk` on `P`, whose products need no more than these features (AMX: the
+/// tiles configured by its `items`).
 #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512bf16,avx2,fma,f16c")]
-unsafe fn chunk(ctx: &Ctx<'_>, b: &mut Bufs<'_>, pending: usize, next: Option<Next<'_, '_>>, tiles: usize) -> bool {
+pub(super) unsafe fn chunk<P: Products>(ctx: &Ctx<'_>, b: &mut Bufs<'_>, pending: usize, next: Option<Next<'_, '_>>, tiles: usize) -> bool {
     // SAFETY: the caller's contract.
-    unsafe { ctx.chunk::<Dpbf16>(b, pending, next, tiles) }
+    unsafe { ctx.chunk::<P>(b, pending, next, tiles) }
 }
 
 /// Runs work items `range` of one task on `vdpbf16ps`.

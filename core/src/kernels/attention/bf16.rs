@@ -65,8 +65,8 @@ impl Bf16AttnIsa {
         }
     }
 
-    /// The kernel, if `cpu` runs it (AVX-512F/BW/VL and AVX512-BF16 for both vector paths; AMX
-    /// also needs the tile state granted).
+    /// The kernel, if `cpu` runs it (AVX-512F and AVX512-BF16, which `Cpu` reports only with
+    /// AVX-512BW, for both vector paths; AMX also needs the tile state granted).
     pub fn kernel(self, cpu: &Cpu) -> Option<Bf16Attention> {
         match self {
             Bf16AttnIsa::Portable => Some(Bf16Attention { isa: self }),
