@@ -33,7 +33,7 @@ use ivggt_core::kernels::lowp::f16::{f16_scratch_len, matmul_f16, pack_f16, pack
 use ivggt_core::kernels::dispatch::{Compute, ComputeContext};
 use ivggt_core::kernels::epilogue::Epilogue;
 use ivggt_core::kernels::lowp::{
-    bf16_scratch_len, i8_scratch_len, matmul_bf16, matmul_bf16_then, matmul_i8, matmul_i8_then, pack_bf16,
+    bf16_scratch_len, group_bytes_for, i8_scratch_len, matmul_bf16, matmul_bf16_then, matmul_i8, matmul_i8_then, pack_bf16,
     pack_bf16_for, pack_i8, pack_i8_for, packed_bf16_len, packed_i8_len, Bf16Isa, Bf16Kernel, I8Isa, I8Kernel,
 };
 use ivggt_core::weights::{Matrix, WeightData};
@@ -51,7 +51,8 @@ fn cpu() -> Cpu {
 /// AMX tile layout: M = 17 (the second 16-row tile of a block half padding), bf16 K = 96 (a
 /// multiple of the 32-value K group but not of the 64-value conversion segment), N = 161; and
 /// K = 4100 with N = 300, several groups of column blocks on one and two threads where the
-/// whole K is one chunk (AMX: groups of ~1 MB of weights, each block written out at once).
+/// whole K is one chunk (AMX and the x86 vector kernels: groups of half the L2 of weights, each
+/// block written out at once), against the scalar kernel's 512-byte chunks.
 const SHAPES: [(usize, usize, usize); 14] = [
     (1, 1, 1),
     (3, 5, 7),
@@ -314,6 +315,63 @@ fn two_integer_multiply_pipes_follow_the_amd_family() {
     let cpu = cpu();
     assert_eq!(cpu.dual_imul, cpu.avx2 && amd && family >= 0x19, "vendor {} family {family:#x}", field("vendor_id"));
     eprintln!("lowp: {} family {family:#x}: dual_imul {}", field("vendor_id"), cpu.dual_imul);
+}
+
+/// The driver's blocking reorders its loops, never an output's sum: K in 64- or 512-byte chunks
+/// or whole, with groups of one column block up to 1 MB, gives the bits of each kernel's own
+/// blocking, on one and two threads; a chunk that is not whole 64 bytes is refused.
+#[test]
+fn every_blocking_gives_the_same_bits() {
+    let cpu = cpu();
+    let mut rng = Rng(0x5851_f42d_4c95_7f2d);
+    let blockings = [(64, 1 << 20), (512, 1 << 20), (0, 1), (0, 48 << 10), (0, 1 << 20)];
+    let pars = [&Sequential as &dyn Parallel, &OsThreads(2)];
+    for shape @ (m, k, n) in [(45, 1030, 100), (20, 4100, 70)] {
+        let (x, w, b) = (rng.vec(m * k, 2.0), rng.vec(n * k, 0.5), rng.vec(n, 1.0));
+        let q: Vec<i8> = w.iter().map(|&v| (v * 254.0) as i8).collect();
+        let sc = rng.vec(n, 0.01);
+        let qmat = Matrix { data: WeightData::I8 { q: &q, scale: &sc }, rows: n, cols: k, k_major: false };
+        for (_, kern) in bf16_kernels(&cpu) {
+            let want = run_bf16(&Sequential, &kern, &x, &w, shape, Some(&b));
+            for ((kc, group), par) in blockings.into_iter().flat_map(|bl| pars.map(|p| (bl, p))) {
+                let got = run_bf16(par, &kern.with_blocking(kc, group).unwrap(), &x, &w, shape, Some(&b));
+                let same = got.iter().zip(&want).all(|(g, e)| g.to_bits() == e.to_bits());
+                assert!(same, "{} {shape:?}: K chunk {kc} B, group {group} B changed the bits", kern.name());
+            }
+        }
+        for kern in i8_kernels(&cpu) {
+            let want = run_i8(&Sequential, &kern, &x, &qmat, m, Some(&b));
+            for ((kc, group), par) in blockings.into_iter().flat_map(|bl| pars.map(|p| (bl, p))) {
+                let got = run_i8(par, &kern.with_blocking(kc, group).unwrap(), &x, &qmat, m, Some(&b));
+                let same = got.iter().zip(&want).all(|(g, e)| g.to_bits() == e.to_bits());
+                assert!(same, "{} {shape:?}: K chunk {kc} B, group {group} B changed the bits", kern.name());
+            }
+        }
+    }
+    let e = Bf16Isa::Scalar.kernel(&Cpu::SCALAR).unwrap().with_blocking(100, 0).unwrap_err();
+    assert_eq!(e.to_string(), "bad input: lowp: K chunk not a multiple of 64 bytes");
+}
+
+/// A one-chunk group keeps half the L2 of weights (512 kB when the size is unknown), and the L2
+/// size the core reads off CPUID is the one Linux reports (where it reports one).
+#[test]
+fn one_chunk_groups_are_sized_by_this_cpus_l2() {
+    assert_eq!(group_bytes_for(&Cpu::SCALAR), 512 * 1024);
+    assert_eq!(group_bytes_for(&Cpu { l2_kib: 2048, ..Cpu::SCALAR }), 1024 * 1024);
+    assert_eq!(group_bytes_for(&Cpu { l2_kib: 1024, ..Cpu::SCALAR }), 512 * 1024);
+    let known = Cpu { l2_kib: 2048, ..Cpu::SCALAR };
+    assert_eq!(known.intersect(Cpu::SCALAR).l2_kib, 2048, "an unknown size keeps the known one");
+    assert_eq!(known.intersect(Cpu { l2_kib: 1024, ..Cpu::SCALAR }).l2_kib, 1024);
+    let index2 = std::path::Path::new("/sys/devices/system/cpu/cpu0/cache/index2");
+    let read = |f: &str| std::fs::read_to_string(index2.join(f)).ok().map(|s| s.trim().to_string());
+    match (read("level").as_deref(), read("size")) {
+        (Some("2"), Some(size)) => {
+            let kib: u32 = size.strip_suffix('K').and_then(|s| s.parse().ok()).expect("sysfs size in K");
+            assert_eq!(cpu().l2_kib, kib, "L2 from CPUID / the std side against sysfs");
+            assert_eq!(Cpu::detect(false).l2_kib, if cfg!(target_arch = "x86_64") { kib } else { 0 });
+        }
+        _ => println!("no L2 size in sysfs here: the CPUID size is not cross-checked"),
+    }
 }
 
 #[test]

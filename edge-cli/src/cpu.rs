@@ -7,7 +7,8 @@ use ivggt_core::kernels::cpu::Cpu;
 
 /// This CPU's features for the low-precision kernels: [`Cpu::detect`] with the AMX permission
 /// requested, and on aarch64 the extensions the OS reports (`is_aarch64_feature_detected!`,
-/// from the ID registers / HWCAPs) added to those the build enables.
+/// from the ID registers / HWCAPs) added to those the build enables, and the L2 size from
+/// sysfs where the core found none.
 pub fn detect() -> Cpu {
     let cpu = Cpu::detect(request_amx_tiles());
     #[cfg(target_arch = "aarch64")]
@@ -19,7 +20,22 @@ pub fn detect() -> Cpu {
             || (std::arch::is_aarch64_feature_detected!("fp16") && std::arch::is_aarch64_feature_detected!("fhm")),
         ..cpu
     };
-    cpu
+    Cpu { l2_kib: if cpu.l2_kib == 0 { l2_kib_from_sysfs().unwrap_or(0) } else { cpu.l2_kib }, ..cpu }
+}
+
+/// One core's L2 in KiB as Linux reports it (`/sys/devices/system/cpu/cpu0/cache/index*/`,
+/// the level-2 data or unified cache; sizes read "1024K"), for CPUs whose core detection has
+/// no size (aarch64). `None` off Linux or when the files are missing or unreadable.
+fn l2_kib_from_sysfs() -> Option<u32> {
+    let dir = std::path::Path::new("/sys/devices/system/cpu/cpu0/cache");
+    for entry in std::fs::read_dir(dir).ok()?.flatten() {
+        let read = |name: &str| std::fs::read_to_string(entry.path().join(name)).ok();
+        let (Some(level), Some(kind), Some(size)) = (read("level"), read("type"), read("size")) else { continue };
+        if level.trim() == "2" && kind.trim() != "Instruction" {
+            return size.trim().strip_suffix('K')?.parse().ok();
+        }
+    }
+    None
 }
 
 /// Asks the kernel, once per process, for permission to use the AMX tile data

@@ -46,6 +46,10 @@ pub struct Cpu {
     pub bf16: bool,
     /// aarch64 FEAT_FHM (`fmlal`: f16 × f16 products accumulated in f32), with FEAT_FP16.
     pub fhm: bool,
+    /// One core's L2 in KiB (0: unknown), which the low-precision driver sizes the weights it
+    /// keeps in L2 by. x86-64: CPUID leaf 0x8000_0006 (AMD and Intel); elsewhere the std
+    /// side fills it in from the OS.
+    pub l2_kib: u32,
 }
 
 impl Cpu {
@@ -64,6 +68,7 @@ impl Cpu {
         i8mm: false,
         bf16: false,
         fhm: false,
+        l2_kib: 0,
     };
 
     /// This CPU's features. `amx_granted`: whether the process holds the AMX tile permission
@@ -109,6 +114,11 @@ impl Cpu {
             i8mm: self.i8mm && other.i8mm,
             bf16: self.bf16 && other.bf16,
             fhm: self.fhm && other.fhm,
+            // A size, not a feature: the smaller known one.
+            l2_kib: match (self.l2_kib, other.l2_kib) {
+                (0, l2) | (l2, 0) => l2,
+                (a, b) => a.min(b),
+            },
         }
     }
 }
@@ -153,8 +163,23 @@ mod x86 {
             amx_bf16: amx_granted && amx_tile && bit(l7.edx, 22),
             amx_int8: amx_granted && amx_tile && bit(l7.edx, 25),
             amx_hardware: amx_tile && (bit(l7.edx, 22) || bit(l7.edx, 25)),
+            l2_kib: l2_kib(),
             ..Cpu::SCALAR
         }
+    }
+
+    /// L2 per core in KiB from CPUID leaf 0x8000_0006 ECX[31:16] (defined by both AMD and
+    /// Intel), 0 when the CPU does not report the leaf.
+    fn l2_kib() -> u32 {
+        // SAFETY: as above; the leaf is read only when the extended maximum reports it.
+        #[allow(unused_unsafe)]
+        let max_ext = unsafe { __cpuid(0x8000_0000).eax };
+        if max_ext < 0x8000_0006 {
+            return 0;
+        }
+        #[allow(unused_unsafe)]
+        let ecx = unsafe { __cpuid(0x8000_0006).ecx };
+        ecx >> 16
     }
 
     /// The CPU family of an AMD CPU (base plus extended family, from CPUID leaf 1's EAX), 0 for

@@ -6,7 +6,7 @@
 use super::amx::{amx_block, begin, end, KC_BYTES, PREFETCH_BYTES};
 use super::{Bf16Kernel, Tile};
 
-pub(super) const KERNEL: Bf16Kernel = Bf16Kernel { name: "amx-bf16", mr: 32, kgroup: 2, tile, begin, end, tiled: true, prefetches_out: true, kc_bytes: KC_BYTES, convert: super::convert::RowConverter::scalar(), writeout: super::writeout::WriteOut::scalar() };
+pub(super) const KERNEL: Bf16Kernel = Bf16Kernel { name: "amx-bf16", mr: 32, kgroup: 2, tile, begin, end, tiled: true, prefetches_out: true, kc_bytes: KC_BYTES, group_bytes: super::B_GROUP_BYTES, convert: super::convert::RowConverter::scalar(), writeout: super::writeout::WriteOut::scalar() };
 
 /// # Safety
 /// The [`Tile`] contract for 32 rows, `kc >= 32`; tiles configured by [`begin`].

@@ -11,8 +11,11 @@ const MR: usize = 4;
 /// i32 lanes of a ymm: half a panel.
 const LANES: usize = 8;
 
+/// The whole K per call (`kc_bytes: 0`): the accumulators stay in registers instead of
+/// passing through the driver's buffer every 512 bytes of K (Zen 5: 10–25% faster on the
+/// ViT-L shapes, 1 and 2 threads, `benches/gemm_lowp.rs`).
 pub(super) const KERNEL: I8Kernel =
-    I8Kernel { name: "avx-vnni", mr: MR, kgroup: 4, tile, begin: no_setup, end: no_setup, tiled: false, prefetches_out: false, kc_bytes: super::KC_BYTES, convert: super::convert::RowConverter::scalar(), writeout: super::writeout::WriteOut::scalar() };
+    I8Kernel { name: "avx-vnni", mr: MR, kgroup: 4, tile, begin: no_setup, end: no_setup, tiled: false, prefetches_out: false, kc_bytes: 0, group_bytes: super::B_GROUP_BYTES, convert: super::convert::RowConverter::scalar(), writeout: super::writeout::WriteOut::scalar() };
 
 /// # Safety
 /// The [`Tile`] contract for `MR` rows, `wsum` non-null; the CPU has AVX2 and AVX-VNNI

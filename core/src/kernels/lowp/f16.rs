@@ -142,7 +142,7 @@ pub fn matmul_f16(
 const SCALAR_MR: usize = 8;
 
 const SCALAR: F16Kernel =
-    F16Kernel { name: "scalar", mr: SCALAR_MR, kgroup: 1, tile: scalar_tile, begin: no_setup, end: no_setup, tiled: false, prefetches_out: false, kc_bytes: super::KC_BYTES, convert: super::convert::RowConverter::scalar(), writeout: super::writeout::WriteOut::scalar() };
+    F16Kernel { name: "scalar", mr: SCALAR_MR, kgroup: 1, tile: scalar_tile, begin: no_setup, end: no_setup, tiled: false, prefetches_out: false, kc_bytes: super::KC_BYTES, group_bytes: super::B_GROUP_BYTES, convert: super::convert::RowConverter::scalar(), writeout: super::writeout::WriteOut::scalar() };
 
 /// # Safety
 /// The [`Tile`] contract for `SCALAR_MR` rows.

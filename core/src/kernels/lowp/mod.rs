@@ -82,10 +82,11 @@ const A_BLOCK_BYTES: usize = 512 * 1024;
 /// Bytes of K per chunk: 32 rows of it (16 kB) stay in L1 while [`GROUP`] column blocks use them.
 pub(crate) const KC_BYTES: usize = 512;
 /// Bytes of packed weights a group of column blocks keeps in L2 when K is one chunk (see
-/// [`drive`]): about half of a Sapphire Rapids core's 2 MB L2, leaving room for the streamed
-/// activations and output lines (measured: a working set of 1 MB streams at ~2 TFLOP/s from
-/// L2, 2 MB at under half that).
-const B_GROUP_BYTES: usize = 1024 * 1024;
+/// [`drive`]) on a CPU whose L2 size is unknown. A known L2 gets half of it
+/// ([`group_bytes_for`]): measured on Sapphire Rapids (2 MB L2) a working set of 1 MB streams
+/// at ~2 TFLOP/s from L2, 2 MB at under half that; on Zen 5 (1 MB L2) a 1 MB group made the
+/// 1024 × 1024 products of the AVX-512 kernels 5–15% slower than a 512 kB one.
+pub(super) const B_GROUP_BYTES: usize = 512 * 1024;
 /// Output rows whose lines a kernel that prefetches its own output asks for per 64-byte K step.
 pub(crate) const OUT_ROWS_PER_STEP: usize = 2;
 /// Column blocks whose accumulators a task keeps across the K chunks (16 kB of f32 / i32).
@@ -113,6 +114,16 @@ fn quantise(x: f32, inv: f32) -> i8 {
     const MAGIC: f32 = 12_582_912.0;
     let v = x * inv;
     (((v + MAGIC) - MAGIC) as i32).clamp(-127, 127) as i8
+}
+
+/// Bytes of packed weights a one-chunk group keeps in L2 on `cpu`: half its L2, leaving the
+/// other half to the activations and output lines streaming through; [`B_GROUP_BYTES`] when
+/// the size is unknown.
+pub fn group_bytes_for(cpu: &Cpu) -> usize {
+    match cpu.l2_kib as usize {
+        0 => B_GROUP_BYTES,
+        kib => kib * 1024 / 2,
+    }
 }
 
 const fn round_up(x: usize, to: usize) -> usize {
@@ -165,6 +176,9 @@ pub struct MicroKernel<T, C> {
     /// Bytes of K per call (a multiple of 64: the chunk whose `MR` rows stay in L1), or 0 for
     /// the whole K in one call.
     kc_bytes: usize,
+    /// With the whole K in one call: bytes of packed weights a group of column blocks keeps in
+    /// L2 ([`group_bytes_for`] this CPU).
+    group_bytes: usize,
     /// Issues the write prefetches of its block's output rows itself, a few per K step (see
     /// [`Tile::out`]), rather than the driver all at once before the products: a burst of
     /// 288 `prefetchw` per 32 rows filled the fill buffers and stalled the core on each miss
@@ -200,9 +214,25 @@ impl<T, C> MicroKernel<T, C> {
         &self.writeout
     }
 
-    /// The same kernel with the fastest converter and write-out `cpu` runs.
-    fn converting_on(self, cpu: &Cpu) -> Self {
-        MicroKernel { convert: convert::RowConverter::new(cpu), writeout: writeout::WriteOut::new(cpu), ..self }
+    /// The same kernel with the fastest converter and write-out `cpu` runs, blocked for its L2.
+    fn fitted_to(self, cpu: &Cpu) -> Self {
+        MicroKernel {
+            convert: convert::RowConverter::new(cpu),
+            writeout: writeout::WriteOut::new(cpu),
+            group_bytes: group_bytes_for(cpu),
+            ..self
+        }
+    }
+
+    /// The same kernel under another blocking of the driver, to compare blockings in one
+    /// process (`examples/lowp_blocking.rs`): `kc_bytes` of K per call (a multiple of 64, or 0
+    /// for the whole K) and, with the whole K, `group_bytes` of weights kept in L2. Results are
+    /// bit-identical under every blocking: each output's sum is still taken in K order.
+    pub fn with_blocking(self, kc_bytes: usize, group_bytes: usize) -> Result<Self> {
+        if !kc_bytes.is_multiple_of(64) {
+            return Err(Error::BadInput { what: "lowp: K chunk not a multiple of 64 bytes" });
+        }
+        Ok(MicroKernel { kc_bytes, group_bytes, ..self })
     }
 
     /// The same kernel with the scalar write-out (the reference the tests compare against).
@@ -270,7 +300,7 @@ impl Bf16Isa {
             Bf16Isa::NeonBfmmla if cpu.bf16 => Some(neon_bf16::KERNEL),
             _ => None,
         };
-        kernel.map(|k| k.converting_on(cpu))
+        kernel.map(|k| k.fitted_to(cpu))
     }
 }
 
@@ -328,7 +358,7 @@ impl I8Isa {
             I8Isa::NeonI8mm if cpu.i8mm => Some(neon_i8mm::KERNEL),
             _ => None,
         };
-        kernel.map(|k| k.converting_on(cpu))
+        kernel.map(|k| k.fitted_to(cpu))
     }
 }
 
@@ -1023,11 +1053,11 @@ fn i8_product(
 /// - several chunks ([`KC_BYTES`]: 32 rows of a chunk in L1, read by every block of the
 ///   group): row blocks of ~512 kB of packed activations kept in L2, groups of [`GROUP`]
 ///   blocks whose accumulators live in a 16 kB buffer across the chunks, so the order of each
-///   output's additions is still K order (what makes the scalar and AVX-512 paths exact);
-/// - one chunk (AMX: the whole K, C never leaves the tile registers): the group's weights,
-///   ~[`B_GROUP_BYTES`], stay in L2 while every row of the activations streams past, and each
-///   block is written out as soon as it is computed (one 4 kB accumulator). Blocking the rows
-///   instead keeps a 512 kB activation block in L2, which the stream of `y` through the same
+///   output's additions is still K order (what makes the scalar and NEON paths exact);
+/// - one chunk (AMX and the x86 vector kernels: the whole K, C never leaves the registers):
+///   the group's weights, ~[`MicroKernel::group_bytes`], stay in L2 while every row of the
+///   activations streams past, and each block is written out as soon as it is computed (one
+///   4 kB accumulator). Blocking the rows instead keeps a 512 kB activation block in L2, which the stream of `y` through the same
 ///   L2 evicts: 5–25 % slower on the ViT-L shapes (`benches/gemm_lowp.rs`).
 #[allow(clippy::too_many_arguments)]
 fn drive<T: Sync, C: Copy + Default>(
@@ -1051,7 +1081,7 @@ fn drive<T: Sync, C: Copy + Default>(
     let kc = if kernel.kc_bytes == 0 { kp.max(1) } else { kernel.kc_bytes / elem };
     let one_chunk = kc >= kp;
     let (rows_per_block, group_len) = if one_chunk {
-        (mp, (B_GROUP_BYTES / (NR * kp * elem).max(1)).max(1))
+        (mp, (kernel.group_bytes / (NR * kp * elem).max(1)).max(1))
     } else {
         ((A_BLOCK_BYTES / (kp * elem).max(1) / MR * MR).max(MR), GROUP)
     };

@@ -17,7 +17,7 @@ use core::arch::asm;
 const MR: usize = 4;
 
 pub(super) const KERNEL: Bf16Kernel =
-    Bf16Kernel { name: "neon-bfmmla", mr: MR, kgroup: 4, tile, begin: no_setup, end: no_setup, tiled: false, prefetches_out: false, kc_bytes: super::KC_BYTES, convert: super::convert::RowConverter::scalar(), writeout: super::writeout::WriteOut::scalar() };
+    Bf16Kernel { name: "neon-bfmmla", mr: MR, kgroup: 4, tile, begin: no_setup, end: no_setup, tiled: false, prefetches_out: false, kc_bytes: super::KC_BYTES, group_bytes: super::B_GROUP_BYTES, convert: super::convert::RowConverter::scalar(), writeout: super::writeout::WriteOut::scalar() };
 
 /// `acc (2 × 2) += a (2 × 4) · b (2 × 4)ᵀ`, bf16 lanes carried as u16.
 #[inline(always)]

@@ -16,7 +16,7 @@ use half::f16;
 const MR: usize = 4;
 
 pub(super) const KERNEL: F16Kernel =
-    F16Kernel { name: "neon-fhm", mr: MR, kgroup: 1, tile, begin: no_setup, end: no_setup, tiled: false, prefetches_out: false, kc_bytes: super::KC_BYTES, convert: super::convert::RowConverter::scalar(), writeout: super::writeout::WriteOut::scalar() };
+    F16Kernel { name: "neon-fhm", mr: MR, kgroup: 1, tile, begin: no_setup, end: no_setup, tiled: false, prefetches_out: false, kc_bytes: super::KC_BYTES, group_bytes: super::B_GROUP_BYTES, convert: super::convert::RowConverter::scalar(), writeout: super::writeout::WriteOut::scalar() };
 
 /// `lo += w[0..4] · a[L]`, `hi += w[4..8] · a[L]` (f16 lanes carried as u16). The indexed
 /// operand must be one of v0-v15 for a 16-bit element.

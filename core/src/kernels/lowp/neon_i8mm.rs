@@ -14,7 +14,7 @@ use core::arch::asm;
 const MR: usize = 4;
 
 pub(super) const KERNEL: I8Kernel =
-    I8Kernel { name: "neon-i8mm", mr: MR, kgroup: 8, tile, begin: no_setup, end: no_setup, tiled: false, prefetches_out: false, kc_bytes: super::KC_BYTES, convert: super::convert::RowConverter::scalar(), writeout: super::writeout::WriteOut::scalar() };
+    I8Kernel { name: "neon-i8mm", mr: MR, kgroup: 8, tile, begin: no_setup, end: no_setup, tiled: false, prefetches_out: false, kc_bytes: super::KC_BYTES, group_bytes: super::B_GROUP_BYTES, convert: super::convert::RowConverter::scalar(), writeout: super::writeout::WriteOut::scalar() };
 
 /// `acc (2 × 2) += a (2 × 8) · b (2 × 8)ᵀ`.
 #[inline(always)]

@@ -12,7 +12,7 @@ use core::arch::asm;
 const MR: usize = 4;
 
 pub(super) const KERNEL: I8Kernel =
-    I8Kernel { name: "neon-sdot", mr: MR, kgroup: 4, tile, begin: no_setup, end: no_setup, tiled: false, prefetches_out: false, kc_bytes: super::KC_BYTES, convert: super::convert::RowConverter::scalar(), writeout: super::writeout::WriteOut::scalar() };
+    I8Kernel { name: "neon-sdot", mr: MR, kgroup: 4, tile, begin: no_setup, end: no_setup, tiled: false, prefetches_out: false, kc_bytes: super::KC_BYTES, group_bytes: super::B_GROUP_BYTES, convert: super::convert::RowConverter::scalar(), writeout: super::writeout::WriteOut::scalar() };
 
 /// `acc += ` the dot products of each 4-byte group of `b` with the group `LANE` of `a`.
 #[inline(always)]

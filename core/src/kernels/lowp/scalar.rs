@@ -11,9 +11,9 @@ use half::bf16;
 const MR: usize = 8;
 
 pub(super) const BF16: Bf16Kernel =
-    Bf16Kernel { name: "scalar", mr: MR, kgroup: 2, tile: bf16_tile, begin: no_setup, end: no_setup, tiled: false, prefetches_out: false, kc_bytes: super::KC_BYTES, convert: super::convert::RowConverter::scalar(), writeout: super::writeout::WriteOut::scalar() };
+    Bf16Kernel { name: "scalar", mr: MR, kgroup: 2, tile: bf16_tile, begin: no_setup, end: no_setup, tiled: false, prefetches_out: false, kc_bytes: super::KC_BYTES, group_bytes: super::B_GROUP_BYTES, convert: super::convert::RowConverter::scalar(), writeout: super::writeout::WriteOut::scalar() };
 pub(super) const I8: I8Kernel =
-    I8Kernel { name: "scalar", mr: MR, kgroup: 4, tile: i8_tile, begin: no_setup, end: no_setup, tiled: false, prefetches_out: false, kc_bytes: super::KC_BYTES, convert: super::convert::RowConverter::scalar(), writeout: super::writeout::WriteOut::scalar() };
+    I8Kernel { name: "scalar", mr: MR, kgroup: 4, tile: i8_tile, begin: no_setup, end: no_setup, tiled: false, prefetches_out: false, kc_bytes: super::KC_BYTES, group_bytes: super::B_GROUP_BYTES, convert: super::convert::RowConverter::scalar(), writeout: super::writeout::WriteOut::scalar() };
 
 /// The scalar bf16 kernel (runs everywhere).
 pub fn bf16_kernel() -> Bf16Kernel {
