@@ -84,8 +84,8 @@ pub(crate) const KC_BYTES: usize = 512;
 /// Bytes of packed weights a group of column blocks keeps in L2 when K is one chunk (see
 /// [`drive`]) on a CPU whose L2 size is unknown. A known L2 gets half of it
 /// ([`group_bytes_for`]): measured on Sapphire Rapids (2 MB L2) a working set of 1 MB streams
-/// at ~2 TFLOP/s from L2, 2 MB at under half that; on Zen 5 (1 MB L2) a 1 MB group made the
-/// 1024 × 1024 products of the AVX-512 kernels 5–15% slower than a 512 kB one.
+/// at ~2 TFLOP/s from L2, 2 MB at under half that; on Zen 5 (1 MB L2) 512 kB ran up to 8%
+/// faster than 1 MB on most ViT-L shapes (`examples/lowp_blocking.rs`).
 pub(super) const B_GROUP_BYTES: usize = 512 * 1024;
 /// Output rows whose lines a kernel that prefetches its own output asks for per 64-byte K step.
 pub(crate) const OUT_ROWS_PER_STEP: usize = 2;
