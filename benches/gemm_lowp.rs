@@ -10,16 +10,15 @@
 
 #[path = "support/cpu_time.rs"]
 mod support;
+#[path = "support/operands.rs"]
+mod operands;
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use ivggt_core::kernels::cpu::Cpu;
-use ivggt_core::kernels::lowp::{
-    bf16_scratch_len, i8_scratch_len, matmul_bf16, matmul_i8, pack_bf16_for, pack_i8_for, packed_bf16_len,
-    packed_i8_len, Bf16Isa, I8Isa,
-};
-use ivggt_core::weights::{Matrix, WeightData};
+use ivggt_core::kernels::lowp::{matmul_bf16, matmul_i8, pack_bf16_for, pack_i8_for, Bf16Isa, I8Isa};
+use operands::{LowpBuffers, Operands, VIT_L_SHAPES};
 use std::time::Duration;
-use support::{rand_vec, timed};
+use support::timed;
 
 fn bench(c: &mut Criterion) {
     let use_cpu = std::env::var_os("IVGGT_BENCH_CPU").is_some_and(|v| v != "0");
@@ -28,19 +27,10 @@ fn bench(c: &mut Criterion) {
     const M: usize = 1041;
     let mut g = c.benchmark_group("gemm_lowp");
     g.sample_size(10).warm_up_time(Duration::from_millis(500)).measurement_time(Duration::from_secs(2));
-    for (k, n) in [(1024, 3072), (1024, 1024), (1024, 4096), (4096, 1024)] {
-        let a = rand_vec(M * k, 1);
-        let wf = rand_vec(n * k, 2);
-        let wq: Vec<i8> = wf.iter().map(|&x| (x * 254.0) as i8).collect();
-        let sc = vec![1.0 / 254.0; n];
-        let bias = rand_vec(n, 3);
-        let mut y = vec![0.0f32; M * n];
-        let mut wb = vec![0u16; packed_bf16_len(n, k)];
-        let fmat = Matrix { data: WeightData::F32(&wf), rows: n, cols: k, k_major: false };
-        let (ql, sl) = packed_i8_len(n, k);
-        let (mut q, mut sums) = (vec![0i8; ql], vec![0i32; sl]);
-        let qmat = Matrix { data: WeightData::I8 { q: &wq, scale: &sc }, rows: n, cols: k, k_major: false };
-        let mut scratch = vec![0.0f32; bf16_scratch_len(M, k).max(i8_scratch_len(M, k))];
+    for (k, n) in VIT_L_SHAPES {
+        let ops = Operands::new(M, k, n);
+        let (a, bias, fmat, qmat) = (&ops.a[..], &ops.bias[..], ops.f32_weights(), ops.i8_weights());
+        let mut buf = LowpBuffers::new(M, k, n);
         g.throughput(Throughput::Elements((2 * M * n * k) as u64));
         for threads in [1, 2] {
             let par = ivggt_cli::exec::executor(threads).unwrap();
@@ -48,16 +38,16 @@ fn bench(c: &mut Criterion) {
             for isa in &Bf16Isa::ALL[1..] {
                 let Some(kern) = isa.kernel(&cpu) else { continue };
                 // Each kernel's own layout, packed outside the timing.
-                let pb = pack_bf16_for(&kern, &fmat, &mut wb).unwrap();
+                let pb = pack_bf16_for(&kern, &fmat, &mut buf.wb).unwrap();
                 let mut call =
-                    || matmul_bf16(par.as_ref(), &kern, &a, M, &pb, Some(&bias), &mut y, n, &mut scratch).unwrap();
+                    || matmul_bf16(par.as_ref(), &kern, a, M, &pb, Some(bias), &mut buf.y, n, &mut buf.scratch).unwrap();
                 g.bench_function(id(kern.name()), |b| timed(b, use_cpu, threads, &mut call));
             }
             for isa in &I8Isa::ALL[1..] {
                 let Some(kern) = isa.kernel(&cpu) else { continue };
-                let pq = pack_i8_for(&kern, &qmat, &mut q, &mut sums).unwrap();
+                let pq = pack_i8_for(&kern, &qmat, &mut buf.q, &mut buf.sums).unwrap();
                 let mut call =
-                    || matmul_i8(par.as_ref(), &kern, &a, M, &pq, Some(&bias), &mut y, n, &mut scratch).unwrap();
+                    || matmul_i8(par.as_ref(), &kern, a, M, &pq, Some(bias), &mut buf.y, n, &mut buf.scratch).unwrap();
                 g.bench_function(id(kern.name()), |b| timed(b, use_cpu, threads, &mut call));
             }
         }

@@ -10,15 +10,14 @@
 //! `cargo run --release --example lowp_blocking -- [threads] [reps]` (Linux)
 
 #[path = "../benches/support/cpu_time.rs"]
-#[allow(dead_code)]
+#[allow(dead_code)] // only `cpu_time` and (through `operands`) `rand_vec` are used here
 mod support;
+#[path = "../benches/support/operands.rs"]
+mod operands;
 
-use ivggt_core::kernels::lowp::{
-    bf16_scratch_len, i8_scratch_len, matmul_bf16, matmul_i8, pack_bf16_for, pack_i8_for, packed_bf16_len,
-    packed_i8_len, Bf16Isa, I8Isa,
-};
-use ivggt_core::weights::{Matrix, WeightData};
-use support::{cpu_time, rand_vec};
+use ivggt_core::kernels::lowp::{matmul_bf16, matmul_i8, pack_bf16_for, pack_i8_for, Bf16Isa, I8Isa};
+use operands::{LowpBuffers, Operands, VIT_L_SHAPES};
+use support::cpu_time;
 
 /// (name, K bytes per call (0: whole K), weight bytes per group in L2).
 const BLOCKINGS: [(&str, usize, usize); 3] =
@@ -48,36 +47,27 @@ fn main() {
     let par = ivggt_cli::exec::executor(threads).expect("thread pool");
     const M: usize = 1041;
     println!("{threads} thread(s), {reps} calls each; L2 {} KiB; columns: {:?}", cpu.l2_kib, BLOCKINGS.map(|b| b.0));
-    for (k, n) in [(1024, 3072), (1024, 1024), (1024, 4096), (4096, 1024)] {
-        let a = rand_vec(M * k, 1);
-        let wf = rand_vec(n * k, 2);
-        let wq: Vec<i8> = wf.iter().map(|&x| (x * 254.0) as i8).collect();
-        let sc = vec![1.0 / 254.0; n];
-        let bias = rand_vec(n, 3);
-        let mut y = vec![0.0f32; M * n];
-        let fmat = Matrix { data: WeightData::F32(&wf), rows: n, cols: k, k_major: false };
-        let qmat = Matrix { data: WeightData::I8 { q: &wq, scale: &sc }, rows: n, cols: k, k_major: false };
-        let mut wb = vec![0u16; packed_bf16_len(n, k)];
-        let (ql, sl) = packed_i8_len(n, k);
-        let (mut q, mut sums) = (vec![0i8; ql], vec![0i32; sl]);
-        let mut scratch = vec![0.0f32; bf16_scratch_len(M, k).max(i8_scratch_len(M, k))];
+    for (k, n) in VIT_L_SHAPES {
+        let ops = Operands::new(M, k, n);
+        let (a, bias, fmat, qmat) = (&ops.a[..], &ops.bias[..], ops.f32_weights(), ops.i8_weights());
+        let mut buf = LowpBuffers::new(M, k, n);
         let flop = 2.0 * (M * n * k) as f64;
         let show = |name: &str, r: [f64; 3]| {
             println!("{name:12} {M}x{k}x{n}: {:6.0} {:6.0} {:6.0}  ({:.2}x)", r[0], r[1], r[2], r[2] / r[0])
         };
         for kern in Bf16Isa::ALL[1..].iter().filter_map(|isa| isa.kernel(&cpu)) {
-            let pb = pack_bf16_for(&kern, &fmat, &mut wb).expect("pack");
+            let pb = pack_bf16_for(&kern, &fmat, &mut buf.wb).expect("pack");
             let r = compare(reps, threads, flop, |kc, group| {
                 let kv = kern.with_blocking(kc, group).expect("blocking");
-                matmul_bf16(par.as_ref(), &kv, &a, M, &pb, Some(&bias), &mut y, n, &mut scratch).expect("matmul");
+                matmul_bf16(par.as_ref(), &kv, a, M, &pb, Some(bias), &mut buf.y, n, &mut buf.scratch).expect("matmul");
             });
             show(kern.name(), r);
         }
         for kern in I8Isa::ALL[1..].iter().filter_map(|isa| isa.kernel(&cpu)) {
-            let pq = pack_i8_for(&kern, &qmat, &mut q, &mut sums).expect("pack");
+            let pq = pack_i8_for(&kern, &qmat, &mut buf.q, &mut buf.sums).expect("pack");
             let r = compare(reps, threads, flop, |kc, group| {
                 let kv = kern.with_blocking(kc, group).expect("blocking");
-                matmul_i8(par.as_ref(), &kv, &a, M, &pq, Some(&bias), &mut y, n, &mut scratch).expect("matmul");
+                matmul_i8(par.as_ref(), &kv, a, M, &pq, Some(bias), &mut buf.y, n, &mut buf.scratch).expect("matmul");
             });
             show(kern.name(), r);
         }
