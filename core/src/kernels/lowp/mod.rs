@@ -1057,8 +1057,9 @@ fn i8_product(
 /// - one chunk (AMX and the x86 vector kernels: the whole K, C never leaves the registers):
 ///   the group's weights, ~[`MicroKernel::group_bytes`], stay in L2 while every row of the
 ///   activations streams past, and each block is written out as soon as it is computed (one
-///   4 kB accumulator). Blocking the rows instead keeps a 512 kB activation block in L2, which the stream of `y` through the same
-///   L2 evicts: 5–25 % slower on the ViT-L shapes (`benches/gemm_lowp.rs`).
+///   4 kB accumulator). Blocking the rows instead keeps a 512 kB activation block in L2, which
+///   the stream of `y` through the same L2 evicts: 5–25 % slower on the ViT-L shapes (AMX,
+///   `benches/gemm_lowp.rs`).
 #[allow(clippy::too_many_arguments)]
 fn drive<T: Sync, C: Copy + Default>(
     par: &dyn Parallel,
