@@ -11,13 +11,17 @@
 
 #[path = "support/cpu_time.rs"]
 mod support;
+#[path = "support/operands.rs"]
+#[allow(dead_code)] // only `Operands` is used here
+mod operands;
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use half::f16;
 use ivggt_core::kernels::gemm::{gemm_scratch_len, matmul, Dense};
 use ivggt_core::weights::{Matrix, WeightData};
+use operands::Operands;
 use std::time::Duration;
-use support::{rand_vec, timed};
+use support::timed;
 
 fn bench(c: &mut Criterion) {
     let use_cpu = std::env::var_os("IVGGT_BENCH_CPU").is_some_and(|v| v != "0");
@@ -27,12 +31,8 @@ fn bench(c: &mut Criterion) {
         .warm_up_time(Duration::from_millis(500))
         .measurement_time(Duration::from_secs(2));
     for (k, n) in [(1024, 3072), (1024, 4096), (4096, 1024)] {
-        let a = rand_vec(M * k, 1);
-        let wf = rand_vec(n * k, 2);
+        let Operands { a, w: wf, q: wq, scale: sc, bias, .. } = Operands::new(M, k, n);
         let wh: Vec<f16> = wf.iter().map(|&x| f16::from_f32(x)).collect();
-        let wq: Vec<i8> = wf.iter().map(|&x| (x * 254.0) as i8).collect();
-        let sc = vec![1.0 / 254.0; n];
-        let bias = rand_vec(n, 3);
         let mut y = vec![0.0f32; M * n];
         for threads in [1, 2] {
             let par = ivggt_cli::exec::executor(threads).unwrap();

@@ -21,9 +21,8 @@ const MR: usize = 4;
 /// i32 lanes of a ymm: half a panel.
 const LANES: usize = 8;
 
-/// The whole K per call (`kc_bytes: 0`): the accumulators stay in registers instead of
-/// passing through the driver's buffer every 512 bytes of K (Zen 5, ViT-L shapes, 1 and 2
-/// threads: 0–6% faster, `examples/lowp_blocking.rs`).
+/// The whole K per call (`kc_bytes: 0`): 0–6% faster than 512-byte chunks on Zen 5 (ViT-L
+/// shapes, 1 and 2 threads, `examples/lowp_blocking.rs`).
 pub(super) const KERNEL: I8Kernel =
     I8Kernel { name: "avx2", mr: MR, kgroup: 4, tile, begin: no_setup, end: no_setup, tiled: false, prefetches_out: false, kc_bytes: 0, group_bytes: super::B_GROUP_BYTES, convert: super::convert::RowConverter::scalar(), writeout: super::writeout::WriteOut::scalar() };
 

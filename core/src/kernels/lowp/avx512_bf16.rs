@@ -8,9 +8,8 @@ use core::arch::x86_64::*;
 
 const MR: usize = 8;
 
-/// The whole K per call (`kc_bytes: 0`): the accumulators stay in registers instead of
-/// passing through the driver's buffer every 512 bytes of K (Zen 5, ViT-L shapes, 1 and 2
-/// threads: 3–20% faster, `examples/lowp_blocking.rs`).
+/// The whole K per call (`kc_bytes: 0`): 3–20% faster than 512-byte chunks on Zen 5 (ViT-L
+/// shapes, 1 and 2 threads, `examples/lowp_blocking.rs`).
 pub(super) const KERNEL: Bf16Kernel =
     Bf16Kernel { name: "avx512-bf16", mr: MR, kgroup: 2, tile, begin: no_setup, end: no_setup, tiled: false, prefetches_out: false, kc_bytes: 0, group_bytes: super::B_GROUP_BYTES, convert: super::convert::RowConverter::scalar(), writeout: super::writeout::WriteOut::scalar() };
 

@@ -174,7 +174,8 @@ pub struct MicroKernel<T, C> {
     /// Reads the activations in the tile layout (see [`Tile`]) rather than row-major.
     tiled: bool,
     /// Bytes of K per call (a multiple of 64: the chunk whose `MR` rows stay in L1), or 0 for
-    /// the whole K in one call.
+    /// the whole K in one call: the accumulators then stay in registers instead of passing
+    /// through the driver's buffer every chunk (see [`drive`]).
     kc_bytes: usize,
     /// With the whole K in one call: bytes of packed weights a group of column blocks keeps in
     /// L2 ([`group_bytes_for`] this CPU).
