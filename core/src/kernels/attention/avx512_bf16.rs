@@ -22,6 +22,10 @@ use core::arch::x86_64::*;
 /// Keys (scores) or output elements (P·V) accumulated at once: 16 zmm, the other operand's
 /// row in one more; each broadcast feeds one instruction.
 const BLOCK: usize = 16;
+/// Keys (elements) per block when two tiles share each broadcast: 2 × 8 accumulators, the two
+/// tiles' rows in two more. A broadcast per two instructions instead of one: in L1, 16 query
+/// lanes × 16 keys ran at ~300–350 GFLOP/s a Zen 5 core, 2 tiles × 8 keys at ~400–415.
+const PAIR_BLOCK: usize = 8;
 
 struct Dpbf16;
 
@@ -74,6 +78,63 @@ unsafe impl Products for Dpbf16 {
                 }
                 for (ee, a) in acc.iter().enumerate() {
                     _mm512_storeu_ps(o.add((e0 + ee) * LANES), *a);
+                }
+            }
+        }
+    }
+
+    const PAIRED: bool = true;
+
+    #[inline(always)]
+    unsafe fn scores_pair(qb: *const u16, kb: *const u16, s: *mut f32, dp: usize) {
+        // SAFETY: the trait's contract: qb holds two tiles of dp/2 pair rows of 16 dwords, kb
+        // KT rows of dp bf16, s two tiles of KT rows of 16 f32.
+        unsafe {
+            let qb1 = qb.add(LANES * dp);
+            for j0 in (0..KT).step_by(PAIR_BLOCK) {
+                let mut acc = [[_mm512_setzero_ps(); PAIR_BLOCK]; 2];
+                for p in 0..dp / 2 {
+                    let q = [qb, qb1].map(|t| bh(_mm512_loadu_si512(t.add(p * 2 * LANES).cast())));
+                    for jj in 0..PAIR_BLOCK {
+                        let pair = bh(_mm512_set1_epi32((kb.add((j0 + jj) * dp + 2 * p) as *const i32).read_unaligned()));
+                        acc[0][jj] = _mm512_dpbf16_ps(acc[0][jj], q[0], pair);
+                        acc[1][jj] = _mm512_dpbf16_ps(acc[1][jj], q[1], pair);
+                    }
+                }
+                for (t, at) in acc.iter().enumerate() {
+                    for (jj, a) in at.iter().enumerate() {
+                        _mm512_storeu_ps(s.add(t * KT * LANES + (j0 + jj) * LANES), *a);
+                    }
+                }
+            }
+        }
+    }
+
+    #[inline(always)]
+    unsafe fn weighted_values_pair(vt: *const u16, pb: *const u32, o: *mut f32, dp: usize) {
+        // SAFETY: the trait's contract: vt holds dp rows of KT bf16, pb two tiles of KT/2 rows
+        // of 16 pairs, o two tiles of dp rows of 16 f32 (dp a multiple of 32, so of
+        // PAIR_BLOCK).
+        unsafe {
+            let pb1 = pb.add(KT / 2 * LANES);
+            let o1 = o.add(dp * LANES);
+            for e0 in (0..dp).step_by(PAIR_BLOCK) {
+                let mut acc = [[_mm512_setzero_ps(); PAIR_BLOCK]; 2];
+                for ee in 0..PAIR_BLOCK {
+                    acc[0][ee] = _mm512_loadu_ps(o.add((e0 + ee) * LANES));
+                    acc[1][ee] = _mm512_loadu_ps(o1.add((e0 + ee) * LANES));
+                }
+                for p in 0..KT / 2 {
+                    let w = [pb, pb1].map(|t| bh(_mm512_loadu_si512(t.add(p * LANES).cast())));
+                    for ee in 0..PAIR_BLOCK {
+                        let pair = bh(_mm512_set1_epi32((vt.add((e0 + ee) * KT + 2 * p) as *const i32).read_unaligned()));
+                        acc[0][ee] = _mm512_dpbf16_ps(acc[0][ee], w[0], pair);
+                        acc[1][ee] = _mm512_dpbf16_ps(acc[1][ee], w[1], pair);
+                    }
+                }
+                for ee in 0..PAIR_BLOCK {
+                    _mm512_storeu_ps(o.add((e0 + ee) * LANES), acc[0][ee]);
+                    _mm512_storeu_ps(o1.add((e0 + ee) * LANES), acc[1][ee]);
                 }
             }
         }
@@ -453,6 +514,53 @@ mod tests {
             for (x, g) in c.iter().zip(&got) {
                 assert_eq!((g >> 16) as u16, super::super::bf16::bf16_bits(f32::from_bits(*x)), "{x:#x}");
             }
+        }
+    }
+
+    /// The paired products give the bits of two single-tile calls (the same instructions on
+    /// each accumulator in the same order), on random bf16 operands and a head of 64 and 96.
+    #[test]
+    fn paired_products_are_two_single_calls() {
+        let cpu = crate::kernels::cpu::Cpu::detect(false);
+        if !(cpu.avx512f && cpu.avx512_bf16) {
+            return;
+        }
+        const DMAX: usize = 96;
+        let mut st = 0x9e37_79b9_7f4a_7c15u64;
+        let mut bf = || {
+            st ^= st << 13;
+            st ^= st >> 7;
+            st ^= st << 17;
+            // Finite bf16 in about [-4, 4]: a random mantissa and sign, exponents 120..129.
+            (((st >> 8) as u16) & 0x807f) | ((120 + (st % 10) as u16) << 7)
+        };
+        for dp in [64, 96] {
+            let qb: [u16; 2 * LANES * DMAX] = core::array::from_fn(|_| bf());
+            let kb: [u16; KT * DMAX] = core::array::from_fn(|_| bf());
+            let vt: [u16; DMAX * KT] = core::array::from_fn(|_| bf());
+            let pb: [u32; KT * LANES] = core::array::from_fn(|_| bf() as u32 | (bf() as u32) << 16);
+            let o0: [f32; 2 * DMAX * LANES] = core::array::from_fn(|i| i as f32 / 7.0);
+            let (mut s1, mut s2) = ([0f32; 2 * KT * LANES], [0f32; 2 * KT * LANES]);
+            let (mut o1, mut o2) = (o0, o0);
+            // SAFETY: AVX-512F/BW/BF16 checked above; every buffer has two tiles' sizes.
+            unsafe { pair_and_singles(&qb, &kb, &vt, &pb, &mut s1, &mut s2, &mut o1, &mut o2, dp) };
+            assert!(s1.iter().zip(&s2).all(|(a, b)| a.to_bits() == b.to_bits()), "scores, dp {dp}");
+            assert!(o1.iter().zip(&o2).all(|(a, b)| a.to_bits() == b.to_bits()), "P·V, dp {dp}");
+            assert!(s1.iter().any(|x| *x != 0.0) && o1 != o0, "the products ran");
+        }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512bf16")]
+    unsafe fn pair_and_singles(qb: &[u16], kb: &[u16], vt: &[u16], pb: &[u32], s1: &mut [f32], s2: &mut [f32], o1: &mut [f32], o2: &mut [f32], dp: usize) {
+        // SAFETY: the caller's contract (two tiles in each buffer; the features).
+        unsafe {
+            Dpbf16::scores_pair(qb.as_ptr(), kb.as_ptr(), s1.as_mut_ptr(), dp);
+            Dpbf16::scores(qb.as_ptr(), kb.as_ptr(), s2.as_mut_ptr(), dp);
+            Dpbf16::scores(qb[LANES * dp..].as_ptr(), kb.as_ptr(), s2[KT * LANES..].as_mut_ptr(), dp);
+            Dpbf16::weighted_values_pair(vt.as_ptr(), pb.as_ptr(), o1.as_mut_ptr(), dp);
+            Dpbf16::weighted_values(vt.as_ptr(), pb.as_ptr(), o2.as_mut_ptr(), dp);
+            Dpbf16::weighted_values(vt.as_ptr(), pb[KT / 2 * LANES..].as_ptr(), o2[dp * LANES..].as_mut_ptr(), dp);
         }
     }
 

@@ -289,6 +289,39 @@ pub(super) unsafe trait Products {
     /// key in the low half), `o`: `dp·LANES` f32.
     unsafe fn weighted_values(vt: *const u16, pb: *const u32, o: *mut f32, dp: usize);
 
+    /// True where the products run two tiles per call ([`Products::scores_pair`],
+    /// [`Products::weighted_values_pair`]) and the chunk loop goes pair by pair instead of
+    /// pipelining single tiles (`Ctx::chunk`).
+    const PAIRED: bool = false;
+
+    /// [`Products::scores`] of two adjacent tiles: queries `qb` and `qb + LANES·dp`, scores
+    /// `s` and `s + KT·LANES`; the same bits as two calls.
+    ///
+    /// # Safety
+    /// As for two calls of [`Products::scores`] on those buffers.
+    #[inline(always)]
+    unsafe fn scores_pair(qb: *const u16, kb: *const u16, s: *mut f32, dp: usize) {
+        // SAFETY: the caller's contract.
+        unsafe {
+            Self::scores(qb, kb, s, dp);
+            Self::scores(qb.add(LANES * dp), kb, s.add(KT * LANES), dp);
+        }
+    }
+
+    /// [`Products::weighted_values`] of two adjacent tiles: weights `pb` and `pb + KT/2·LANES`,
+    /// accumulators `o` and `o + dp·LANES`; the same bits as two calls.
+    ///
+    /// # Safety
+    /// As for two calls of [`Products::weighted_values`] on those buffers.
+    #[inline(always)]
+    unsafe fn weighted_values_pair(vt: *const u16, pb: *const u32, o: *mut f32, dp: usize) {
+        // SAFETY: the caller's contract.
+        unsafe {
+            Self::weighted_values(vt, pb, o, dp);
+            Self::weighted_values(vt, pb.add(KT / 2 * LANES), o.add(dp * LANES), dp);
+        }
+    }
+
     /// [`Ctx::chunk`] on these products, compiled with the instruction set's features (the
     /// chunk loop runs inside a closure over the blocks, which would not inherit them).
     ///
@@ -605,7 +638,13 @@ impl Ctx<'_> {
     pub(super) unsafe fn chunk<P: Products>(&self, b: &mut Bufs<'_>, pending: usize, next: Option<Next<'_, '_>>, tiles: usize) -> bool {
         if pending > 0 {
             // SAFETY: the caller's contract.
-            unsafe { self.run_tiles::<P>(b, pending, next, tiles) };
+            unsafe {
+                if P::PAIRED {
+                    self.run_tile_pairs::<P>(b, pending, next, tiles)
+                } else {
+                    self.run_tiles::<P>(b, pending, next, tiles)
+                }
+            }
         }
         match next {
             // SAFETY: `P` runs on this CPU (the caller's contract).
@@ -662,6 +701,82 @@ impl Ctx<'_> {
         }
         // SAFETY: as above.
         unsafe { P::weighted_values(b.vt.as_ptr(), pbs[(tiles - 1) % 2].as_ptr(), b.ot[(tiles - 1) * LANES * dp..].as_mut_ptr(), dp) };
+    }
+}
+
+impl Ctx<'_> {
+    /// [`Ctx::chunk`]'s loop for paired products, one pair of tiles per step (an odd last
+    /// tile alone): the pair's two softmax steps, the next pair's scores, the pair's P·V. The
+    /// scores and weights then each fit the one pair of buffers there is, and each product
+    /// reads what was stored a whole product earlier (the softmax right after the scores it
+    /// reads waited for them: ~+30% on its share). The same sums as [`Ctx::run_tiles`], so
+    /// the same bits.
+    ///
+    /// # Safety
+    /// As for [`Ctx::chunk`].
+    #[inline(always)]
+    unsafe fn run_tile_pairs<P: Products>(&self, b: &mut Bufs<'_>, len: usize, next: Option<Next<'_, '_>>, tiles: usize) {
+        let dp = self.dp;
+        let (kl, vl, stride, per_row) = next.map_or((core::ptr::null(), core::ptr::null(), 0, 0), |n| n.lines(self.d));
+        let rows = next.map_or(0, |n| n.len);
+        let total = 2 * rows * per_row;
+        let steps = tiles.div_ceil(2);
+        // SAFETY (all products): the buffers have the sizes the contract names (`item`): qb
+        // and ot hold `tiles` tiles, s and pb two.
+        unsafe { Self::pair_scores::<P>(b, 0, tiles, dp) };
+        for (step, t) in (0..tiles).step_by(2).enumerate() {
+            let two = t + 1 < tiles;
+            for u in t..t + if two { 2 } else { 1 } {
+                // The next pair's tile in this one's place (past the last, the first ones,
+                // which the next chunk starts with): only addresses, never read through.
+                let ahead = Ahead {
+                    queries: b.qb.as_ptr().wrapping_add(((u + 2) % tiles) * LANES * dp).cast(),
+                    acc: b.ot.as_ptr().wrapping_add(((u + 2) % tiles) * LANES * dp).cast(),
+                };
+                let i = u - t;
+                let s = &b.s[i * KT * LANES..(i + 1) * KT * LANES];
+                let pb = &mut b.pb[i * KT / 2 * LANES..(i + 1) * KT / 2 * LANES];
+                let ot = &mut b.ot[u * LANES * dp..(u + 1) * LANES * dp];
+                // SAFETY: as above.
+                unsafe { P::softmax(s, len, &mut b.m[u * LANES..][..LANES], &mut b.l[u * LANES..][..LANES], pb, ot, ahead) };
+            }
+            if t + 2 < tiles {
+                // SAFETY: as above.
+                unsafe { Self::pair_scores::<P>(b, t + 2, tiles, dp) };
+            }
+            // This pair's share of the next chunk's lines (addresses only: a prefetch never
+            // faults).
+            for i in step * total / steps..(step + 1) * total / steps {
+                let (base, i) = if i < rows * per_row { (kl, i) } else { (vl, i - rows * per_row) };
+                super::prefetch(base.wrapping_add((i / per_row) * stride + (i % per_row) * 64).cast());
+            }
+            let ot = b.ot[t * LANES * dp..].as_mut_ptr();
+            // SAFETY: as above.
+            unsafe {
+                if two {
+                    P::weighted_values_pair(b.vt.as_ptr(), b.pb.as_ptr(), ot, dp)
+                } else {
+                    P::weighted_values(b.vt.as_ptr(), b.pb.as_ptr(), ot, dp)
+                }
+            };
+        }
+    }
+
+    /// The scores of tiles `t` and `t + 1` (`t` alone if it is the last) into `b.s`.
+    ///
+    /// # Safety
+    /// As for [`Ctx::chunk`]; `t < tiles`.
+    #[inline(always)]
+    unsafe fn pair_scores<P: Products>(b: &mut Bufs<'_>, t: usize, tiles: usize, dp: usize) {
+        let qb = b.qb[t * LANES * dp..].as_ptr();
+        // SAFETY: the caller's contract (qb holds `tiles` tiles, s two).
+        unsafe {
+            if t + 1 < tiles {
+                P::scores_pair(qb, b.kb.as_ptr(), b.s.as_mut_ptr(), dp)
+            } else {
+                P::scores(qb, b.kb.as_ptr(), b.s.as_mut_ptr(), dp)
+            }
+        }
     }
 }
 
