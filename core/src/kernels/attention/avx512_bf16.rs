@@ -95,10 +95,11 @@ unsafe impl Products for Dpbf16 {
                 let mut acc = [[_mm512_setzero_ps(); PAIR_BLOCK]; 2];
                 for p in 0..dp / 2 {
                     let q = [qb, qb1].map(|t| bh(_mm512_loadu_si512(t.add(p * 2 * LANES).cast())));
-                    for jj in 0..PAIR_BLOCK {
+                    let [a0, a1] = &mut acc;
+                    for (jj, (x0, x1)) in a0.iter_mut().zip(a1.iter_mut()).enumerate() {
                         let pair = bh(_mm512_set1_epi32((kb.add((j0 + jj) * dp + 2 * p) as *const i32).read_unaligned()));
-                        acc[0][jj] = _mm512_dpbf16_ps(acc[0][jj], q[0], pair);
-                        acc[1][jj] = _mm512_dpbf16_ps(acc[1][jj], q[1], pair);
+                        *x0 = _mm512_dpbf16_ps(*x0, q[0], pair);
+                        *x1 = _mm512_dpbf16_ps(*x1, q[1], pair);
                     }
                 }
                 for (t, at) in acc.iter().enumerate() {
@@ -120,21 +121,24 @@ unsafe impl Products for Dpbf16 {
             let o1 = o.add(dp * LANES);
             for e0 in (0..dp).step_by(PAIR_BLOCK) {
                 let mut acc = [[_mm512_setzero_ps(); PAIR_BLOCK]; 2];
-                for ee in 0..PAIR_BLOCK {
-                    acc[0][ee] = _mm512_loadu_ps(o.add((e0 + ee) * LANES));
-                    acc[1][ee] = _mm512_loadu_ps(o1.add((e0 + ee) * LANES));
+                for (t, at) in [o, o1].into_iter().zip(acc.iter_mut()) {
+                    for (ee, a) in at.iter_mut().enumerate() {
+                        *a = _mm512_loadu_ps(t.add((e0 + ee) * LANES));
+                    }
                 }
                 for p in 0..KT / 2 {
                     let w = [pb, pb1].map(|t| bh(_mm512_loadu_si512(t.add(p * LANES).cast())));
-                    for ee in 0..PAIR_BLOCK {
+                    let [a0, a1] = &mut acc;
+                    for (ee, (x0, x1)) in a0.iter_mut().zip(a1.iter_mut()).enumerate() {
                         let pair = bh(_mm512_set1_epi32((vt.add((e0 + ee) * KT + 2 * p) as *const i32).read_unaligned()));
-                        acc[0][ee] = _mm512_dpbf16_ps(acc[0][ee], w[0], pair);
-                        acc[1][ee] = _mm512_dpbf16_ps(acc[1][ee], w[1], pair);
+                        *x0 = _mm512_dpbf16_ps(*x0, w[0], pair);
+                        *x1 = _mm512_dpbf16_ps(*x1, w[1], pair);
                     }
                 }
-                for ee in 0..PAIR_BLOCK {
-                    _mm512_storeu_ps(o.add((e0 + ee) * LANES), acc[0][ee]);
-                    _mm512_storeu_ps(o1.add((e0 + ee) * LANES), acc[1][ee]);
+                for (t, at) in [o, o1].into_iter().zip(acc.iter()) {
+                    for (ee, a) in at.iter().enumerate() {
+                        _mm512_storeu_ps(t.add((e0 + ee) * LANES), *a);
+                    }
                 }
             }
         }
