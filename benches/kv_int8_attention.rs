@@ -1,7 +1,8 @@
 //! Global attention of one 518x392 frame (1041 queries, 16 heads of 64) against 10k cached
 //! keys in 64-token pages stored as f16 and as int8 (the `--kv int8` arena), one thread: f16
 //! pages (widened per chunk), int8 pages widened per chunk (the f32 kernel, the fallback), and
-//! int8 pages on the int8 dot products (QK int8; P·V int8 or f32 on V widened per chunk).
+//! int8 pages on the int8 dot products (QK int8; P·V int8 or f32 on V widened per chunk), and
+//! the bf16 attention (AVX512-BF16 or AMX, where the CPU has one) on f16 and on int8 pages.
 //! FLOPs are 4·Nq·Nk·heads·d per call. `IVGGT_BENCH_CPU=1` times each call by
 //! the thread's CPU time (for shared machines).
 
@@ -10,7 +11,9 @@ mod support;
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, SamplingMode, Throughput};
 use half::f16;
-use ivggt_core::kernels::attention::{attention_isa, attention_scratch_len, Heads, Isa, KvBlock, KvData};
+use ivggt_core::kernels::attention::{attention_isa, attention_scratch_len, AttentionKernel, Heads, Isa, KvBlock, KvData};
+use ivggt_core::kernels::cpu::Cpu;
+use ivggt_core::kernels::dispatch::{Compute, ComputeContext};
 use ivggt_core::kernels::attention::int8_dot::{attention_i8, DotIsa, Pv};
 use ivggt_core::kernels::kv_int8::quantise_row;
 use ivggt_core::Sequential;
@@ -83,6 +86,19 @@ fn bench(c: &mut Criterion) {
             }
         }
         None => eprintln!("no int8 dot-product path on this CPU: int8-dot not measured"),
+    }
+    // The bf16 attention (what `--compute bf16|int8` runs on every page storage where the CPU
+    // has a bf16 path): int8 pages widened and rounded per chunk, against f16 pages.
+    let ctx = ComputeContext::new(Cpu::detect(ivggt_cli::cpu::request_amx_tiles()));
+    match ctx.attention(Compute::Bf16) {
+        AttentionKernel::Bf16(k) => {
+            for (blocks, pages) in [(&b16, "f16"), (&b8, "int8")] {
+                g.bench_function(BenchmarkId::new(format!("{}-{pages}", k.name()), KEYS), |bch| {
+                    timed(bch, &mut || k.run(&Sequential, shape, &q, HEADS * D, &&blocks[..], &mut out, HEADS * D, &mut scratch).unwrap())
+                });
+            }
+        }
+        AttentionKernel::F32 => eprintln!("no bf16 attention path on this CPU: bf16 not measured"),
     }
     g.finish();
 }

@@ -8,6 +8,7 @@
 //! random: the figures bound the arithmetic, not the real model's quality.
 
 use ivggt_cli::demo::weights::SynthWeights;
+use ivggt_core::kernels::attention::KvStorage;
 use ivggt_core::kernels::dispatch::{Compute, ComputeContext};
 use ivggt_core::kv::KvDtype;
 use ivggt_core::model::packing::packed_weights_bytes;
@@ -35,10 +36,16 @@ fn ctx() -> ComputeContext {
 /// `src`'s model packed for `compute` on `ctx`, streamed over `imgs` (`h x w`) with budget `total`.
 #[allow(clippy::too_many_arguments)]
 fn run<'a>(cfg: ModelConfig, src: &dyn WeightSource<'a>, compute: Compute, ctx: &ComputeContext, par: &dyn Parallel, h: usize, w: usize, imgs: &[&[f32]], total: u64, with_keys: bool) -> Run {
+    run_kv(cfg, src, compute, KvDtype::F32, ctx, par, h, w, imgs, total, with_keys)
+}
+
+/// [`run`] with the KV arena stored as `kv`.
+#[allow(clippy::too_many_arguments)]
+fn run_kv<'a>(cfg: ModelConfig, src: &dyn WeightSource<'a>, compute: Compute, kv: KvDtype, ctx: &ComputeContext, par: &dyn Parallel, h: usize, w: usize, imgs: &[&[f32]], total: u64, with_keys: bool) -> Run {
     let mut packed = vec![0u8; packed_weights_bytes(&cfg, compute)];
     let model = StreamVggt::load(cfg, src).unwrap().pack(compute, ctx, &mut packed).unwrap();
     assert_eq!(model.compute(), compute);
-    let opts = StreamOptions { total_budget: total, camera_budget: 512, kv_dtype: KvDtype::F32, max_frames: Some(imgs.len() as u64) };
+    let opts = StreamOptions { total_budget: total, camera_budget: 512, kv_dtype: kv, max_frames: Some(imgs.len() as u64) };
     let sizes = stream_sizes(&cfg, h, w, par.threads(), &opts);
     let (mut ws, mut kv, mut cam) = (vec![0f32; sizes.workspace_f32], vec![0u8; sizes.kv_arena_bytes as usize], vec![0u8; sizes.camera_arena_bytes as usize]);
     let mut st = Stream::new(&cfg, h, w, &opts, &mut kv, &mut cam).unwrap();
@@ -144,6 +151,50 @@ fn each_compute_precision_stays_close_to_the_f32_model() {
                 let got = run(cfg, &src, compute, &scalar, &Sequential, h, w, &imgs, total, false);
                 let worst = compare(&format!("{} compute (scalar), {name}", compute.name()), &got, &reference);
                 assert!(worst < bounds[i], "scalar {}: drifted by {worst:.2e}", compute.name());
+            }
+        }
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// bf16 and int8 compute over an int8 KV arena (the attention then reads the int8 rows on the
+/// precision's bf16 path, `--kv int8 --compute bf16|int8`) against the f32 model over f32 KV:
+/// the two roundings together, on the golden streams with and without eviction.
+#[test]
+fn low_precision_compute_over_int8_kv_stays_close_to_the_f32_model() {
+    let ctx = ctx();
+    eprintln!("attention over int8 pages: bf16 {}, int8 {}", ctx.attention(Compute::Bf16).path(KvStorage::Int8).name(), ctx.attention(Compute::Int8).path(KvStorage::Int8).name());
+    let f32_file = ModelFile::open(&golden("tiny_model.safetensors")).unwrap();
+    let dir = std::env::temp_dir().join(format!("ivggt-compute-kv8-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let int8_path = dir.join("tiny_int8.safetensors");
+    convert(&golden("tiny_model.safetensors"), &int8_path, TargetDtype::I8).unwrap();
+    let int8_file = ModelFile::open(&int8_path).unwrap();
+    let cfg = f32_file.config();
+    // (stream, budget, [bf16, int8] bounds on the worst relative error, least kept share).
+    // Measured on Zen 5 (avx512-bf16 attention), worst output: bf16 2.4e-2 / 9.6e-2, int8
+    // 9.0e-2 / 1.7e-1; least shared bf16 89.6%, int8 84.4% (with f32 KV, the test above:
+    // 2.4e-2 / 6.7e-2, 9.6e-2 / 1.5e-1). Bounds: about 3x, shares about 5 points below.
+    let cases = [
+        ("tiny_stream_full", 1_000_000_000u64, [7.5e-2, 2.5e-1], [1.0, 1.0]),
+        ("tiny_stream_evict", 1680, [3e-1, 4.5e-1], [0.84, 0.79]),
+    ];
+    for (name, total, bounds, shares) in cases {
+        let images = Tensors::load(&golden(&format!("{name}.safetensors")));
+        let im = images.get("images");
+        let (s, h, w) = (im.shape[0], im.shape[2], im.shape[3]);
+        let im = im.f32();
+        let imgs: Vec<&[f32]> = (0..s).map(|f| &im[f * 3 * h * w..(f + 1) * 3 * h * w]).collect();
+        let evicts = total < 1_000_000;
+        let reference = run(cfg, &&f32_file, Compute::F32, &ctx, &Sequential, h, w, &imgs, total, evicts);
+        for (i, (compute, src)) in [(Compute::Bf16, &f32_file), (Compute::Int8, &int8_file)].into_iter().enumerate() {
+            let what = format!("{} compute, int8 KV, {name} (budget {total})", compute.name());
+            let got = run_kv(cfg, &src, compute, KvDtype::I8, &ctx, &Sequential, h, w, &imgs, total, evicts);
+            let worst = compare(&what, &got, &reference);
+            assert!(worst < bounds[i], "{what}: drifted from the f32 model by {worst:.2e} (bound {:.0e})", bounds[i]);
+            if evicts {
+                let least = least_shared(&what, &reference, &got);
+                assert!(least >= shares[i], "{what}: only {:.2}% of kept tokens shared on some frame", 100.0 * least);
             }
         }
     }

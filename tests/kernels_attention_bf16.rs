@@ -2,7 +2,7 @@
 //! definition, AVX512-BF16, AMX-BF16), against an exact (f64) softmax attention over the same bf16-rounded
 //! operands, within a bound derived from the kernel's arithmetic (see [`bound`]); ragged shapes
 //! (queries not a multiple of 16 or 256, keys not a multiple of the 64-key chunk, several
-//! blocks, head dimensions that are not a multiple of 32), f32 and f16 pages, the fused-qkv row
+//! blocks, head dimensions that are not a multiple of 32), f32, f16 and int8 pages, the fused-qkv row
 //! layout, 1 and 2 threads. Also: the dispatch (one decision for the kernel call and the
 //! report), the f32 path unchanged bit for bit, and the exact errors.
 
@@ -13,6 +13,7 @@ use ivggt_core::kernels::attention::{
     attention, attention_isa, attention_scratch_len, AttentionKernel, AttentionPath, Heads, Isa, KvBlock, KvStorage, KvData,
 };
 use ivggt_core::kernels::cpu::Cpu;
+use ivggt_core::kernels::kv_int8::quantise_row;
 use ivggt_core::kernels::dispatch::{Compute, ComputeContext};
 use ivggt_core::{Error, Parallel, Sequential};
 use ivggt_suite::threads::OsThreads;
@@ -68,6 +69,40 @@ struct Kv {
 enum Store {
     F32(Vec<(Vec<f32>, Vec<f32>)>),
     F16(Vec<(Vec<f16>, Vec<f16>)>),
+    /// Per buffer: bytes and one scale per `d` values (the KV arena's int8 rows).
+    I8(Vec<((Vec<i8>, Vec<f32>), (Vec<i8>, Vec<f32>))>),
+}
+
+/// How the pages store the keys and values.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Pages {
+    F32,
+    F16,
+    I8,
+}
+
+impl Pages {
+    const ALL: [Pages; 3] = [Pages::F32, Pages::F16, Pages::I8];
+
+    /// `x` (rows of `d`) moved to values this storage holds exactly: f16-rounded, or for
+    /// int8 `q · 2ᵏ` per row with one `q = ±127` (so `quantise_row` gives back exactly `q`
+    /// and the scale `2ᵏ`, and the reference sees the values the kernel reads).
+    fn exact(self, x: Vec<f32>, d: usize) -> Vec<f32> {
+        match self {
+            Pages::F32 => x,
+            Pages::F16 => x.into_iter().map(|v| f16::from_f32(v).to_f32()).collect(),
+            Pages::I8 => x
+                .chunks(d)
+                .flat_map(|row| {
+                    let (at, amax) = row.iter().enumerate().fold((0, 0.0f32), |(i, m), (j, v)| if v.abs() > m { (j, v.abs()) } else { (i, m) });
+                    let s = if amax == 0.0 { 1.0 } else { 2f32.powi((amax / 127.0).log2().floor() as i32) };
+                    let mut q: Vec<f32> = row.iter().map(|v| (v / s).round().clamp(-127.0, 127.0)).collect();
+                    q[at] = 127f32.copysign(row[at]);
+                    q.into_iter().map(move |v| v * s)
+                })
+                .collect(),
+        }
+    }
 }
 
 struct Blocks {
@@ -78,7 +113,7 @@ struct Blocks {
 }
 
 impl Blocks {
-    fn paged(kv: &Kv, sizes: &[usize], page: usize, half: bool) -> Blocks {
+    fn paged(kv: &Kv, sizes: &[usize], page: usize, pages_as: Pages) -> Blocks {
         let (h, d) = (kv.heads, kv.d);
         let mut pages = Vec::new();
         let mut t0 = 0;
@@ -96,10 +131,10 @@ impl Blocks {
             pages.push((kp, vp));
             t0 += len;
         }
-        Blocks { store: store(pages, half), lens: sizes.to_vec(), token_stride: d, head_stride: page * d }
+        Blocks { store: store(pages, pages_as, d), lens: sizes.to_vec(), token_stride: d, head_stride: page * d }
     }
 
-    fn rows(kv: &Kv, sizes: &[usize], gap: usize, half: bool) -> Blocks {
+    fn rows(kv: &Kv, sizes: &[usize], gap: usize, pages_as: Pages) -> Blocks {
         let w = kv.heads * kv.d;
         let ts = w + gap;
         let mut blocks = Vec::new();
@@ -114,7 +149,7 @@ impl Blocks {
             blocks.push((kb, vb));
             t0 += len;
         }
-        Blocks { store: store(blocks, half), lens: sizes.to_vec(), token_stride: ts, head_stride: kv.d }
+        Blocks { store: store(blocks, pages_as, kv.d), lens: sizes.to_vec(), token_stride: ts, head_stride: kv.d }
     }
 
     fn views(&self) -> Vec<KvBlock<'_>> {
@@ -122,16 +157,38 @@ impl Blocks {
         match &self.store {
             Store::F32(b) => b.iter().enumerate().map(|(i, (k, v))| mk(i, KvData::F32(k), KvData::F32(v))).collect(),
             Store::F16(b) => b.iter().enumerate().map(|(i, (k, v))| mk(i, KvData::F16(k), KvData::F16(v))).collect(),
+            Store::I8(b) => b
+                .iter()
+                .enumerate()
+                .map(|(i, ((kq, ks), (vq, vs)))| mk(i, KvData::I8 { q: kq, scale: ks }, KvData::I8 { q: vq, scale: vs }))
+                .collect(),
         }
     }
 }
 
-fn store(b: Vec<(Vec<f32>, Vec<f32>)>, half: bool) -> Store {
-    if half {
-        let cv = |x: &Vec<f32>| x.iter().map(|v| f16::from_f32(*v)).collect::<Vec<_>>();
-        Store::F16(b.iter().map(|(k, v)| (cv(k), cv(v))).collect())
-    } else {
-        Store::F32(b)
+fn store(b: Vec<(Vec<f32>, Vec<f32>)>, pages: Pages, d: usize) -> Store {
+    match pages {
+        Pages::F32 => Store::F32(b),
+        Pages::F16 => {
+            let cv = |x: &Vec<f32>| x.iter().map(|v| f16::from_f32(*v)).collect::<Vec<_>>();
+            Store::F16(b.iter().map(|(k, v)| (cv(k), cv(v))).collect())
+        }
+        Pages::I8 => {
+            // Every d-long row quantised (unused slots are NaN rows: NaN scales, never read);
+            // the values were made exact for it (`Pages::exact`), which this checks.
+            let cv = |x: &Vec<f32>| {
+                let mut q = vec![0i8; x.len().div_ceil(d) * d];
+                let mut padded = x.clone();
+                padded.resize(q.len(), 0.0);
+                let s: Vec<f32> = padded.chunks(d).zip(q.chunks_mut(d)).map(|(r, q)| quantise_row(r, q)).collect();
+                for (i, x) in x.iter().enumerate() {
+                    assert!(x.is_nan() || q[i] as f32 * s[i / d] == *x, "{x} not exact in int8");
+                }
+                q.truncate(x.len());
+                (q, s)
+            };
+            Store::I8(b.iter().map(|(k, v)| (cv(k), cv(v))).collect())
+        }
     }
 }
 
@@ -294,16 +351,16 @@ fn bf16_paths_are_within_the_derived_bound() {
     for c in &cases {
         for (nk_sizes, page) in [(vec![1usize], 64usize), (vec![64, 64, 37], 64), (vec![63, 1, 64, 50], 64), (vec![100, 29], 128)] {
             let nk: usize = nk_sizes.iter().sum();
-            for half in [false, true] {
-                let round = |x: Vec<f32>| if half { x.into_iter().map(|v| f16::from_f32(v).to_f32()).collect() } else { x };
+            for pages in Pages::ALL {
+                let round = |x: Vec<f32>| pages.exact(x, c.d);
                 let kv = Kv { k: round(rng.vec(nk * c.heads * c.d, c.amp)), v: round(rng.vec(nk * c.heads * c.d, 1.0)), heads: c.heads, d: c.d };
                 let q = rng.vec(c.nq * c.heads * c.d, 1.0);
                 let want = reference(&q, c.nq, &kv);
-                let paged = Blocks::paged(&kv, &nk_sizes, page, half);
-                let rows = Blocks::rows(&kv, &[nk], 2 * c.heads * c.d, half);
+                let paged = Blocks::paged(&kv, &nk_sizes, page, pages);
+                let rows = Blocks::rows(&kv, &[nk], 2 * c.heads * c.d, pages);
                 for (pi, k) in paths.iter().enumerate() {
                     for par in [&Sequential as &dyn Parallel, &OsThreads(2)] {
-                        let what = format!("nq {} heads {} d {} keys {nk_sizes:?} half {half} threads {}", c.nq, c.heads, c.d, par.threads());
+                        let what = format!("nq {} heads {} d {} keys {nk_sizes:?} {pages:?} pages, threads {}", c.nq, c.heads, c.d, par.threads());
                         let a = check(k, par, c, &q, &paged.views(), &want, &format!("pages, {what}"));
                         let b = check(k, par, c, &q, &rows.views(), &want, &format!("rows, {what}"));
                         worst[pi] = worst[pi].max(a).max(b);
@@ -338,28 +395,31 @@ fn vector_paths_agree_with_the_portable_definition() {
         let v = if constant { rng.vec(nk * h * d, 8.0).into_iter().map(|x| x.round() / 8.0).collect() } else { rng.vec(nk * h * d, 1.0) };
         let kv = Kv { k, v, heads: h, d };
         let sizes: Vec<usize> = (0..nk.div_ceil(64)).map(|p| 64.min(nk - 64 * p)).collect();
-        let blocks = Blocks::paged(&kv, &sizes, 64, true);
-        let views = blocks.views();
-        let run = |k: &Bf16Attention| {
-            let mut out = vec![0.0f32; nq * h * d];
-            let mut s = vec![f32::NAN; attention_scratch_len(2, d)];
-            k.run(&OsThreads(2), shape, &q, h * d, &&views[..], &mut out, h * d, &mut s).unwrap();
-            out
-        };
-        let want = run(&portable);
-        for k in &fast {
-            let got = run(k);
-            let (mut max, mut sum) = (0.0f64, 0.0f64);
-            for (a, b) in got.iter().zip(&want) {
-                let e = (a - b).abs() as f64;
-                max = max.max(e);
-                sum += e;
-            }
-            eprintln!("{} vs portable, constant keys {constant}: max |diff| {max:e}, mean {:e}", k.name(), sum / got.len() as f64);
-            if constant {
-                assert_eq!(got, want, "{}: exact sums must give identical outputs", k.name());
-            } else {
-                assert!(max < 2e-2, "{} and portable differ by {max:e}", k.name());
+        for pages in [Pages::F16, Pages::I8] {
+            let kv = Kv { k: pages.exact(kv.k.clone(), d), v: pages.exact(kv.v.clone(), d), heads: h, d };
+            let blocks = Blocks::paged(&kv, &sizes, 64, pages);
+            let views = blocks.views();
+            let run = |k: &Bf16Attention| {
+                let mut out = vec![0.0f32; nq * h * d];
+                let mut s = vec![f32::NAN; attention_scratch_len(2, d)];
+                k.run(&OsThreads(2), shape, &q, h * d, &&views[..], &mut out, h * d, &mut s).unwrap();
+                out
+            };
+            let want = run(&portable);
+            for k in &fast {
+                let got = run(k);
+                let (mut max, mut sum) = (0.0f64, 0.0f64);
+                for (a, b) in got.iter().zip(&want) {
+                    let e = (a - b).abs() as f64;
+                    max = max.max(e);
+                    sum += e;
+                }
+                eprintln!("{} vs portable, {pages:?} pages, constant keys {constant}: max |diff| {max:e}, mean {:e}", k.name(), sum / got.len() as f64);
+                if constant {
+                    assert_eq!(got, want, "{}, {pages:?} pages: exact sums must give identical outputs", k.name());
+                } else {
+                    assert!(max < 2e-2, "{}, {pages:?} pages: differs from portable by {max:e}", k.name());
+                }
             }
         }
     }
@@ -376,8 +436,8 @@ fn dispatch_names_one_path_and_keeps_f32_bit_identical() {
     let q = rng.vec(nq * h * d, 1.0);
     let kv = Kv { k: rng.vec(nk * h * d, 4.0), v: rng.vec(nk * h * d, 1.0), heads: h, d };
     let shape = Heads { n: nq, heads: h, head_dim: d };
-    for half in [false, true] {
-        let blocks = Blocks::paged(&kv, &[64, 64, 64, 8], 64, half);
+    for pages in [Pages::F32, Pages::F16] {
+        let blocks = Blocks::paged(&kv, &[64, 64, 64, 8], 64, pages);
         let views = blocks.views();
         let run = |f: &dyn Fn(&mut [f32], &mut [f32])| {
             let mut out = vec![0.0f32; nq * h * d];
@@ -405,8 +465,8 @@ fn dispatch_names_one_path_and_keeps_f32_bit_identical() {
         }
     }
     // Which path: AMX where the CPU has it, else `vdpbf16ps` where it has AVX512-BF16; the
-    // portable definition in the scalar context; int8 pages on the int8 dot products whatever
-    // the precision.
+    // portable definition in the scalar context; int8 pages on the precision's bf16 path
+    // where it has one, else on the int8 dot products.
     let c = cpu();
     let want_bf16 = match (c.amx_bf16, c.avx512f && c.avx512_bf16) {
         (true, true) => "amx-bf16",
@@ -421,12 +481,14 @@ fn dispatch_names_one_path_and_keeps_f32_bit_identical() {
     assert_eq!(scalar.attention(Compute::Int8).path(KvStorage::Float).name(), "bf16-portable");
     assert_eq!(scalar.attention(Compute::F32).path(KvStorage::Float).name(), ivggt_core::kernels::attention::AttentionPath::F32(Isa::best()).name());
     for c in [Compute::F32, Compute::Bf16, Compute::Int8] {
-        let want = match DotIsa::best() {
-            Some(i) => i.name(),
-            None => AttentionPath::F32(Isa::best()).name(),
+        let want = match (ctx.attention(c), DotIsa::best()) {
+            (AttentionKernel::Bf16(k), _) => k.name(),
+            (AttentionKernel::F32, Some(i)) => i.name(),
+            (AttentionKernel::F32, None) => AttentionPath::F32(Isa::best()).name(),
         };
         assert_eq!(ctx.attention(c).path(KvStorage::Int8).name(), want);
     }
+    assert_eq!(scalar.attention(Compute::Bf16).path(KvStorage::Int8).name(), "bf16-portable");
 }
 
 #[test]
@@ -445,14 +507,19 @@ fn bad_calls_are_refused_with_exact_errors() {
     let mut s = vec![0.0f32; need];
     let short = KvBlock { len: 65, ..blk };
     let e = k.run(&Sequential, shape, &q, h * d, &short, &mut out, h * d, &mut s).unwrap_err();
-    assert!(matches!(e, Error::BadInput { what: "attention_bf16: KV block is int8 or shorter than its strides imply" }), "{e:?}");
+    assert!(matches!(e, Error::BadInput { what: "attention_bf16: KV block shorter than its strides imply" }), "{e:?}");
+    // int8 rows need a scale each and must start on multiples of the head width.
     let (q8, sc) = (vec![1i8; 64 * h * d], vec![0.1f32; 64 * h]);
     let int8 = KvBlock { k: KvData::I8 { q: &q8, scale: &sc }, v: KvData::I8 { q: &q8, scale: &sc }, ..blk };
-    let e = k.run(&Sequential, shape, &q, h * d, &int8, &mut out, h * d, &mut s).unwrap_err();
-    assert!(matches!(e, Error::BadInput { what: "attention_bf16: KV block is int8 or shorter than its strides imply" }), "{e:?}");
+    for bad in [KvBlock { k: KvData::I8 { q: &q8, scale: &sc[1..] }, ..int8 }, KvBlock { token_stride: h * d + 1, len: 60, ..int8 }] {
+        let e = k.run(&Sequential, shape, &q, h * d, &bad, &mut out, h * d, &mut s).unwrap_err();
+        assert!(matches!(e, Error::BadInput { what: "attention_bf16: KV block shorter than its strides imply" }), "{e:?}");
+    }
     let e = k.run(&Sequential, shape, &q[..10], h * d, &blk, &mut out, h * d, &mut s).unwrap_err();
     assert!(matches!(e, Error::BadInput { what: "attention: query or output buffer too short" }), "{e:?}");
-    // The dispatch sends int8 pages to the int8 kernels, which take them.
+    // int8 pages run (every key 0.1, so every output 0.1 within bf16 rounding).
+    k.run(&Sequential, shape, &q, h * d, &int8, &mut out, h * d, &mut s).unwrap();
+    assert!(out.iter().all(|x| (x - 0.1).abs() < 1e-3), "{:?}", &out[..4]);
     AttentionKernel::Bf16(k).run(&Sequential, shape, &q, h * d, &int8, &mut out, h * d, &mut s).unwrap();
     // No AMX without the tile permission.
     assert!(Bf16AttnIsa::Amx.kernel(&Cpu::detect(false)).is_none());

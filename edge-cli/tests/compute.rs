@@ -110,6 +110,18 @@ fn each_precision_runs_and_names_its_kernels() {
     };
     assert_eq!(summary(&out)["kernels"]["attention"], want.as_str());
     assert_eq!(ctx.attention(Compute::F32).path(KvStorage::Int8).name(), want);
+    // Under bf16 compute the int8 pages take the precision's attention where the CPU has a
+    // bf16 one (the rows widened per chunk), else the int8 dot products as above.
+    let out = d.join("out-kv-int8-bf16");
+    let o = run_kv(&f32_file, &out, "bf16", "int8");
+    assert!(o.status.success(), "{}", common::stderr(&o));
+    let named = ctx.attention(Compute::Bf16).path(KvStorage::Int8).name();
+    assert_eq!(summary(&out)["kernels"]["attention"], named);
+    if ctx.attention(Compute::Bf16) != ivggt_core::kernels::attention::AttentionKernel::F32 {
+        assert_eq!(named, ctx.attention(Compute::Bf16).path(KvStorage::Float).name());
+    } else {
+        assert_eq!(named, want);
+    }
     // auto: the fastest precision this CPU has for the file's weights.
     for (model, int8) in [(&f32_file, false), (&int8_file, true)] {
         let out = d.join(format!("out-auto-{int8}"));

@@ -292,6 +292,32 @@ pub(super) unsafe fn convert(blk: &KvBlock<'_>, first: usize, len: usize, d: usi
             }
             true
         }
+        // int8 rows: `q · scale` in f32 (`vcvtdq2ps` is exact on bytes, then one product, as
+        // `q as f32 * scale`), rounded by the definition's integer rounding (`bf16_round`: a
+        // product of a tiny scale may be subnormal, which `vcvtneps2bf16` would flush).
+        (KvData::I8 { q: kq, scale: ks }, KvData::I8 { q: vq, scale: vs }) if d.is_multiple_of(16) => {
+            for j in 0..len {
+                let o = first + j * blk.token_stride;
+                // Rows start on multiples of d (`block_ok`), so the row's scale is at o / d.
+                for (src, sc, dst) in [(kq, ks, &mut kb[j * dp..j * dp + d]), (vq, vs, &mut vrow[j * dp..j * dp + d])] {
+                    let (row, scale) = (&src[o..o + d], sc[o / d]);
+                    for e in (0..d).step_by(16) {
+                        // SAFETY: 16 values at e < d of the row and of its destination (sliced
+                        // above); AVX-512F present (the kernel's contract).
+                        unsafe {
+                            let x = _mm512_cvtepi32_ps(_mm512_cvtepi8_epi32(_mm_loadu_si128(row.as_ptr().add(e).cast())));
+                            let b = _mm512_srli_epi32::<16>(bf16_round(_mm512_mul_ps(x, _mm512_set1_ps(scale))));
+                            _mm256_storeu_si256(dst.as_mut_ptr().add(e).cast(), _mm512_cvtepi32_epi16(b));
+                        }
+                    }
+                }
+            }
+            if len < KT {
+                kb[len * dp..KT * dp].fill(0);
+                vrow[len * dp..KT * dp].fill(0);
+            }
+            true
+        }
         _ => convert_rows(blk, first, len, d, dp, kb, vrow),
     };
     if !ok {

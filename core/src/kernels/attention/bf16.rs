@@ -2,11 +2,12 @@
 //! pre-scaled queries, the keys, the softmax weights P and the values rounded to bf16 (nearest
 //! even), every product summed in f32; the online softmax (running max and sum, the rescale)
 //! is the f32 kernel's, in f32, with a shorter exponential ([`exp2_weight`]: degree 5,
-//! relative error < 3e-7). Reads f32 and f16 KV pages; int8 pages stay with `int8_dot` (the
-//! dispatch in [`super::AttentionKernel`] sends them there).
+//! relative error < 3e-7). Reads f32, f16 and int8 KV pages (int8 rows widened as `q · scale`
+//! in f32, then rounded like the others).
 //!
 //! The definition every path computes (the portable one in plain Rust, the tests' reference):
-//! - `q̃ = bf16(q · log2(e)/√d)`, `k̃ = bf16(k)`, `ṽ = bf16(v)` (f16 pages widened exactly first),
+//! - `q̃ = bf16(q · log2(e)/√d)`, `k̃ = bf16(k)`, `ṽ = bf16(v)` (f16 pages widened exactly first; int8 rows
+//!   widened to `q · scale` in f32),
 //! - `s_j = Σ_e q̃_e · k̃_je` in f32 (each product exact; the AMX unit's order is its own),
 //! - per chunk of [`KT`] keys: `m' = max(m, max_j s_j)`, `p_j = exp2(s_j − m')`, `l' = l·exp2(m −
 //!   m') + Σ_j p_j` (f32, the unrounded `p_j`; even and odd keys summed apart, then added), `o' = o·exp2(m − m') + Σ_j bf16(p_j) · ṽ_j`,
@@ -207,9 +208,9 @@ fn attention_bf16(
     }
     check_rows(shape, q.len(), q_stride, out.len(), out_stride)?;
     let mut bad = false;
-    kv.for_each_block(&mut |b| bad |= !block_ok(b, heads, d) || matches!(b.k, KvData::I8 { .. }));
+    kv.for_each_block(&mut |b| bad |= !block_ok(b, heads, d));
     if bad {
-        return Err(Error::BadInput { what: "attention_bf16: KV block is int8 or shorter than its strides imply" });
+        return Err(Error::BadInput { what: "attention_bf16: KV block shorter than its strides imply" });
     }
     let threads = par.threads().max(1);
     let group = super::item_queries(n, heads, threads);
@@ -618,6 +619,7 @@ impl Next<'_, '_> {
         let (k, v, size): (*const u8, *const u8, usize) = match (self.blk.k, self.blk.v) {
             (KvData::F32(k), KvData::F32(v)) => (k.as_ptr().cast(), v.as_ptr().cast(), 4),
             (KvData::F16(k), KvData::F16(v)) => (k.as_ptr().cast(), v.as_ptr().cast(), 2),
+            (KvData::I8 { q: k, .. }, KvData::I8 { q: v, .. }) => (k.as_ptr().cast(), v.as_ptr().cast(), 1),
             _ => (core::ptr::null(), core::ptr::null(), 0),
         };
         let (k, v) = (k.wrapping_add(self.first * size), v.wrapping_add(self.first * size));
@@ -862,6 +864,19 @@ pub(super) fn convert_rows(b: &KvBlock<'_>, first: usize, len: usize, d: usize, 
                 }
                 for (dst, x) in vrow[j * dp..j * dp + d].iter_mut().zip(&v[o..o + d]) {
                     *dst = bf16_bits(f16_bits_to_f32(x.to_bits()));
+                }
+            }
+        }
+        // int8 rows widened as everywhere else (`q · scale` in f32, the row's scale at
+        // `o / d`: `block_ok` checked the rows start on multiples of d), then rounded.
+        (KvData::I8 { q: kq, scale: ks }, KvData::I8 { q: vq, scale: vs }) => {
+            for j in 0..len {
+                let o = first + j * ts;
+                for (dst, &x) in kb[j * dp..j * dp + d].iter_mut().zip(&kq[o..o + d]) {
+                    *dst = bf16_bits(x as f32 * ks[o / d]);
+                }
+                for (dst, &x) in vrow[j * dp..j * dp + d].iter_mut().zip(&vq[o..o + d]) {
+                    *dst = bf16_bits(x as f32 * vs[o / d]);
                 }
             }
         }
