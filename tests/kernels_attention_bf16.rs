@@ -69,9 +69,11 @@ struct Kv {
 enum Store {
     F32(Vec<(Vec<f32>, Vec<f32>)>),
     F16(Vec<(Vec<f16>, Vec<f16>)>),
-    /// Per buffer: bytes and one scale per `d` values (the KV arena's int8 rows).
-    I8(Vec<((Vec<i8>, Vec<f32>), (Vec<i8>, Vec<f32>))>),
+    I8(Vec<(Int8Rows, Int8Rows)>),
 }
+
+/// One buffer of int8 rows: bytes and one scale per `d` values (the KV arena's layout).
+type Int8Rows = (Vec<i8>, Vec<f32>);
 
 /// How the pages store the keys and values.
 #[derive(Clone, Copy, Debug, PartialEq)]
