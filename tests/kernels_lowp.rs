@@ -1057,3 +1057,34 @@ fn a_fused_epilogue_of_the_wrong_width_is_refused() {
     let e = matmul_bf16_then(&Sequential, &kern, &[1.0; 16], m, &pw, None, &ep, &mut y, n, &mut scratch).unwrap_err();
     assert_eq!(e, Error::BadInput { what: "epilogue: LayerScale gamma shorter than the output width" });
 }
+
+/// Packing reads row-major f32 and f16 weights a row slice at a time (the transformer blocks'
+/// layout) and everything else value by value: the same logical matrix stored row-major and
+/// K-major, as f32 and as f16, packs to the same bits for every bf16 kernel's layout this CPU
+/// has (ragged N and K: padding rows and columns zero).
+#[test]
+fn bf16_packing_is_the_same_from_every_storage() {
+    let cpu = cpu();
+    let mut rng = Rng(0x51ed_2701_0a3c_99b1);
+    for (n, k) in [(1, 1), (17, 33), (64, 64), (50, 100), (3, 4096)] {
+        let w = rng.vec(n * k, 3.0);
+        let wt: Vec<f32> = (0..k * n).map(|i| w[(i % n) * k + i / n]).collect();
+        let (h, ht): (Vec<f16>, Vec<f16>) = (w.iter().map(|x| f16::from_f32(*x)).collect(), wt.iter().map(|x| f16::from_f32(*x)).collect());
+        for (_, kern) in bf16_kernels(&cpu) {
+            let pack = |m: Matrix<'_>| {
+                let mut p = vec![0xffffu16; packed_bf16_len(n, k)];
+                pack_bf16_for(&kern, &m, &mut p).unwrap();
+                p
+            };
+            let rows = pack(Matrix { data: WeightData::F32(&w), rows: n, cols: k, k_major: false });
+            let cols = pack(Matrix { data: WeightData::F32(&wt), rows: n, cols: k, k_major: true });
+            assert_eq!(rows, cols, "{} f32, {n}x{k}", kern.name());
+            let rows16 = pack(Matrix { data: WeightData::F16(&h), rows: n, cols: k, k_major: false });
+            let cols16 = pack(Matrix { data: WeightData::F16(&ht), rows: n, cols: k, k_major: true });
+            assert_eq!(rows16, cols16, "{} f16, {n}x{k}", kern.name());
+            // Every slot written: the real values' bits, the padding zero.
+            let nonzero = rows.iter().filter(|&&v| v != 0).count();
+            assert!(rows.iter().all(|&v| v != 0xffff) && nonzero <= n * k && nonzero >= n * k * 9 / 10, "{}: {nonzero} of {}", kern.name(), n * k);
+        }
+    }
+}

@@ -427,6 +427,17 @@ fn pack_bf16_grouped<'a>(w: &Matrix<'_>, taps: usize, dst: &'a mut [u16], g: usi
     check_len("lowp::pack_bf16: destination", len, dst.len())?;
     let kp = round_up(k, BF16_KB);
     let dst = &mut dst[..len];
+    match (w.data, taps, w.k_major) {
+        (WeightData::F32(d), 1, false) => {
+            pack_bf16_rows(d, |x| x, n, k, kp, g, dst);
+            return Ok(PackedBf16 { n, k, kgroup: g, data: dst });
+        }
+        (WeightData::F16(d), 1, false) => {
+            pack_bf16_rows(d, |x| x.to_f32(), n, k, kp, g, dst);
+            return Ok(PackedBf16 { n, k, kgroup: g, data: dst });
+        }
+        _ => {}
+    }
     // `max(1)`: with K = 0 there is nothing to pack (and a chunk size must not be 0).
     for (p, panel) in dst.chunks_exact_mut((kp * PANEL).max(1)).enumerate() {
         for (j, pair) in panel.chunks_exact_mut(g).enumerate() {
@@ -439,6 +450,26 @@ fn pack_bf16_grouped<'a>(w: &Matrix<'_>, taps: usize, dst: &'a mut [u16], g: usi
         }
     }
     Ok(PackedBf16 { n, k, kgroup: g, data: dst })
+}
+
+/// [`pack_bf16_grouped`] for row-major f32 / f16 weights in torch's K order (the transformer blocks':
+/// ~95% of a model's values): each output row read as a slice, `g` values at a time, instead of
+/// one `Matrix::at` dispatch per value — packing is what `ivggt run --compute bf16` waits for
+/// before the first frame (~1.2 G values for the published model; ~5 ns a value that way). The
+/// same values in the same slots, so the same bits.
+fn pack_bf16_rows<T: Copy>(d: &[T], widen: impl Fn(T) -> f32, n: usize, k: usize, kp: usize, g: usize, dst: &mut [u16]) {
+    for (p, panel) in dst.chunks_exact_mut((kp * PANEL).max(1)).enumerate() {
+        for r in 0..PANEL {
+            let col = p * PANEL + r;
+            let row = if col < n { &d[col * k..(col + 1) * k] } else { &[] };
+            for (kb, slot) in panel.chunks_exact_mut(PANEL * g).enumerate() {
+                let src = row.get(kb * g..).unwrap_or(&[]);
+                for (i, v) in slot[r * g..(r + 1) * g].iter_mut().enumerate() {
+                    *v = src.get(i).map_or(0, |x| bf16::from_f32(widen(*x)).to_bits());
+                }
+            }
+        }
+    }
 }
 
 /// int8 weights in the quad layout, their per-output sums and scales.
