@@ -67,6 +67,24 @@ fn run_kv<'a>(cfg: ModelConfig, src: &dyn WeightSource<'a>, compute: Compute, kv
     r
 }
 
+/// The tiny model's f32 file and its int8 conversion (`ivggt convert`'s), in a temporary
+/// folder named after `tag` (the caller removes it).
+fn tiny_files(tag: &str) -> (std::path::PathBuf, ModelFile, ModelFile) {
+    let dir = std::env::temp_dir().join(format!("ivggt-compute-{tag}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let int8_path = dir.join("tiny_int8.safetensors");
+    convert(&golden("tiny_model.safetensors"), &int8_path, TargetDtype::I8).unwrap();
+    let (f32_file, int8_file) = (ModelFile::open(&golden("tiny_model.safetensors")).unwrap(), ModelFile::open(&int8_path).unwrap());
+    (dir, f32_file, int8_file)
+}
+
+/// A golden stream's frames (CHW, one after another) and their height and width.
+fn stream_frames(name: &str) -> (Vec<f32>, usize, usize) {
+    let images = Tensors::load(&golden(&format!("{name}.safetensors")));
+    let im = images.get("images");
+    (im.f32(), im.shape[2], im.shape[3])
+}
+
 /// Worst max error over the outputs, printing each.
 fn compare(what: &str, b: &Run, a: &Run) -> f64 {
     let mut worst = 0f64;
@@ -102,12 +120,7 @@ fn least_shared(what: &str, a: &Run, b: &Run) -> f64 {
 fn each_compute_precision_stays_close_to_the_f32_model() {
     let ctx = ctx();
     eprintln!("kernels: bf16 {}, int8 {}", ctx.gemm_bf16().name(), ctx.gemm_i8().name());
-    let f32_file = ModelFile::open(&golden("tiny_model.safetensors")).unwrap();
-    let dir = std::env::temp_dir().join(format!("ivggt-compute-acc-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let int8_path = dir.join("tiny_int8.safetensors");
-    convert(&golden("tiny_model.safetensors"), &int8_path, TargetDtype::I8).unwrap();
-    let int8_file = ModelFile::open(&int8_path).unwrap();
+    let (dir, f32_file, int8_file) = tiny_files("acc");
     let cfg = f32_file.config();
     // (stream, budget, [bf16, int8] bounds on the worst relative error of any output, least
     // share of kept entries on any frame, most tokens a budget or length may differ by).
@@ -123,11 +136,8 @@ fn each_compute_precision_stays_close_to_the_f32_model() {
         ("tiny_stream_evict_tight", 1440, [3e-1, 4.5e-1], [0.83, 0.76], 2),
     ];
     for (name, total, bounds, shares, max_diff) in cases {
-        let images = Tensors::load(&golden(&format!("{name}.safetensors")));
-        let im = images.get("images");
-        let (s, h, w) = (im.shape[0], im.shape[2], im.shape[3]);
-        let im = im.f32();
-        let imgs: Vec<&[f32]> = (0..s).map(|f| &im[f * 3 * h * w..(f + 1) * 3 * h * w]).collect();
+        let (im, h, w) = stream_frames(name);
+        let imgs: Vec<&[f32]> = im.chunks_exact(3 * h * w).collect();
         let evicts = total < 1_000_000;
         let reference = run(cfg, &&f32_file, Compute::F32, &ctx, &Sequential, h, w, &imgs, total, evicts);
         for (i, (compute, src)) in [(Compute::Bf16, &f32_file), (Compute::Int8, &int8_file)].into_iter().enumerate() {
@@ -164,12 +174,7 @@ fn each_compute_precision_stays_close_to_the_f32_model() {
 fn low_precision_compute_over_int8_kv_stays_close_to_the_f32_model() {
     let ctx = ctx();
     eprintln!("attention over int8 pages: bf16 {}, int8 {}", ctx.attention(Compute::Bf16).path(KvStorage::Int8).name(), ctx.attention(Compute::Int8).path(KvStorage::Int8).name());
-    let f32_file = ModelFile::open(&golden("tiny_model.safetensors")).unwrap();
-    let dir = std::env::temp_dir().join(format!("ivggt-compute-kv8-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let int8_path = dir.join("tiny_int8.safetensors");
-    convert(&golden("tiny_model.safetensors"), &int8_path, TargetDtype::I8).unwrap();
-    let int8_file = ModelFile::open(&int8_path).unwrap();
+    let (dir, f32_file, int8_file) = tiny_files("kv8");
     let cfg = f32_file.config();
     // (stream, budget, [bf16, int8] bounds on the worst relative error, least kept share).
     // Measured on Zen 5 (avx512-bf16 attention), worst output: bf16 2.4e-2 / 9.6e-2, int8
@@ -180,11 +185,8 @@ fn low_precision_compute_over_int8_kv_stays_close_to_the_f32_model() {
         ("tiny_stream_evict", 1680, [3e-1, 4.5e-1], [0.84, 0.79]),
     ];
     for (name, total, bounds, shares) in cases {
-        let images = Tensors::load(&golden(&format!("{name}.safetensors")));
-        let im = images.get("images");
-        let (s, h, w) = (im.shape[0], im.shape[2], im.shape[3]);
-        let im = im.f32();
-        let imgs: Vec<&[f32]> = (0..s).map(|f| &im[f * 3 * h * w..(f + 1) * 3 * h * w]).collect();
+        let (im, h, w) = stream_frames(name);
+        let imgs: Vec<&[f32]> = im.chunks_exact(3 * h * w).collect();
         let evicts = total < 1_000_000;
         let reference = run(cfg, &&f32_file, Compute::F32, &ctx, &Sequential, h, w, &imgs, total, evicts);
         for (i, (compute, src)) in [(Compute::Bf16, &f32_file), (Compute::Int8, &int8_file)].into_iter().enumerate() {

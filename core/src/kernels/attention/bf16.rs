@@ -662,9 +662,6 @@ impl Ctx<'_> {
     #[inline(always)]
     unsafe fn run_tiles<P: Products>(&self, b: &mut Bufs<'_>, len: usize, next: Option<Next<'_, '_>>, tiles: usize) {
         let dp = self.dp;
-        let (kl, vl, stride, per_row) = next.map_or((core::ptr::null(), core::ptr::null(), 0, 0), |n| n.lines(self.d));
-        let rows = next.map_or(0, |n| n.len);
-        let total = 2 * rows * per_row;
         // A software pipeline over the tiles: while the vector units take tile t's
         // exponentials, the AMX unit computes tile t+1's scores and tile t-1's P·V, so each
         // product reads a buffer stored one whole step earlier (a tile load or a vector load
@@ -691,12 +688,7 @@ impl Ctx<'_> {
                 queries: b.qb.as_ptr().wrapping_add(((t + 2) % tiles) * LANES * dp).cast(),
                 acc: b.ot.as_ptr().wrapping_add(((t + 1) % tiles) * LANES * dp).cast(),
             };
-            // This tile's share of the next chunk's lines (addresses only: a prefetch never
-            // faults).
-            for i in t * total / tiles..(t + 1) * total / tiles {
-                let (base, i) = if i < rows * per_row { (kl, i) } else { (vl, i - rows * per_row) };
-                super::prefetch(base.wrapping_add((i / per_row) * stride + (i % per_row) * 64).cast());
-            }
+            self.prefetch_part(next, t, tiles);
             let ot = &mut b.ot[t * LANES * dp..(t + 1) * LANES * dp];
             // SAFETY: as above.
             unsafe { P::softmax(sb[t % 2], len, &mut b.m[t * LANES..][..LANES], &mut b.l[t * LANES..][..LANES], pbs[t % 2], ot, ahead) };
@@ -719,9 +711,6 @@ impl Ctx<'_> {
     #[inline(always)]
     unsafe fn run_tile_pairs<P: Products>(&self, b: &mut Bufs<'_>, len: usize, next: Option<Next<'_, '_>>, tiles: usize) {
         let dp = self.dp;
-        let (kl, vl, stride, per_row) = next.map_or((core::ptr::null(), core::ptr::null(), 0, 0), |n| n.lines(self.d));
-        let rows = next.map_or(0, |n| n.len);
-        let total = 2 * rows * per_row;
         let steps = tiles.div_ceil(2);
         // SAFETY (all products): the buffers have the sizes the contract names (`item`): qb
         // and ot hold `tiles` tiles, s and pb two.
@@ -746,12 +735,7 @@ impl Ctx<'_> {
                 // SAFETY: as above.
                 unsafe { Self::pair_scores::<P>(b, t + 2, tiles, dp) };
             }
-            // This pair's share of the next chunk's lines (addresses only: a prefetch never
-            // faults).
-            for i in step * total / steps..(step + 1) * total / steps {
-                let (base, i) = if i < rows * per_row { (kl, i) } else { (vl, i - rows * per_row) };
-                super::prefetch(base.wrapping_add((i / per_row) * stride + (i % per_row) * 64).cast());
-            }
+            self.prefetch_part(next, step, steps);
             let ot = b.ot[t * LANES * dp..].as_mut_ptr();
             // SAFETY: as above.
             unsafe {
@@ -761,6 +745,20 @@ impl Ctx<'_> {
                     P::weighted_values(b.vt.as_ptr(), b.pb.as_ptr(), ot, dp)
                 }
             };
+        }
+    }
+
+    /// Share `part` of `parts` of `next`'s K and V rows asked into L1, as cache lines (the
+    /// tiles' steps of one chunk together ask for all of the next one). Only addresses: a
+    /// prefetch never faults.
+    #[inline(always)]
+    fn prefetch_part(&self, next: Option<Next<'_, '_>>, part: usize, parts: usize) {
+        let Some(n) = next else { return };
+        let (kl, vl, stride, per_row) = n.lines(self.d);
+        let k_lines = n.len * per_row;
+        for i in part * 2 * k_lines / parts..(part + 1) * 2 * k_lines / parts {
+            let (base, i) = if i < k_lines { (kl, i) } else { (vl, i - k_lines) };
+            super::prefetch(base.wrapping_add((i / per_row) * stride + (i % per_row) * 64).cast());
         }
     }
 
