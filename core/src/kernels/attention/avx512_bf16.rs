@@ -1,14 +1,17 @@
 //! The bf16 attention on AVX512-BF16 without AMX (Zen 4, Zen 5; Sapphire Rapids runs AMX):
 //! both products on `vdpbf16ps`, and the vector steps every x86 bf16 path shares (the AMX
 //! products in `amx_bf16` use them too): queries scaled and rounded in zmm, f16 pages
-//! converted by `vcvtneps2bf16`, V transposed in registers, the online-softmax step on one zmm
-//! per key row.
+//! converted by `vcvtneps2bf16` and int8 rows widened and rounded, V transposed in registers,
+//! the online-softmax step on one zmm per key row.
 //!
-//! Products, one tile of 16 queries (the lanes) at a time, as [`super::bf16`] lays them out:
-//! - scores: per 32-element pair row of the queries (one zmm: 16 lanes × a pair), each of 16
-//!   keys' pair broadcast as one dword and `vdpbf16ps`-ed into that key's accumulator;
-//! - `o += P·V`: per key pair, the weights' pair row (one zmm) against each of 16 output
-//!   elements' value pair (`vt[e][2p..2p + 2]`, broadcast), 16 accumulators at a time.
+//! Products, a tile of 16 queries (the lanes) as [`super::bf16`] lays them out, two adjacent
+//! tiles per call in the chunk loop (`scores_pair`, `weighted_values_pair`; one tile for an odd
+//! last one):
+//! - scores: per 32-element pair row of the queries (one zmm: 16 lanes × a pair), each key's
+//!   pair broadcast as one dword and `vdpbf16ps`-ed into that key's accumulator of each tile
+//!   (8 keys × 2 tiles at a time; 16 keys of one tile in `scores`);
+//! - `o += P·V`: per key pair, the weights' pair row (one zmm) against each output element's
+//!   value pair (`vt[e][2p..2p + 2]`, broadcast), 8 elements × 2 tiles at a time.
 //!
 //! Each instruction adds a pair of exact bf16 products into f32 (`vdpbf16ps` flushes
 //! subnormal inputs and results, as the AMX unit does), so the sums differ from the portable
@@ -24,7 +27,7 @@ use core::arch::x86_64::*;
 const BLOCK: usize = 16;
 /// Keys (elements) per block when two tiles share each broadcast: 2 × 8 accumulators, the two
 /// tiles' rows in two more. A broadcast per two instructions instead of one: in L1, 16 query
-/// lanes × 16 keys ran at ~300–350 GFLOP/s a Zen 5 core, 2 tiles × 8 keys at ~400–415.
+/// lanes × 16 keys ran at ~300–350 GFLOP/s a Zen 5 core, 2 tiles × 8 keys at ~400–430.
 const PAIR_BLOCK: usize = 8;
 
 struct Dpbf16;

@@ -23,7 +23,8 @@
 //! - a K chunk `[KT][dp]` (A of `Sᵀ`) and a V chunk transposed `[dp][KT]` (A of `Oᵀ`), converted
 //!   once per chunk and read by every tile of the item,
 //! - the weights of a tile and chunk `[KT/2][LANES][2]` (B of `Oᵀ`) and its scores `[KT][LANES]`,
-//!   two of each: tile t's P·V runs one step after its softmax (`Ctx::chunk`'s pipeline),
+//!   two of each: tile t's P·V runs one step after its softmax (`Ctx::chunk`'s pipeline), or
+//!   one pair's where the products take two tiles per call (`Products::PAIRED`),
 //! - the accumulator `[tile][dp][LANES]` f32 (C of `Oᵀ`).
 
 use super::{block_ok, check_rows, f16_bits_to_f32, EXP2_MIN, ROUND_MAGIC, write_group, Heads, KvBlock, KvBlocks, KvData, RawOut, LANES};
@@ -702,9 +703,9 @@ impl Ctx<'_> {
     /// [`Ctx::chunk`]'s loop for paired products, one pair of tiles per step (an odd last
     /// tile alone): the pair's two softmax steps, the next pair's scores, the pair's P·V. The
     /// scores and weights then each fit the one pair of buffers there is, and each product
-    /// reads what was stored a whole product earlier (the softmax right after the scores it
-    /// reads waited for them: ~+30% on its share). The same sums as [`Ctx::run_tiles`], so
-    /// the same bits.
+    /// reads what was stored a whole product earlier (scores, softmax, P·V of one pair in
+    /// turn measured 139–141 ms at 1041 queries × 10k keys × 16 heads on a Zen 5 core, this
+    /// order 133). The same sums as [`Ctx::run_tiles`], so the same bits.
     ///
     /// # Safety
     /// As for [`Ctx::chunk`].
