@@ -428,11 +428,11 @@ fn pack_bf16_grouped<'a>(w: &Matrix<'_>, taps: usize, dst: &'a mut [u16], g: usi
     let kp = round_up(k, BF16_KB);
     let dst = &mut dst[..len];
     match (w.data, taps, w.k_major) {
-        (WeightData::F32(d), 1, false) => {
+        (WeightData::F32(d), 1, false) if d.len() >= n * k => {
             pack_bf16_rows(d, |x| x, n, k, kp, g, dst);
             return Ok(PackedBf16 { n, k, kgroup: g, data: dst });
         }
-        (WeightData::F16(d), 1, false) => {
+        (WeightData::F16(d), 1, false) if d.len() >= n * k => {
             pack_bf16_rows(d, |x| x.to_f32(), n, k, kp, g, dst);
             return Ok(PackedBf16 { n, k, kgroup: g, data: dst });
         }
