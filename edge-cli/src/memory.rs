@@ -160,6 +160,18 @@ pub fn prefault(buf: &mut [u8]) {
     }
 }
 
+/// [`prefault`] split over `par`'s threads, each a contiguous share of the pages.
+pub fn prefault_on(par: &dyn ivggt_core::Parallel, buf: &mut [u8]) {
+    let tasks = par.threads().max(1);
+    let share = buf.len().div_ceil(tasks).next_multiple_of(page_size()).max(1);
+    let chunks: Vec<std::sync::Mutex<&mut [u8]>> = buf.chunks_mut(share).map(std::sync::Mutex::new).collect();
+    par.run(chunks.len(), &|t| {
+        if let Ok(mut c) = chunks[t].lock() {
+            prefault(&mut c);
+        }
+    });
+}
+
 /// Locks `buf` into RAM (`mlock`: never swapped out; faults it in). `what` names it in errors.
 pub fn lock(buf: &[u8], what: &str) -> Result<()> {
     if buf.is_empty() {
@@ -175,4 +187,32 @@ pub fn lock(buf: &[u8], what: &str) -> Result<()> {
         )));
     }
     Ok(())
+}
+
+#[cfg(all(test, target_os = "linux"))]
+mod tests {
+    /// `prefault_on` backs every page of the buffer (checked page by page with `mincore`,
+    /// before anything reads it) and leaves the zeros, for sizes from none to a ragged 64 MB
+    /// (above glibc's largest mmap threshold, so its pages start out unbacked) over two threads.
+    #[test]
+    fn prefault_on_backs_every_page_and_keeps_the_zeros() {
+        let par = crate::exec::executor(2).unwrap();
+        let page = super::page_size();
+        for len in [0usize, 1, page + 1, (64 << 20) + 5] {
+            let mut buf: Vec<u8> = super::zeroed(len, "test buffer").unwrap();
+            super::prefault_on(&*par, &mut buf);
+            if len > 0 {
+                let start = buf.as_ptr() as usize / page * page;
+                let pages = (buf.as_ptr() as usize + len - start).div_ceil(page);
+                let mut resident = vec![0u8; pages];
+                // SAFETY: [start, start + pages·page) covers the live buffer, page-aligned;
+                // `resident` has one byte per page.
+                let r = unsafe { libc::mincore(start as *mut libc::c_void, pages * page, resident.as_mut_ptr().cast()) };
+                assert_eq!(r, 0, "mincore: {}", std::io::Error::last_os_error());
+                let missing = resident.iter().filter(|&&b| b & 1 == 0).count();
+                assert_eq!(missing, 0, "{len} bytes: {missing} of {pages} pages not resident");
+            }
+            assert!(buf.iter().all(|&b| b == 0), "{len} bytes: contents changed");
+        }
+    }
 }

@@ -186,6 +186,9 @@ pub fn stream(
     // Everything is allocated here, once: the packed weights first, so their source pages can
     // be released before the forecast is checked and the arenas are allocated.
     let mut packed = alloc_u8(packed_bytes as u64, "packed weights")?;
+    // The kernel zeroes each fresh page as packing first writes it (most of the time before
+    // the first frame once packing is fast): on every thread at once instead of packing's one.
+    crate::memory::prefault_on(&par, &mut packed);
     let model = model
         .pack(compute, &ctx, &mut packed)
         .map_err(|e| Error::new(format!("model {}: cannot pack the weights for {} compute: {e}", label.name, compute.name())))?;
