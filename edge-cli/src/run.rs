@@ -218,7 +218,7 @@ pub fn stream(
     let mut cam = alloc_u8(sizes.camera_arena_bytes, "camera KV arena")?;
     if a.prefault {
         for (buf, what) in [(bytemuck::cast_slice_mut(&mut ws[..]), "workspace"), (&mut kv[..], "KV arena"), (&mut cam[..], "camera KV arena")] {
-            crate::memory::prefault(buf);
+            crate::memory::prefault_on(&par, buf);
             if a.lock_memory {
                 crate::memory::lock(buf, what)?;
             }
