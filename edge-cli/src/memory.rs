@@ -160,16 +160,13 @@ pub fn prefault(buf: &mut [u8]) {
     }
 }
 
-/// [`prefault`] split over `par`'s threads, each a contiguous share of the pages.
+/// [`prefault`] split over `par`'s threads, each a contiguous share of whole pages (the core's
+/// row split, a page a row); the last partial page on this thread.
 pub fn prefault_on(par: &dyn ivggt_core::Parallel, buf: &mut [u8]) {
-    let tasks = par.threads().max(1);
-    let share = buf.len().div_ceil(tasks).next_multiple_of(page_size()).max(1);
-    let chunks: Vec<std::sync::Mutex<&mut [u8]>> = buf.chunks_mut(share).map(std::sync::Mutex::new).collect();
-    par.run(chunks.len(), &|t| {
-        if let Ok(mut c) = chunks[t].lock() {
-            prefault(&mut c);
-        }
-    });
+    let page = page_size();
+    ivggt_core::parallel::for_row_chunks(par, buf, page, &|_, pages| prefault(pages));
+    let whole = buf.len() / page * page;
+    prefault(&mut buf[whole..]);
 }
 
 /// Locks `buf` into RAM (`mlock`: never swapped out; faults it in). `what` names it in errors.
