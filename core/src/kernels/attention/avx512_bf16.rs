@@ -17,7 +17,7 @@
 //! subnormal inputs and results, as the AMX unit does), so the sums differ from the portable
 //! definition's only in order and rounding of f32 additions (within the bound of the tests).
 
-use super::bf16::{convert_rows, EXP2_W, transpose_v, Ahead, Bufs, Ctx, Next, Products, KT};
+use super::bf16::{convert_rows, zero_past, EXP2_W, transpose_v, Ahead, Bufs, Ctx, Next, Products, KT};
 use super::x86::transpose16;
 use super::{KvBlock, KvBlocks, KvData, EXP2_MIN, LANES};
 use core::arch::x86_64::*;
@@ -289,10 +289,7 @@ pub(super) unsafe fn convert(blk: &KvBlock<'_>, first: usize, len: usize, d: usi
                     }
                 }
             }
-            if len < KT {
-                kb[len * dp..KT * dp].fill(0);
-                vrow[len * dp..KT * dp].fill(0);
-            }
+            zero_past(len, dp, kb, vrow);
             true
         }
         // int8 rows: `q · scale` in f32 (`vcvtdq2ps` is exact on bytes, then one product, as
@@ -315,10 +312,7 @@ pub(super) unsafe fn convert(blk: &KvBlock<'_>, first: usize, len: usize, d: usi
                     }
                 }
             }
-            if len < KT {
-                kb[len * dp..KT * dp].fill(0);
-                vrow[len * dp..KT * dp].fill(0);
-            }
+            zero_past(len, dp, kb, vrow);
             true
         }
         _ => convert_rows(blk, first, len, d, dp, kb, vrow),

@@ -697,9 +697,7 @@ impl Ctx<'_> {
         // SAFETY: as above.
         unsafe { P::weighted_values(b.vt.as_ptr(), pbs[(tiles - 1) % 2].as_ptr(), b.ot[(tiles - 1) * LANES * dp..].as_mut_ptr(), dp) };
     }
-}
 
-impl Ctx<'_> {
     /// [`Ctx::chunk`]'s loop for paired products, one pair of tiles per step (an odd last
     /// tile alone): the pair's two softmax steps, the next pair's scores, the pair's P·V. The
     /// scores and weights then each fit the one pair of buffers there is, and each product
@@ -881,11 +879,17 @@ pub(super) fn convert_rows(b: &KvBlock<'_>, first: usize, len: usize, d: usize, 
         }
         _ => return false,
     }
+    zero_past(len, dp, kb, vrow);
+    true
+}
+
+/// Zeroes the K and V rows past a chunk of `len < KT` keys (they score 0 and weigh nothing).
+#[inline(always)]
+pub(super) fn zero_past(len: usize, dp: usize, kb: &mut [u16], vrow: &mut [u16]) {
     if len < KT {
         kb[len * dp..KT * dp].fill(0);
         vrow[len * dp..KT * dp].fill(0);
     }
-    true
 }
 
 /// `vt[e][j] = vrow[j][e]` for `e < d` and all `KT` keys (rows past the chunk are zero in
