@@ -532,13 +532,19 @@ unsafe trait Dot {
     /// # Safety
     /// Pointers valid for those extents.
     unsafe fn qk(qt: *const u8, k: *const i8, stride: usize, ksum: *const i32, n: usize, d: usize, dots: *mut i32);
-    /// `acc[e][lane] = Σ_j pq[j][lane] · v8[j][e]` for `e < de`, over `kq` groups of 4 keys:
-    /// `pq` (`[kq][LANES][4]`), key group `g`'s 4 values of element `e` at `vt + (g · stride +
-    /// e) · 4`.
+    /// `ot[e][lane] = ot[e][lane] · corr[lane] + (Σ_j pq[j][lane] · v8[j][e]) as f32 ·
+    /// ps[lane]` for `e < d` (two products, then the sum: no fused multiply-add, so every path
+    /// rounds as the scalar one), over `kq` groups of 4 keys: `pq` (`[kq][LANES][4]`), key
+    /// group `g`'s 4 values of element `e` at `vt + (g · stride + e) · 4`.
+    ///
+    /// The fold into the accumulators is the paths' own: written as portable loops over
+    /// `[f32; LANES]` rows, LLVM vectorised the loop over `e` instead of the lanes, with
+    /// gathers and scatters (a third of the AVX512-VNNI call's time on Zen 5).
     ///
     /// # Safety
     /// Pointers valid for those extents.
-    unsafe fn pv(pq: *const u8, vt: *const u8, stride: usize, kq: usize, de: usize, acc: *mut i32);
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn pv(pq: *const u8, vt: *const u8, stride: usize, kq: usize, d: usize, ot: *mut [f32; LANES], corr: &[f32; LANES], ps: &[f32; LANES]);
 }
 
 struct Scalar;
@@ -561,8 +567,10 @@ unsafe impl Dot for Scalar {
             }
         }
     }
-    unsafe fn pv(pq: *const u8, vt: *const u8, stride: usize, kq: usize, de: usize, acc: *mut i32) {
-        for e in 0..de {
+    unsafe fn pv(pq: *const u8, vt: *const u8, stride: usize, kq: usize, d: usize, ot: *mut [f32; LANES], corr: &[f32; LANES], ps: &[f32; LANES]) {
+        for e in 0..d {
+            // SAFETY: the caller's extents.
+            let o = unsafe { &mut *ot.add(e) };
             for lane in 0..LANES {
                 let mut a = 0i32;
                 for j in 0..kq * 4 {
@@ -572,8 +580,7 @@ unsafe impl Dot for Scalar {
                         a += p * *vt.add(((j / 4) * stride + e) * 4 + j % 4) as i8 as i32;
                     }
                 }
-                // SAFETY: as above.
-                unsafe { *acc.add(e * LANES + lane) = a };
+                o[lane] = o[lane] * corr[lane] + a as f32 * ps[lane];
             }
         }
     }
@@ -684,20 +691,7 @@ unsafe fn chunk_generic<D: Dot>(b: &Bufs, tiles: usize, d: usize, pv: Pv, c: Chu
                         }
                         pq.add(g).write(o);
                     }
-                    // The integer sums go to `s` (free now), then into the accumulators.
-                    let acc = b.s.cast::<i32>();
-                    for e0 in (0..d).step_by(KT) {
-                        let de = KT.min(d - e0);
-                        D::pv(b.pq, b.vt.add(e0 * 4), d, kq, de, acc);
-                        for e in 0..de {
-                            let a = *acc.add(e * LANES).cast::<[i32; LANES]>();
-                            let mut o = *ot.add(e0 + e);
-                            for i in 0..LANES {
-                                o[i] = o[i] * corr[i] + a[i] as f32 * ps[i];
-                            }
-                            ot.add(e0 + e).write(o);
-                        }
-                    }
+                    D::pv(b.pq, b.vt, d, kq, d, ot, &corr, &ps);
                 }
                 Pv::F32 => {
                     let mut e = 0;
@@ -807,7 +801,7 @@ mod x86 {
     /// # Safety
     /// [`Dot::pv`]'s extents for elements `e..e + EB`; AVX512-VNNI.
     #[inline(always)]
-    unsafe fn pv_zmm<const EB: usize>(pq: *const u8, vt: *const u8, stride: usize, kq: usize, e: usize, acc: *mut i32) {
+    unsafe fn pv_zmm<const EB: usize>(pq: *const u8, vt: *const u8, stride: usize, kq: usize, e: usize, ot: *mut [f32; LANES], corr: __m512, ps: __m512) {
         // SAFETY (whole body): the caller's extents.
         unsafe {
             let mut a = [_mm512_setzero_si512(); EB];
@@ -818,7 +812,9 @@ mod x86 {
                 }
             }
             for (r, a) in a.iter().enumerate() {
-                _mm512_storeu_si512(acc.add((e + r) * LANES).cast(), *a);
+                let o = ot.add(e + r).cast::<f32>();
+                let x = _mm512_add_ps(_mm512_mul_ps(_mm512_loadu_ps(o), corr), _mm512_mul_ps(_mm512_cvtepi32_ps(*a), ps));
+                _mm512_storeu_ps(o, x);
             }
         }
     }
@@ -843,16 +839,17 @@ mod x86 {
             }
         }
         #[inline(always)]
-        unsafe fn pv(pq: *const u8, vt: *const u8, stride: usize, kq: usize, d: usize, acc: *mut i32) {
+        unsafe fn pv(pq: *const u8, vt: *const u8, stride: usize, kq: usize, d: usize, ot: *mut [f32; LANES], corr: &[f32; LANES], ps: &[f32; LANES]) {
             let mut e = 0;
             // SAFETY: blocks within the trait's extents (e + EB <= d).
             unsafe {
+                let (c, s) = (_mm512_loadu_ps(corr.as_ptr()), _mm512_loadu_ps(ps.as_ptr()));
                 while e + 8 <= d {
-                    pv_zmm::<8>(pq, vt, stride, kq, e, acc);
+                    pv_zmm::<8>(pq, vt, stride, kq, e, ot, c, s);
                     e += 8;
                 }
                 while e < d {
-                    pv_zmm::<1>(pq, vt, stride, kq, e, acc);
+                    pv_zmm::<1>(pq, vt, stride, kq, e, ot, c, s);
                     e += 1;
                 }
             }
@@ -891,7 +888,7 @@ mod x86 {
     /// # Safety
     /// As for [`pv_zmm`], with AVX-VNNI.
     #[inline(always)]
-    unsafe fn pv_ymm<const EB: usize>(pq: *const u8, vt: *const u8, stride: usize, kq: usize, e: usize, acc: *mut i32) {
+    unsafe fn pv_ymm<const EB: usize>(pq: *const u8, vt: *const u8, stride: usize, kq: usize, e: usize, ot: *mut [f32; LANES], corr: [__m256; 2], ps: [__m256; 2]) {
         // SAFETY (whole body): the caller's extents.
         unsafe {
             let mut a = [[_mm256_setzero_si256(); 2]; EB];
@@ -905,9 +902,11 @@ mod x86 {
                 }
             }
             for (r, a) in a.iter().enumerate() {
-                let o = acc.add((e + r) * LANES);
-                _mm256_storeu_si256(o.cast(), a[0]);
-                _mm256_storeu_si256(o.add(8).cast(), a[1]);
+                let o = ot.add(e + r).cast::<f32>();
+                for h in 0..2 {
+                    let x = _mm256_add_ps(_mm256_mul_ps(_mm256_loadu_ps(o.add(8 * h)), corr[h]), _mm256_mul_ps(_mm256_cvtepi32_ps(a[h]), ps[h]));
+                    _mm256_storeu_ps(o.add(8 * h), x);
+                }
             }
         }
     }
@@ -932,16 +931,18 @@ mod x86 {
             }
         }
         #[inline(always)]
-        unsafe fn pv(pq: *const u8, vt: *const u8, stride: usize, kq: usize, d: usize, acc: *mut i32) {
+        unsafe fn pv(pq: *const u8, vt: *const u8, stride: usize, kq: usize, d: usize, ot: *mut [f32; LANES], corr: &[f32; LANES], ps: &[f32; LANES]) {
             let mut e = 0;
             // SAFETY: blocks within the trait's extents.
             unsafe {
+                let halves = |x: &[f32; LANES]| [_mm256_loadu_ps(x.as_ptr()), _mm256_loadu_ps(x.as_ptr().add(8))];
+                let (c, s) = (halves(corr), halves(ps));
                 while e + 4 <= d {
-                    pv_ymm::<4>(pq, vt, stride, kq, e, acc);
+                    pv_ymm::<4>(pq, vt, stride, kq, e, ot, c, s);
                     e += 4;
                 }
                 while e < d {
-                    pv_ymm::<1>(pq, vt, stride, kq, e, acc);
+                    pv_ymm::<1>(pq, vt, stride, kq, e, ot, c, s);
                     e += 1;
                 }
             }
@@ -1037,7 +1038,7 @@ mod arm {
             }
         }
         #[inline(always)]
-        unsafe fn pv(pq: *const u8, vt: *const u8, stride: usize, kq: usize, d: usize, acc: *mut i32) {
+        unsafe fn pv(pq: *const u8, vt: *const u8, stride: usize, kq: usize, d: usize, ot: *mut [f32; LANES], corr: &[f32; LANES], ps: &[f32; LANES]) {
             const EB: usize = 4;
             // SAFETY (whole body): the trait's extents.
             unsafe {
@@ -1050,6 +1051,8 @@ mod arm {
                     }
                 }
                 let off = psum.map(|p| vreinterpretq_s32_u32(vshlq_n_u32::<7>(p)));
+                let quarters = |x: &[f32; LANES]| [0, 1, 2, 3].map(|i| vld1q_f32(x.as_ptr().add(4 * i)));
+                let (c, s) = (quarters(corr), quarters(ps));
                 let mut e = 0;
                 while e < d {
                     let eb = EB.min(d - e);
@@ -1066,9 +1069,11 @@ mod arm {
                         }
                     }
                     for r in 0..eb {
+                        let o = ot.add(e + r).cast::<f32>();
                         for x in 0..4 {
-                            let v = vsubq_s32(vreinterpretq_s32_u32(a[r][x]), off[x]);
-                            vst1q_s32(acc.add((e + r) * LANES + 4 * x), v);
+                            let v = vcvtq_f32_s32(vsubq_s32(vreinterpretq_s32_u32(a[r][x]), off[x]));
+                            let y = vaddq_f32(vmulq_f32(vld1q_f32(o.add(4 * x)), c[x]), vmulq_f32(v, s[x]));
+                            vst1q_f32(o.add(4 * x), y);
                         }
                     }
                     e += eb;
