@@ -801,6 +801,7 @@ mod x86 {
     /// # Safety
     /// [`Dot::pv`]'s extents for elements `e..e + EB`; AVX512-VNNI.
     #[inline(always)]
+    #[allow(clippy::too_many_arguments)] // Dot::pv's operands, the fold's factors in registers
     unsafe fn pv_zmm<const EB: usize>(pq: *const u8, vt: *const u8, stride: usize, kq: usize, e: usize, ot: *mut [f32; LANES], corr: __m512, ps: __m512) {
         // SAFETY (whole body): the caller's extents.
         unsafe {
@@ -888,6 +889,7 @@ mod x86 {
     /// # Safety
     /// As for [`pv_zmm`], with AVX-VNNI.
     #[inline(always)]
+    #[allow(clippy::too_many_arguments)] // Dot::pv's operands, the fold's factors in registers
     unsafe fn pv_ymm<const EB: usize>(pq: *const u8, vt: *const u8, stride: usize, kq: usize, e: usize, ot: *mut [f32; LANES], corr: [__m256; 2], ps: [__m256; 2]) {
         // SAFETY (whole body): the caller's extents.
         unsafe {

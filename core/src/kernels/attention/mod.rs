@@ -271,7 +271,7 @@ impl AttentionKernel {
             // A bf16 precision reads every page storage (int8 rows widened per chunk, once
             // for all the queries of a head): on AVX512-BF16 / AMX that outruns the int8 dot
             // products, whose softmax is portable code (1041 queries x 10k int8 keys, one Zen 5
-            // core: 129 ms against 287).
+            // core: 141-149 ms against 154-237).
             (_, AttentionKernel::Bf16(k)) => AttentionPath::Bf16(*k),
             (KvStorage::Int8, AttentionKernel::F32) => match int8_dot::DotIsa::best() {
                 Some(isa) => AttentionPath::Int8Dot(isa),
